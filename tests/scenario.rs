@@ -1,0 +1,203 @@
+//! Scenario files: the built-ins load, and every kind of bad input is refused with the field at
+//! fault named. A fuzz-style property test mutates valid files: the parser never panics.
+
+use proptest::prelude::*;
+
+use obsloop::scenario::{BUILTIN, Scenario, ScenarioError};
+
+const HOLONOMIC: &str = BUILTIN[0].1;
+
+fn err(text: &str) -> String {
+    Scenario::from_toml(text, "test.toml")
+        .unwrap_err()
+        .to_string()
+}
+
+#[test]
+fn builtins_load_with_the_papers_values() {
+    let h = Scenario::load("holonomic").unwrap();
+    assert_eq!((h.n(), h.p(), h.m()), (2, 2, 1));
+    assert_eq!(h.cost.x0, vec![4.0, 4.0]);
+    assert_eq!((h.cost.alpha, h.cost.w), (3.0, 50.0));
+    assert_eq!(h.ekf.sample_period, 0.05);
+    assert_eq!(h.ekf.x_hat0_scale, 1.25);
+    assert_eq!(h.optimiser.start.k1, vec![0.5, 0.1]);
+    assert_eq!(h.optimiser.bounds[3], [0.0, std::f64::consts::FRAC_PI_2]);
+    let c = Scenario::load("consensus").unwrap();
+    assert_eq!((c.n(), c.p(), c.m()), (3, 1, 2));
+    assert_eq!(c.cost.x0, vec![1.0, 2.0, 3.0]);
+    assert_eq!((c.cost.alpha, c.cost.w), (3.0, 1.0));
+}
+
+#[test]
+fn unknown_names_are_refused() {
+    assert!(matches!(
+        Scenario::load("nope"),
+        Err(ScenarioError::Unknown(_))
+    ));
+    let e = err(&HOLONOMIC.replace("eps = 0.01", "eps = 0.01\nepsilon = 2.0"));
+    assert!(e.contains("epsilon"), "{e}");
+    let e = err(&HOLONOMIC.replace("[cost]", "[costs]"));
+    assert!(e.contains("costs"), "{e}");
+}
+
+#[test]
+fn shapes_and_values_name_their_field() {
+    let cases = [
+        (
+            HOLONOMIC.replace("b = [[1.0, 0.0], [0.0, 1.0]]", "b = [[1.0, 0.0]]"),
+            "system.b",
+        ),
+        (
+            HOLONOMIC.replace("a = [[0.0, 0.0], [0.0, 0.0]]", "a = [[0.0, 0.0], [0.0]]"),
+            "system.a",
+        ),
+        (
+            HOLONOMIC.replace(
+                "q = [[1.0, 0.0], [0.0, 1.0]]",
+                "q = [[1.0, 0.0], [0.0, -1.0]]",
+            ),
+            "system.q",
+        ),
+        (
+            HOLONOMIC.replace(
+                "r = [[1.0, 0.0], [0.0, 1.0]]",
+                "r = [[1.0, 2.0], [2.0, 1.0]]",
+            ),
+            "system.r",
+        ),
+        (
+            HOLONOMIC.replace("num = [1]", "num = [7]"),
+            "measurement.num[0]",
+        ),
+        (
+            HOLONOMIC.replace("kind = \"ratio\"", "kind = \"sonar\""),
+            "measurement.kind",
+        ),
+        (
+            HOLONOMIC.replace("noise_std = [0.005]", "noise_std = [-1.0]"),
+            "measurement.noise_std[0]",
+        ),
+        (
+            HOLONOMIC.replace("k1 = [0.0, 0.0]", "k1 = [0.0, -1.0]"),
+            "gains.k1[1]",
+        ),
+        (
+            HOLONOMIC.replace("k4 = [0.0, 0.0]", "k4 = [0.0, 2.0]"),
+            "gains.k4[1]",
+        ),
+        (
+            HOLONOMIC.replace("k2 = [0.0, 0.0]", "k2 = [0.0]"),
+            "gains.k2",
+        ),
+        (
+            HOLONOMIC.replace("x0 = [4.0, 4.0]", "x0 = [4.0]"),
+            "cost.x0",
+        ),
+        (HOLONOMIC.replace("eps = 0.01", "eps = 0.0"), "cost.eps"),
+        (HOLONOMIC.replace("tf = 10.0", "tf = -1.0"), "cost.tf"),
+        (
+            format!("{HOLONOMIC}\n[runtime]\nrate_hz = 0.0\n"),
+            "runtime.rate_hz",
+        ),
+        (
+            format!("{HOLONOMIC}\n[runtime]\nrate_hz = 1e9\n"),
+            "runtime.rate_hz",
+        ),
+        (
+            format!("{HOLONOMIC}\n[runtime]\nwait = \"nap\"\n"),
+            "runtime.wait",
+        ),
+        (
+            format!("{HOLONOMIC}\n[ekf]\np0 = [[1.0, 0.0], [0.0, -1.0]]\n"),
+            "ekf.p0",
+        ),
+        (
+            HOLONOMIC.replace("start = { k1 = [0.5, 0.1]", "start = { k1 = [-0.5, 0.1]"),
+            "optimiser.start.k1[0]",
+        ),
+    ];
+    for (text, field) in cases {
+        let e = err(&text);
+        assert!(e.contains(field), "expected `{field}` in: {e}");
+    }
+}
+
+#[test]
+fn non_stabilisable_system_is_refused() {
+    // x1' = x1 with no input on x1: unstable and uncontrollable.
+    let text = HOLONOMIC
+        .replace(
+            "a = [[0.0, 0.0], [0.0, 0.0]]",
+            "a = [[1.0, 0.0], [0.0, 0.0]]",
+        )
+        .replace("b = [[1.0, 0.0], [0.0, 1.0]]", "b = [[0.0], [1.0]]")
+        .replace("r = [[1.0, 0.0], [0.0, 1.0]]", "r = [[1.0]]")
+        .replace("k1 = [0.0, 0.0]", "k1 = [0.0]")
+        .replace("k2 = [0.0, 0.0]", "k2 = [0.0]")
+        .replace("k3 = [0.0, 0.0]", "k3 = [0.0]")
+        .replace("k4 = [0.0, 0.0]", "k4 = [0.0]")
+        .replace(
+            "start = { k1 = [0.5, 0.1], k2 = [1.0, 1.0], k3 = [1.0, 1.0], k4 = [0.5, 0.5] }",
+            "",
+        );
+    let e = err(&text);
+    assert!(e.contains("stabilis"), "{e}");
+}
+
+#[test]
+fn other_measurement_kinds_load() {
+    let base = HOLONOMIC.replace("num = [1]\nden = [0]\n", "");
+    let range = base
+        .replace(
+            "kind = \"ratio\"",
+            "kind = \"range\"\nbeacons = [[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]]",
+        )
+        .replace("noise_std = [0.005]", "noise_std = [0.01, 0.01, 0.01]");
+    assert_eq!(Scenario::from_toml(&range, "lbl").unwrap().m(), 3);
+    let bearing = base.replace(
+        "kind = \"ratio\"",
+        "kind = \"bearing\"\nbeacons = [[-1.0, 0.0]]",
+    );
+    assert_eq!(Scenario::from_toml(&bearing, "b").unwrap().m(), 1);
+    let linear = base.replace("kind = \"ratio\"", "kind = \"linear\"\nc = [[1.0, 0.0]]");
+    assert_eq!(Scenario::from_toml(&linear, "c").unwrap().m(), 1);
+    let wrong = base.replace(
+        "kind = \"ratio\"",
+        "kind = \"range\"\nbeacons = [[0.0, 0.0], [1.0, 1.0]]",
+    );
+    assert!(err(&wrong).contains("measurement.beacons"));
+}
+
+/// Byte-level mutations of a valid file: the parser returns a scenario or an error, never panics.
+fn mutate(text: &str, ops: &[(usize, u8, u8)]) -> String {
+    let mut bytes = text.as_bytes().to_vec();
+    let alphabet = b"0123456789.-+e[],=\"{} \nabkxrqnumdeintf_";
+    for &(pos, op, ch) in ops {
+        if bytes.is_empty() {
+            break;
+        }
+        let i = pos % bytes.len();
+        let c = alphabet[ch as usize % alphabet.len()];
+        match op % 3 {
+            0 => bytes[i] = c,
+            1 => {
+                bytes.remove(i);
+            }
+            _ => bytes.insert(i, c),
+        }
+    }
+    String::from_utf8_lossy(&bytes).into_owned()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+    #[test]
+    fn mutated_files_never_panic(ops in prop::collection::vec((any::<usize>(), any::<u8>(), any::<u8>()), 1..6), which in 0usize..2) {
+        let text = mutate(BUILTIN[which].1, &ops);
+        match Scenario::from_toml(&text, "fuzz.toml") {
+            Ok(s) => prop_assert!(s.n() >= 1 && s.cost.tf > 0.0),
+            Err(e) => prop_assert!(!e.to_string().is_empty()),
+        }
+    }
+}
