@@ -164,6 +164,8 @@ impl<const A: usize, const B: usize> Sub for Dual<A, B> {
 impl<const A: usize, const B: usize> Mul for Dual<A, B> {
     type Output = Self;
     #[inline]
+    // The product rule adds: `d(ab) = da·b + a·db`.
+    #[allow(clippy::suspicious_arithmetic_impl)]
     fn mul(self, o: Self) -> Self {
         let (a, b) = (self.re, o.re);
         Self {

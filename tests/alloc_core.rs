@@ -1,6 +1,7 @@
 //! `u(x)` (eq. `TV_opt_ctrl`) allocates nothing: proved with a counting global allocator.
 
 use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use nalgebra::SVector;
@@ -13,9 +14,16 @@ use obsloop::stage::Stage;
 struct Counting;
 static ALLOCS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    // Only the test's own thread is counted: the harness allocates on its other threads.
+    static COUNTED: Cell<bool> = const { Cell::new(false) };
+}
+
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
+        if COUNTED.with(Cell::get) {
+            ALLOCS.fetch_add(1, Ordering::SeqCst);
+        }
         unsafe { System.alloc(l) }
     }
     unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
@@ -33,6 +41,7 @@ fn controller_step_allocates_nothing() {
     let mut c = Controller::new(s.lqr, g);
     let mut u = SVector::<f64, 2>::zeros();
     let mut acc = 0.0;
+    COUNTED.with(|c| c.set(true));
     let before = ALLOCS.load(Ordering::SeqCst);
     for i in 0..10_000 {
         let x = SVector::<f64, 2>::new(4.0 - i as f64 * 1e-3, 4.0 + i as f64 * 1e-4);
@@ -43,6 +52,7 @@ fn controller_step_allocates_nothing() {
         acc += u[0];
     }
     let after = ALLOCS.load(Ordering::SeqCst);
+    COUNTED.with(|c| c.set(false));
     assert!(acc.is_finite());
     assert_eq!(after - before, 0, "allocations in 10,000 controller steps");
 }

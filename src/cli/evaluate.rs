@@ -1,0 +1,114 @@
+//! `obsloop evaluate`: the LQR solution, `u(x0)`, `J`, the empirical observability Gramian and
+//! the Theorem 1 margin of a scenario's gains.
+
+use nalgebra::{Dim, Matrix, RawStorage};
+use serde_json::{Value, json};
+
+use obsloop::controller::tv_opt_ctrl;
+use obsloop::cost::{Evaluation, scenario_evaluator};
+use obsloop::scenario::{Fixed, Scenario, WithDims};
+use obsloop::sensitivity::gradient;
+
+use super::{CliError, print_json};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Built-in scenario name (holonomic, consensus) or path to a TOML file.
+    #[arg(long, default_value = "holonomic")]
+    pub scenario: String,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A matrix as a list of rows, the scenario files' layout.
+pub fn rows<R: Dim, C: Dim, S: RawStorage<f64, R, C>>(m: &Matrix<f64, R, C, S>) -> Value {
+    Value::from(
+        (0..m.nrows())
+            .map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect::<Vec<_>>())
+            .collect::<Vec<_>>(),
+    )
+}
+
+struct Evaluate;
+
+impl WithDims for Evaluate {
+    type Output = Result<Value, CliError>;
+    fn run<const N: usize, const P: usize, const M: usize>(
+        self,
+        s: &Fixed<N, P, M>,
+    ) -> Self::Output {
+        let ev: Evaluation<N> = scenario_evaluator(s)
+            .evaluate(&s.gains)
+            .map_err(|e| CliError::Failed(format!("integration failed: {e}")))?;
+        let u0 = tv_opt_ctrl(&s.lqr, s.gains.as_array(), &s.x0);
+        let grad = gradient(s, &s.gains)
+            .map_err(|e| CliError::Failed(format!("sensitivity integration failed: {e}")))?;
+        let d = &grad.dj_dk;
+        let g = &ev.gramian;
+        Ok(json!({
+            "scenario": s.name,
+            "n": N, "p_inputs": P, "m": M,
+            "p": rows(&s.lqr.p),
+            "k_lqr": rows(&s.lqr.k),
+            "care_residual": s.lqr.care_residual,
+            "x0": s.x0.as_slice(),
+            "gains": s.gains.to_table(),
+            "u_x0": u0.as_slice(),
+            "j": ev.j,
+            "gramian": {
+                "trace": g.trace, "min_eig": g.min_eig, "max_eig": g.max_eig,
+                "det": g.det, "cond": if g.cond.is_finite() { json!(g.cond) } else { json!(null) },
+                "matrix": rows(&g.matrix),
+            },
+            "gradient": { "k1": d[0].as_slice(), "k2": d[1].as_slice(), "k3": d[2].as_slice(), "k4": d[3].as_slice() },
+            "theorem1_margin": ev.theorem1_margin,
+            "theorem1_margin_t": ev.theorem1_margin_t,
+            "theorem1_violated": ev.theorem1_violated(),
+            "x_final": ev.x_final.as_slice(),
+            "integrator": { "method": "DOP853", "steps": ev.stats.steps, "rejected": ev.stats.rejected, "rhs_evals": ev.stats.rhs_evals },
+        }))
+    }
+}
+
+pub fn main(args: Args) -> Result<(), CliError> {
+    let sc = Scenario::load(&args.scenario)?;
+    let out = sc.with_dims(Evaluate)??;
+    if args.json {
+        print_json(&out);
+    } else {
+        print_table(&out);
+    }
+    Ok(())
+}
+
+fn print_table(v: &Value) {
+    let line = |k: &str, val: &Value| println!("{k:<22} {}", compact(val));
+    println!("scenario {}", v["scenario"].as_str().unwrap_or(""));
+    for k in ["p", "k_lqr", "care_residual", "x0", "u_x0", "j"] {
+        line(k, &v[k]);
+    }
+    for k in ["k1", "k2", "k3", "k4"] {
+        line(&format!("dJ/d{k}"), &v["gradient"][k]);
+    }
+    for k in ["trace", "min_eig", "det", "cond", "matrix"] {
+        line(&format!("gramian.{k}"), &v["gramian"][k]);
+    }
+    line("theorem1_margin", &v["theorem1_margin"]);
+    if v["theorem1_violated"].as_bool() == Some(true) {
+        println!(
+            "  warning: l1 - w*l2 < 0 on the horizon: Theorem 1's condition fails; lower cost.w or raise cost.alpha"
+        );
+    }
+    line("x_final", &v["x_final"]);
+}
+
+fn compact(v: &Value) -> String {
+    match v {
+        Value::Number(n) => n
+            .as_f64()
+            .map_or_else(|| n.to_string(), |f| format!("{f:.6e}")),
+        Value::Array(a) => format!("[{}]", a.iter().map(compact).collect::<Vec<_>>().join(", ")),
+        other => other.to_string(),
+    }
+}

@@ -1,0 +1,10 @@
+//! `obsloop gains` (not built yet).
+
+use super::CliError;
+
+#[derive(Debug, clap::Args)]
+pub struct Args {}
+
+pub fn main(_args: Args) -> Result<(), CliError> {
+    Err(CliError::Failed("`gains` is not built yet".into()))
+}

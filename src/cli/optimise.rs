@@ -1,0 +1,305 @@
+//! `obsloop optimise`: synthesise the gains `k1…k4` by minimising `J` (eq. `ModCost`) over the
+//! scenario's `[optimiser]` box with forward-sensitivity gradients, and compare with LQR.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::{Value, json};
+
+use obsloop::cost::Gramian;
+use obsloop::gains::{GAIN_NAMES, GainsTable};
+use obsloop::optimiser::{
+    Method, Progress, Synthesis, SynthesisError, SynthesisOptions, optimise_scenario,
+};
+use obsloop::scenario::{Fixed, Scenario, WithDims};
+
+use super::{CliError, print_json};
+
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Built-in scenario name (holonomic, consensus) or path to a TOML file.
+    #[arg(long, default_value = "holonomic")]
+    pub scenario: String,
+    /// Print one JSON object instead of a table (and no progress bar).
+    #[arg(long)]
+    pub json: bool,
+    /// Write the optimised gains as a `[gains]` table to this TOML file (usable as a scenario's
+    /// gains and by `obsloop gains push`).
+    #[arg(long, value_name = "GAINS.toml")]
+    pub out: Option<PathBuf>,
+    /// Solver: `bfgs` (projected quasi-Newton) or `pg` (projected gradient).
+    #[arg(long, default_value = "bfgs")]
+    pub method: String,
+    /// Perturbed starts beyond `[optimiser] start` (default: the scenario's `restarts`).
+    #[arg(long)]
+    pub restarts: Option<usize>,
+    /// Iteration limit per start (default: the scenario's `max_iterations`).
+    #[arg(long)]
+    pub max_iterations: Option<usize>,
+    /// Seed of the perturbed starts.
+    #[arg(long, default_value_t = SynthesisOptions::default().seed)]
+    pub seed: u64,
+}
+
+struct Optimise<'a> {
+    args: &'a Args,
+    method: Method,
+}
+
+fn gramian_json<const N: usize>(g: &Gramian<N>) -> Value {
+    json!({ "trace": g.trace, "min_eig": g.min_eig, "max_eig": g.max_eig, "det": g.det })
+}
+
+fn table_json(t: &GainsTable) -> Value {
+    json!({ "k1": t.k1, "k2": t.k2, "k3": t.k3, "k4": t.k4 })
+}
+
+fn report<const N: usize, const P: usize, const M: usize>(
+    s: &Fixed<N, P, M>,
+    r: &Synthesis<N, P>,
+    elapsed: f64,
+) -> Value {
+    let name = |&(j, i): &(usize, usize)| format!("{}[{i}]", GAIN_NAMES[j]);
+    let finite = |v: f64| if v.is_finite() { json!(v) } else { json!(null) };
+    json!({
+        "scenario": s.name,
+        "method": r.method.as_str(),
+        "k": table_json(&r.gains.to_table()),
+        "j": r.optimum.j,
+        "j_lqr": r.lqr.j,
+        "gramian_opt": gramian_json(&r.optimum.gramian),
+        "gramian_lqr": gramian_json(&r.lqr.gramian),
+        "gradient": r.gradient.iter().map(|row| row.to_vec()).collect::<Vec<_>>(),
+        "projected_gradient": r.projected_gradient,
+        "termination": r.termination.as_str(),
+        "iterations": r.iterations,
+        "evaluations": r.evaluations,
+        "hessian_min_eig": finite(r.hessian.min_eig),
+        "hessian_max_eig": finite(r.hessian.max_eig),
+        "hessian_curvature": r.hessian.curvature.as_str(),
+        "hessian_free": r.hessian.free.iter().map(name).collect::<Vec<_>>(),
+        "hessian_inert": r.hessian.inert.iter().map(name).collect::<Vec<_>>(),
+        "w": r.weights.w,
+        "alpha": r.weights.alpha,
+        "w_initial": s.cost.w,
+        "weight_halvings": r.weight_halvings,
+        "theorem1_ok": r.theorem1_ok,
+        "theorem1_margin": r.optimum.theorem1_margin,
+        "x_final": r.optimum.x_final.as_slice(),
+        "starts": r.starts.iter().map(|o| json!({
+            "start": o.start, "j": o.j, "iterations": o.iterations, "termination": o.termination.as_str(),
+        })).collect::<Vec<_>>(),
+        "elapsed_s": elapsed,
+    })
+}
+
+impl WithDims for Optimise<'_> {
+    type Output = Result<(Value, GainsTable), CliError>;
+    fn run<const N: usize, const P: usize, const M: usize>(
+        self,
+        f: &Fixed<N, P, M>,
+    ) -> Self::Output {
+        let mut s = f.clone();
+        if let Some(r) = self.args.restarts {
+            s.optimiser.restarts = r;
+        }
+        if let Some(m) = self.args.max_iterations {
+            if m == 0 {
+                return Err(CliError::Input(
+                    "--max-iterations: must be at least 1".into(),
+                ));
+            }
+            s.optimiser.max_iterations = m;
+        }
+        let opts = SynthesisOptions {
+            method: self.method,
+            seed: self.args.seed,
+            ..SynthesisOptions::default()
+        };
+        let bar = if self.args.json || !std::io::stderr().is_terminal() {
+            ProgressBar::hidden()
+        } else {
+            let per_round = ((s.optimiser.restarts + 1) * s.optimiser.max_iterations) as u64;
+            let style = ProgressStyle::with_template(
+                "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} {msg}",
+            )
+            .unwrap_or_else(|_| ProgressStyle::default_bar());
+            ProgressBar::new(per_round).with_style(style)
+        };
+        let mut round = 0;
+        let mut on_progress = |p: &Progress| {
+            if p.round != round {
+                round = p.round;
+                bar.set_length((p.starts * p.max_iterations) as u64);
+            }
+            bar.set_position((p.start * p.max_iterations + p.iteration) as u64);
+            bar.set_message(format!(
+                "start {}/{} w={} J={:.6} best={:.6}",
+                p.start + 1,
+                p.starts,
+                p.w,
+                p.f,
+                p.best
+            ));
+        };
+        let t0 = Instant::now();
+        let result = optimise_scenario(&s, &opts, &mut on_progress);
+        bar.finish_and_clear();
+        let r = result.map_err(|e| match e {
+            SynthesisError::StartOutside { .. } | SynthesisError::Gains(_) => {
+                CliError::Input(format!("scenario: {e}"))
+            }
+            SynthesisError::Integration { .. } => CliError::Failed(e.to_string()),
+        })?;
+        Ok((
+            report(&s, &r, t0.elapsed().as_secs_f64()),
+            r.gains.to_table(),
+        ))
+    }
+}
+
+/// Refuses an `--out` whose directory does not exist before any work is done.
+fn check_out(path: &Path) -> Result<(), CliError> {
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    if !dir.is_dir() {
+        return Err(CliError::Input(format!(
+            "--out {}: directory {} does not exist",
+            path.display(),
+            dir.display()
+        )));
+    }
+    if path.is_dir() {
+        return Err(CliError::Input(format!(
+            "--out {}: is a directory",
+            path.display()
+        )));
+    }
+    Ok(())
+}
+
+/// Writes the `[gains]` file through a temporary file and a rename, so a failure never leaves a
+/// half-written gain set behind.
+fn write_gains(path: &Path, gains: &GainsTable, v: &Value) -> Result<(), CliError> {
+    #[derive(serde::Serialize)]
+    struct GainFile<'a> {
+        gains: &'a GainsTable,
+    }
+    let body = toml::to_string(&GainFile { gains })
+        .map_err(|e| CliError::Failed(format!("--out: {e}")))?;
+    let text = format!(
+        "# obsloop optimise --scenario {}: J = {} (J_lqr = {}), w = {}, alpha = {}\n{body}",
+        v["scenario"].as_str().unwrap_or(""),
+        v["j"],
+        v["j_lqr"],
+        v["w"],
+        v["alpha"],
+    );
+    let tmp = path.with_extension("toml.tmp");
+    std::fs::write(&tmp, text)
+        .and_then(|()| std::fs::rename(&tmp, path))
+        .map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            CliError::Failed(format!("--out {}: {e}", path.display()))
+        })
+}
+
+pub fn main(args: Args) -> Result<(), CliError> {
+    let method = Method::parse(&args.method).ok_or_else(|| {
+        CliError::Input(format!(
+            "--method: unknown solver `{}`: expected bfgs or pg",
+            args.method
+        ))
+    })?;
+    if let Some(p) = &args.out {
+        check_out(p)?;
+    }
+    let sc = Scenario::load(&args.scenario)?;
+    let (out, gains) = sc.with_dims(Optimise {
+        args: &args,
+        method,
+    })??;
+    if let Some(p) = &args.out {
+        write_gains(p, &gains, &out)?;
+    }
+    if args.json {
+        print_json(&out);
+    } else {
+        print_table(&out, args.out.as_deref());
+    }
+    Ok(())
+}
+
+fn print_table(v: &Value, out: Option<&Path>) {
+    let num = |x: &Value| {
+        x.as_f64()
+            .map_or_else(|| x.to_string(), |f| format!("{f:.6e}"))
+    };
+    let list = |x: &Value| match x {
+        Value::Array(a) => format!("[{}]", a.iter().map(num).collect::<Vec<_>>().join(", ")),
+        other => other.to_string(),
+    };
+    println!(
+        "scenario {} ({}, {})",
+        v["scenario"].as_str().unwrap_or(""),
+        v["method"].as_str().unwrap_or(""),
+        v["termination"].as_str().unwrap_or("")
+    );
+    for k in GAIN_NAMES {
+        println!("{k:<22} {}", list(&v["k"][k]));
+    }
+    println!(
+        "{:<22} {}   (J_lqr {})",
+        "j",
+        num(&v["j"]),
+        num(&v["j_lqr"])
+    );
+    for (label, key) in [
+        ("gramian_opt", "gramian_opt"),
+        ("gramian_lqr", "gramian_lqr"),
+    ] {
+        println!(
+            "{label:<22} trace {}  min_eig {}",
+            num(&v[key]["trace"]),
+            num(&v[key]["min_eig"])
+        );
+    }
+    println!(
+        "{:<22} {} ({}; free {}; inert {})",
+        "hessian_min_eig",
+        num(&v["hessian_min_eig"]),
+        v["hessian_curvature"].as_str().unwrap_or(""),
+        v["hessian_free"],
+        v["hessian_inert"]
+    );
+    println!(
+        "{:<22} {}  alpha {}  (w was {}, halved {} times)",
+        "w",
+        num(&v["w"]),
+        num(&v["alpha"]),
+        num(&v["w_initial"]),
+        v["weight_halvings"]
+    );
+    if v["theorem1_ok"].as_bool() == Some(false) {
+        println!(
+            "  warning: l1 - w*l2 < 0 on the horizon even after lowering w: Theorem 1's condition fails"
+        );
+    }
+    println!(
+        "{:<22} {}  ({} evaluations)",
+        "iterations", v["iterations"], v["evaluations"]
+    );
+    println!("{:<22} {}", "x_final", list(&v["x_final"]));
+    println!(
+        "{:<22} {:.3} s",
+        "elapsed",
+        v["elapsed_s"].as_f64().unwrap_or(0.0)
+    );
+    if let Some(p) = out {
+        println!("gains written to {}", p.display());
+    }
+}

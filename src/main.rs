@@ -1,0 +1,55 @@
+//! The `obsloop` command line: evaluate, optimise, simulate and reproduce the paper, and run the
+//! real-time loop.
+
+mod cli;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "obsloop",
+    version,
+    about = "Observability-enhancing augmented LQR, as a real-time loop"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// LQR, u(x0), J, the empirical observability Gramian and the Theorem 1 margin of a scenario.
+    Evaluate(cli::evaluate::Args),
+    /// Optimise the gains k1..k4 (eq. ModCost) with forward-sensitivity gradients.
+    Optimise(cli::optimise::Args),
+    /// One closed-loop run (plant, noisy sensor, EKF, controller) in-process.
+    Simulate(cli::simulate::Args),
+    /// Regenerate the paper's figures and a report.
+    Reproduce(cli::reproduce::Args),
+    /// Run the real-time loop as separate processes over iceoryx2 (the default command).
+    Run(cli::run::Args),
+    /// Gain sets for a running loop.
+    Gains(cli::gains::Args),
+}
+
+fn main() -> ExitCode {
+    let parsed = Cli::parse();
+    let result = match parsed.command {
+        Some(Command::Evaluate(a)) => cli::evaluate::main(a),
+        Some(Command::Optimise(a)) => cli::optimise::main(a),
+        Some(Command::Simulate(a)) => cli::simulate::main(a),
+        Some(Command::Reproduce(a)) => cli::reproduce::main(a),
+        Some(Command::Run(a)) => cli::run::main(a),
+        Some(Command::Gains(a)) => cli::gains::main(a),
+        None => cli::run::main(cli::run::Args::defaults()),
+    };
+    match result {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("obsloop: {e}");
+            ExitCode::from(e.exit_code())
+        }
+    }
+}

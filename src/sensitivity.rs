@@ -1,0 +1,192 @@
+//! The exact gradient `∂J/∂k` of the cost (eq. `ModCost`) by forward sensitivity equations
+//! (eq. `XK_0_dot`), integrated alongside the augmented state of eq. `AugStateEq`.
+//!
+//! `X_k = ∂x̄/∂k` obeys `Ẋ_k = ∂H/∂x̄·X_k + ∂H/∂k`, `X_k(0) = 0`. Rather than writing those
+//! Jacobians by hand, the right-hand side evaluates [`crate::cost::aug_state_eq`] — the very
+//! formulas [`crate::cost::CostEvaluator`] integrates, built on the loop's own
+//! [`crate::controller::tv_opt_ctrl`] — in dual numbers `Dual<4, P>` (one infinitesimal per
+//! gain `k_{j,i}`). Each stored real of `x̄` is seeded with its sensitivity row and each gain is
+//! an independent variable, so the value part of the result is `H` and the infinitesimal part
+//! is exactly `∂H/∂x̄·X_k + ∂H/∂k`. The last row of `X_k` at `t_f` is `∂J/∂k`.
+//!
+//! The sensitivities share the integrator (DOP853) and its error control with the state, so the
+//! gradient is as accurate as `J`. The workspace is allocated once per evaluator; an evaluation
+//! allocates nothing.
+
+use std::ops::ControlFlow;
+
+use nalgebra::{SMatrix, SVector};
+
+use crate::controller::tv_opt_ctrl;
+use crate::cost::{
+    CostWeights, Evaluation, Gramian, Trajectories, aug_state_eq, emp_obs_gram_integrand, l1, l2,
+};
+use crate::gains::Gains;
+use crate::measurement::Measurement;
+use crate::ode::{Integrator, Method, OdeError, OdeSystem, Tolerances};
+use crate::real::Dual;
+use crate::scenario::Fixed;
+use crate::system::Lqr;
+
+/// `J`, its gradient with respect to every gain, and the rest of the evaluation (Gramian,
+/// Theorem 1 margin) from the same integration.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gradient<const N: usize, const P: usize> {
+    pub evaluation: Evaluation<N>,
+    /// `dj_dk[j][i] = ∂J/∂k_{j+1,i}`, the layout of [`Gains::as_array`].
+    pub dj_dk: [[f64; P]; 4],
+}
+
+impl<const N: usize, const P: usize> Gradient<N, P> {
+    pub fn j(&self) -> f64 {
+        self.evaluation.j
+    }
+}
+
+/// Offsets in the f64 state: trajectories `[0, traj)`, `x_{n+1}` at `traj`, the Gramian
+/// integral `[traj + 1, sens)`, then one sensitivity row of `4P` reals per stored real of `x̄`
+/// (trajectories and `x_{n+1}`), from `sens` to `total`.
+const fn layout(n: usize, p: usize) -> (usize, usize, usize) {
+    let traj = n + 2 * n * n;
+    let sens = traj + 1 + n * n;
+    (traj, sens, sens + (traj + 1) * 4 * p)
+}
+
+#[inline]
+fn eps_at<const P: usize>(y: &[f64], at: usize) -> [[f64; P]; 4] {
+    std::array::from_fn(|j| std::array::from_fn(|i| y[at + j * P + i]))
+}
+
+#[inline]
+fn put_eps<const P: usize>(dy: &mut [f64], at: usize, eps: &[[f64; P]; 4]) {
+    for (j, row) in eps.iter().enumerate() {
+        dy[at + j * P..at + (j + 1) * P].copy_from_slice(row);
+    }
+}
+
+/// Eq. `XK_0_dot` together with eqs. `AugStateEq` and `EmpObsGram`.
+struct SensOde<'a, const N: usize, const P: usize, const M: usize, H> {
+    lqr: &'a Lqr<N, P>,
+    model: &'a H,
+    k: [[Dual<4, P>; P]; 4],
+    w: CostWeights,
+}
+
+impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> OdeSystem
+    for SensOde<'_, N, P, M, H>
+{
+    #[inline]
+    fn rhs(&mut self, t: f64, y: &[f64], dy: &mut [f64]) {
+        let (traj, sens, _) = layout(N, P);
+        let width = 4 * P;
+        let s = Trajectories::<Dual<4, P>, N>::read(y, |idx, v| Dual {
+            re: v,
+            eps: eps_at(y, sens + idx * width),
+        });
+        let (ds, g) = aug_state_eq(self.lqr, self.model, &self.k, &self.w, t, &s);
+        ds.write(|idx, d| {
+            dy[idx] = d.re;
+            put_eps(dy, sens + idx * width, &d.eps);
+        });
+        dy[traj] = g.re;
+        put_eps(dy, sens + traj * width, &g.eps);
+        let pert = Trajectories::<f64, N>::read(y, |_, v| v).pert;
+        let gram = emp_obs_gram_integrand(self.model, self.w.eps, &pert);
+        dy[traj + 1..sens].copy_from_slice(gram.as_slice());
+    }
+}
+
+/// Integrates `J`, `∂J/∂k`, the Gramian and the Theorem 1 margin for one gain set; reusable
+/// across evaluations (the integrator's workspace and the state are allocated once).
+pub struct SensitivityEvaluator<'a, const N: usize, const P: usize, const M: usize, H> {
+    pub lqr: &'a Lqr<N, P>,
+    pub model: &'a H,
+    pub weights: CostWeights,
+    pub x0: SVector<f64, N>,
+    pub tol: Tolerances,
+    integrator: Integrator,
+    y: Vec<f64>,
+}
+
+impl<'a, const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
+    SensitivityEvaluator<'a, N, P, M, H>
+{
+    pub fn new(
+        lqr: &'a Lqr<N, P>,
+        model: &'a H,
+        weights: CostWeights,
+        x0: SVector<f64, N>,
+    ) -> Self {
+        let total = layout(N, P).2;
+        Self {
+            lqr,
+            model,
+            weights,
+            x0,
+            tol: Tolerances::DEFAULT,
+            integrator: Integrator::new(Method::Dop853, total),
+            y: vec![0.0; total],
+        }
+    }
+
+    /// `J` and `∂J/∂k` for a validated gain set.
+    pub fn evaluate(&mut self, gains: &Gains<P>) -> Result<Gradient<N, P>, OdeError> {
+        self.evaluate_raw(gains.as_array())
+    }
+
+    /// `J` and `∂J/∂k` for any real gains, valid or not: the formulas are smooth across the
+    /// validity bounds, and a finite-difference Hessian at `k1 = 0` or `k4 = π/2` needs points
+    /// just beyond them. Never hand such gains to the loop.
+    pub fn evaluate_raw(&mut self, k: &[[f64; P]; 4]) -> Result<Gradient<N, P>, OdeError> {
+        let (traj, sens, _) = layout(N, P);
+        let y = &mut self.y[..];
+        y.fill(0.0);
+        Trajectories::initial(&self.x0, self.weights.eps).write(|i, v| y[i] = v);
+        let mut sys = SensOde {
+            lqr: self.lqr,
+            model: self.model,
+            k: std::array::from_fn(|j| std::array::from_fn(|i| Dual::variable(k[j][i], j, i))),
+            w: self.weights,
+        };
+        let (lqr, model, weights) = (self.lqr, self.model, self.weights);
+        let mut margin = (f64::INFINITY, 0.0);
+        let stats = self
+            .integrator
+            .integrate(&mut sys, 0.0, weights.tf, y, self.tol, |t, y| {
+                let s = Trajectories::<f64, N>::read(y, |_, v| v);
+                let u = tv_opt_ctrl(lqr, k, &s.x);
+                let m = l1(lqr, &s.x, &u) - weights.w * l2(model, &weights, t, &s.pert);
+                if m < margin.0 {
+                    margin = (m, t);
+                }
+                ControlFlow::Continue(())
+            })?;
+        Ok(Gradient {
+            evaluation: Evaluation {
+                j: y[traj],
+                gramian: Gramian::from_matrix(SMatrix::from_column_slice(&y[traj + 1..sens])),
+                theorem1_margin: margin.0,
+                theorem1_margin_t: margin.1,
+                x_final: SVector::from_column_slice(&y[..N]),
+                stats,
+            },
+            dj_dk: eps_at(y, sens + traj * 4 * P),
+        })
+    }
+}
+
+/// The sensitivity evaluator for a scenario's system, measurement and `[cost]` settings.
+pub fn scenario_sensitivity<const N: usize, const P: usize, const M: usize>(
+    s: &Fixed<N, P, M>,
+) -> SensitivityEvaluator<'_, N, P, M, crate::measurement::Model<N, M>> {
+    SensitivityEvaluator::new(&s.lqr, &s.model, CostWeights::from(&s.cost), s.x0)
+}
+
+/// `J` and `∂J/∂k` of `gains` in scenario `s`, at default tolerances (one-off use; loops should
+/// keep a [`SensitivityEvaluator`]).
+pub fn gradient<const N: usize, const P: usize, const M: usize>(
+    s: &Fixed<N, P, M>,
+    gains: &Gains<P>,
+) -> Result<Gradient<N, P>, OdeError> {
+    scenario_sensitivity(s).evaluate(gains)
+}
