@@ -17,3 +17,7 @@ pub mod scenario;
 pub mod sensitivity;
 pub mod stage;
 pub mod system;
+pub mod ekf;
+pub mod plant;
+pub mod sensor;
+pub mod sim;

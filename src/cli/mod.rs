@@ -1,6 +1,7 @@
 //! One module per subcommand. Each parses its arguments, calls the library, and prints.
 
 pub mod evaluate;
+pub mod figures;
 pub mod gains;
 pub mod optimise;
 pub mod reproduce;

@@ -1,0 +1,254 @@
+//! The continuous-discrete extended Kalman filter of the paper's section 5 (after Crassidis &
+//! Junkins): the mean and covariance are propagated exactly through the linear `ẋ = Ax + Bu`
+//! between samples (the same zero-order hold as the plant, [`crate::plant::Discrete`]), and
+//! updated with the nonlinear `y = h(x)` linearised at the prediction.
+//!
+//! The covariance update is in Joseph form, `P = (I − KH)P⁻(I − KH)ᵀ + KRKᵀ`, symmetrised and
+//! checked positive definite, so rounding can never make `P` indefinite. A measurement the model
+//! cannot use (flagged invalid by the sensor, non-finite, `h` undefined at the prediction, or a
+//! singular innovation covariance) is skipped and counted; the estimate is then the prediction,
+//! never a NaN.
+
+use nalgebra::{SMatrix, SVector};
+
+use crate::measurement::{Measurement, Model};
+use crate::plant::Discrete;
+use crate::stage::Stage;
+
+/// Why the last update was skipped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Skip {
+    /// The sensor flagged the reading invalid, or it is not finite.
+    BadReading,
+    /// `Measurement::is_valid` is false at the predicted state (e.g. `x̂1 ≈ 0` for `x2/x1`).
+    ModelInvalid,
+    /// The innovation covariance `HPHᵀ + R` is not positive definite.
+    SingularInnovation,
+    /// The posterior was not finite or not positive definite; the prediction was kept.
+    BadPosterior,
+}
+
+/// EKF stage input: the reading at sample `k` and the control applied over `[k−1, k]`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EkfInput<const P: usize, const M: usize> {
+    pub y: SVector<f64, M>,
+    /// `false`: the sensor could not measure (the update is skipped).
+    pub valid: bool,
+    /// `u_{k−1}`; ignored on the first step (nothing has been applied yet).
+    pub u: SVector<f64, P>,
+}
+
+impl<const P: usize, const M: usize> Default for EkfInput<P, M> {
+    fn default() -> Self {
+        Self {
+            y: SVector::zeros(),
+            valid: false,
+            u: SVector::zeros(),
+        }
+    }
+}
+
+/// EKF stage output at sample `k`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Estimate<const N: usize, const M: usize> {
+    /// The posterior mean `x̂_k` (the prediction if the update was skipped).
+    pub x_hat: SVector<f64, N>,
+    /// `σ_i = √P_ii`: the ±3σ bounds are `x̂ ± 3σ`.
+    pub sigma: SVector<f64, N>,
+    /// `ν = y ⊖ h(x̂⁻)` (angle-wrapped by `Measurement::difference`); zero if skipped.
+    pub innovation: SVector<f64, M>,
+    /// Normalised innovation squared `νᵀS⁻¹ν` (χ²_M if the filter is consistent); 0 if skipped.
+    pub nis: f64,
+    pub skipped: bool,
+}
+
+impl<const N: usize, const M: usize> Default for Estimate<N, M> {
+    fn default() -> Self {
+        Self {
+            x_hat: SVector::zeros(),
+            sigma: SVector::zeros(),
+            innovation: SVector::zeros(),
+            nis: 0.0,
+            skipped: false,
+        }
+    }
+}
+
+/// The filter. `H` is the measurement model (the scenario's [`Model`] by default).
+#[derive(Debug, Clone)]
+pub struct Ekf<const N: usize, const P: usize, const M: usize, H = Model<N, M>> {
+    model: H,
+    disc: Discrete<N, P>,
+    r: SMatrix<f64, M, M>,
+    x: SVector<f64, N>,
+    p: SMatrix<f64, N, N>,
+    started: bool,
+    innovation: SVector<f64, M>,
+    nis: f64,
+    last_skip: Option<Skip>,
+    skipped: u64,
+    updates: u64,
+}
+
+#[inline]
+fn symmetrise<const N: usize>(m: &SMatrix<f64, N, N>) -> SMatrix<f64, N, N> {
+    (m + m.transpose()) * 0.5
+}
+
+impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> Ekf<N, P, M, H> {
+    /// `disc` is the loop period's discretisation (its `qd` is the filter's process noise),
+    /// `noise_std` the measurement noise (`R = diag(noise_std²)`), `x_hat0, p0` the prior at
+    /// the first sample (paper: `1.25·x0`, `I`). `p0` must be symmetric positive definite (the
+    /// scenario validates it).
+    pub fn new(
+        model: H,
+        disc: Discrete<N, P>,
+        noise_std: &SVector<f64, M>,
+        x_hat0: SVector<f64, N>,
+        p0: SMatrix<f64, N, N>,
+    ) -> Self {
+        Self {
+            model,
+            disc,
+            r: SMatrix::from_diagonal(&noise_std.component_mul(noise_std)),
+            x: x_hat0,
+            p: symmetrise(&p0),
+            started: false,
+            innovation: SVector::zeros(),
+            nis: 0.0,
+            last_skip: None,
+            skipped: 0,
+            updates: 0,
+        }
+    }
+
+    pub fn x_hat(&self) -> &SVector<f64, N> {
+        &self.x
+    }
+    pub fn covariance(&self) -> &SMatrix<f64, N, N> {
+        &self.p
+    }
+    /// `√diag P`.
+    pub fn sigma(&self) -> SVector<f64, N> {
+        self.p.diagonal().map(|v| v.max(0.0).sqrt())
+    }
+    /// `(x̂ − 3σ, x̂ + 3σ)` per state.
+    pub fn three_sigma_bounds(&self) -> (SVector<f64, N>, SVector<f64, N>) {
+        let s = self.sigma() * 3.0;
+        (self.x - s, self.x + s)
+    }
+    /// The last innovation (zero if the last update was skipped).
+    pub fn innovation(&self) -> &SVector<f64, M> {
+        &self.innovation
+    }
+    /// The last normalised innovation squared (0 if skipped).
+    pub fn nis(&self) -> f64 {
+        self.nis
+    }
+    pub fn last_skip(&self) -> Option<Skip> {
+        self.last_skip
+    }
+    /// Updates skipped so far.
+    pub fn skipped_count(&self) -> u64 {
+        self.skipped
+    }
+    /// Updates applied so far.
+    pub fn update_count(&self) -> u64 {
+        self.updates
+    }
+    pub fn model(&self) -> &H {
+        &self.model
+    }
+    pub fn discrete(&self) -> &Discrete<N, P> {
+        &self.disc
+    }
+
+    /// Time update over one period with `u` held: `x̂⁻ = Ad x̂ + Bd u`, `P⁻ = Ad P Adᵀ + Qd`.
+    /// A non-finite `u` is taken as 0, which is what the plant applies in that case.
+    #[inline]
+    pub fn predict(&mut self, u: &SVector<f64, P>) {
+        let u = if u.iter().all(|v| v.is_finite()) {
+            *u
+        } else {
+            SVector::zeros()
+        };
+        let x = self.disc.propagate(&self.x, &u);
+        let p = symmetrise(&(self.disc.ad * self.p * self.disc.ad.transpose() + self.disc.qd));
+        // Only reachable with absurd inputs (overflow); keeping the old values beats a NaN.
+        if x.iter().all(|v| v.is_finite()) && p.iter().all(|v| v.is_finite()) {
+            self.x = x;
+            self.p = p;
+        }
+    }
+
+    /// Measurement update with `y` (`valid` as flagged by the sensor). Returns why it was
+    /// skipped, if it was.
+    #[inline]
+    pub fn update(&mut self, y: &SVector<f64, M>, valid: bool) -> Option<Skip> {
+        let skip = self.try_update(y, valid);
+        if skip.is_some() {
+            self.innovation.fill(0.0);
+            self.nis = 0.0;
+            self.skipped += 1;
+        } else {
+            self.updates += 1;
+        }
+        self.last_skip = skip;
+        skip
+    }
+
+    #[inline]
+    fn try_update(&mut self, y: &SVector<f64, M>, valid: bool) -> Option<Skip> {
+        if !valid || !y.iter().all(|v| v.is_finite()) {
+            return Some(Skip::BadReading);
+        }
+        if !self.model.is_valid(&self.x) {
+            return Some(Skip::ModelInvalid);
+        }
+        let hj = self.model.jacobian(&self.x);
+        let nu = self.model.difference(y, &self.model.h(&self.x));
+        let pht = self.p * hj.transpose();
+        let s = symmetrise(&(hj * pht + self.r));
+        let Some(chol) = s.cholesky() else {
+            return Some(Skip::SingularInnovation);
+        };
+        // K = P Hᵀ S⁻¹, from S Kᵀ = H P (S and P symmetric).
+        let k = chol.solve(&pht.transpose()).transpose();
+        let nis = nu.dot(&chol.solve(&nu));
+        let x = self.x + k * nu;
+        let ikh = SMatrix::<f64, N, N>::identity() - k * hj;
+        let p = symmetrise(&(ikh * self.p * ikh.transpose() + k * self.r * k.transpose()));
+        let finite = x.iter().chain(p.iter()).all(|v| v.is_finite()) && nis.is_finite();
+        if !finite || p.cholesky().is_none() {
+            return Some(Skip::BadPosterior);
+        }
+        self.x = x;
+        self.p = p;
+        self.innovation = nu;
+        self.nis = nis;
+        None
+    }
+}
+
+impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> Stage
+    for Ekf<N, P, M, H>
+{
+    type Input = EkfInput<P, M>;
+    type Output = Estimate<N, M>;
+
+    /// Predicts with `u_{k−1}` (except on the first step, whose prior is already at `t_0`), then
+    /// updates with `y_k`.
+    #[inline]
+    fn step(&mut self, input: &EkfInput<P, M>, out: &mut Estimate<N, M>) {
+        if self.started {
+            self.predict(&input.u);
+        }
+        self.started = true;
+        let skip = self.update(&input.y, input.valid);
+        out.x_hat = self.x;
+        out.sigma = self.sigma();
+        out.innovation = self.innovation;
+        out.nis = self.nis;
+        out.skipped = skip.is_some();
+    }
+}

@@ -1,0 +1,346 @@
+//! The closed loop in one process: plant, noisy sensor, EKF and controller, stepped in the order
+//! the real-time runtime uses.
+//!
+//! Tick `k` (time `t_k = k·T`, `T = ekf.sample_period`):
+//! 1. the plant publishes `x_k` (advanced over `[k−1, k]` with `u_{k−1}`; `x_0` at tick 0),
+//! 2. the sensor publishes `y_k = h(x_k) + v_k`,
+//! 3. the EKF predicts with `u_{k−1}` and updates with `y_k`, publishing `x̂_k`,
+//! 4. the controller publishes `u_k = u(x̂_k)` (or `u(x_k)` with the true state), held over
+//!    `[k, k+1]`.
+//!
+//! [`Loop::tick`] is exactly these four `Stage::step` calls; nothing else happens in between.
+
+use nalgebra::SVector;
+use serde::Serialize;
+
+use crate::controller::Controller;
+use crate::ekf::{Ekf, EkfInput, Estimate};
+use crate::gains::Gains;
+use crate::plant::{Discrete, Plant};
+use crate::scenario::Fixed;
+use crate::sensor::{Reading, Sensor};
+use crate::stage::Stage;
+
+/// Hand-tuned augmented gains for the `holonomic` scenario, `[k1, k2, k3, k4]` per input.
+///
+/// Only input 1 is augmented (`k1 = [2, 0]`): unequal `S_11 ≠ S_22` bends the path off the
+/// bearing ray through `x0`, which is what makes the range observable (equal gains scale both
+/// inputs alike and keep the state on the ray). `k4 = π/2` makes `S_11 = k1·e^{−k2/‖x‖}cos²(k3‖x‖)`
+/// largest at the start; `k3 = 1.5` gives about one oscillation of `S` over `‖x‖ ∈ [0, 5.7]`.
+/// With the paper's EKF settings the estimate error falls by more than 10³ over 10 s for every
+/// seed tried, at J ≈ 36 against LQR's 32.
+pub const HOLONOMIC_HAND_TUNED: [[f64; 2]; 4] = [
+    [2.0, 0.0],
+    [0.5, 0.5],
+    [1.5, 0.0],
+    [std::f64::consts::FRAC_PI_2, 0.0],
+];
+
+/// Offset between the sensor's and the plant's noise seeds, so the two streams are unrelated.
+pub const PLANT_SEED_OFFSET: u64 = 0x005E_ED0F_91A7;
+
+/// The four stages of a scenario, built the same way for the simulation and the runtime.
+#[derive(Debug, Clone)]
+pub struct Stages<const N: usize, const P: usize, const M: usize> {
+    pub plant: Plant<N, P>,
+    pub sensor: Sensor<N, M>,
+    pub ekf: Ekf<N, P, M>,
+    pub controller: Controller<N, P>,
+}
+
+impl<const N: usize, const P: usize, const M: usize> Stages<N, P, M> {
+    /// The paper's settings from the scenario: period `ekf.sample_period`, `x̂0 =
+    /// ekf.x_hat0_scale·x0`, `P0 = ekf.p0`, process noise `ekf.process_noise·I` in both the plant
+    /// and the filter. The sensor draws from `seed`, the plant from `seed + PLANT_SEED_OFFSET`.
+    pub fn new(s: &Fixed<N, P, M>, gains: Gains<P>, x0: SVector<f64, N>, seed: u64) -> Self {
+        let disc = Discrete::new(&s.lqr.a, &s.lqr.b, s.ekf.process_noise, s.ekf.sample_period);
+        Self {
+            plant: Plant::with_noise(disc, x0, seed.wrapping_add(PLANT_SEED_OFFSET)),
+            sensor: Sensor::new(s.model, s.noise_std, seed),
+            ekf: Ekf::new(s.model, disc, &s.noise_std, x0 * s.ekf.x_hat0_scale, s.p0),
+            controller: Controller::new(s.lqr, gains),
+        }
+    }
+}
+
+/// The stages plus the messages between them.
+#[derive(Debug, Clone)]
+pub struct Loop<const N: usize, const P: usize, const M: usize> {
+    pub stages: Stages<N, P, M>,
+    /// Feed the controller the EKF estimate (`true`) or the true state.
+    pub use_estimate: bool,
+    pub x: SVector<f64, N>,
+    pub reading: Reading<M>,
+    pub ekf_input: EkfInput<P, M>,
+    pub estimate: Estimate<N, M>,
+    /// The control of the last tick (`u_{k−1}` at the start of tick `k`; 0 before tick 0).
+    pub u: SVector<f64, P>,
+}
+
+impl<const N: usize, const P: usize, const M: usize> Loop<N, P, M> {
+    pub fn new(stages: Stages<N, P, M>, use_estimate: bool) -> Self {
+        Self {
+            stages,
+            use_estimate,
+            x: SVector::zeros(),
+            reading: Reading::default(),
+            ekf_input: EkfInput::default(),
+            estimate: Estimate::default(),
+            u: SVector::zeros(),
+        }
+    }
+
+    /// One tick: plant, sensor, EKF, controller (see the module doc).
+    #[inline]
+    pub fn tick(&mut self) {
+        let st = &mut self.stages;
+        st.plant.step(&self.u, &mut self.x);
+        st.sensor.step(&self.x, &mut self.reading);
+        self.ekf_input = EkfInput {
+            y: self.reading.y,
+            valid: self.reading.valid,
+            u: self.u,
+        };
+        st.ekf.step(&self.ekf_input, &mut self.estimate);
+        let feedback = if self.use_estimate {
+            self.estimate.x_hat
+        } else {
+            self.x
+        };
+        st.controller.step(&feedback, &mut self.u);
+    }
+}
+
+/// One run's settings beyond the scenario.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimOptions {
+    pub seed: u64,
+    pub use_estimate: bool,
+    /// Initial state (default: the scenario's `cost.x0`).
+    pub x0: Option<Vec<f64>>,
+    /// Horizon (default: the scenario's `cost.tf`).
+    pub tf: Option<f64>,
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        Self {
+            seed: 1,
+            use_estimate: false,
+            x0: None,
+            tf: None,
+        }
+    }
+}
+
+/// The figures of merit of one run.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SimSummary {
+    pub scenario: String,
+    pub seed: u64,
+    pub use_estimate: bool,
+    pub sample_period: f64,
+    pub samples: usize,
+    /// `‖x̂0 − x0‖`, the prior's error.
+    pub estimate_error_initial: f64,
+    /// `‖x̂ − x‖` at the last sample.
+    pub estimate_error_final: f64,
+    /// RMS of `‖x̂ − x‖` over the last 20 % of samples.
+    pub estimate_error_rms_last20: f64,
+    /// Fraction of (sample, state) pairs with `|x̂_i − x_i| ≤ 3σ_i`.
+    pub inside_3sigma_fraction: f64,
+    pub state_final: Vec<f64>,
+    /// `∫ l1 dt = ∫ (xᵀQx + uᵀRu) dt` over the run: `xᵀQx` by the trapezoid rule on the samples,
+    /// `uᵀRu` summed exactly (`u` is held over each period).
+    pub j: f64,
+    pub skipped_updates: u64,
+    pub invalid_readings: u64,
+    /// Mean NIS over the updates that were applied (≈ m for a consistent filter).
+    pub mean_nis: f64,
+}
+
+/// A run's time series (row `k` is sample `k`) and its summary.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimRun {
+    pub t: Vec<f64>,
+    pub x: Vec<Vec<f64>>,
+    pub x_hat: Vec<Vec<f64>>,
+    pub sigma: Vec<Vec<f64>>,
+    /// `u_k`, applied over `[t_k, t_{k+1}]`.
+    pub u: Vec<Vec<f64>>,
+    pub y: Vec<Vec<f64>>,
+    pub y_valid: Vec<bool>,
+    pub nis: Vec<f64>,
+    pub skipped: Vec<bool>,
+    pub summary: SimSummary,
+}
+
+impl SimRun {
+    /// `‖x̂_k − x_k‖` per sample.
+    pub fn estimate_error(&self) -> Vec<f64> {
+        self.x
+            .iter()
+            .zip(&self.x_hat)
+            .map(|(x, xh)| {
+                x.iter()
+                    .zip(xh)
+                    .map(|(a, b)| (b - a).powi(2))
+                    .sum::<f64>()
+                    .sqrt()
+            })
+            .collect()
+    }
+
+    /// The time series as CSV: `t, x1.., x_hat1.., sigma1.., u1.., y1.., y_valid, nis, skipped`.
+    pub fn write_csv(&self, w: &mut impl std::io::Write) -> std::io::Result<()> {
+        let n = self.x.first().map_or(0, Vec::len);
+        let p = self.u.first().map_or(0, Vec::len);
+        let m = self.y.first().map_or(0, Vec::len);
+        let mut head = vec!["t".to_string()];
+        for (name, len) in [("x", n), ("x_hat", n), ("sigma", n), ("u", p), ("y", m)] {
+            head.extend((1..=len).map(|i| format!("{name}{i}")));
+        }
+        head.extend(["y_valid", "nis", "skipped"].map(String::from));
+        writeln!(w, "{}", head.join(","))?;
+        for k in 0..self.t.len() {
+            let mut row = vec![self.t[k].to_string()];
+            for series in [&self.x, &self.x_hat, &self.sigma, &self.u, &self.y] {
+                row.extend(series[k].iter().map(f64::to_string));
+            }
+            row.push(u8::from(self.y_valid[k]).to_string());
+            row.push(self.nis[k].to_string());
+            row.push(u8::from(self.skipped[k]).to_string());
+            writeln!(w, "{}", row.join(","))?;
+        }
+        Ok(())
+    }
+}
+
+/// Why a run could not start.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SimError {
+    #[error("x0: expected {expected} values, got {got}")]
+    X0Length { expected: usize, got: usize },
+    #[error("x0[{index}] = {value} is not finite")]
+    X0NonFinite { index: usize, value: f64 },
+    #[error("tf = {0} must be finite and > 0")]
+    Horizon(f64),
+}
+
+/// Runs the closed loop of scenario `s` with `gains` from `t = 0` to `tf` (samples `0..=K`,
+/// `K = round(tf / T)`).
+pub fn simulate<const N: usize, const P: usize, const M: usize>(
+    s: &Fixed<N, P, M>,
+    gains: Gains<P>,
+    opts: &SimOptions,
+) -> Result<SimRun, SimError> {
+    let x0 = match &opts.x0 {
+        None => s.x0,
+        Some(v) => {
+            if v.len() != N {
+                return Err(SimError::X0Length {
+                    expected: N,
+                    got: v.len(),
+                });
+            }
+            if let Some((index, &value)) = v.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+                return Err(SimError::X0NonFinite { index, value });
+            }
+            SVector::from_column_slice(v)
+        }
+    };
+    let tf = opts.tf.unwrap_or(s.cost.tf);
+    if !(tf.is_finite() && tf > 0.0) {
+        return Err(SimError::Horizon(tf));
+    }
+    let period = s.ekf.sample_period;
+    let steps = (tf / period).round().max(1.0) as usize;
+    let samples = steps + 1;
+
+    let mut lp = Loop::new(Stages::new(s, gains, x0, opts.seed), opts.use_estimate);
+    let prior_error = (lp.stages.ekf.x_hat() - x0).norm();
+    let mut run = SimRun {
+        t: Vec::with_capacity(samples),
+        x: Vec::with_capacity(samples),
+        x_hat: Vec::with_capacity(samples),
+        sigma: Vec::with_capacity(samples),
+        u: Vec::with_capacity(samples),
+        y: Vec::with_capacity(samples),
+        y_valid: Vec::with_capacity(samples),
+        nis: Vec::with_capacity(samples),
+        skipped: Vec::with_capacity(samples),
+        summary: SimSummary {
+            scenario: s.name.clone(),
+            seed: opts.seed,
+            use_estimate: opts.use_estimate,
+            sample_period: period,
+            samples,
+            estimate_error_initial: prior_error,
+            estimate_error_final: 0.0,
+            estimate_error_rms_last20: 0.0,
+            inside_3sigma_fraction: 0.0,
+            state_final: Vec::new(),
+            j: 0.0,
+            skipped_updates: 0,
+            invalid_readings: 0,
+            mean_nis: 0.0,
+        },
+    };
+    for k in 0..samples {
+        lp.tick();
+        run.t.push(k as f64 * period);
+        run.x.push(lp.x.as_slice().to_vec());
+        run.x_hat.push(lp.estimate.x_hat.as_slice().to_vec());
+        run.sigma.push(lp.estimate.sigma.as_slice().to_vec());
+        run.u.push(lp.u.as_slice().to_vec());
+        run.y.push(lp.reading.y.as_slice().to_vec());
+        run.y_valid.push(lp.reading.valid);
+        run.nis.push(lp.estimate.nis);
+        run.skipped.push(lp.estimate.skipped);
+    }
+
+    let err = run.estimate_error();
+    let tail = (samples as f64 * 0.2).ceil().max(1.0) as usize;
+    let tail_sq: f64 = err[samples - tail..].iter().map(|e| e * e).sum();
+    let mut inside = 0usize;
+    for k in 0..samples {
+        for i in 0..N {
+            if (run.x_hat[k][i] - run.x[k][i]).abs() <= 3.0 * run.sigma[k][i] {
+                inside += 1;
+            }
+        }
+    }
+    let q = &s.lqr.q;
+    let r = &s.lqr.r;
+    let xqx = |v: &[f64]| {
+        let x = SVector::<f64, N>::from_column_slice(v);
+        (x.transpose() * q * x)[0]
+    };
+    let mut j = 0.0;
+    for k in 0..steps {
+        let u = SVector::<f64, P>::from_column_slice(&run.u[k]);
+        j += 0.5 * period * (xqx(&run.x[k]) + xqx(&run.x[k + 1]))
+            + period * (u.transpose() * r * u)[0];
+    }
+    let applied: Vec<f64> = run
+        .nis
+        .iter()
+        .zip(&run.skipped)
+        .filter(|(_, s)| !**s)
+        .map(|(v, _)| *v)
+        .collect();
+    let sm = &mut run.summary;
+    sm.estimate_error_final = err[samples - 1];
+    sm.estimate_error_rms_last20 = (tail_sq / tail as f64).sqrt();
+    sm.inside_3sigma_fraction = inside as f64 / (samples * N) as f64;
+    sm.state_final = run.x[samples - 1].clone();
+    sm.j = j;
+    sm.skipped_updates = lp.stages.ekf.skipped_count();
+    sm.invalid_readings = lp.stages.sensor.invalid_count();
+    sm.mean_nis = if applied.is_empty() {
+        0.0
+    } else {
+        applied.iter().sum::<f64>() / applied.len() as f64
+    };
+    Ok(run)
+}

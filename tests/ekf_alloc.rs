@@ -1,0 +1,92 @@
+//! `Ekf::step`, `Plant::step` and `Sensor::step` allocate nothing once constructed.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use nalgebra::SVector;
+use obsloop::ekf::{EkfInput, Estimate};
+use obsloop::gains::Gains;
+use obsloop::scenario::{Fixed, Scenario};
+use obsloop::sensor::Reading;
+use obsloop::sim::{HOLONOMIC_HAND_TUNED, Stages};
+use obsloop::stage::Stage;
+
+struct Counting;
+
+thread_local! {
+    // Per thread, so the test harness's own threads cannot disturb the count.
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations() -> u64 {
+    ALLOCATIONS.with(Cell::get)
+}
+
+/// Runs `ticks` ticks of plant, sensor and EKF and returns the allocations they made.
+fn count_steps<const N: usize, const P: usize, const M: usize>(
+    s: &Fixed<N, P, M>,
+    gains: Gains<P>,
+    x0: SVector<f64, N>,
+    ticks: usize,
+) -> u64 {
+    let mut st = Stages::new(s, gains, x0, 9);
+    let mut x = SVector::<f64, N>::zeros();
+    let mut reading = Reading::<M>::default();
+    let mut est = Estimate::<N, M>::default();
+    let mut u = SVector::<f64, P>::zeros();
+    let before = allocations();
+    for _ in 0..ticks {
+        st.plant.step(&u, &mut x);
+        st.sensor.step(&x, &mut reading);
+        let input = EkfInput {
+            y: reading.y,
+            valid: reading.valid,
+            u,
+        };
+        st.ekf.step(&input, &mut est);
+        st.controller.step(&est.x_hat, &mut u);
+    }
+    let n = allocations() - before;
+    assert!(est.x_hat.iter().all(|v| v.is_finite()));
+    n
+}
+
+#[test]
+fn plant_sensor_and_ekf_steps_do_not_allocate() {
+    // The counter must see allocations at all, or a zero below proves nothing.
+    let before = allocations();
+    let v = std::hint::black_box(vec![1u8; 16]);
+    assert!(allocations() > before);
+    drop(v);
+
+    let holonomic: Fixed<2, 2, 1> = Fixed::new(&Scenario::load("holonomic").unwrap()).unwrap();
+    let g = Gains::new(HOLONOMIC_HAND_TUNED).unwrap();
+    assert_eq!(count_steps(&holonomic, g, holonomic.x0, 400), 0);
+    // Through the singular ratio (every update skipped) as well.
+    assert_eq!(
+        count_steps(&holonomic, Gains::LQR, SVector::<f64, 2>::new(0.0, 4.0), 50),
+        0
+    );
+
+    let mut sc = Scenario::load("consensus").unwrap();
+    sc.ekf.process_noise = 0.01; // exercises the plant's process-noise draw too
+    let consensus: Fixed<3, 1, 2> = Fixed::new(&sc).unwrap();
+    assert_eq!(count_steps(&consensus, Gains::LQR, consensus.x0, 400), 0);
+}
