@@ -7,17 +7,18 @@
 
 pub mod controller;
 pub mod cost;
+pub mod ekf;
 pub mod gains;
 pub mod lqr;
 pub mod measurement;
 pub mod ode;
 pub mod optimiser;
+pub mod plant;
 pub mod real;
 pub mod scenario;
 pub mod sensitivity;
-pub mod stage;
-pub mod system;
-pub mod ekf;
-pub mod plant;
 pub mod sensor;
 pub mod sim;
+pub mod stage;
+pub mod system;
+pub mod transport;

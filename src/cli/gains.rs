@@ -1,10 +1,160 @@
-//! `obsloop gains` (not built yet).
+//! `obsloop gains push --run-id ID FILE.toml`: hands a gain set to a running loop's controller
+//! and reports whether (and at which tick) it took effect.
+
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use iceoryx2::prelude::*;
+use obsloop::gains::GainsTable;
+use obsloop::transport::{
+    self, GainStatusMsg, GainsMsg, STATUS_IN_EFFECT, STATUS_KEY, Topic, open_gain_status,
+    open_topic,
+};
+use serde::Deserialize;
 
 use super::CliError;
 
 #[derive(Debug, clap::Args)]
-pub struct Args {}
+pub struct Args {
+    #[command(subcommand)]
+    pub command: GainsCommand,
+}
 
-pub fn main(_args: Args) -> Result<(), CliError> {
-    Err(CliError::Failed("`gains` is not built yet".into()))
+#[derive(Debug, clap::Subcommand)]
+pub enum GainsCommand {
+    /// Publish the `[gains]` table (k1..k4 lists, one value per input) of FILE to run ID.
+    Push(PushArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct PushArgs {
+    /// The run to push to (as given to or printed by `obsloop run`).
+    #[arg(long)]
+    pub run_id: String,
+    /// A TOML file with a `[gains]` table.
+    pub file: PathBuf,
+    /// Version to publish (default: one above the highest the controller has seen). A version
+    /// that is not above it is refused by the controller.
+    #[arg(long)]
+    pub version: Option<u64>,
+    /// Seconds to wait for the controller's verdict.
+    #[arg(long, default_value_t = 3.0)]
+    pub timeout: f64,
+}
+
+#[derive(Deserialize)]
+struct GainFile {
+    gains: GainsTable,
+}
+
+fn failed<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> CliError {
+    move |e| CliError::Failed(format!("{what}: {e:?}"))
+}
+
+pub fn main(args: Args) -> Result<(), CliError> {
+    match args.command {
+        GainsCommand::Push(p) => push(p),
+    }
+}
+
+fn push(a: PushArgs) -> Result<(), CliError> {
+    transport::validate_run_id(&a.run_id).map_err(|e| CliError::Input(format!("--run-id: {e}")))?;
+    if !(a.timeout.is_finite() && a.timeout >= 0.0) {
+        return Err(CliError::Input(format!(
+            "--timeout: must be >= 0 seconds, got {}",
+            a.timeout
+        )));
+    }
+    let name = a.file.display().to_string();
+    let text = std::fs::read_to_string(&a.file)
+        .map_err(|e| CliError::Input(format!("cannot read {name}: {e}")))?;
+    let file: GainFile = toml::from_str(&text)
+        .map_err(|e| CliError::Input(format!("{name}: {}", e.to_string().trim_end())))?;
+    let g = &file.gains;
+    let lists = [&g.k1[..], &g.k2[..], &g.k3[..], &g.k4[..]];
+    if let Some(j) = (1..4).find(|&j| lists[j].len() != lists[0].len()) {
+        return Err(CliError::Input(format!(
+            "{name}: gains.k{} has {} values but gains.k1 has {}: one value per input in each",
+            j + 1,
+            lists[j].len(),
+            lists[0].len()
+        )));
+    }
+    let mut msg =
+        GainsMsg::from_lists(0, lists).map_err(|e| CliError::Input(format!("{name}: {e}")))?;
+
+    // A live run has shared memory under its prefix; without it, creating a node would only
+    // leave iceoryx2's management segment behind.
+    let prefix = transport::resource_prefix(&a.run_id);
+    let live = std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.flatten()
+                .any(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+        })
+        .unwrap_or(true);
+    if !live {
+        return Err(CliError::Failed(format!(
+            "no run `{}` is live on this machine",
+            a.run_id
+        )));
+    }
+    set_log_level_from_env_or(LogLevel::Error);
+    let config = transport::config(&a.run_id).map_err(|e| CliError::Input(e.to_string()))?;
+    let node = NodeBuilder::new()
+        .config(&config)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(failed("create node"))?;
+    let gains = open_topic::<_, GainsMsg>(&node, &a.run_id, Topic::Gains)
+        .map_err(|e| CliError::Failed(e.to_string()))?;
+    let board = open_gain_status(&node, &a.run_id).map_err(|_| {
+        CliError::Failed(format!("no controller is running for run `{}`", a.run_id))
+    })?;
+    let reader = board
+        .reader_builder()
+        .create()
+        .map_err(failed("gain status reader"))?;
+    let status = reader
+        .entry::<GainStatusMsg>(&STATUS_KEY)
+        .map_err(failed("gain status entry"))?;
+    let publ = gains
+        .publisher_builder()
+        .create()
+        .map_err(failed("gains publisher"))?;
+    // The status board says which versions are taken.
+    msg.version = a.version.unwrap_or(status.get().max_seen_version + 1);
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: valid out-pointer.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    msg.t_pub_ns = ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64;
+    publ.send_copy(msg).map_err(failed("send gains"))?;
+
+    let until = Instant::now() + Duration::from_secs_f64(a.timeout);
+    while Instant::now() < until {
+        let s = *status.get();
+        if s.version == msg.version && s.accepted != transport::STATUS_PENDING {
+            if s.accepted == STATUS_IN_EFFECT {
+                println!(
+                    "gain set v{} took effect at tick {} ({:.1} µs after publication)",
+                    s.version,
+                    s.tick,
+                    s.latency_ns as f64 / 1000.0
+                );
+                return Ok(());
+            }
+            return Err(CliError::Input(format!(
+                "gain set v{} rejected by the controller: {}",
+                s.version,
+                s.reason()
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Err(CliError::Failed(format!(
+        "gain set v{} published, but the controller gave no verdict within {} s",
+        msg.version, a.timeout
+    )))
 }

@@ -1,0 +1,530 @@
+//! Loop benchmark: end-to-end latency (plant sample → control published) of the four-process
+//! pipeline at 1 kHz and 10 kHz for each wait strategy, against two baselines:
+//!
+//! - the floor: one raw iceoryx2 hop (busy-polling ping-pong between two pinned processes,
+//!   half the round trip);
+//! - the conventional design: the same four stages (the same library step functions) as
+//!   processes chained over Unix datagram sockets with blocking reads, the plant paced the same
+//!   way.
+//!
+//! `cargo bench --bench loop -- [--duration S] [--rates 1000,10000] [--waits hybrid,event,spin]`
+//! (default 10 s per run; the deadline-miss target is stated over 60 s). Prints a table and
+//! writes `runs/bench-loop-<time>.json`. The same executable is re-run as the baselines' peer
+//! processes (selected by `OBSLOOP_BENCH_ROLE`).
+
+#[path = "../services/common/mod.rs"]
+mod common;
+
+use std::os::unix::net::UnixDatagram;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use iceoryx2::prelude::*;
+use nalgebra::SVector;
+use obsloop::scenario::{Fixed, Scenario, WithDims};
+use obsloop::sim::Stages;
+use obsloop::stage::Stage;
+use obsloop::transport::{
+    ControlMsg, EstimateMsg, FLAG_LAST, Header, MeasurementMsg, StateMsg, Topic, open_topic,
+};
+use serde_json::{Value, json};
+
+use common::clock::{now_ns, spin_until_ns, wait_until_ns};
+use common::telemetry::Hist;
+
+const ROLE: &str = "OBSLOOP_BENCH_ROLE";
+const RUN: &str = "OBSLOOP_BENCH_RUN";
+const HOP_ROUND_TRIPS: u64 = 200_000;
+
+fn arg(name: &str) -> Option<String> {
+    let a: Vec<String> = std::env::args().collect();
+    a.iter()
+        .position(|x| x == name)
+        .and_then(|i| a.get(i + 1).cloned())
+}
+
+fn main() {
+    if let Ok(role) = std::env::var(ROLE) {
+        common::signal::install();
+        common::clock::set_timer_slack_1ns();
+        let run = std::env::var(RUN).expect("run id");
+        match role.as_str() {
+            "hop-echo" => hop_echo(&run),
+            r => uds_stage(r, Path::new(&run)),
+        }
+        return;
+    }
+    let duration: f64 = arg("--duration")
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(10.0);
+    let rates: Vec<f64> = arg("--rates")
+        .unwrap_or("1000,10000".into())
+        .split(',')
+        .filter_map(|v| v.parse().ok())
+        .collect();
+    let waits: Vec<String> = arg("--waits")
+        .unwrap_or("hybrid,event,spin".into())
+        .split(',')
+        .map(String::from)
+        .collect();
+    let tag = format!("{}-{}", std::process::id(), now_ns() % 1_000_000_000);
+
+    eprintln!("loop bench: raw iceoryx2 hop ({HOP_ROUND_TRIPS} round trips)");
+    let hop = raw_hop(&format!("bench-hop-{tag}"));
+    let mut uds = Vec::new();
+    for &rate in &rates {
+        eprintln!("loop bench: UDS pipeline at {rate} Hz for {duration} s");
+        uds.push((rate, uds_pipeline(rate, duration, &tag)));
+    }
+    let mut pipe = Vec::new();
+    for &rate in &rates {
+        for w in &waits {
+            eprintln!("loop bench: iceoryx2 pipeline, {w}, {rate} Hz for {duration} s");
+            pipe.push(pipeline(
+                rate,
+                w,
+                duration,
+                &format!("bench-{w}-{}-{tag}", rate as u64),
+            ));
+        }
+    }
+
+    let q = |v: &Value, k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    println!("\nend-to-end latency, µs (plant sample → control published)");
+    println!(
+        "{:<28} {:>8} {:>8} {:>8} {:>9} {:>9} {:>10} {:>8}",
+        "setup", "p50", "p90", "p99", "p99.9", "max", "miss %", "lost"
+    );
+    let row = |name: &str, h: &Value, miss: f64, lost: u64| {
+        println!(
+            "{:<28} {:>8.1} {:>8.1} {:>8.1} {:>9.1} {:>9.1} {:>10.3} {:>8}",
+            name,
+            q(h, "p50"),
+            q(h, "p90"),
+            q(h, "p99"),
+            q(h, "p999"),
+            q(h, "max"),
+            100.0 * miss,
+            lost
+        )
+    };
+    row("raw iceoryx2 hop (floor)", &hop, 0.0, 0);
+    for (rate, u) in &uds {
+        row(
+            &format!("UDS pipeline {rate} Hz"),
+            &u["e2e"],
+            q(u, "miss_rate"),
+            0,
+        );
+    }
+    for p in &pipe {
+        let name = format!(
+            "iceoryx2 {} {} Hz",
+            p["wait"].as_str().unwrap_or("?"),
+            q(p, "rate_hz")
+        );
+        row(
+            &name,
+            &p["latency_us"]["e2e"],
+            q(p, "deadline_miss_rate"),
+            p["lost_samples"].as_u64().unwrap_or(0),
+        );
+    }
+    println!("\nratios of e2e latency (pipeline ÷ baseline)");
+    println!(
+        "{:<28} {:>12} {:>12} {:>12} {:>12}",
+        "setup", "p50/hop", "p99/hop", "p50/UDS", "p99/UDS"
+    );
+    let mut ratios = Vec::new();
+    for p in &pipe {
+        let rate = q(p, "rate_hz");
+        let e = &p["latency_us"]["e2e"];
+        let u = uds
+            .iter()
+            .find(|(r, _)| *r == rate)
+            .map(|(_, u)| u["e2e"].clone())
+            .unwrap_or(Value::Null);
+        let r = json!({
+            "wait": p["wait"], "rate_hz": rate,
+            "p50_over_hop": q(e, "p50") / q(&hop, "p50"), "p99_over_hop": q(e, "p99") / q(&hop, "p99"),
+            "p50_over_uds": q(e, "p50") / q(&u, "p50"), "p99_over_uds": q(e, "p99") / q(&u, "p99"),
+        });
+        println!(
+            "{:<28} {:>12.1} {:>12.1} {:>12.3} {:>12.3}",
+            format!("{} {} Hz", p["wait"].as_str().unwrap_or("?"), rate),
+            q(&r, "p50_over_hop"),
+            q(&r, "p99_over_hop"),
+            q(&r, "p50_over_uds"),
+            q(&r, "p99_over_uds")
+        );
+        ratios.push(r);
+    }
+    let report = json!({
+        "duration_s": duration,
+        "raw_hop_us": hop,
+        "uds": uds.iter().map(|(r, u)| json!({"rate_hz": r, "result": u})).collect::<Vec<_>>(),
+        "pipeline": pipe,
+        "ratios": ratios,
+    });
+    let _ = std::fs::create_dir_all("runs");
+    let path = PathBuf::from("runs").join(format!("bench-loop-{tag}.json"));
+    if std::fs::write(
+        &path,
+        serde_json::to_string_pretty(&report).unwrap_or_default(),
+    )
+    .is_ok()
+    {
+        println!("\nwritten to {}", path.display());
+    }
+}
+
+/// One `obsloop run --json` of the real pipeline.
+fn pipeline(rate: f64, wait: &str, duration: f64, run_id: &str) -> Value {
+    let out_dir = std::env::temp_dir().join(run_id);
+    let out = Command::new(env!("CARGO_BIN_EXE_obsloop"))
+        .args(["run", "--json", "--wait", wait, "--run-id", run_id])
+        .args([
+            "--rate-hz",
+            &rate.to_string(),
+            "--duration",
+            &duration.to_string(),
+        ])
+        .arg("--out")
+        .arg(&out_dir)
+        .stderr(Stdio::inherit())
+        .output()
+        .expect("start obsloop run");
+    let v: Value = serde_json::from_slice(&out.stdout)
+        .unwrap_or(json!({"wait": wait, "rate_hz": rate, "error": "no summary"}));
+    let _ = std::fs::remove_dir_all(&out_dir);
+    v
+}
+
+fn spawn_self(role: &str, run: &str) -> Child {
+    Command::new(std::env::current_exe().expect("current exe"))
+        .env(ROLE, role)
+        .env(RUN, run)
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("spawn peer")
+}
+
+/// The floor: one iceoryx2 hop between busy-polling processes on different cores.
+fn raw_hop(run: &str) -> Value {
+    common::node::quiet_logs();
+    let mut child = spawn_self("hop-echo", run);
+    common::rt::pin(0);
+    let node = common::node::create(run, "hop-ping").expect("node");
+    let ping_f = open_topic::<_, StateMsg>(&node, run, Topic::State).expect("ping topic");
+    let pong_f = open_topic::<_, StateMsg>(&node, run, Topic::Measurement).expect("pong topic");
+    let ping = ping_f.publisher_builder().create().expect("ping publisher");
+    let pong = pong_f
+        .subscriber_builder()
+        .create()
+        .expect("pong subscriber");
+    while ping_f.dynamic_config().number_of_subscribers() == 0
+        || pong_f.dynamic_config().number_of_publishers() == 0
+    {
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mut hist = Hist::new("hop");
+    for i in 0..HOP_ROUND_TRIPS + 10_000 {
+        let mut m = StateMsg::default();
+        m.h.seq = i;
+        let t0 = now_ns();
+        ping.send_copy(m).expect("send ping");
+        loop {
+            if let Some(s) = pong.receive().expect("receive pong")
+                && s.payload().h.seq == i
+            {
+                break;
+            }
+            std::hint::spin_loop();
+        }
+        if i >= 10_000 {
+            hist.record_ns((now_ns() - t0) / 2);
+        }
+    }
+    let mut last = StateMsg::default();
+    last.h.flags = FLAG_LAST;
+    let _ = ping.send_copy(last);
+    let _ = child.wait();
+    remove_prefix(run);
+    unpin();
+    hist.summary_us()
+}
+
+/// Back to every core, so the processes started after the hop baseline are not confined to
+/// core 0.
+fn unpin() {
+    // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET stays within it.
+    unsafe {
+        let mut set: libc::cpu_set_t = std::mem::zeroed();
+        for c in 0..common::rt::num_cores().min(libc::CPU_SETSIZE as usize) {
+            libc::CPU_SET(c, &mut set);
+        }
+        libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set);
+    }
+}
+
+fn hop_echo(run: &str) {
+    common::rt::pin(1);
+    let node = common::node::create(run, "hop-echo").expect("node");
+    let ping = open_topic::<_, StateMsg>(&node, run, Topic::State)
+        .expect("ping")
+        .subscriber_builder()
+        .create()
+        .expect("sub");
+    let pong = open_topic::<_, StateMsg>(&node, run, Topic::Measurement)
+        .expect("pong")
+        .publisher_builder()
+        .create()
+        .expect("pub");
+    loop {
+        if let Some(s) = ping.receive().expect("receive") {
+            let m = *s.payload();
+            if m.h.is_last() || common::signal::stop_requested() {
+                return;
+            }
+            pong.send_copy(m).expect("send");
+        }
+        std::hint::spin_loop();
+    }
+}
+
+fn remove_prefix(run: &str) {
+    let prefix = obsloop::transport::resource_prefix(run);
+    for e in std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        if e.file_name().to_string_lossy().starts_with(&prefix) {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The conventional baseline: Unix datagram sockets, blocking reads, default scheduling.
+
+fn bytes<T: Copy>(v: &T) -> &[u8] {
+    // SAFETY: `T` is one of the `#[repr(C)]` plain-data messages.
+    unsafe { std::slice::from_raw_parts(v as *const T as *const u8, size_of::<T>()) }
+}
+
+fn from_bytes<T: Copy + Default>(b: &[u8]) -> Option<T> {
+    (b.len() == size_of::<T>()).then(|| {
+        let mut v = T::default();
+        // SAFETY: sizes match, `T` is plain data written by `bytes` of the same type.
+        unsafe { std::ptr::copy_nonoverlapping(b.as_ptr(), &mut v as *mut T as *mut u8, b.len()) };
+        v
+    })
+}
+
+fn sock(dir: &Path, name: &str) -> PathBuf {
+    dir.join(format!("{name}.sock"))
+}
+
+/// Runs the plant here and the other three stages as processes over UDS.
+fn uds_pipeline(rate: f64, duration: f64, tag: &str) -> Value {
+    let dir = std::env::temp_dir().join(format!("obsloop-uds-{tag}-{}", rate as u64));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("uds dir");
+    let plant_sock = UnixDatagram::bind(sock(&dir, "plant")).expect("bind plant");
+    let children: Vec<Child> = ["sensor", "ekf", "controller"]
+        .iter()
+        .map(|r| spawn_self(&format!("uds-{r}"), dir.to_str().unwrap()))
+        .collect();
+    while !["sensor", "ekf", "controller"]
+        .iter()
+        .all(|r| sock(&dir, r).exists())
+    {
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    plant_sock.set_nonblocking(true).expect("nonblocking");
+    let sc = Scenario::load("holonomic").expect("scenario");
+    let v = sc
+        .with_dims(UdsPlant {
+            sock: plant_sock,
+            dir: dir.clone(),
+            rate,
+            duration,
+        })
+        .expect("dims");
+    for mut c in children {
+        let _ = c.wait();
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+    v
+}
+
+fn stages<const N: usize, const P: usize, const M: usize>(
+    f: &Fixed<N, P, M>,
+    rate: f64,
+) -> Stages<N, P, M> {
+    let mut f = f.clone();
+    f.ekf.sample_period = 1.0 / rate;
+    Stages::new(&f, f.gains, f.x0, 1)
+}
+
+struct UdsPlant {
+    sock: UnixDatagram,
+    dir: PathBuf,
+    rate: f64,
+    duration: f64,
+}
+
+impl WithDims for UdsPlant {
+    type Output = Value;
+    fn run<const N: usize, const P: usize, const M: usize>(self, f: &Fixed<N, P, M>) -> Value {
+        let period = (1e9 / self.rate) as u64;
+        let ticks = (self.duration * self.rate) as u64;
+        let mut plant = stages(f, self.rate).plant;
+        let (lead, _) = common::layout::leads_ns(period);
+        let sensor = sock(&self.dir, "sensor");
+        let mut e2e = Hist::new("e2e");
+        let mut wake = Hist::new("wake");
+        let (mut misses, mut buf) = (0u64, [0u8; 512]);
+        let mut x = SVector::<f64, N>::zeros();
+        let mut u = SVector::<f64, P>::zeros();
+        let t0 = now_ns() + 50_000_000;
+        for k in 0..ticks {
+            let tk = t0 + k * period;
+            wait_until_ns(tk, lead);
+            wake.record_between(tk, now_ns());
+            let mut got = false;
+            while let Ok(n) = self.sock.recv(&mut buf) {
+                if let Some(c) = from_bytes::<ControlMsg>(&buf[..n]) {
+                    e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
+                    if c.h.seq < k {
+                        u = c.u.get::<P>().unwrap_or(u);
+                    }
+                    got |= c.h.seq + 1 == k;
+                }
+            }
+            if k > 0 && !got {
+                misses += 1;
+            }
+            plant.step(&u, &mut x);
+            let mut m = StateMsg {
+                h: Header {
+                    seq: k,
+                    t_tick_ns: tk,
+                    t_sample_ns: now_ns(),
+                    period_ns: period,
+                    flags: if k + 1 == ticks { FLAG_LAST } else { 0 },
+                    ..Header::default()
+                },
+                ..StateMsg::default()
+            };
+            m.x.set(&x);
+            m.u_applied.set(&u);
+            m.h.t_pub_ns = now_ns();
+            let _ = self.sock.send_to(bytes(&m), &sensor);
+        }
+        spin_until_ns(now_ns() + 20_000_000);
+        while let Ok(n) = self.sock.recv(&mut buf) {
+            if let Some(c) = from_bytes::<ControlMsg>(&buf[..n]) {
+                e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
+            }
+        }
+        json!({"e2e": e2e.summary_us(), "wake": wake.summary_us(), "deadline_misses": misses, "miss_rate": misses as f64 / (ticks.max(2) - 1) as f64})
+    }
+}
+
+fn uds_stage(role: &str, dir: &Path) {
+    let sc = Scenario::load("holonomic").expect("scenario");
+    sc.with_dims(UdsStage {
+        role: role.to_string(),
+        dir: dir.to_path_buf(),
+    })
+    .expect("dims");
+}
+
+struct UdsStage {
+    role: String,
+    dir: PathBuf,
+}
+
+impl WithDims for UdsStage {
+    type Output = ();
+    fn run<const N: usize, const P: usize, const M: usize>(self, f: &Fixed<N, P, M>) {
+        let (me, next) = match self.role.as_str() {
+            "uds-sensor" => ("sensor", "ekf"),
+            "uds-ekf" => ("ekf", "controller"),
+            _ => ("controller", "plant"),
+        };
+        let s = UnixDatagram::bind(sock(&self.dir, me)).expect("bind");
+        let next = sock(&self.dir, next);
+        // The period only matters for the discretisation; messages carry the real one.
+        let mut st = stages(f, 1000.0);
+        let mut reading = obsloop::sensor::Reading::<M>::default();
+        let mut est = obsloop::ekf::Estimate::<N, M>::default();
+        let mut u = SVector::<f64, P>::zeros();
+        let mut buf = [0u8; 512];
+        loop {
+            let Ok(n) = s.recv(&mut buf) else { return };
+            let now = now_ns;
+            let last = match me {
+                "sensor" => {
+                    let Some(m) = from_bytes::<StateMsg>(&buf[..n]) else {
+                        continue;
+                    };
+                    st.sensor
+                        .step(&m.x.get::<N>().unwrap_or_else(SVector::zeros), &mut reading);
+                    let mut o = MeasurementMsg {
+                        h: m.h,
+                        u_applied: m.u_applied,
+                        ..Default::default()
+                    };
+                    o.y.set(&reading.y);
+                    o.h.t_prev_pub_ns = m.h.t_pub_ns;
+                    o.h.t_pub_ns = now();
+                    let _ = s.send_to(bytes(&o), &next);
+                    m.h.is_last()
+                }
+                "ekf" => {
+                    let Some(m) = from_bytes::<MeasurementMsg>(&buf[..n]) else {
+                        continue;
+                    };
+                    let input = obsloop::ekf::EkfInput::<P, M> {
+                        y: m.y.get::<M>().unwrap_or_else(SVector::zeros),
+                        valid: true,
+                        u: m.u_applied.get::<P>().unwrap_or_else(SVector::zeros),
+                    };
+                    st.ekf.step(&input, &mut est);
+                    let mut o = EstimateMsg {
+                        h: m.h,
+                        ..Default::default()
+                    };
+                    o.x_hat.set(&est.x_hat);
+                    o.h.t_prev_pub_ns = m.h.t_pub_ns;
+                    o.h.t_pub_ns = now();
+                    let _ = s.send_to(bytes(&o), &next);
+                    m.h.is_last()
+                }
+                _ => {
+                    let Some(m) = from_bytes::<EstimateMsg>(&buf[..n]) else {
+                        continue;
+                    };
+                    st.controller
+                        .step(&m.x_hat.get::<N>().unwrap_or_else(SVector::zeros), &mut u);
+                    let mut o = ControlMsg {
+                        h: m.h,
+                        ..Default::default()
+                    };
+                    o.u.set(&u);
+                    o.h.t_prev_pub_ns = m.h.t_pub_ns;
+                    o.h.t_pub_ns = now();
+                    let _ = s.send_to(bytes(&o), &next);
+                    m.h.is_last()
+                }
+            };
+            if last || common::signal::stop_requested() {
+                return;
+            }
+        }
+    }
+}

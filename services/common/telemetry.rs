@@ -1,0 +1,138 @@
+//! Latency histograms recorded in the loop (fixed bounds: recording never allocates) and the
+//! per-process report written once, at exit: `<name>.hlog` (HdrHistogram interval log, values
+//! in ns) and `<name>.json` (percentiles in µs plus counters), read by `obsloop run`.
+
+use std::io::Write;
+use std::path::Path;
+use std::time::{Duration, SystemTime};
+
+use hdrhistogram::Histogram;
+use hdrhistogram::serialization::V2Serializer;
+use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
+use serde_json::{Value, json};
+
+/// Highest recordable latency: 60 s in ns (larger values saturate).
+pub const MAX_NS: u64 = 60_000_000_000;
+
+pub struct Hist {
+    pub name: &'static str,
+    pub h: Histogram<u64>,
+}
+
+impl Hist {
+    pub fn new(name: &'static str) -> Self {
+        Self {
+            name,
+            h: Histogram::new_with_bounds(1, MAX_NS, 3).expect("static bounds are valid"),
+        }
+    }
+
+    /// Records `later − earlier` in ns (0 and negative clamp to 1 ns).
+    #[inline]
+    pub fn record_between(&mut self, earlier_ns: u64, later_ns: u64) {
+        self.h
+            .saturating_record(later_ns.saturating_sub(earlier_ns).max(1));
+    }
+
+    #[inline]
+    pub fn record_ns(&mut self, ns: u64) {
+        self.h.saturating_record(ns.max(1));
+    }
+
+    /// `{count, p50, p90, p99, p999, max}` in µs.
+    pub fn summary_us(&self) -> Value {
+        let q = |p: f64| self.h.value_at_quantile(p) as f64 / 1000.0;
+        json!({
+            "count": self.h.len(),
+            "p50": q(0.5),
+            "p90": q(0.9),
+            "p99": q(0.99),
+            "p999": q(0.999),
+            "max": self.h.max() as f64 / 1000.0,
+        })
+    }
+}
+
+/// Writes `<dir>/<name>.hlog` and `<dir>/<name>.json` (`extra` merged into the JSON object).
+pub fn write_report(
+    dir: &Path,
+    name: &str,
+    started: SystemTime,
+    hists: &[&Hist],
+    extra: Value,
+) -> std::io::Result<()> {
+    let elapsed = started.elapsed().unwrap_or_default();
+    let base = started
+        .duration_since(SystemTime::UNIX_EPOCH)
+        .unwrap_or_default();
+    let mut buf = Vec::new();
+    {
+        let mut ser = V2Serializer::new();
+        let mut log = IntervalLogWriterBuilder::new()
+            .add_comment(&format!(
+                "obsloop {name}: latencies in ns (max column in µs)"
+            ))
+            .with_start_time(started)
+            .with_base_time(started)
+            .with_max_value_divisor(1000.0)
+            .begin_log_with(&mut buf, &mut ser)
+            .map_err(std::io::Error::other)?;
+        for h in hists {
+            log.write_histogram(&h.h, Duration::ZERO, elapsed, Tag::new(h.name))
+                .map_err(|e| std::io::Error::other(format!("{e:?}")))?;
+        }
+    }
+    let _ = base;
+    std::fs::write(dir.join(format!("{name}.hlog")), buf)?;
+    let mut obj = json!({
+        "name": name,
+        "pid": std::process::id(),
+        "histograms": hists.iter().map(|h| (h.name.to_string(), h.summary_us())).collect::<serde_json::Map<_, _>>(),
+    });
+    if let (Value::Object(o), Value::Object(e)) = (&mut obj, extra) {
+        o.extend(e);
+    }
+    let mut f = std::fs::File::create(dir.join(format!("{name}.json")))?;
+    f.write_all(
+        serde_json::to_string_pretty(&obj)
+            .unwrap_or_default()
+            .as_bytes(),
+    )?;
+    Ok(())
+}
+
+/// A preallocated table of time-series rows: `push` never allocates; rows beyond the capacity
+/// are dropped (the capacity is sized from the run length, so that only happens on overrun).
+pub struct Series<const W: usize> {
+    rows: Vec<[f64; W]>,
+}
+
+impl<const W: usize> Series<W> {
+    pub fn with_capacity(n: usize) -> Self {
+        Self {
+            rows: Vec::with_capacity(n),
+        }
+    }
+
+    #[inline]
+    pub fn push(&mut self, row: [f64; W]) {
+        if self.rows.len() < self.rows.capacity() {
+            self.rows.push(row);
+        }
+    }
+
+    pub fn write_csv(&self, path: &Path, header: &[String], width: usize) -> std::io::Result<()> {
+        let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+        writeln!(w, "{}", header.join(","))?;
+        for r in &self.rows {
+            let cells: Vec<String> = r[..width].iter().map(|v| format!("{v}")).collect();
+            writeln!(w, "{}", cells.join(","))?;
+        }
+        w.flush()
+    }
+}
+
+/// Every `decimation()`-th tick goes into the time series: at most ~20 000 rows per run.
+pub fn decimation(ticks: u64) -> u64 {
+    ticks.div_ceil(20_000).max(1)
+}

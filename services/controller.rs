@@ -1,0 +1,86 @@
+//! The controller process: `u = −(R⁻¹+S(x̂))BᵀPx̂` on every estimate, with gain sets hot-swapped
+//! at tick boundaries (the per-tick path is `common::controller_tick::ControllerTick::tick`).
+
+#[path = "common/mod.rs"]
+mod common;
+
+use std::process::ExitCode;
+use std::time::SystemTime;
+
+use clap::Parser;
+use obsloop::scenario::{Fixed, WaitStrategy, WithDims};
+use obsloop::transport::Topic;
+use serde_json::json;
+
+use common::args::{ServiceArgs, ServiceError, Settings};
+use common::controller_tick::ControllerTick;
+use common::layout::Role;
+use common::waiter::Outcome;
+
+fn main() -> ExitCode {
+    common::exit_with("controller", run())
+}
+
+fn run() -> Result<(), ServiceError> {
+    common::signal::install();
+    common::clock::set_timer_slack_1ns();
+    let s = Settings::resolve(ServiceArgs::parse())?;
+    s.scenario
+        .with_dims(Main(&s))
+        .map_err(|e| ServiceError::Input(e.to_string()))?
+}
+
+struct Main<'a>(&'a Settings);
+
+impl WithDims for Main<'_> {
+    type Output = Result<(), ServiceError>;
+    fn run<const N: usize, const P: usize, const M: usize>(
+        self,
+        f: &Fixed<N, P, M>,
+    ) -> Self::Output {
+        let s = self.0;
+        let started = SystemTime::now();
+        let placement = common::stage::place(Role::Controller, s);
+        let node = common::node::create(s.run_id(), "controller")?;
+        let ctrl = common::stage::stages(s, f).controller;
+        let mut tick = ControllerTick::new(&node, s.run_id(), ctrl, s.wait == WaitStrategy::Event)?;
+        let mut waiter = common::stage::waiter(&node, s, Role::Controller, Topic::Estimate)?;
+        let mut end = Outcome::Ready;
+        while !tick.finished {
+            let o = waiter.wait(|| tick.estimates_ready());
+            if o != Outcome::Ready {
+                end = o;
+                break;
+            }
+            if tick.tick()? > 0 {
+                waiter.saw(&tick.last);
+            }
+        }
+        let swaps: Vec<_> = tick
+            .swaps
+            .iter()
+            .map(|r| json!({"version": r.version, "tick": r.tick, "latency_us": r.latency_ns as f64 / 1000.0}))
+            .collect();
+        let extra = json!({
+            "received": tick.processed,
+            "lost": tick.lost,
+            "out_of_order": tick.out_of_order,
+            "bad_estimates": tick.bad_estimates,
+            "gain_swaps": swaps,
+            "gains_rejected": tick.rejected,
+            "gain_version_final": tick.gain_version(),
+            "gains_final": tick.gains().as_array().iter().map(|r| r.to_vec()).collect::<Vec<_>>(),
+            "end": format!("{end:?}"),
+            "core": placement.core,
+            "realtime": common::stage::realtime(),
+        });
+        common::telemetry::write_report(
+            &s.out,
+            "controller",
+            started,
+            &[&tick.delay, &tick.swap],
+            extra,
+        )
+        .map_err(|e| ServiceError::Failed(format!("write telemetry: {e}")))
+    }
+}

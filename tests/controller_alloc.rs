@@ -1,0 +1,199 @@
+//! The controller process's real per-tick path (`ControllerTick::tick`: receive the estimate,
+//! take a queued gain set, compute, publish), run 10 000 times over iceoryx2 under a counting
+//! allocator after warm-up, including the ticks that swap in a new gain set and that refuse a
+//! stale one.
+//!
+//! iceoryx2 0.10 itself allocates one `Rc` per loaned sample (`SampleMutUninit::new` →
+//! `ChunkMutSharedState::new` → `Rc::new`), so no publisher is allocation-free with it. The test
+//! measures that cost on a bare publisher and requires the tick to allocate exactly that much
+//! per published control and nothing more: everything obsloop does per tick allocates nothing.
+
+#[path = "../services/common/mod.rs"]
+mod common;
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+use nalgebra::SVector;
+use obsloop::scenario::{Fixed, Scenario, WithDims};
+use obsloop::transport::{ControlMsg, EstimateMsg, GainsMsg, Header, Topic, open_topic};
+
+use common::controller_tick::ControllerTick;
+
+struct Counting;
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+struct Body(String);
+
+impl WithDims for Body {
+    type Output = ();
+    fn run<const N: usize, const P: usize, const M: usize>(self, f: &Fixed<N, P, M>) {
+        let id = self.0;
+        let node = common::node::create(&id, "alloc-test").unwrap();
+        let ctrl = obsloop::controller::Controller::new(f.lqr, f.gains);
+        let mut tick = ControllerTick::<N, P>::new(&node, &id, ctrl, true).unwrap();
+        let est_pub = open_topic::<_, EstimateMsg>(&node, &id, Topic::Estimate)
+            .unwrap()
+            .publisher_builder()
+            .create()
+            .unwrap();
+        let gains_pub = open_topic::<_, GainsMsg>(&node, &id, Topic::Gains)
+            .unwrap()
+            .publisher_builder()
+            .create()
+            .unwrap();
+        let ctl_sub = open_topic::<_, ControlMsg>(&node, &id, Topic::Control)
+            .unwrap()
+            .subscriber_builder()
+            .create()
+            .unwrap();
+        let start = f.start_gains();
+        let k = start.as_array();
+        let set = |version| GainsMsg::from_lists(version, [&k[0], &k[1], &k[2], &k[3]]).unwrap();
+
+        let mut allocs_per_phase = Vec::new();
+        let mut heavy = Vec::with_capacity(16);
+        for (phase, n) in [("warm-up", 200u64), ("measured", 10_000)] {
+            let base = if phase == "warm-up" { 0 } else { 200 };
+            ALLOCS.store(0, Ordering::Relaxed);
+            for i in 0..n {
+                let seq = base + i;
+                // Outside the counted window: the test's own publishing.
+                // The first set connects the gains subscriber to its publisher (start-up work).
+                if phase == "warm-up" && i == 100 {
+                    gains_pub.send_copy(set(1)).unwrap();
+                }
+                if phase == "measured" && i == 5000 {
+                    gains_pub.send_copy(set(2)).unwrap();
+                }
+                if phase == "measured" && i == 7000 {
+                    gains_pub.send_copy(set(2)).unwrap(); // stale: refused
+                }
+                let mut est = EstimateMsg {
+                    h: Header {
+                        seq,
+                        t_pub_ns: 1,
+                        period_ns: 1_000_000,
+                        ..Header::default()
+                    },
+                    ..EstimateMsg::default()
+                };
+                est.x_hat.set(&SVector::<f64, N>::from_fn(|r, _| {
+                    4.0 - 0.001 * (seq as f64) + r as f64
+                }));
+                est_pub.send_copy(est).unwrap();
+
+                let before = ALLOCS.load(Ordering::SeqCst);
+                COUNTING.store(true, Ordering::SeqCst);
+                let published = tick.tick().unwrap();
+                COUNTING.store(false, Ordering::SeqCst);
+                let spent = ALLOCS.load(Ordering::SeqCst) - before;
+                if spent > 1 && heavy.len() < heavy.capacity() {
+                    heavy.push((phase, i, spent));
+                }
+
+                assert_eq!(published, 1, "tick {seq} published {published} controls");
+                let c = *ctl_sub
+                    .receive()
+                    .unwrap()
+                    .expect("a control per estimate")
+                    .payload();
+                assert_eq!(c.h.seq, seq);
+                assert!(c.u.get::<P>().unwrap().iter().all(|v| v.is_finite()));
+                let version = match (phase, i) {
+                    ("warm-up", ..100) => 0,
+                    ("warm-up", _) | ("measured", ..5000) => 1,
+                    _ => 2,
+                };
+                assert_eq!(c.gain_version, version, "tick {seq}");
+            }
+            allocs_per_phase.push((phase, ALLOCS.load(Ordering::Relaxed)));
+        }
+        // What iceoryx2 allocates for one loan + send, on a bare publisher of the same node.
+        let probe = open_topic::<_, ControlMsg>(&node, &id, Topic::Control)
+            .unwrap()
+            .publisher_builder()
+            .create()
+            .unwrap();
+        probe
+            .loan_uninit()
+            .unwrap()
+            .write_payload(ControlMsg::default())
+            .send()
+            .unwrap();
+        ALLOCS.store(0, Ordering::SeqCst);
+        COUNTING.store(true, Ordering::SeqCst);
+        for _ in 0..100 {
+            probe
+                .loan_uninit()
+                .unwrap()
+                .write_payload(ControlMsg::default())
+                .send()
+                .unwrap();
+        }
+        COUNTING.store(false, Ordering::SeqCst);
+        let per_loan = ALLOCS.load(Ordering::SeqCst) / 100;
+        assert!(per_loan <= 1, "iceoryx2 loan cost changed: {per_loan}");
+
+        assert_eq!(
+            tick.swaps
+                .iter()
+                .map(|s| (s.version, s.tick))
+                .collect::<Vec<_>>(),
+            [(1, 100), (2, 5200)]
+        );
+        assert_eq!(tick.rejected, 1);
+        assert_eq!(tick.lost, 0);
+        assert_eq!(
+            allocs_per_phase[1],
+            ("measured", 10_000 * per_loan),
+            "allocations beyond iceoryx2's {per_loan} per loaned sample: {allocs_per_phase:?}; ticks with more than one: {heavy:?}"
+        );
+    }
+}
+
+/// `harness = false`: libtest's output capture allocates on every `eprintln!` (the refused gain
+/// set is logged), which a real process's unbuffered stderr does not.
+fn main() {
+    let id = format!("alloc-{}", std::process::id());
+    Scenario::load("holonomic")
+        .unwrap()
+        .with_dims(Body(id.clone()))
+        .unwrap();
+    // The node is gone; iceoryx2's per-prefix management segment would stay for good.
+    let prefix = obsloop::transport::resource_prefix(&id);
+    for e in std::fs::read_dir("/dev/shm")
+        .into_iter()
+        .flatten()
+        .flatten()
+    {
+        if e.file_name().to_string_lossy().starts_with(&prefix) {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+    println!(
+        "controller_alloc: 10000 ticks, no allocation beyond iceoryx2's own per loaned sample: ok"
+    );
+}

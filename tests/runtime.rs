@@ -1,0 +1,265 @@
+//! The whole loop as processes: `obsloop run` for a few seconds, then its summary, time series
+//! and shared memory are checked. No timing thresholds: only counts and versions.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::sync::Mutex;
+
+use serde_json::Value;
+
+/// Two loops at once would share the two cores' spin slots: run the loops one at a time.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn run_id(tag: &str) -> String {
+    let ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos();
+    format!("test-{tag}-{}-{}", std::process::id(), ns % 1_000_000_000)
+}
+
+fn out_dir(id: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("obsloop-{id}"));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn obsloop() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_obsloop"))
+}
+
+fn shm_entries(id: &str) -> Vec<String> {
+    std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.contains(id))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+fn parse(out: &Output) -> Value {
+    let text = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(&text).unwrap_or_else(|e| {
+        panic!(
+            "bad JSON ({e}):\n{text}\nstderr:\n{}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+    })
+}
+
+/// Rows of timeseries.csv as (header, rows).
+fn csv(dir: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
+    let text = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
+    let mut lines = text.lines();
+    let header = lines.next().unwrap().split(',').map(String::from).collect();
+    let rows = lines
+        .map(|l| {
+            l.split(',')
+                .map(|c| c.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    (header, rows)
+}
+
+fn col(header: &[String], name: &str) -> usize {
+    header
+        .iter()
+        .position(|h| h == name)
+        .unwrap_or_else(|| panic!("no column {name} in {header:?}"))
+}
+
+fn check_common(s: &Value, id: &str) {
+    for p in s["processes"].as_array().unwrap() {
+        assert_eq!(p["exit_code"], 0, "process {p} did not exit 0");
+    }
+    assert_eq!(s["processes"].as_array().unwrap().len(), 5);
+    assert_eq!(s["lost_controls"], 0, "lost control messages");
+    assert_eq!(s["lost_samples"], 0, "lost samples anywhere in the chain");
+    for h in ["wake", "sensor", "ekf", "controller", "e2e", "swap"] {
+        assert!(
+            s["latency_us"][h]["count"].as_u64().unwrap() > 0,
+            "histogram {h} is empty: {}",
+            s["latency_us"]
+        );
+    }
+    let left = shm_entries(id);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
+
+#[test]
+fn loop_runs_swaps_gains_and_converges() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("loop");
+    let dir = out_dir(&id);
+    let out = obsloop()
+        .args([
+            "run",
+            "--duration",
+            "2",
+            "--gain-delay",
+            "0.5",
+            "--json",
+            "--run-id",
+            &id,
+            "--out",
+        ])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "obsloop run failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = parse(&out);
+    check_common(&s, &id);
+    assert_eq!(s["ticks"], 2000);
+    assert_eq!(s["wait"], "hybrid");
+
+    // The optimiser's set (v1) was swapped in, and the plant saw v1 arrive at that very tick.
+    let swaps = s["gain_swaps"].as_array().unwrap();
+    assert_eq!(swaps.len(), 1, "{swaps:?}");
+    assert_eq!(swaps[0]["version"], 1);
+    let swap_tick = swaps[0]["tick"].as_u64().unwrap();
+    assert!(swap_tick > 0 && swap_tick < 2000);
+    assert_eq!(s["gain_version_final"], 1);
+    let changes = s["gain_version_changes"].as_array().unwrap();
+    assert_eq!(changes.len(), 1, "{changes:?}");
+    assert_eq!(changes[0]["tick"].as_u64(), Some(swap_tick));
+
+    // Later controls all carry v1; earlier ones v0.
+    let (h, rows) = csv(&dir);
+    let (seq, gv) = (col(&h, "seq"), col(&h, "gain_version"));
+    assert!(rows.len() > 100);
+    for r in &rows {
+        let expect = if (r[seq] as u64) <= swap_tick {
+            0.0
+        } else {
+            1.0
+        };
+        assert_eq!(
+            r[gv], expect,
+            "row at seq {} carries gain version {}",
+            r[seq], r[gv]
+        );
+    }
+
+    // The estimate converges: the final error is a small fraction of the initial one.
+    let (x0, x1, e0, e1) = (
+        col(&h, "x0"),
+        col(&h, "x1"),
+        col(&h, "xhat0"),
+        col(&h, "xhat1"),
+    );
+    let err = |r: &Vec<f64>| ((r[x0] - r[e0]).powi(2) + (r[x1] - r[e1]).powi(2)).sqrt();
+    let initial = err(&rows[0]);
+    let last = s["estimate_error_final"].as_f64().unwrap();
+    assert!(initial > 0.5, "initial error {initial}");
+    assert!(
+        last < 0.1 * initial,
+        "estimate did not converge: {initial} -> {last}"
+    );
+    for f in [
+        "summary.json",
+        "plant.hlog",
+        "controller.hlog",
+        "ekf.hlog",
+        "sensor.hlog",
+    ] {
+        assert!(dir.join(f).is_file(), "{f} missing");
+    }
+    let hlog = std::fs::read_to_string(dir.join("plant.hlog")).unwrap();
+    assert!(
+        hlog.contains("Tag=e2e") && hlog.contains("Tag=wake"),
+        "{hlog}"
+    );
+}
+
+#[test]
+fn pushed_gains_are_swapped_or_rejected_with_a_reason() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("push");
+    let dir = out_dir(&id);
+    std::fs::create_dir_all(&dir).unwrap();
+    let child = obsloop()
+        .args([
+            "run",
+            "--duration",
+            "3",
+            "--gain-delay",
+            "0.2",
+            "--json",
+            "--run-id",
+            &id,
+            "--out",
+        ])
+        .arg(&dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let good = dir.join("good.toml");
+    let bad = dir.join("bad.toml");
+    std::fs::write(
+        &good,
+        "[gains]\nk1 = [0.4, 0.2]\nk2 = [1.0, 1.0]\nk3 = [1.0, 1.0]\nk4 = [0.5, 0.5]\n",
+    )
+    .unwrap();
+    std::fs::write(
+        &bad,
+        "[gains]\nk1 = [-0.4, 0.2]\nk2 = [1.0, 1.0]\nk3 = [1.0, 1.0]\nk4 = [0.5, 0.5]\n",
+    )
+    .unwrap();
+    // Wait until the optimiser's v1 is in (its status is on the topic), then push.
+    let push = |file: &Path, extra: &[&str]| {
+        obsloop()
+            .args(["gains", "push", "--run-id", &id])
+            .args(extra)
+            .arg(file)
+            .output()
+            .unwrap()
+    };
+    std::thread::sleep(std::time::Duration::from_millis(1200));
+    let ok = push(&good, &[]);
+    assert!(
+        ok.status.success(),
+        "push failed: {}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    assert!(String::from_utf8_lossy(&ok.stdout).contains("took effect at tick"));
+    let refused = push(&bad, &[]);
+    assert_eq!(refused.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&refused.stderr).contains("gains.k1[0]"),
+        "{}",
+        String::from_utf8_lossy(&refused.stderr)
+    );
+    let stale = push(&good, &["--version", "1"]);
+    assert_eq!(stale.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&stale.stderr).contains("not above"),
+        "{}",
+        String::from_utf8_lossy(&stale.stderr)
+    );
+
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "obsloop run failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = parse(&out);
+    check_common(&s, &id);
+    let versions: Vec<u64> = s["gain_swaps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w["version"].as_u64().unwrap())
+        .collect();
+    assert_eq!(versions, [1, 2]);
+    assert_eq!(s["gains_rejected"], 2);
+    assert_eq!(s["gain_version_final"], 2);
+}
