@@ -7,38 +7,28 @@ mod common;
 use std::process::ExitCode;
 use std::time::SystemTime;
 
-use clap::Parser;
-use obsloop::scenario::{Fixed, WaitStrategy, WithDims};
+use obsloop::scenario::{Fixed, WaitStrategy};
 use obsloop::transport::Topic;
 use serde_json::json;
 
-use common::args::{ServiceArgs, ServiceError, Settings};
+use common::args::{ServiceError, Settings};
 use common::controller_tick::ControllerTick;
 use common::layout::Role;
 use common::waiter::Outcome;
 
 fn main() -> ExitCode {
-    common::exit_with("controller", run())
+    common::main::<Controller>()
 }
 
-fn run() -> Result<(), ServiceError> {
-    common::signal::install();
-    common::clock::set_timer_slack_1ns();
-    let s = Settings::resolve(ServiceArgs::parse())?;
-    s.scenario
-        .with_dims(Main(&s))
-        .map_err(|e| ServiceError::Input(e.to_string()))?
-}
+struct Controller;
 
-struct Main<'a>(&'a Settings);
+impl common::Service for Controller {
+    const NAME: &'static str = "controller";
 
-impl WithDims for Main<'_> {
-    type Output = Result<(), ServiceError>;
     fn run<const N: usize, const P: usize, const M: usize>(
-        self,
+        s: &Settings,
         f: &Fixed<N, P, M>,
-    ) -> Self::Output {
-        let s = self.0;
+    ) -> Result<(), ServiceError> {
         let started = SystemTime::now();
         let placement = common::stage::place(Role::Controller, s);
         let node = common::node::create(s.run_id(), "controller")?;

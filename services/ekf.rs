@@ -7,14 +7,13 @@ mod common;
 use std::process::ExitCode;
 use std::time::SystemTime;
 
-use clap::Parser;
 use obsloop::ekf::{EkfInput, Estimate};
-use obsloop::scenario::{Fixed, WithDims};
+use obsloop::scenario::Fixed;
 use obsloop::stage::Stage;
 use obsloop::transport::{EstimateMsg, FLAG_INVALID, MeasurementMsg, Topic};
 use serde_json::json;
 
-use common::args::{ServiceArgs, ServiceError, Settings};
+use common::args::{ServiceError, Settings};
 use common::layout::Role;
 use common::telemetry::{Series, decimation};
 
@@ -22,27 +21,18 @@ use common::telemetry::{Series, decimation};
 const W: usize = 1 + 2 * obsloop::transport::MAX_DIM;
 
 fn main() -> ExitCode {
-    common::exit_with("ekf", run())
+    common::main::<Ekf>()
 }
 
-fn run() -> Result<(), ServiceError> {
-    common::signal::install();
-    common::clock::set_timer_slack_1ns();
-    let s = Settings::resolve(ServiceArgs::parse())?;
-    s.scenario
-        .with_dims(Main(&s))
-        .map_err(|e| ServiceError::Input(e.to_string()))?
-}
+struct Ekf;
 
-struct Main<'a>(&'a Settings);
+impl common::Service for Ekf {
+    const NAME: &'static str = "ekf";
 
-impl WithDims for Main<'_> {
-    type Output = Result<(), ServiceError>;
     fn run<const N: usize, const P: usize, const M: usize>(
-        self,
+        s: &Settings,
         f: &Fixed<N, P, M>,
-    ) -> Self::Output {
-        let s = self.0;
+    ) -> Result<(), ServiceError> {
         let started = SystemTime::now();
         let placement = common::stage::place(Role::Ekf, s);
         let node = common::node::create(s.run_id(), "ekf")?;

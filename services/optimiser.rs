@@ -8,40 +8,20 @@ mod common;
 use std::process::ExitCode;
 use std::time::SystemTime;
 
-use clap::Parser;
 use obsloop::gains::Gains;
-use obsloop::scenario::{Fixed, WithDims};
+use obsloop::scenario::Fixed;
 use obsloop::transport::{
     GainStatusMsg, GainsMsg, STATUS_IN_EFFECT, STATUS_KEY, STATUS_PENDING, Topic, open_gain_status,
     open_topic,
 };
 use serde_json::json;
 
-use common::args::{ServiceArgs, ServiceError, Settings};
+use common::args::{ServiceError, Settings, failed};
 use common::clock::{now_ns, sleep_until_ns};
 use common::signal::stop_requested;
 
-fn failed<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ServiceError {
-    move |e| ServiceError::Failed(format!("{what}: {e:?}"))
-}
-
 fn main() -> ExitCode {
-    common::exit_with("optimiser", run())
-}
-
-fn run() -> Result<(), ServiceError> {
-    common::signal::install();
-    let s = Settings::resolve(ServiceArgs::parse())?;
-    if let Some(d) = s.args.gain_delay
-        && !(d.is_finite() && d >= 0.0)
-    {
-        return Err(ServiceError::Input(format!(
-            "--gain-delay: must be a finite number of seconds >= 0, got {d}"
-        )));
-    }
-    s.scenario
-        .with_dims(Main(&s))
-        .map_err(|e| ServiceError::Input(e.to_string()))?
+    common::main::<Optimiser>()
 }
 
 /// The gain set to publish: eq. `ModCost` minimised by `obsloop::optimiser` from the
@@ -72,15 +52,26 @@ fn optimise<const N: usize, const P: usize, const M: usize>(
     }
 }
 
-struct Main<'a>(&'a Settings);
+struct Optimiser;
 
-impl WithDims for Main<'_> {
-    type Output = Result<(), ServiceError>;
+impl common::Service for Optimiser {
+    const NAME: &'static str = "optimiser";
+
+    fn check(s: &Settings) -> Result<(), ServiceError> {
+        if let Some(d) = s.args.gain_delay
+            && !(d.is_finite() && d >= 0.0)
+        {
+            return Err(ServiceError::Input(format!(
+                "--gain-delay: must be a finite number of seconds >= 0, got {d}"
+            )));
+        }
+        Ok(())
+    }
+
     fn run<const N: usize, const P: usize, const M: usize>(
-        self,
+        s: &Settings,
         f: &Fixed<N, P, M>,
-    ) -> Self::Output {
-        let s = self.0;
+    ) -> Result<(), ServiceError> {
         let started = SystemTime::now();
         let node = common::node::create(s.run_id(), "optimiser")?;
         let publ = open_topic::<_, GainsMsg>(&node, s.run_id(), Topic::Gains)?

@@ -9,10 +9,9 @@ mod common;
 use std::process::ExitCode;
 use std::time::SystemTime;
 
-use clap::Parser;
 use iceoryx2::prelude::*;
 use nalgebra::SVector;
-use obsloop::scenario::{Fixed, WaitStrategy, WithDims};
+use obsloop::scenario::{Fixed, WaitStrategy};
 use obsloop::stage::Stage;
 use obsloop::transport::{
     ControlMsg, EstimateMsg, FLAG_LAST, Header, MAX_DIM, MeasurementMsg, StateMsg, Topic,
@@ -20,7 +19,7 @@ use obsloop::transport::{
 };
 use serde_json::json;
 
-use common::args::{ServiceArgs, ServiceError, Settings};
+use common::args::{ServiceError, Settings, failed};
 use common::clock::{now_ns, sleep_until_ns, wait_until_ns};
 use common::layout::{Role, leads_ns};
 use common::relay::SeqCheck;
@@ -34,32 +33,19 @@ const TAIL: usize = 64;
 /// How long the plant waits for all downstream processes to connect.
 const CONNECT_TIMEOUT_NS: u64 = 30_000_000_000;
 
-fn failed<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ServiceError {
-    move |e| ServiceError::Failed(format!("{what}: {e:?}"))
-}
-
 fn main() -> ExitCode {
-    common::exit_with("plant", run())
+    common::main::<Plant>()
 }
 
-fn run() -> Result<(), ServiceError> {
-    common::signal::install();
-    common::clock::set_timer_slack_1ns();
-    let s = Settings::resolve(ServiceArgs::parse())?;
-    s.scenario
-        .with_dims(Main(&s))
-        .map_err(|e| ServiceError::Input(e.to_string()))?
-}
+struct Plant;
 
-struct Main<'a>(&'a Settings);
+impl common::Service for Plant {
+    const NAME: &'static str = "plant";
 
-impl WithDims for Main<'_> {
-    type Output = Result<(), ServiceError>;
     fn run<const N: usize, const P: usize, const M: usize>(
-        self,
+        s: &Settings,
         f: &Fixed<N, P, M>,
-    ) -> Self::Output {
-        let s = self.0;
+    ) -> Result<(), ServiceError> {
         let started = SystemTime::now();
         let placement = common::stage::place(Role::Plant, s);
         let node = common::node::create(s.run_id(), "plant")?;

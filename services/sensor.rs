@@ -6,38 +6,28 @@ mod common;
 use std::process::ExitCode;
 use std::time::SystemTime;
 
-use clap::Parser;
-use obsloop::scenario::{Fixed, WithDims};
+use obsloop::scenario::Fixed;
 use obsloop::sensor::Reading;
 use obsloop::stage::Stage;
 use obsloop::transport::{FLAG_INVALID, MeasurementMsg, StateMsg, Topic};
 use serde_json::json;
 
-use common::args::{ServiceArgs, ServiceError, Settings};
+use common::args::{ServiceError, Settings};
 use common::layout::Role;
 
 fn main() -> ExitCode {
-    common::exit_with("sensor", run())
+    common::main::<Sensor>()
 }
 
-fn run() -> Result<(), ServiceError> {
-    common::signal::install();
-    common::clock::set_timer_slack_1ns();
-    let s = Settings::resolve(ServiceArgs::parse())?;
-    s.scenario
-        .with_dims(Main(&s))
-        .map_err(|e| ServiceError::Input(e.to_string()))?
-}
+struct Sensor;
 
-struct Main<'a>(&'a Settings);
+impl common::Service for Sensor {
+    const NAME: &'static str = "sensor";
 
-impl WithDims for Main<'_> {
-    type Output = Result<(), ServiceError>;
     fn run<const N: usize, const P: usize, const M: usize>(
-        self,
+        s: &Settings,
         f: &Fixed<N, P, M>,
-    ) -> Self::Output {
-        let s = self.0;
+    ) -> Result<(), ServiceError> {
         let started = SystemTime::now();
         let placement = common::stage::place(Role::Sensor, s);
         let node = common::node::create(s.run_id(), "sensor")?;

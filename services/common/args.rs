@@ -21,6 +21,11 @@ impl ServiceError {
     }
 }
 
+/// Maps an iceoryx2 (or any `Debug`) error to a runtime failure that says what was being done.
+pub fn failed<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ServiceError {
+    move |e| ServiceError::Failed(format!("{what}: {e:?}"))
+}
+
 impl From<obsloop::transport::TransportError> for ServiceError {
     fn from(e: obsloop::transport::TransportError) -> Self {
         match e {

@@ -24,7 +24,7 @@ use obsloop::transport::{
     create_gain_status, open_event, open_topic,
 };
 
-use super::args::ServiceError;
+use super::args::{ServiceError, failed};
 use super::clock::now_ns;
 use super::telemetry::Hist;
 
@@ -37,10 +37,6 @@ pub struct SwapRecord {
     /// The tick whose control was the first computed with this set.
     pub tick: u64,
     pub latency_ns: u64,
-}
-
-fn failed<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ServiceError {
-    move |e| ServiceError::Failed(format!("{what}: {e:?}"))
 }
 
 pub struct ControllerTick<const N: usize, const P: usize> {

@@ -15,7 +15,55 @@ pub mod stage;
 pub mod telemetry;
 pub mod waiter;
 
+use std::marker::PhantomData;
 use std::process::ExitCode;
+
+use clap::Parser;
+use obsloop::scenario::{Fixed, WithDims};
+
+use args::{ServiceArgs, ServiceError, Settings};
+
+/// One service binary's body, run at the scenario's compile-time sizes.
+pub trait Service {
+    /// The name after `obsloop-` in messages and telemetry.
+    const NAME: &'static str;
+    /// Checks of the arguments beyond what every service checks.
+    fn check(_s: &Settings) -> Result<(), ServiceError> {
+        Ok(())
+    }
+    fn run<const N: usize, const P: usize, const M: usize>(
+        s: &Settings,
+        f: &Fixed<N, P, M>,
+    ) -> Result<(), ServiceError>;
+}
+
+/// The whole `main` of a service binary: signal handling, 1 ns timer slack, arguments, size
+/// dispatch and the exit code.
+pub fn main<S: Service>() -> ExitCode {
+    exit_with(S::NAME, start::<S>())
+}
+
+fn start<S: Service>() -> Result<(), ServiceError> {
+    signal::install();
+    clock::set_timer_slack_1ns();
+    let s = Settings::resolve(ServiceArgs::parse())?;
+    S::check(&s)?;
+    s.scenario
+        .with_dims(Dispatch::<S>(&s, PhantomData))
+        .map_err(|e| ServiceError::Input(e.to_string()))?
+}
+
+struct Dispatch<'a, S>(&'a Settings, PhantomData<S>);
+
+impl<S: Service> WithDims for Dispatch<'_, S> {
+    type Output = Result<(), ServiceError>;
+    fn run<const N: usize, const P: usize, const M: usize>(
+        self,
+        f: &Fixed<N, P, M>,
+    ) -> Self::Output {
+        S::run(self.0, f)
+    }
+}
 
 /// Runs a service body: bad input exits 2, a runtime failure 1, success 0; errors go to stderr
 /// prefixed with the service name.

@@ -2,11 +2,7 @@
 
 use iceoryx2::prelude::*;
 
-use super::args::ServiceError;
-
-fn failed<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ServiceError {
-    move |e| ServiceError::Failed(format!("{what}: {e:?}"))
-}
+use super::args::{ServiceError, failed};
 
 /// Quiet iceoryx2 (its config-file warning) unless `IOX2_LOG_LEVEL` asks otherwise.
 pub fn quiet_logs() {

@@ -8,7 +8,7 @@ use obsloop::transport::{
     ControlMsg, EstimateMsg, Header, MeasurementMsg, StateMsg, Topic, open_event, open_topic,
 };
 
-use super::args::{ServiceError, Settings};
+use super::args::{ServiceError, Settings, failed};
 use super::clock::now_ns;
 use super::layout::Role;
 use super::telemetry::Hist;
@@ -29,10 +29,6 @@ macro_rules! stamped {
     )*};
 }
 stamped!(StateMsg, MeasurementMsg, EstimateMsg, ControlMsg);
-
-fn failed<E: core::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> ServiceError {
-    move |e| ServiceError::Failed(format!("{what}: {e:?}"))
-}
 
 /// Sequence bookkeeping of one input: gaps are lost samples, steps back are out of order.
 #[derive(Debug, Default, Clone, Copy)]
