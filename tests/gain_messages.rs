@@ -1,0 +1,122 @@
+//! Gain messages through the controller's validation (`GainsMsg::slices` → `Gains::from_slices`)
+//! and swap (`Controller::set_gains`): random and adversarial messages, none invalid accepted,
+//! every valid one applied; and the closed loop still converges after a burst of random valid
+//! swaps, as Proposition 1 promises.
+
+use std::f64::consts::FRAC_PI_2;
+
+use nalgebra::SVector;
+use proptest::prelude::*;
+
+use obsloop::controller::Controller;
+use obsloop::gains::Gains;
+use obsloop::plant::Discrete;
+use obsloop::scenario::{Fixed, Scenario};
+use obsloop::stage::Stage;
+use obsloop::transport::{GainsMsg, MAX_DIM};
+
+fn holonomic() -> Fixed<2, 2, 1> {
+    Fixed::new(&Scenario::load("holonomic").unwrap()).unwrap()
+}
+
+/// The paper's conditions, written independently of `Gains::new`.
+fn is_valid(msg: &GainsMsg, p: usize) -> bool {
+    msg.inputs as usize == p
+        && (0..p).all(|i| {
+            let k = [msg.k[0][i], msg.k[1][i], msg.k[2][i], msg.k[3][i]];
+            k.iter().all(|v| v.is_finite())
+                && k[0] >= 0.0
+                && k[1] >= 0.0
+                && (0.0..=FRAC_PI_2).contains(&k[3])
+        })
+}
+
+fn value() -> impl Strategy<Value = f64> {
+    prop_oneof![
+        4 => -1.0..6.0f64,
+        1 => Just(f64::NAN),
+        1 => Just(f64::INFINITY),
+        1 => Just(f64::NEG_INFINITY),
+        1 => Just(FRAC_PI_2),
+        1 => Just(FRAC_PI_2 + 1e-12),
+        1 => Just(-0.0),
+        1 => Just(-1e-300),
+        1 => any::<f64>(),
+    ]
+}
+
+fn message() -> impl Strategy<Value = GainsMsg> {
+    (
+        prop_oneof![6 => Just(2u32), 1 => 0u32..12],
+        prop::array::uniform4(prop::array::uniform8(value())),
+    )
+        .prop_map(|(inputs, k)| GainsMsg {
+            version: 1,
+            t_pub_ns: 0,
+            inputs,
+            _pad: 0,
+            k,
+        })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 100_000, ..ProptestConfig::default() })]
+    #[test]
+    fn only_valid_gain_messages_are_applied(msg in message()) {
+        let s = holonomic();
+        let mut ctrl = Controller::new(s.lqr, Gains::LQR);
+        let before = *ctrl.gains();
+        let verdict = msg.slices().map(Gains::<2>::from_slices);
+        match verdict {
+            Some(Ok(g)) => {
+                prop_assert!(is_valid(&msg, 2), "accepted an invalid set: {msg:?}");
+                ctrl.set_gains(g);
+                for j in 0..4 {
+                    prop_assert_eq!(&ctrl.gains().as_array()[j][..], &msg.k[j][..2]);
+                }
+                let mut u = SVector::<f64, 2>::zeros();
+                Stage::step(&mut ctrl, &SVector::<f64, 2>::new(4.0, 3.0), &mut u);
+                prop_assert!(u.iter().all(|v| v.is_finite()));
+            }
+            _ => {
+                prop_assert!(!is_valid(&msg, 2) || msg.inputs as usize > MAX_DIM, "refused a valid set: {msg:?}");
+                prop_assert_eq!(*ctrl.gains(), before);
+            }
+        }
+    }
+}
+
+#[test]
+fn closed_loop_converges_through_a_burst_of_random_valid_swaps() {
+    let s = holonomic();
+    let period = 1e-3;
+    let disc = Discrete::new(&s.lqr.a, &s.lqr.b, 0.0, period);
+    let mut ctrl = Controller::new(s.lqr, Gains::LQR);
+    let mut x = s.x0;
+    let mut u = SVector::<f64, 2>::zeros();
+    let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+    let mut unit = move || {
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        (rng >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let mut swaps = 0;
+    for tick in 0..10_000 {
+        if tick < 3_000 && tick % 10 == 0 {
+            let k = [
+                [5.0 * unit(), 5.0 * unit()],
+                [20.0 * unit(), 20.0 * unit()],
+                [10.0 * unit() - 5.0, 10.0 * unit() - 5.0],
+                [FRAC_PI_2 * unit(), FRAC_PI_2 * unit()],
+            ];
+            ctrl.set_gains(Gains::new(k).unwrap());
+            swaps += 1;
+        }
+        Stage::step(&mut ctrl, &x, &mut u);
+        x = disc.propagate(&x, &u);
+        assert!(x.iter().all(|v| v.is_finite()));
+    }
+    assert_eq!(swaps, 300);
+    assert!(x.norm() < 1e-3 * s.x0.norm(), "‖x(10 s)‖ = {}", x.norm());
+}
