@@ -1,8 +1,5 @@
 //! `Ekf::step`, `Plant::step` and `Sensor::step` allocate nothing once constructed.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
 use nalgebra::SVector;
 use obsloop::ekf::{EkfInput, Estimate};
 use obsloop::gains::Gains;
@@ -11,33 +8,13 @@ use obsloop::sensor::Reading;
 use obsloop::sim::{HOLONOMIC_HAND_TUNED, Stages};
 use obsloop::stage::Stage;
 
-struct Counting;
-
-thread_local! {
-    // Per thread, so the test harness's own threads cannot disturb the count.
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+#[path = "common/counting_alloc.rs"]
+mod counting_alloc;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static A: counting_alloc::Counting = counting_alloc::Counting;
 
-fn allocations() -> u64 {
-    ALLOCATIONS.with(Cell::get)
-}
+use counting_alloc::allocations;
 
 /// Runs `ticks` ticks of plant, sensor and EKF and returns the allocations they made.
 fn count_steps<const N: usize, const P: usize, const M: usize>(

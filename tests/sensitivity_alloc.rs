@@ -2,36 +2,15 @@
 //! allocated once in the evaluator. The only allocations of an evaluation are the fixed few of
 //! the final Gramian eigen-decomposition, so their count does not grow with the number of steps.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
-
 use obsloop::ode::Tolerances;
 use obsloop::scenario::{Fixed, Scenario};
 use obsloop::sensitivity::scenario_sensitivity;
 
-struct Counting;
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    // Only the test's own thread is counted: the test harness allocates on other threads.
-    static COUNTED: Cell<bool> = const { Cell::new(false) };
-}
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if COUNTED.with(Cell::get) {
-            ALLOCS.fetch_add(1, Ordering::SeqCst);
-        }
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-}
+#[path = "common/counting_alloc.rs"]
+mod counting_alloc;
 
 #[global_allocator]
-static A: Counting = Counting;
+static A: counting_alloc::Counting = counting_alloc::Counting;
 
 #[test]
 fn allocations_do_not_grow_with_the_number_of_steps() {
@@ -41,12 +20,9 @@ fn allocations_do_not_grow_with_the_number_of_steps() {
     let mut count = |tol: Tolerances| {
         sens.tol = tol;
         sens.evaluate_raw(&k).unwrap();
-        let before = ALLOCS.load(Ordering::SeqCst);
-        COUNTED.with(|c| c.set(true));
-        let r = sens.evaluate_raw(&k);
-        COUNTED.with(|c| c.set(false));
-        let allocs = ALLOCS.load(Ordering::SeqCst) - before;
-        (allocs, r.unwrap().evaluation.stats.rhs_evals)
+        let mut r = None;
+        let allocs = counting_alloc::allocations_during(|| r = Some(sens.evaluate_raw(&k)));
+        (allocs, r.unwrap().unwrap().evaluation.stats.rhs_evals)
     };
     let (loose, loose_evals) = count(Tolerances::new(1e-6, 1e-8));
     let (tight, tight_evals) = count(Tolerances::TIGHT);
