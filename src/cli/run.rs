@@ -8,7 +8,6 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime};
 
 use obsloop::scenario::{Scenario, WaitStrategy, validate_rate};
@@ -83,23 +82,9 @@ const HISTOGRAMS: [(&str, &str); 6] = [
     ("swap", "controller"),
 ];
 
-static STOP: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_signal(_: libc::c_int) {
-    STOP.store(true, Ordering::Relaxed);
-}
-
-fn install_signals() {
-    // SAFETY: the handler only stores to an atomic.
-    unsafe {
-        let mut sa: libc::sigaction = std::mem::zeroed();
-        sa.sa_sigaction = on_signal as *const () as usize;
-        libc::sigemptyset(&mut sa.sa_mask);
-        for sig in [libc::SIGINT, libc::SIGTERM] {
-            libc::sigaction(sig, &sa, std::ptr::null_mut());
-        }
-    }
-}
+// The services' own SIGINT/SIGTERM flag: the launcher stops the same way they do.
+#[path = "../../services/common/signal.rs"]
+mod signal;
 
 /// Whether this process may use SCHED_FIFO (tried on itself, then undone).
 fn realtime_permitted() -> Result<(), String> {
@@ -269,7 +254,7 @@ pub fn launch(plan: &Plan) -> Result<Value, CliError> {
         .map(|n| service_binary(n))
         .collect::<Result<_, _>>()?;
     widen_affinity();
-    install_signals();
+    signal::install();
     let args = plan.command_line();
     let mut children: Vec<(&str, Child)> = Vec::new();
     for (name, bin) in PROCESSES.iter().zip(&bins) {
@@ -313,7 +298,7 @@ pub fn launch(plan: &Plan) -> Result<Value, CliError> {
             optimiser_stopped = true;
         }
         let now = Instant::now();
-        if terminated_at.is_none() && (STOP.load(Ordering::Relaxed) || now > hard_deadline) {
+        if terminated_at.is_none() && (signal::stop_requested() || now > hard_deadline) {
             if now > hard_deadline {
                 eprintln!("obsloop run: the run overran its time limit; stopping every process");
             }
@@ -340,7 +325,7 @@ pub fn launch(plan: &Plan) -> Result<Value, CliError> {
         .iter()
         .map(|(n, c)| (n.to_string(), c.id(), codes[n]))
         .collect();
-    let summary = summarise(&plan, &processes, STOP.load(Ordering::Relaxed))?;
+    let summary = summarise(&plan, &processes, signal::stop_requested())?;
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
     std::fs::write(plan.out.join("summary.json"), text)
         .map_err(|e| CliError::Failed(format!("write summary.json: {e}")))?;
