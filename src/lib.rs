@@ -14,6 +14,7 @@ pub mod measurement;
 pub mod ode;
 pub mod optimiser;
 pub mod plant;
+pub mod pool_rc;
 pub mod real;
 pub mod scenario;
 pub mod sensitivity;

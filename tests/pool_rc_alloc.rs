@@ -1,0 +1,162 @@
+//! A loan/send/receive cycle over `obsloop::pool_rc::Ipc` allocates nothing once warmed up,
+//! where the same cycle over `ipc::Service` allocates on every loan (iceoryx2 issue #101), and
+//! the two service types talk to each other: measured with a counting global allocator.
+
+use iceoryx2::config::Config;
+use iceoryx2::node::{Node, NodeBuilder};
+use iceoryx2::prelude::ipc;
+use iceoryx2::service::Service;
+
+use obsloop::pool_rc;
+use obsloop::transport::{self, ControlMsg, Topic};
+
+#[path = "common/counting_alloc.rs"]
+mod counting_alloc;
+
+#[global_allocator]
+static A: counting_alloc::Counting = counting_alloc::Counting;
+
+const WARM_UP: u64 = 100;
+const CYCLES: u64 = 10_000;
+
+/// One test's run id and config; removes the run's management segment when the test is done.
+struct Run {
+    id: String,
+    config: Config,
+}
+
+impl Run {
+    fn new(tag: &str) -> Self {
+        let id = format!("poolrc-{}-{tag}", std::process::id());
+        let config = transport::config(&id).unwrap();
+        Self { id, config }
+    }
+
+    fn node<S: Service>(&self) -> Node<S> {
+        NodeBuilder::new()
+            .config(&self.config)
+            .create::<S>()
+            .unwrap()
+    }
+}
+
+impl Drop for Run {
+    fn drop(&mut self) {
+        transport::remove_run_segments(std::path::Path::new("/dev/shm"), &self.id);
+    }
+}
+
+fn message(seq: u64) -> ControlMsg {
+    let mut m = ControlMsg::default();
+    m.h.seq = seq;
+    m.gain_version = seq.wrapping_mul(3);
+    m
+}
+
+/// The allocations of `CYCLES` loan → write → send → receive cycles on the loop's control topic
+/// after `WARM_UP` of them, and how many samples arrived intact.
+fn steady_state_allocations<S: Service>(tag: &str) -> (u64, u64) {
+    let run = Run::new(tag);
+    let node = run.node::<S>();
+    let topic = transport::open_topic::<S, ControlMsg>(&node, &run.id, Topic::Control).unwrap();
+    let publisher = topic.publisher_builder().create().unwrap();
+    let subscriber = topic.subscriber_builder().create().unwrap();
+
+    let mut intact = 0;
+    let mut cycle = |seq: u64| {
+        let sample = publisher.loan_uninit().unwrap();
+        sample.write_payload(message(seq)).send().unwrap();
+        if let Some(received) = subscriber.receive().unwrap()
+            && *received == message(seq)
+        {
+            intact += 1;
+        }
+    };
+    for seq in 0..WARM_UP {
+        cycle(seq);
+    }
+    let allocations = counting_alloc::allocations_during(|| {
+        for seq in WARM_UP..WARM_UP + CYCLES {
+            cycle(seq);
+        }
+    });
+    (allocations, intact - WARM_UP)
+}
+
+#[test]
+fn pool_rc_service_cycles_allocate_nothing() {
+    let (allocations, intact) = steady_state_allocations::<pool_rc::Ipc>("pool");
+    eprintln!(
+        "pool_rc::Ipc: {allocations} allocations in {CYCLES} cycles ({:.3}/cycle)",
+        allocations as f64 / CYCLES as f64
+    );
+    assert_eq!(intact, CYCLES, "samples lost or corrupted");
+    assert_eq!(allocations, 0, "allocations in {CYCLES} cycles");
+}
+
+#[test]
+fn ipc_service_cycles_allocate_on_every_loan() {
+    let (allocations, intact) = steady_state_allocations::<ipc::Service>("ipc");
+    eprintln!(
+        "ipc::Service: {allocations} allocations in {CYCLES} cycles ({:.3}/cycle)",
+        allocations as f64 / CYCLES as f64
+    );
+    assert_eq!(intact, CYCLES, "samples lost or corrupted");
+    assert!(
+        allocations >= CYCLES,
+        "only {allocations} allocations in {CYCLES} cycles: has iceoryx2 fixed issue #101?"
+    );
+}
+
+#[test]
+fn pool_rc_and_ipc_nodes_exchange_samples() {
+    let run = Run::new("interop");
+    let plain = run.node::<ipc::Service>();
+    let pooled = run.node::<pool_rc::Ipc>();
+    let plain_topic =
+        transport::open_topic::<ipc::Service, ControlMsg>(&plain, &run.id, Topic::Control).unwrap();
+    let pooled_topic =
+        transport::open_topic::<pool_rc::Ipc, ControlMsg>(&pooled, &run.id, Topic::Control)
+            .unwrap();
+    let plain_pub = plain_topic.publisher_builder().create().unwrap();
+    let plain_sub = plain_topic.subscriber_builder().create().unwrap();
+    let pooled_pub = pooled_topic.publisher_builder().create().unwrap();
+    let pooled_sub = pooled_topic.subscriber_builder().create().unwrap();
+
+    for seq in 0..10 {
+        // ipc::Service → pool_rc::Ipc (each subscriber sees every publisher, its own too).
+        plain_pub
+            .loan_uninit()
+            .unwrap()
+            .write_payload(message(2 * seq))
+            .send()
+            .unwrap();
+        let got = pooled_sub
+            .receive()
+            .unwrap()
+            .expect("pooled node received nothing");
+        assert_eq!(*got, message(2 * seq));
+        drop(got);
+        assert_eq!(*plain_sub.receive().unwrap().unwrap(), message(2 * seq));
+
+        // pool_rc::Ipc → ipc::Service.
+        pooled_pub
+            .loan_uninit()
+            .unwrap()
+            .write_payload(message(2 * seq + 1))
+            .send()
+            .unwrap();
+        let got = plain_sub
+            .receive()
+            .unwrap()
+            .expect("ipc node received nothing");
+        assert_eq!(*got, message(2 * seq + 1));
+        drop(got);
+        assert_eq!(
+            *pooled_sub.receive().unwrap().unwrap(),
+            message(2 * seq + 1)
+        );
+    }
+    assert!(plain_sub.receive().unwrap().is_none());
+    assert!(pooled_sub.receive().unwrap().is_none());
+}
