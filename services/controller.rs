@@ -14,6 +14,7 @@ use serde_json::json;
 use common::args::{ServiceError, Settings};
 use common::controller_tick::ControllerTick;
 use common::layout::Role;
+use common::schedule::End;
 use common::waiter::Outcome;
 
 fn main() -> ExitCode {
@@ -33,17 +34,41 @@ impl common::Service for Controller {
         let placement = common::stage::place(Role::Controller, s);
         let node = common::node::create(s.run_id(), "controller")?;
         let ctrl = common::stage::stages(s, f).controller;
-        let mut tick = ControllerTick::new(&node, s.run_id(), ctrl, s.wait == WaitStrategy::Event)?;
+        let mut tick = ControllerTick::new(
+            &node,
+            s.run_id(),
+            ctrl,
+            s.wait == WaitStrategy::Event,
+            s.ticks,
+            s.scenario.runtime.stale_after,
+        )?;
         let mut waiter = common::stage::waiter(&node, s, Role::Controller, Topic::Estimate)?;
-        let mut end = Outcome::Ready;
+        let mut rss = common::telemetry::SettledRss::new(s.rate_hz, s.ticks);
+        common::telemetry::announce_ready(&s.out, "controller", json!({}))
+            .map_err(|e| ServiceError::Failed(format!("write ready file: {e}")))?;
+        let mut end = End::LastTick;
         while !tick.finished {
-            let o = waiter.wait(|| tick.estimates_ready());
-            if o != Outcome::Ready {
-                end = o;
-                break;
-            }
-            if tick.tick()? > 0 {
-                waiter.saw(&tick.last);
+            match waiter.wait(|| tick.estimates_ready()) {
+                Outcome::Ready => {
+                    if tick.tick()? > 0 {
+                        waiter.saw(&tick.last);
+                        rss.see(tick.last.seq);
+                    }
+                }
+                Outcome::Idle => {
+                    if tick.idle() {
+                        end = End::RunOver;
+                        break;
+                    }
+                }
+                Outcome::Stop => {
+                    end = End::Stop;
+                    break;
+                }
+                Outcome::Silent => {
+                    end = End::NeverStarted;
+                    break;
+                }
             }
         }
         let swaps: Vec<_> = tick
@@ -52,10 +77,15 @@ impl common::Service for Controller {
             .map(|r| json!({"version": r.version, "tick": r.tick, "latency_us": r.latency_ns as f64 / 1000.0}))
             .collect();
         let extra = json!({
-            "received": tick.processed,
-            "lost": tick.lost,
+            "received": tick.processed + tick.stale_estimates + tick.bad_estimates,
+            "published": tick.processed,
+            "gaps": tick.lost,
             "out_of_order": tick.out_of_order,
             "bad_estimates": tick.bad_estimates,
+            "stale_estimates": tick.stale_estimates,
+            "stale_episodes": tick.watch.episodes,
+            "faults": common::telemetry::faults_json("estimate", &tick.watch),
+            "rss_start_kib": rss.kib,
             "gain_swaps": swaps,
             "gains_rejected": tick.rejected,
             "gain_version_final": tick.gain_version(),

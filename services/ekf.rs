@@ -17,6 +17,9 @@ use common::args::{ServiceError, Settings};
 use common::layout::Role;
 use common::telemetry::{Series, decimation};
 
+/// A longer gap is predicted through this many ticks only (the covariance has long saturated).
+const MAX_GAP_PREDICTIONS: u64 = 100_000;
+
 /// Time-series row: seq, x̂ (MAX_DIM), σ (MAX_DIM).
 const W: usize = 1 + 2 * obsloop::transport::MAX_DIM;
 
@@ -41,6 +44,8 @@ impl common::Service for Ekf {
         let decim = decimation(s.ticks);
         let mut series = Series::<W>::with_capacity((s.ticks / decim + 2) as usize);
         let mut last = (0u64, [0.0; obsloop::transport::MAX_DIM]);
+        let mut previous_seq: Option<u64> = None;
+        let mut gap_predictions = 0u64;
         let stats = common::relay::run(
             &node,
             s,
@@ -56,6 +61,17 @@ impl common::Service for Ekf {
                         .get::<P>()
                         .unwrap_or_else(nalgebra::SVector::zeros),
                 };
+                // Ticks that never reached this EKF (sensor down, samples lost) are predicted
+                // through with the input the plant reports for the newest interval: during an
+                // outage longer than stale_after ticks that is its safe zero input.
+                if let Some(p) = previous_seq {
+                    let missed = m.h.seq.saturating_sub(p + 1).min(MAX_GAP_PREDICTIONS);
+                    for _ in 0..missed {
+                        ekf.predict(&input.u);
+                    }
+                    gap_predictions += missed;
+                }
+                previous_seq = Some(previous_seq.map_or(m.h.seq, |p| p.max(m.h.seq)));
                 ekf.step(&input, &mut est);
                 let mut out = EstimateMsg::default();
                 out.x_hat.set(&est.x_hat);
@@ -78,18 +94,18 @@ impl common::Service for Ekf {
         series
             .write_csv(&s.out.join("ekf.csv"), &header, 1 + 2 * N)
             .map_err(|e| ServiceError::Failed(format!("write ekf.csv: {e}")))?;
-        let extra = json!({
-            "received": stats.seq.received,
-            "lost": stats.seq.lost,
-            "out_of_order": stats.seq.out_of_order,
-            "updates": ekf.update_count(),
-            "skipped_updates": ekf.skipped_count(),
-            "last_seq": last.0,
-            "x_hat_final": &last.1[..N],
-            "end": format!("{:?}", stats.outcome),
-            "core": placement.core,
-            "realtime": common::stage::realtime(),
-        });
+        let extra = common::telemetry::merged(
+            stats.report(Topic::Measurement),
+            json!({
+                "updates": ekf.update_count(),
+                "skipped_updates": ekf.skipped_count(),
+                "gap_predictions": gap_predictions,
+                "last_seq": last.0,
+                "x_hat_final": &last.1[..N],
+                "core": placement.core,
+                "realtime": common::stage::realtime(),
+            }),
+        );
         common::telemetry::write_report(&s.out, "ekf", started, &[&stats.delay], extra)
             .map_err(|e| ServiceError::Failed(format!("write telemetry: {e}")))
     }

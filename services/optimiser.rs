@@ -8,11 +8,11 @@ mod common;
 use std::process::ExitCode;
 use std::time::SystemTime;
 
+use iceoryx2::port::update_connections::UpdateConnections;
 use obsloop::gains::Gains;
 use obsloop::scenario::Fixed;
 use obsloop::transport::{
-    GainStatusMsg, GainsMsg, STATUS_IN_EFFECT, STATUS_KEY, STATUS_PENDING, Topic, open_gain_status,
-    open_topic,
+    GainsMsg, STATUS_IN_EFFECT, STATUS_PENDING, Topic, open_topic, read_gain_status,
 };
 use serde_json::json;
 
@@ -78,6 +78,8 @@ impl common::Service for Optimiser {
             .publisher_builder()
             .create()
             .map_err(failed("gains publisher"))?;
+        common::telemetry::announce_ready(&s.out, "optimiser", json!({}))
+            .map_err(|e| ServiceError::Failed(format!("write ready file: {e}")))?;
         let t_start = now_ns();
         let (gains, source) = optimise(f);
         let compute_ms = (now_ns() - t_start) as f64 * 1e-6;
@@ -87,34 +89,36 @@ impl common::Service for Optimiser {
             return Ok(());
         }
         // The controller creates the status board; it is up once the loop runs.
-        let board = loop {
-            match open_gain_status(&node, s.run_id()) {
-                Ok(b) => break b,
+        let version = loop {
+            match read_gain_status(&node, s.run_id()) {
+                Ok(st) => break st.max_seen_version + 1,
                 Err(_) if !stop_requested() => sleep_until_ns(now_ns() + 20_000_000),
                 Err(e) => return Err(e.into()),
             }
         };
-        let reader = board
-            .reader_builder()
-            .create()
-            .map_err(failed("gain status reader"))?;
-        let status = reader
-            .entry::<GainStatusMsg>(&STATUS_KEY)
-            .map_err(failed("gain status entry"))?;
-        let version = status.get().max_seen_version + 1;
         let k = gains.as_array();
         let mut msg = GainsMsg::from_lists(version, [&k[0], &k[1], &k[2], &k[3]])?;
         msg.t_pub_ns = now_ns();
         publ.send_copy(msg).map_err(failed("send gains"))?;
         eprintln!("obsloop-optimiser: published gain set v{version} ({source})");
+        let rss_start_kib = common::telemetry::rss_kib();
 
         let mut outcome = json!(null);
+        let mut last_poll = 0;
         while !stop_requested() {
-            let st = *status.get();
-            if st.version == version && st.accepted != STATUS_PENDING {
-                outcome = json!({"accepted": st.accepted == STATUS_IN_EFFECT, "tick": st.tick, "latency_us": st.latency_ns as f64 / 1000.0, "reason": st.reason()});
+            if now_ns() - last_poll > 20_000_000 {
+                last_poll = now_ns();
+                if let Ok(st) = read_gain_status(&node, s.run_id())
+                    && st.version == version
+                    && st.accepted != STATUS_PENDING
+                {
+                    outcome = json!({"accepted": st.accepted == STATUS_IN_EFFECT, "tick": st.tick, "latency_us": st.latency_ns as f64 / 1000.0, "reason": st.reason()});
+                }
             }
-            sleep_until_ns(now_ns() + 20_000_000);
+            // A restarted controller's new subscriber gets the set from the topic's history,
+            // which the publisher hands over when it next looks for new subscribers.
+            let _ = publ.update_connections();
+            sleep_until_ns(now_ns() + 5_000_000);
         }
         let extra = json!({
             "version": version,
@@ -122,6 +126,7 @@ impl common::Service for Optimiser {
             "compute_ms": compute_ms,
             "gains": gains.to_table(),
             "outcome": outcome,
+            "rss_start_kib": rss_start_kib,
         });
         common::telemetry::write_report(&s.out, "optimiser", started, &[], extra)
             .map_err(|e| ServiceError::Failed(format!("write telemetry: {e}")))

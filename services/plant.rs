@@ -2,6 +2,10 @@
 //! 1 ns timer slack, a short spin for the last microseconds) it takes the newest control with
 //! `seq ≤ k−1` (a deadline miss if `u_{k−1}` itself has not arrived), advances `x` one period
 //! with it held (`obsloop::plant::Plant`, exact zero-order hold) and publishes `x_k`.
+//!
+//! Safe action: when the newest control is more than `stale_after` ticks old (controller or a
+//! stage before it down), the plant holds zero input until a fresh control arrives, and logs the
+//! episode. It never waits for the controller: the tick schedule is the only thing it follows.
 
 #[path = "common/mod.rs"]
 mod common;
@@ -11,6 +15,7 @@ use std::time::SystemTime;
 
 use iceoryx2::prelude::*;
 use nalgebra::SVector;
+use obsloop::fault::Watchdog;
 use obsloop::scenario::{Fixed, WaitStrategy};
 use obsloop::stage::Stage;
 use obsloop::transport::{
@@ -109,28 +114,53 @@ impl common::Service for Plant {
         let mut x = SVector::<f64, N>::zeros();
         let mut u = SVector::<f64, P>::zeros();
         let mut applied_seq: Option<u64> = None;
-        let mut on_control =
-            |c: &ControlMsg, k: u64, u: &mut SVector<f64, P>, gv: &mut u64, got: &mut bool| {
-                seq.see(c.h.seq);
-                e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
-                if c.h.seq < k && applied_seq.is_none_or(|a| c.h.seq > a) {
+        let (mut zero_input_ticks, mut stale_controls) = (0u64, 0u64);
+        let mut watch = Watchdog::new(s.scenario.runtime.stale_after);
+        let mut seen_version = 0u64;
+        // A control is applied if it is the newest for a past tick and not stale itself.
+        let mut on_control = |c: &ControlMsg,
+                              k: u64,
+                              u: &mut SVector<f64, P>,
+                              gv: &mut u64,
+                              got: &mut bool,
+                              watch: &mut Watchdog| {
+            seq.see(c.h.seq);
+            e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
+            if c.h.seq < k && applied_seq.is_none_or(|a| c.h.seq > a) {
+                if watch.is_stale(c.h.seq, k) {
+                    stale_controls += 1;
+                } else {
                     if let Some(v) = c.u.get::<P>() {
                         *u = v;
                     }
                     applied_seq = Some(c.h.seq);
-                    if c.gain_version != *gv && version_changes.len() < version_changes.capacity() {
-                        version_changes.push((c.gain_version, c.h.seq));
-                    }
+                    watch.fresh(c.h.seq, k, now_ns());
                     *gv = c.gain_version;
                 }
-                if c.h.seq + 1 == k {
-                    *got = true;
-                } else if c.h.seq + 1 < k {
-                    late += 1;
+            }
+            // Version changes as received, in control order, applied or not.
+            if c.gain_version != seen_version {
+                seen_version = c.gain_version;
+                if version_changes.len() < version_changes.capacity() {
+                    version_changes.push((c.gain_version, c.h.seq));
                 }
-            };
+            }
+            if c.h.seq + 1 == k {
+                *got = true;
+            } else if c.h.seq + 1 < k {
+                late += 1;
+            }
+        };
 
         let t0 = (now_ns() + 20_000_000) / 1_000_000 * 1_000_000;
+        let mut rss = common::telemetry::SettledRss::new(s.rate_hz, s.ticks);
+        common::telemetry::announce_ready(
+            &s.out,
+            "plant",
+            json!({"t0_ns": t0, "period_ns": period, "ticks": s.ticks}),
+        )
+        .map_err(|e| ServiceError::Failed(format!("write ready file: {e}")))?;
+        let mut published = 0u64;
         let mut ticks_done = 0;
         for k in 0..s.ticks {
             if stop_requested() {
@@ -144,12 +174,18 @@ impl common::Service for Plant {
             while let Some(sample) = controls.receive().map_err(failed("receive control"))? {
                 let c = *sample.payload();
                 drop(sample);
-                on_control(&c, k, &mut u, &mut gain_version, &mut got);
+                on_control(&c, k, &mut u, &mut gain_version, &mut got, &mut watch);
             }
             if k > 0 && !got {
                 misses += 1;
             }
-            let u_applied = u;
+            watch.check(k, now);
+            let u_applied = if watch.stale() {
+                zero_input_ticks += 1;
+                SVector::zeros()
+            } else {
+                u
+            };
             plant.step(&u_applied, &mut x);
             let mut msg = StateMsg {
                 h: Header {
@@ -170,6 +206,7 @@ impl common::Service for Plant {
                 .write_payload(msg)
                 .send()
                 .map_err(failed("send state"))?;
+            published += 1;
             if let Some(n) = &notifier {
                 let _ = n.notify();
             }
@@ -183,6 +220,7 @@ impl common::Service for Plant {
                 row[2 + N + P] = gain_version as f64;
                 series.push(row);
             }
+            rss.see(k);
             ticks_done = k + 1;
         }
         // The last tick's control has no next tick to meet; wait briefly to measure it.
@@ -193,7 +231,14 @@ impl common::Service for Plant {
                 let c = *sample.payload();
                 drop(sample);
                 let mut got = false;
-                on_control(&c, ticks_done, &mut u, &mut gain_version, &mut got);
+                on_control(
+                    &c,
+                    ticks_done,
+                    &mut u,
+                    &mut gain_version,
+                    &mut got,
+                    &mut watch,
+                );
                 got_last |= got;
             }
             sleep_until_ns(now_ns() + 100_000);
@@ -218,9 +263,17 @@ impl common::Service for Plant {
             "wait": s.wait.as_str(),
             "deadline_misses": misses,
             "late_controls": late,
-            "lost": seq.lost,
+            "gaps": seq.lost,
             "out_of_order": seq.out_of_order,
-            "controls_received": seq.received,
+            "received": seq.received,
+            "published": published,
+            "stale_controls": stale_controls,
+            "zero_input_ticks": zero_input_ticks,
+            "stale_episodes": watch.episodes,
+            "faults": common::telemetry::faults_json("control", &watch),
+            "t0_ns": t0,
+            "period_ns": period,
+            "rss_start_kib": rss.kib,
             "last_control_received": got_last,
             "gain_version_final": gain_version,
             "gain_version_changes": version_changes.iter().map(|(v, t)| json!({"version": v, "tick": t})).collect::<Vec<_>>(),

@@ -58,15 +58,14 @@ impl common::Service for Sensor {
                 out
             },
         )?;
-        let extra = json!({
-            "received": stats.seq.received,
-            "lost": stats.seq.lost,
-            "out_of_order": stats.seq.out_of_order,
-            "invalid_readings": sensor.invalid_count(),
-            "end": format!("{:?}", stats.outcome),
-            "core": placement.core,
-            "realtime": common::stage::realtime(),
-        });
+        let extra = common::telemetry::merged(
+            stats.report(Topic::State),
+            json!({
+                "invalid_readings": sensor.invalid_count(),
+                "core": placement.core,
+                "realtime": common::stage::realtime(),
+            }),
+        );
         common::telemetry::write_report(&s.out, "sensor", started, &[&stats.delay], extra)
             .map_err(|e| ServiceError::Failed(format!("write telemetry: {e}")))
     }

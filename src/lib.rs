@@ -8,6 +8,7 @@
 pub mod controller;
 pub mod cost;
 pub mod ekf;
+pub mod fault;
 pub mod gains;
 pub mod lqr;
 pub mod measurement;

@@ -15,12 +15,17 @@ use core::fmt::Debug;
 
 use iceoryx2::config::Config;
 use iceoryx2::node::Node;
-use iceoryx2::prelude::{FileName, SemanticString};
+use iceoryx2::prelude::{CallbackProgression, FileName, NodeState, SemanticString};
 use iceoryx2::prelude::{ServiceName, ZeroCopySend};
 use iceoryx2::service::Service;
 use iceoryx2::service::port_factory::blackboard::PortFactory as BoardFactory;
 use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as TopicFactory;
+
+/// The iceoryx2 service type every obsloop process uses: `ipc::Service` with its per-sample
+/// reference count taken from a recycling pool, so publishing allocates nothing after warm-up
+/// (`crate::pool_rc`). Shared memory is laid out as with `ipc::Service`, so the two interoperate.
+pub use crate::pool_rc::Ipc;
 
 /// Largest state, input or output dimension a message can carry.
 pub const MAX_DIM: usize = 8;
@@ -416,6 +421,118 @@ pub fn create_gain_status<S: Service>(
         .add::<GainStatusMsg>(STATUS_KEY, GainStatusMsg::default())
         .create()
         .map_err(ipc(format!("create {name}")))
+}
+
+/// The controller's view of `gain_status`: created, or, when a restarted controller finds the
+/// board still held open by a reader (the optimiser), opened. Either way the writer slot is free:
+/// dead-node cleanup released the dead controller's.
+pub fn create_or_open_gain_status<S: Service>(
+    node: &Node<S>,
+    run_id: &str,
+) -> Result<BoardFactory<S, u64>, TransportError> {
+    create_gain_status(node, run_id).or_else(|created| {
+        open_gain_status(node, run_id).map_err(|opened| TransportError::Ipc {
+            what: Topic::GainStatus.service_name(run_id),
+            message: format!("neither created ({created}) nor opened ({opened})"),
+        })
+    })
+}
+
+/// The controller's latest gain status, read without keeping the board open: only the
+/// controller holds `gain_status` for long, so when it dies the board goes with it and a
+/// restarted controller can create a fresh one (iceoryx2 0.10 never frees the entry's writer
+/// slot of a writer killed with SIGKILL).
+pub fn read_gain_status<S: Service>(
+    node: &Node<S>,
+    run_id: &str,
+) -> Result<GainStatusMsg, TransportError> {
+    let board = open_gain_status(node, run_id)?;
+    let reader = board
+        .reader_builder()
+        .create()
+        .map_err(ipc("gain status reader"))?;
+    let entry = reader
+        .entry::<GainStatusMsg>(&STATUS_KEY)
+        .map_err(ipc("gain status entry"))?;
+    Ok(*entry.get())
+}
+
+/// Removes what dead nodes of `config` left behind; returns how many were cleaned.
+pub fn cleanup_dead_nodes(config: &Config) -> usize {
+    let mut cleaned = 0;
+    let _ = Node::<Ipc>::list(config, |state| {
+        if let NodeState::<Ipc>::Dead(view) = state
+            && view.try_remove_stale_resources().is_ok()
+        {
+            cleaned += 1;
+        }
+        CallbackProgression::Continue
+    });
+    cleaned
+}
+
+/// Whether any node of `config` is alive.
+pub fn any_node_alive(config: &Config) -> bool {
+    let mut alive = false;
+    let _ = Node::<Ipc>::list(config, |state| {
+        alive |= matches!(state, NodeState::Alive(_));
+        CallbackProgression::Continue
+    });
+    alive
+}
+
+/// The run ids that have shared-memory files under `shm_dir` (`/dev/shm`).
+pub fn runs_in(shm_dir: &std::path::Path) -> Vec<String> {
+    let mut ids: Vec<String> = std::fs::read_dir(shm_dir)
+        .map(|d| {
+            d.flatten()
+                .filter_map(|e| {
+                    let name = e.file_name().to_string_lossy().into_owned();
+                    let rest = name.strip_prefix("iox2_obsloop.")?;
+                    let id = rest.split('.').next()?;
+                    validate_run_id(id).is_ok().then(|| id.to_string())
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    ids.sort();
+    ids.dedup();
+    ids
+}
+
+/// Clears what crashed runs left: for every run in `/dev/shm` with no live node, dead nodes'
+/// resources are removed and then the run's last management segment. Returns the run ids
+/// cleared. A run with any live process is never touched.
+pub fn clear_crashed_runs() -> Vec<String> {
+    let shm = std::path::Path::new("/dev/shm");
+    let mut cleared = Vec::new();
+    for id in runs_in(shm) {
+        let Ok(c) = config(&id) else { continue };
+        if any_node_alive(&c) {
+            continue;
+        }
+        cleanup_dead_nodes(&c);
+        if !any_node_alive(&c) {
+            remove_run_segments(shm, &id);
+            cleared.push(id);
+        }
+    }
+    cleared
+}
+
+/// Removes the iceoryx2 management segment of a run whose processes have all exited (iceoryx2
+/// keeps one per resource prefix for good; ours names the run).
+pub fn remove_run_segments(shm_dir: &std::path::Path, run_id: &str) {
+    let prefix = resource_prefix(run_id);
+    let Ok(dir) = std::fs::read_dir(shm_dir) else {
+        return;
+    };
+    for e in dir.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.starts_with(&prefix) && name.ends_with(".global_mgmt") {
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
 }
 
 /// Opens the `gain_status` blackboard; fails while no controller of the run has created it.

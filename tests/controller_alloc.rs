@@ -3,10 +3,9 @@
 //! allocator after warm-up, including the ticks that swap in a new gain set and that refuse a
 //! stale one.
 //!
-//! iceoryx2 0.10 itself allocates one `Rc` per loaned sample (`SampleMutUninit::new` →
-//! `ChunkMutSharedState::new` → `Rc::new`), so no publisher is allocation-free with it. The test
-//! measures that cost on a bare publisher and requires the tick to allocate exactly that much
-//! per published control and nothing more: everything obsloop does per tick allocates nothing.
+//! Zero allocations, counted process-wide, including inside iceoryx2: its `ipc::Service` would
+//! allocate one `Rc` per loaned sample, which `obsloop::transport::Ipc` takes from a recycling
+//! pool instead (`src/pool_rc.rs`; `tests/pool_rc_alloc.rs` shows the difference).
 
 #[path = "../services/common/mod.rs"]
 mod common;
@@ -53,7 +52,7 @@ impl WithDims for Body {
         let id = self.0;
         let node = common::node::create(&id, "alloc-test").unwrap();
         let ctrl = obsloop::controller::Controller::new(f.lqr, f.gains);
-        let mut tick = ControllerTick::<N, P>::new(&node, &id, ctrl, true).unwrap();
+        let mut tick = ControllerTick::<N, P>::new(&node, &id, ctrl, true, u64::MAX, 3).unwrap();
         let est_pub = open_topic::<_, EstimateMsg>(&node, &id, Topic::Estimate)
             .unwrap()
             .publisher_builder()
@@ -94,6 +93,8 @@ impl WithDims for Body {
                 let mut est = EstimateMsg {
                     h: Header {
                         seq,
+                        // Fresh: this tick is happening now (the controller drops stale ones).
+                        t_tick_ns: common::clock::now_ns(),
                         t_pub_ns: 1,
                         period_ns: 1_000_000,
                         ..Header::default()
@@ -110,7 +111,7 @@ impl WithDims for Body {
                 let published = tick.tick().unwrap();
                 COUNTING.store(false, Ordering::SeqCst);
                 let spent = ALLOCS.load(Ordering::SeqCst) - before;
-                if spent > 1 && heavy.len() < heavy.capacity() {
+                if spent > 0 && heavy.len() < heavy.capacity() {
                     heavy.push((phase, i, spent));
                 }
 
@@ -131,32 +132,34 @@ impl WithDims for Body {
             }
             allocs_per_phase.push((phase, ALLOCS.load(Ordering::Relaxed)));
         }
-        // What iceoryx2 allocates for one loan + send, on a bare publisher of the same node.
-        let probe = open_topic::<_, ControlMsg>(&node, &id, Topic::Control)
-            .unwrap()
-            .publisher_builder()
-            .create()
-            .unwrap();
-        probe
-            .loan_uninit()
-            .unwrap()
-            .write_payload(ControlMsg::default())
-            .send()
-            .unwrap();
+        // A stale estimate (tick 1, arriving when the schedule the first estimate set is well
+        // past it) is dropped: nothing published, counted, and no allocation on that path.
+        std::thread::sleep(std::time::Duration::from_millis(10));
+        let mut old = EstimateMsg {
+            h: Header {
+                seq: 1,
+                t_tick_ns: 1,
+                period_ns: 1_000_000,
+                ..Header::default()
+            },
+            ..EstimateMsg::default()
+        };
+        old.x_hat.set(&SVector::<f64, N>::repeat(1.0));
+        est_pub.send_copy(old).unwrap();
         ALLOCS.store(0, Ordering::SeqCst);
         COUNTING.store(true, Ordering::SeqCst);
-        for _ in 0..100 {
-            probe
-                .loan_uninit()
-                .unwrap()
-                .write_payload(ControlMsg::default())
-                .send()
-                .unwrap();
-        }
+        let stale_published = tick.tick().unwrap();
+        let past_end = tick.idle();
         COUNTING.store(false, Ordering::SeqCst);
-        let per_loan = ALLOCS.load(Ordering::SeqCst) / 100;
-        assert!(per_loan <= 1, "iceoryx2 loan cost changed: {per_loan}");
-
+        let stale_allocs = ALLOCS.load(Ordering::SeqCst);
+        assert_eq!(
+            stale_published, 0,
+            "a control was published for a stale estimate"
+        );
+        assert!(ctl_sub.receive().unwrap().is_none());
+        assert_eq!(tick.stale_estimates, 1);
+        assert!(!past_end);
+        assert_eq!(stale_allocs, 0, "the stale path allocated");
         assert_eq!(
             tick.swaps
                 .iter()
@@ -168,8 +171,8 @@ impl WithDims for Body {
         assert_eq!(tick.lost, 0);
         assert_eq!(
             allocs_per_phase[1],
-            ("measured", 10_000 * per_loan),
-            "allocations beyond iceoryx2's {per_loan} per loaned sample: {allocs_per_phase:?}; ticks with more than one: {heavy:?}"
+            ("measured", 0),
+            "allocations after warm-up: {allocs_per_phase:?}; ticks that allocated: {heavy:?}"
         );
     }
 }
@@ -194,6 +197,6 @@ fn main() {
         }
     }
     println!(
-        "controller_alloc: 10000 ticks, no allocation beyond iceoryx2's own per loaned sample: ok"
+        "controller_alloc: 10000 ticks (receive, gains, compute, publish), zero allocations: ok"
     );
 }

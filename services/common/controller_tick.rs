@@ -2,6 +2,10 @@
 //! tick boundary (validated, O(1) swap, no allocation), then compute and publish
 //! `u = −(R⁻¹+S(x̂))BᵀPx̂` for every queued estimate, in sequence order.
 //!
+//! An estimate more than `stale_after` ticks old (a backlog after a stall, a restarted EKF's
+//! queue) is not acted on: no control is published for it, it is counted, and the input is
+//! flagged stale until a fresh estimate arrives. The plant then holds zero input by itself.
+//!
 //! Gain sets arrive over an iceoryx2 topic, so the publisher never holds anything the controller
 //! waits on. A set is refused (reason on stderr and in `gain_status`, counted, last good gains
 //! kept) if its version does not exceed every version seen before, or if `Gains::from_slices`
@@ -17,15 +21,18 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::blackboard::PortFactory as BoardFactory;
 use nalgebra::SVector;
 use obsloop::controller::Controller;
+use obsloop::fault::Watchdog;
 use obsloop::gains::Gains;
 use obsloop::stage::Stage;
+use obsloop::transport::Ipc;
 use obsloop::transport::{
     ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, Header, REASON_LEN, STATUS_KEY, Topic,
-    create_gain_status, open_event, open_topic,
+    create_or_open_gain_status, open_event, open_topic,
 };
 
 use super::args::{ServiceError, failed};
 use super::clock::now_ns;
+use super::schedule::Schedule;
 use super::telemetry::Hist;
 
 /// Gain swaps remembered for the report (later ones are still applied, just not listed).
@@ -41,14 +48,14 @@ pub struct SwapRecord {
 
 pub struct ControllerTick<const N: usize, const P: usize> {
     ctrl: Controller<N, P>,
-    estimates: Subscriber<ipc::Service, EstimateMsg, ()>,
-    gains: Subscriber<ipc::Service, GainsMsg, ()>,
-    controls: Publisher<ipc::Service, ControlMsg, ()>,
+    estimates: Subscriber<Ipc, EstimateMsg, ()>,
+    gains: Subscriber<Ipc, GainsMsg, ()>,
+    controls: Publisher<Ipc, ControlMsg, ()>,
     // Field order is drop order: the entry handle before its writer before the service.
-    status: EntryHandleMut<ipc::Service, u64, GainStatusMsg>,
-    _status_writer: Writer<ipc::Service, u64>,
-    _status_board: BoardFactory<ipc::Service, u64>,
-    notifier: Option<Notifier<ipc::Service>>,
+    status: EntryHandleMut<Ipc, u64, GainStatusMsg>,
+    _status_writer: Writer<Ipc, u64>,
+    _status_board: BoardFactory<Ipc, u64>,
+    notifier: Option<Notifier<Ipc>>,
     version: u64,
     max_seen: u64,
     /// An accepted set not yet used: (version, its publish time).
@@ -64,30 +71,67 @@ pub struct ControllerTick<const N: usize, const P: usize> {
     pub lost: u64,
     pub out_of_order: u64,
     pub bad_estimates: u64,
+    /// Estimates not acted on because they were stale on arrival.
+    pub stale_estimates: u64,
     pub processed: u64,
     pub finished: bool,
     pub last: Header,
+    pub watch: Watchdog,
+    schedule: Schedule,
+}
+
+type Board = (
+    BoardFactory<Ipc, u64>,
+    Writer<Ipc, u64>,
+    EntryHandleMut<Ipc, u64, GainStatusMsg>,
+);
+
+/// How long a restarted controller waits for a dead predecessor's board to go away.
+const BOARD_WAIT_NS: u64 = 2_000_000_000;
+
+/// The `gain_status` board with this controller as its one writer. A predecessor killed with
+/// SIGKILL keeps the entry's writer slot taken for as long as the board exists; the board goes
+/// away once no reader holds it (readers only open it for a read), so retry until then.
+fn status_board(node: &Node<Ipc>, run_id: &str) -> Result<Board, ServiceError> {
+    let t0 = now_ns();
+    loop {
+        let attempt = (|| {
+            let board = create_or_open_gain_status(node, run_id)?;
+            let writer = board
+                .writer_builder()
+                .create()
+                .map_err(failed("gain status writer"))?;
+            let entry = writer
+                .entry::<GainStatusMsg>(&STATUS_KEY)
+                .map_err(failed("gain status entry"))?;
+            Ok::<_, ServiceError>((board, writer, entry))
+        })();
+        match attempt {
+            Ok(b) => return Ok(b),
+            Err(e) if now_ns() - t0 > BOARD_WAIT_NS => return Err(e),
+            Err(_) => {
+                obsloop::transport::cleanup_dead_nodes(node.config());
+                super::clock::sleep_until_ns(now_ns() + 10_000_000);
+            }
+        }
+    }
 }
 
 impl<const N: usize, const P: usize> ControllerTick<N, P> {
-    /// Opens the controller's ports on `node` (`notify`: also wake the plant's listener).
+    /// Opens the controller's ports on `node` (`notify`: also wake the plant's listener) for a
+    /// run of `ticks` ticks whose inputs go stale after `stale_after`.
     pub fn new(
-        node: &Node<ipc::Service>,
+        node: &Node<Ipc>,
         run_id: &str,
         ctrl: Controller<N, P>,
         notify: bool,
+        ticks: u64,
+        stale_after: u32,
     ) -> Result<Self, ServiceError> {
         let est = open_topic::<_, EstimateMsg>(node, run_id, Topic::Estimate)?;
         let gains = open_topic::<_, GainsMsg>(node, run_id, Topic::Gains)?;
         let ctl = open_topic::<_, ControlMsg>(node, run_id, Topic::Control)?;
-        let board = create_gain_status(node, run_id)?;
-        let writer = board
-            .writer_builder()
-            .create()
-            .map_err(failed("gain status writer"))?;
-        let status = writer
-            .entry::<GainStatusMsg>(&STATUS_KEY)
-            .map_err(failed("gain status entry"))?;
+        let (board, writer, status) = status_board(node, run_id)?;
         let notifier = if notify {
             Some(
                 open_event(node, run_id, Topic::Control)?
@@ -128,9 +172,12 @@ impl<const N: usize, const P: usize> ControllerTick<N, P> {
             lost: 0,
             out_of_order: 0,
             bad_estimates: 0,
+            stale_estimates: 0,
             processed: 0,
             finished: false,
             last: Header::default(),
+            watch: Watchdog::new(stale_after),
+            schedule: Schedule::new(ticks),
         })
     }
 
@@ -148,6 +195,18 @@ impl<const N: usize, const P: usize> ControllerTick<N, P> {
         self.estimates.has_samples().unwrap_or(false)
     }
 
+    /// A tick slot passed without an estimate: flags the input stale when it is. Returns whether
+    /// the run's end has passed (upstream gone for good).
+    pub fn idle(&mut self) -> bool {
+        match self.schedule.now() {
+            Some((k, now)) => {
+                self.watch.check(k, now);
+                self.schedule.past_end(now)
+            }
+            None => false,
+        }
+    }
+
     /// One tick: gains first (the tick boundary), then every queued estimate. Returns how many
     /// controls were published.
     #[inline]
@@ -161,14 +220,16 @@ impl<const N: usize, const P: usize> ControllerTick<N, P> {
         {
             let est = *sample.payload();
             drop(sample);
-            self.on_estimate(&est)?;
-            n += 1;
+            if self.on_estimate(&est)? {
+                n += 1;
+            }
         }
         Ok(n)
     }
 
+    /// Returns whether a control was published for `est`.
     #[inline]
-    fn on_estimate(&mut self, est: &EstimateMsg) -> Result<(), ServiceError> {
+    fn on_estimate(&mut self, est: &EstimateMsg) -> Result<bool, ServiceError> {
         let seq = est.h.seq;
         match self.expected {
             Some(e) if seq > e => self.lost += seq - e,
@@ -176,6 +237,18 @@ impl<const N: usize, const P: usize> ControllerTick<N, P> {
             _ => {}
         }
         self.expected = Some(seq.max(self.expected.unwrap_or(0)) + 1);
+        if est.h.is_last() {
+            self.finished = true;
+        }
+        self.schedule.see(&est.h);
+        if let Some((k, now)) = self.schedule.now() {
+            if self.watch.is_stale(seq, k) {
+                self.stale_estimates += 1;
+                self.watch.check(k, now);
+                return Ok(false);
+            }
+            self.watch.fresh(seq, k, now);
+        }
         match est.x_hat.get::<N>() {
             // Controller::step turns a non-finite estimate into zero control.
             Some(x_hat) => self.ctrl.step(&x_hat, &mut self.u),
@@ -208,9 +281,6 @@ impl<const N: usize, const P: usize> ControllerTick<N, P> {
         self.delay.record_between(est.h.t_pub_ns, msg.h.t_pub_ns);
         self.processed += 1;
         self.last = msg.h;
-        if est.h.is_last() {
-            self.finished = true;
-        }
         if let Some((version, t_pub)) = self.pending.take() {
             let latency_ns = msg.h.t_pub_ns.saturating_sub(t_pub);
             self.swap.record_ns(latency_ns);
@@ -224,7 +294,7 @@ impl<const N: usize, const P: usize> ControllerTick<N, P> {
             st.latency_ns = latency_ns;
             self.send_status(st)?;
         }
-        Ok(())
+        Ok(true)
     }
 
     fn status_base(&self, version: u64, accepted: bool) -> GainStatusMsg {

@@ -22,6 +22,16 @@ pub enum Role {
 }
 
 impl Role {
+    /// The process name (`obsloop-<name>`, `<name>.json`, `<name>.ready`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Plant => "plant",
+            Self::Sensor => "sensor",
+            Self::Ekf => "ekf",
+            Self::Controller => "controller",
+        }
+    }
+
     fn index(self) -> usize {
         match self {
             Self::Plant => 0,

@@ -10,6 +10,7 @@ pub mod layout;
 pub mod node;
 pub mod relay;
 pub mod rt;
+pub mod schedule;
 pub mod signal;
 pub mod stage;
 pub mod telemetry;

@@ -1,6 +1,7 @@
 //! One iceoryx2 node per process, under the run's configuration.
 
 use iceoryx2::prelude::*;
+use obsloop::transport::Ipc;
 
 use super::args::{ServiceError, failed};
 
@@ -11,28 +12,14 @@ pub fn quiet_logs() {
 
 /// A node named `<name>` with signal handling left to [`super::signal`]; stale resources of
 /// dead nodes of this run are removed first.
-pub fn create(run_id: &str, name: &str) -> Result<Node<ipc::Service>, ServiceError> {
+pub fn create(run_id: &str, name: &str) -> Result<Node<Ipc>, ServiceError> {
     quiet_logs();
     let config = obsloop::transport::config(run_id)?;
-    cleanup_dead(&config);
+    obsloop::transport::cleanup_dead_nodes(&config);
     NodeBuilder::new()
         .name(&NodeName::new(name).map_err(failed("node name"))?)
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
+        .create::<Ipc>()
         .map_err(failed("create node"))
-}
-
-/// Removes what dead nodes of this configuration left behind; returns how many were cleaned.
-pub fn cleanup_dead(config: &Config) -> usize {
-    let mut cleaned = 0;
-    let _ = Node::<ipc::Service>::list(config, |state| {
-        if let NodeState::<ipc::Service>::Dead(view) = state
-            && view.try_remove_stale_resources().is_ok()
-        {
-            cleaned += 1;
-        }
-        CallbackProgression::Continue
-    });
-    cleaned
 }

@@ -1,16 +1,21 @@
 //! The loop of a pass-through stage (sensor, EKF): wait for input with the run's strategy,
 //! drain every queued sample in order, run the stage on each, publish, until the plant's last
-//! tick has passed through.
+//! tick has passed through. Inputs are forwarded even when late (the EKF must see every
+//! measurement in order); a quiet input is flagged stale and its recovery logged.
 
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
+use obsloop::transport::Ipc;
 use obsloop::transport::{
     ControlMsg, EstimateMsg, Header, MeasurementMsg, StateMsg, Topic, open_event, open_topic,
 };
 
+use obsloop::fault::Watchdog;
+
 use super::args::{ServiceError, Settings, failed};
 use super::clock::now_ns;
 use super::layout::Role;
+use super::schedule::{End, Schedule};
 use super::telemetry::Hist;
 use super::waiter::Outcome;
 
@@ -55,13 +60,32 @@ impl SeqCheck {
 pub struct RelayStats {
     pub delay: Hist,
     pub seq: SeqCheck,
-    pub outcome: Outcome,
+    pub published: u64,
+    pub watch: Watchdog,
+    pub end: End,
     pub last: Header,
+    pub rss: super::telemetry::SettledRss,
 }
 
-/// Runs the stage `f` on every input until the last tick (or a stop, or upstream silence).
+impl RelayStats {
+    /// The counters every relay reports.
+    pub fn report(&self, input: Topic) -> serde_json::Value {
+        serde_json::json!({
+            "received": self.seq.received,
+            "published": self.published,
+            "gaps": self.seq.lost,
+            "out_of_order": self.seq.out_of_order,
+            "stale_episodes": self.watch.episodes,
+            "faults": super::telemetry::faults_json(input.as_str(), &self.watch),
+            "end": format!("{:?}", self.end),
+            "rss_start_kib": self.rss.kib,
+        })
+    }
+}
+
+/// Runs the stage `f` on every input until the last tick (or a stop, or the run's end).
 pub fn run<In: Stamped, Out: Stamped>(
-    node: &Node<ipc::Service>,
+    node: &Node<Ipc>,
     s: &Settings,
     role: Role,
     input: Topic,
@@ -78,7 +102,7 @@ pub fn run<In: Stamped, Out: Stamped>(
         .publisher_builder()
         .create()
         .map_err(failed("publisher"))?;
-    let notifier: Option<Notifier<ipc::Service>> = match s.wait {
+    let notifier: Option<Notifier<Ipc>> = match s.wait {
         obsloop::scenario::WaitStrategy::Event => Some(
             open_event(node, run_id, output)?
                 .notifier_builder()
@@ -91,21 +115,48 @@ pub fn run<In: Stamped, Out: Stamped>(
     let mut stats = RelayStats {
         delay: Hist::new(hist_name),
         seq: SeqCheck::default(),
-        outcome: Outcome::Ready,
+        published: 0,
+        watch: Watchdog::new(s.scenario.runtime.stale_after),
+        end: End::LastTick,
         last: Header::default(),
+        rss: super::telemetry::SettledRss::new(s.rate_hz, s.ticks),
     };
+    let mut schedule = Schedule::new(s.ticks);
+    super::telemetry::announce_ready(&s.out, role.name(), serde_json::json!({}))
+        .map_err(|e| ServiceError::Failed(format!("write ready file: {e}")))?;
     let mut finished = false;
     while !finished {
-        let outcome = waiter.wait(|| sub.has_samples().unwrap_or(false));
-        if outcome != Outcome::Ready {
-            stats.outcome = outcome;
-            break;
+        match waiter.wait(|| sub.has_samples().unwrap_or(false)) {
+            Outcome::Ready => {}
+            Outcome::Idle => {
+                if let Some((k, now)) = schedule.now() {
+                    stats.watch.check(k, now);
+                    if schedule.past_end(now) {
+                        stats.end = End::RunOver;
+                        break;
+                    }
+                }
+                continue;
+            }
+            Outcome::Stop => {
+                stats.end = End::Stop;
+                break;
+            }
+            Outcome::Silent => {
+                stats.end = End::NeverStarted;
+                break;
+            }
         }
         while let Some(sample) = sub.receive().map_err(failed("receive"))? {
             let msg = *sample.payload();
             drop(sample);
             let h = *msg.header();
             stats.seq.see(h.seq);
+            stats.rss.see(h.seq);
+            schedule.see(&h);
+            if let Some((k, now)) = schedule.now() {
+                stats.watch.fresh(h.seq, k, now);
+            }
             waiter.saw(&h);
             let mut out = f(&msg);
             {
@@ -123,6 +174,7 @@ pub fn run<In: Stamped, Out: Stamped>(
                 .write_payload(out)
                 .send()
                 .map_err(failed("send"))?;
+            stats.published += 1;
             if let Some(n) = &notifier {
                 let _ = n.notify();
             }

@@ -4,6 +4,7 @@
 use iceoryx2::prelude::*;
 use obsloop::scenario::{Fixed, WaitStrategy};
 use obsloop::sim::Stages;
+use obsloop::transport::Ipc;
 use obsloop::transport::{Topic, open_event};
 
 use super::args::{ServiceError, Settings};
@@ -23,7 +24,7 @@ pub fn realtime() -> bool {
 pub fn place(role: Role, s: &Settings) -> Placement {
     let cores = rt::num_cores();
     let p = placement(role, s.wait, cores);
-    let name = format!("{role:?}").to_lowercase();
+    let name = role.name();
     if s.args.pin && !rt::pin(p.core) {
         eprintln!("obsloop-{name}: warning: could not pin to core {}", p.core);
     }
@@ -50,7 +51,7 @@ pub fn stages<const N: usize, const P: usize, const M: usize>(
 
 /// The input waiter for `role` under the run's strategy.
 pub fn waiter(
-    node: &Node<ipc::Service>,
+    node: &Node<Ipc>,
     s: &Settings,
     role: Role,
     input: Topic,

@@ -87,6 +87,7 @@ pub fn write_report(
     let mut obj = json!({
         "name": name,
         "pid": std::process::id(),
+        "rss_end_kib": rss_kib(),
         "histograms": hists.iter().map(|h| (h.name.to_string(), h.summary_us())).collect::<serde_json::Map<_, _>>(),
     });
     if let (Value::Object(o), Value::Object(e)) = (&mut obj, extra) {
@@ -135,4 +136,78 @@ impl<const W: usize> Series<W> {
 /// Every `decimation()`-th tick goes into the time series: at most ~20 000 rows per run.
 pub fn decimation(ticks: u64) -> u64 {
     ticks.div_ceil(20_000).max(1)
+}
+
+/// Resident memory of this process (KiB), from `/proc/self/statm`; 0 where unavailable. Reads
+/// into a stack buffer, so it can be called once from inside the loop without allocating.
+pub fn rss_kib() -> u64 {
+    use std::io::Read;
+    let mut buf = [0u8; 128];
+    let n = std::fs::File::open("/proc/self/statm")
+        .and_then(|mut f| f.read(&mut buf))
+        .unwrap_or(0);
+    let pages = core::str::from_utf8(&buf[..n])
+        .ok()
+        .and_then(|t| t.split_ascii_whitespace().nth(1)?.parse::<u64>().ok())
+        .unwrap_or(0);
+    // SAFETY: sysconf has no preconditions.
+    let page = unsafe { libc::sysconf(libc::_SC_PAGESIZE) }.max(0) as u64;
+    pages * page / 1024
+}
+
+/// Resident memory once the loop has settled: taken at the first input for a tick at least one
+/// second (or half the run) in, when every peer's segment is mapped, so that comparing it with
+/// the end shows growth, not start-up.
+#[derive(Debug, Clone, Copy)]
+pub struct SettledRss {
+    at_seq: u64,
+    pub kib: Option<u64>,
+}
+
+impl SettledRss {
+    pub fn new(rate_hz: f64, ticks: u64) -> Self {
+        Self {
+            at_seq: (rate_hz as u64).min(ticks / 2),
+            kib: None,
+        }
+    }
+
+    #[inline]
+    pub fn see(&mut self, seq: u64) {
+        if self.kib.is_none() && seq >= self.at_seq {
+            self.kib = Some(rss_kib());
+        }
+    }
+}
+
+/// Appends `{"pid", "t_ns", ...extra}` to `<dir>/<name>.ready`: this instance has its ports
+/// open. One line per start, so the launcher (and tests) can tell a restarted instance's.
+pub fn announce_ready(dir: &Path, name: &str, extra: Value) -> std::io::Result<()> {
+    let mut obj = json!({"pid": std::process::id(), "t_ns": super::clock::now_ns()});
+    if let (Value::Object(o), Value::Object(e)) = (&mut obj, extra) {
+        o.extend(e);
+    }
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(dir.join(format!("{name}.ready")))?;
+    writeln!(f, "{obj}")
+}
+
+/// A watchdog's fault log as report entries (`detail`: the watched input).
+pub fn faults_json(input: &str, w: &obsloop::fault::Watchdog) -> Value {
+    Value::Array(
+        w.faults()
+            .iter()
+            .map(|f| json!({"kind": f.kind.as_str(), "tick": f.tick, "t_ns": f.t_ns, "detail": input}))
+            .collect(),
+    )
+}
+
+/// `a` with `b`'s fields added (both JSON objects).
+pub fn merged(mut a: Value, b: Value) -> Value {
+    if let (Value::Object(o), Value::Object(e)) = (&mut a, b) {
+        o.extend(e);
+    }
+    a
 }

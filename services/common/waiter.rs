@@ -5,22 +5,24 @@
 //! - `spin`: poll the subscriber in a busy loop.
 //! - `hybrid`: time-triggered. From the last input's tick time and period the next input's tick
 //!   is known; sleep until `lead` before it (plus the layout's offset), then poll until the input
-//!   is there or a quarter period has passed, and try again at the next tick.
+//!   is there or a quarter period has passed.
+//!
+//! Every strategy returns `Idle` when a tick slot passes without input, so the caller can check
+//! its input for staleness and the run's end: an upstream that goes quiet mid-run (killed,
+//! restarting) never blocks a stage.
 
 use iceoryx2::port::listener::Listener;
-use iceoryx2::prelude::ipc;
 use obsloop::transport::Header;
+use obsloop::transport::Ipc;
 
 use super::clock::{now_ns, sleep_until_ns};
 use super::signal::stop_requested;
 
 /// Give up on an upstream that never starts after this long.
 pub const SILENT_BEFORE_FIRST_NS: u64 = 30_000_000_000;
-/// ... or that stops sending for this long.
-pub const SILENT_AFTER_NS: u64 = 3_000_000_000;
 
 pub enum Mode {
-    Event(Box<Listener<ipc::Service>>),
+    Event(Box<Listener<Ipc>>),
     Spin,
     Hybrid { lead_ns: u64, offset_ns: u64 },
 }
@@ -29,6 +31,9 @@ pub enum Mode {
 pub enum Outcome {
     Ready,
     Stop,
+    /// A tick slot passed without input.
+    Idle,
+    /// No input at all within `SILENT_BEFORE_FIRST_NS` of the start.
     Silent,
 }
 
@@ -36,25 +41,19 @@ pub struct Waiter {
     mode: Mode,
     next_tick_ns: Option<u64>,
     period_ns: u64,
-    last_input_ns: u64,
+    started_ns: u64,
     seen_any: bool,
 }
 
-/// What a wait ends with, if anything: the input, a stop request, or upstream silence.
-fn done(ready: bool, last_input_ns: &mut u64, seen_any: bool) -> Option<Outcome> {
-    let now = now_ns();
-    let limit = if seen_any {
-        SILENT_AFTER_NS
-    } else {
-        SILENT_BEFORE_FIRST_NS
-    };
-    if ready {
-        *last_input_ns = now;
-        Some(Outcome::Ready)
-    } else if stop_requested() {
+/// What a wait with no input yet ends with, if anything: a stop request, silence before the
+/// first input, or (`slot_over`) an idle tick slot.
+fn done(started_ns: u64, seen_any: bool, slot_over: bool) -> Option<Outcome> {
+    if stop_requested() {
         Some(Outcome::Stop)
-    } else if now.saturating_sub(*last_input_ns) > limit {
+    } else if !seen_any && now_ns().saturating_sub(started_ns) > SILENT_BEFORE_FIRST_NS {
         Some(Outcome::Silent)
+    } else if slot_over {
+        Some(Outcome::Idle)
     } else {
         None
     }
@@ -66,7 +65,7 @@ impl Waiter {
             mode,
             next_tick_ns: None,
             period_ns,
-            last_input_ns: now_ns(),
+            started_ns: now_ns(),
             seen_any: false,
         }
     }
@@ -81,65 +80,72 @@ impl Waiter {
         self.seen_any = true;
     }
 
-    /// Returns when `ready()` holds, on a termination request, or when upstream went silent.
+    /// Returns when `ready()` holds, on a termination request, when a tick slot passed without
+    /// input, or when upstream never started.
     #[inline]
     pub fn wait(&mut self, mut ready: impl FnMut() -> bool) -> Outcome {
         if ready() {
-            self.last_input_ns = now_ns();
             return Outcome::Ready;
         }
+        let seen = self.seen_any;
+        let started = self.started_ns;
+        let slot_end = now_ns() + self.period_ns;
         match &self.mode {
             Mode::Spin => loop {
-                for _ in 0..4096 {
+                for _ in 0..256 {
                     if ready() {
-                        self.last_input_ns = now_ns();
                         return Outcome::Ready;
                     }
                     std::hint::spin_loop();
                 }
-                if let Some(o) = done(false, &mut self.last_input_ns, self.seen_any) {
+                if let Some(o) = done(started, seen, now_ns() >= slot_end) {
                     return o;
                 }
             },
-            Mode::Event(listener) => loop {
-                let _ = listener.timed_wait(|_| {}, core::time::Duration::from_millis(10));
-                let r = ready();
-                if let Some(o) = done(r, &mut self.last_input_ns, self.seen_any) {
-                    return o;
+            Mode::Event(listener) => {
+                let timeout = core::time::Duration::from_nanos(self.period_ns.min(10_000_000));
+                loop {
+                    let _ = listener.timed_wait(|_| {}, timeout);
+                    if ready() {
+                        return Outcome::Ready;
+                    }
+                    if let Some(o) = done(started, seen, true) {
+                        return o;
+                    }
                 }
-            },
+            }
             &Mode::Hybrid { lead_ns, offset_ns } => {
-                let Some(mut t) = self.next_tick_ns else {
+                let Some(t) = self.next_tick_ns else {
                     // Before the first input there is no schedule yet: poll gently.
                     loop {
                         sleep_until_ns(now_ns() + 50_000);
-                        let r = ready();
-                        if let Some(o) = done(r, &mut self.last_input_ns, self.seen_any) {
+                        if ready() {
+                            return Outcome::Ready;
+                        }
+                        if let Some(o) = done(started, seen, false) {
                             return o;
                         }
                     }
                 };
-                loop {
-                    let wake = (t + offset_ns).saturating_sub(lead_ns);
-                    if now_ns() < wake {
-                        sleep_until_ns(wake);
-                    }
-                    let give_up = t + offset_ns + self.period_ns / 4;
-                    loop {
-                        if ready() {
-                            self.last_input_ns = now_ns();
-                            return Outcome::Ready;
-                        }
-                        if now_ns() >= give_up {
-                            break;
-                        }
-                        std::hint::spin_loop();
-                    }
-                    if let Some(o) = done(false, &mut self.last_input_ns, self.seen_any) {
-                        return o;
-                    }
-                    t += self.period_ns;
+                let wake = (t + offset_ns).saturating_sub(lead_ns);
+                if now_ns() < wake {
+                    sleep_until_ns(wake);
                 }
+                let give_up = t + offset_ns + self.period_ns / 4;
+                loop {
+                    if ready() {
+                        return Outcome::Ready;
+                    }
+                    if now_ns() >= give_up {
+                        break;
+                    }
+                    std::hint::spin_loop();
+                }
+                // The slot passed empty: the next one is the first still ahead (after a stall,
+                // skip the slots already gone rather than return Idle for each).
+                let behind = now_ns().saturating_sub(t) / self.period_ns;
+                self.next_tick_ns = Some(t + (behind.max(1)) * self.period_ns);
+                done(started, seen, true).unwrap_or(Outcome::Idle)
             }
         }
     }

@@ -6,10 +6,8 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::*;
 use obsloop::gains::GainsTable;
-use obsloop::transport::{
-    self, GainStatusMsg, GainsMsg, STATUS_IN_EFFECT, STATUS_KEY, Topic, open_gain_status,
-    open_topic,
-};
+use obsloop::transport::Ipc;
+use obsloop::transport::{self, GainsMsg, STATUS_IN_EFFECT, Topic, open_topic, read_gain_status};
 use serde::Deserialize;
 
 use super::CliError;
@@ -103,26 +101,19 @@ fn push(a: PushArgs) -> Result<(), CliError> {
     let node = NodeBuilder::new()
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
+        .create::<Ipc>()
         .map_err(failed("create node"))?;
     let gains = open_topic::<_, GainsMsg>(&node, &a.run_id, Topic::Gains)
         .map_err(|e| CliError::Failed(e.to_string()))?;
-    let board = open_gain_status(&node, &a.run_id).map_err(|_| {
-        CliError::Failed(format!("no controller is running for run `{}`", a.run_id))
-    })?;
-    let reader = board
-        .reader_builder()
-        .create()
-        .map_err(failed("gain status reader"))?;
-    let status = reader
-        .entry::<GainStatusMsg>(&STATUS_KEY)
-        .map_err(failed("gain status entry"))?;
+    let no_controller =
+        |_| CliError::Failed(format!("no controller is running for run `{}`", a.run_id));
+    let status = read_gain_status(&node, &a.run_id).map_err(no_controller)?;
     let publ = gains
         .publisher_builder()
         .create()
         .map_err(failed("gains publisher"))?;
     // The status board says which versions are taken.
-    msg.version = a.version.unwrap_or(status.get().max_seen_version + 1);
+    msg.version = a.version.unwrap_or(status.max_seen_version + 1);
     let mut ts = libc::timespec {
         tv_sec: 0,
         tv_nsec: 0,
@@ -134,7 +125,10 @@ fn push(a: PushArgs) -> Result<(), CliError> {
 
     let until = Instant::now() + Duration::from_secs_f64(a.timeout);
     while Instant::now() < until {
-        let s = *status.get();
+        let Ok(s) = read_gain_status(&node, &a.run_id) else {
+            std::thread::sleep(Duration::from_millis(5));
+            continue;
+        };
         if s.version == msg.version && s.accepted != transport::STATUS_PENDING {
             if s.accepted == STATUS_IN_EFFECT {
                 println!(

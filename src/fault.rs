@@ -1,0 +1,211 @@
+//! Stale-input detection and the fault log every loop stage keeps.
+//!
+//! One rule everywhere: an input produced for plant tick `j` is stale at tick `k` when
+//! `k − j > stale_after`. The plant applies it to its control, the controller to its estimate,
+//! the sensor and the EKF to their inputs. Ticks, not clock readings, so the rule means the same
+//! at every rate and in the in-process simulation.
+
+/// What happened. `Death` and `Restart` are recorded by the launcher; the stages record the rest.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FaultKind {
+    Death,
+    Restart,
+    StaleInput,
+    Recovery,
+}
+
+impl FaultKind {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Death => "death",
+            Self::Restart => "restart",
+            Self::StaleInput => "stale_input",
+            Self::Recovery => "recovery",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Fault {
+    pub kind: FaultKind,
+    /// The plant tick at which it was noticed.
+    pub tick: u64,
+    /// CLOCK_MONOTONIC ns when it was noticed.
+    pub t_ns: u64,
+}
+
+/// Faults a process remembers for its report; later ones are counted, not listed.
+pub const MAX_FAULTS: usize = 128;
+
+/// A stale/recovered transition of one input.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Transition {
+    BecameStale,
+    Recovered,
+}
+
+/// Watches one input: the newest tick it has delivered, and whether it is stale now.
+#[derive(Debug, Clone)]
+pub struct Watchdog {
+    stale_after: u64,
+    newest: Option<u64>,
+    stale: bool,
+    /// Stale episodes so far.
+    pub episodes: u64,
+    log: heapless::Vec<Fault, MAX_FAULTS>,
+    /// Faults that did not fit in the log.
+    pub unlisted: u64,
+}
+
+impl Watchdog {
+    pub fn new(stale_after: u32) -> Self {
+        Self {
+            stale_after: u64::from(stale_after.max(1)),
+            newest: None,
+            stale: false,
+            episodes: 0,
+            log: heapless::Vec::new(),
+            unlisted: 0,
+        }
+    }
+
+    /// Whether an input for tick `j` is stale at tick `k` (`k − j > stale_after`).
+    #[inline]
+    pub fn is_stale(&self, j: u64, k: u64) -> bool {
+        k.saturating_sub(j) > self.stale_after
+    }
+
+    pub fn stale(&self) -> bool {
+        self.stale
+    }
+
+    pub fn newest(&self) -> Option<u64> {
+        self.newest
+    }
+
+    /// An input for tick `j` arrived and is used at tick `k`. A stale one changes nothing; a
+    /// fresh one after a stale episode is a recovery.
+    #[inline]
+    pub fn fresh(&mut self, j: u64, k: u64, t_ns: u64) -> Option<Transition> {
+        if self.is_stale(j, k) {
+            return None;
+        }
+        self.newest = Some(self.newest.map_or(j, |n| n.max(j)));
+        if self.stale {
+            self.stale = false;
+            self.push(FaultKind::Recovery, k, t_ns);
+            return Some(Transition::Recovered);
+        }
+        None
+    }
+
+    /// Called once per tick `k` with no fresh input: becomes stale when the newest input is too
+    /// old. Before the first input there is nothing to be stale.
+    #[inline]
+    pub fn check(&mut self, k: u64, t_ns: u64) -> Option<Transition> {
+        let newest = self.newest?;
+        if !self.stale && self.is_stale(newest, k) {
+            self.stale = true;
+            self.episodes += 1;
+            self.push(FaultKind::StaleInput, k, t_ns);
+            return Some(Transition::BecameStale);
+        }
+        None
+    }
+
+    fn push(&mut self, kind: FaultKind, tick: u64, t_ns: u64) {
+        if self.log.push(Fault { kind, tick, t_ns }).is_err() {
+            self.unlisted += 1;
+        }
+    }
+
+    pub fn faults(&self) -> &[Fault] {
+        &self.log
+    }
+}
+
+/// The plant's tick grid as seen from any message: tick `k` is due at `t0 + k·T`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TickClock {
+    pub t0_ns: u64,
+    pub period_ns: u64,
+}
+
+impl TickClock {
+    /// From a message for tick `seq` scheduled at `t_tick_ns`.
+    pub fn from_tick(seq: u64, t_tick_ns: u64, period_ns: u64) -> Option<Self> {
+        (period_ns > 0).then(|| Self {
+            t0_ns: t_tick_ns.saturating_sub(seq.saturating_mul(period_ns)),
+            period_ns,
+        })
+    }
+
+    /// The tick in progress at `t_ns` (0 before the first).
+    #[inline]
+    pub fn tick_at(&self, t_ns: u64) -> u64 {
+        t_ns.saturating_sub(self.t0_ns) / self.period_ns
+    }
+
+    /// When tick `k` is due.
+    pub fn time_of(&self, k: u64) -> u64 {
+        self.t0_ns.saturating_add(k.saturating_mul(self.period_ns))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stale_after_more_than_stale_after_ticks_and_recovers_once() {
+        let mut w = Watchdog::new(3);
+        assert_eq!(
+            w.check(100, 0),
+            None,
+            "nothing to be stale before the first input"
+        );
+        assert_eq!(w.fresh(10, 10, 0), None);
+        for k in 11..=13 {
+            assert_eq!(w.check(k, 0), None, "tick {k}");
+        }
+        assert_eq!(w.check(14, 1), Some(Transition::BecameStale));
+        assert_eq!(w.check(15, 2), None, "one fault per episode");
+        assert!(w.stale());
+        // An input that is itself stale does not end the episode.
+        assert_eq!(w.fresh(11, 16, 3), None);
+        assert!(w.stale());
+        assert_eq!(w.fresh(15, 16, 4), Some(Transition::Recovered));
+        assert!(!w.stale());
+        assert_eq!(w.episodes, 1);
+        let kinds: Vec<_> = w.faults().iter().map(|f| (f.kind, f.tick)).collect();
+        assert_eq!(
+            kinds,
+            [(FaultKind::StaleInput, 14), (FaultKind::Recovery, 16)]
+        );
+    }
+
+    #[test]
+    fn full_log_counts_the_rest() {
+        let mut w = Watchdog::new(1);
+        w.fresh(0, 0, 0);
+        let mut k = 0;
+        for _ in 0..MAX_FAULTS {
+            k += 2;
+            w.check(k, 0);
+            w.fresh(k, k, 0);
+        }
+        assert_eq!(w.faults().len(), MAX_FAULTS);
+        assert_eq!(w.unlisted, MAX_FAULTS as u64);
+        assert_eq!(w.episodes, MAX_FAULTS as u64);
+    }
+
+    #[test]
+    fn tick_clock_round_trip() {
+        let c = TickClock::from_tick(7, 1_007_000, 1000).unwrap();
+        assert_eq!(c.t0_ns, 1_000_000);
+        assert_eq!(c.tick_at(1_007_999), 7);
+        assert_eq!(c.time_of(9), 1_009_000);
+        assert_eq!(c.tick_at(0), 0);
+        assert!(TickClock::from_tick(1, 1, 0).is_none());
+    }
+}
