@@ -874,3 +874,65 @@ fn sigterm_and_sigint_leave_no_process_and_no_shared_memory() {
         );
     }
 }
+
+#[test]
+fn a_crashed_run_leaves_nothing_that_stops_the_next() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("crash");
+    let dir = out_dir(&id);
+    let mut run = Proc::spawn(
+        "obsloop run (to crash)",
+        obsloop()
+            .args([
+                "run",
+                "--duration",
+                "30",
+                "--json",
+                "--run-id",
+                &id,
+                "--out",
+            ])
+            .arg(&dir),
+    );
+    let pids: Vec<i32> = PROCESSES
+        .iter()
+        .map(|n| pid_of(&wait_ready(&mut run, &dir, n, 1)[0]))
+        .collect();
+    // A crash of everything at once: the launcher is frozen first so that it cannot clean up
+    // after its children, then all die by SIGKILL.
+    send_signal(run.pid(), libc::SIGSTOP);
+    for p in &pids {
+        send_signal(*p, libc::SIGKILL);
+    }
+    send_signal(run.pid(), libc::SIGKILL);
+    let crashed = run.finish();
+    assert!(!crashed.status.success(), "{}", crashed.status);
+    let left = shm_entries(&id);
+    assert!(
+        !left.is_empty(),
+        "a run killed with SIGKILL left no shared memory, so this test shows nothing"
+    );
+
+    // The same run id again, at once: it runs, and afterwards nothing of either is left.
+    let dir2 = out_dir(&format!("{id}-again"));
+    let again = Proc::spawn(
+        "obsloop run (after the crash)",
+        obsloop()
+            .args(["run", "--duration", "1", "--json", "--run-id", &id, "--out"])
+            .arg(&dir2),
+    )
+    .finish();
+    assert!(
+        again.status.success(),
+        "the run after the crash failed ({}):\n{}",
+        again.status,
+        again.stderr
+    );
+    let s = again.json();
+    assert_eq!(s["ticks"], 1000, "{s}");
+    for p in s["processes"].as_array().unwrap() {
+        assert_eq!(p["exit_code"], 0, "{p}");
+    }
+    let left = shm_entries(&id);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
