@@ -57,6 +57,20 @@ fn widen_affinity() {
     }
 }
 
+/// Asks the kernel to keep every core out of deep idle states for as long as the returned file
+/// is open (PM QoS, as cyclictest does): an idle core that halts takes 50–70 µs to wake on this
+/// kind of VM, 14–21 µs without deep idle. Fails (with the reason) where not permitted.
+fn hold_cpu_dma_latency() -> Result<std::fs::File, String> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open("/dev/cpu_dma_latency")
+        .map_err(|e| e.to_string())?;
+    f.write_all(&0i32.to_ne_bytes())
+        .map_err(|e| e.to_string())?;
+    Ok(f)
+}
+
 fn send_signal(pid: u32, sig: libc::c_int) {
     // SAFETY: plain kill(2) on a child's pid, which stays ours until its waiter thread reaps it.
     unsafe { libc::kill(pid as libc::pid_t, sig) };
@@ -133,6 +147,13 @@ pub fn launch(plan: &Plan) -> Result<Value, CliError> {
         );
         plan.rt = false;
     }
+    let _latency_hold = if plan.rt {
+        hold_cpu_dma_latency()
+            .map_err(|e| eprintln!("obsloop run: warning: cannot hold /dev/cpu_dma_latency at 0 ({e}); cores may idle deeply"))
+            .ok()
+    } else {
+        None
+    };
     let cleared = transport::clear_crashed_runs();
     if !cleared.is_empty() {
         eprintln!(
