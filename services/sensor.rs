@@ -7,13 +7,12 @@ use std::process::ExitCode;
 use std::time::SystemTime;
 
 use obsloop::scenario::Fixed;
-use obsloop::sensor::Reading;
-use obsloop::stage::Stage;
-use obsloop::transport::{FLAG_INVALID, MeasurementMsg, StateMsg, Topic};
+use obsloop::transport::{StateMsg, Topic};
 use serde_json::json;
 
 use common::args::{ServiceError, Settings};
 use common::layout::Role;
+use common::passthrough::SensorRelay;
 
 fn main() -> ExitCode {
     common::main::<Sensor>()
@@ -31,8 +30,7 @@ impl common::Service for Sensor {
         let started = SystemTime::now();
         let placement = common::stage::place(Role::Sensor, s);
         let node = common::node::create(s.run_id(), "sensor")?;
-        let mut sensor = common::stage::stages(s, f).sensor;
-        let mut reading = Reading::<M>::default();
+        let mut relay = SensorRelay::new(common::stage::stages(s, f).sensor);
         let stats = common::relay::run(
             &node,
             s,
@@ -40,28 +38,12 @@ impl common::Service for Sensor {
             Topic::State,
             Topic::Measurement,
             "sensor",
-            |m: &StateMsg| {
-                let mut out = MeasurementMsg {
-                    u_applied: m.u_applied,
-                    ..MeasurementMsg::default()
-                };
-                match m.x.get::<N>() {
-                    Some(x) => {
-                        sensor.step(&x, &mut reading);
-                        out.y.set(&reading.y);
-                        if !reading.valid {
-                            out.h.flags |= FLAG_INVALID;
-                        }
-                    }
-                    None => out.h.flags |= FLAG_INVALID,
-                }
-                out
-            },
+            |m: &StateMsg| relay.on_state(m),
         )?;
         let extra = common::telemetry::merged(
             stats.report(Topic::State),
             json!({
-                "invalid_readings": sensor.invalid_count(),
+                "invalid_readings": relay.sensor.invalid_count(),
                 "core": placement.core,
                 "realtime": common::stage::realtime(),
             }),

@@ -8,6 +8,7 @@ pub mod clock;
 pub mod controller_tick;
 pub mod layout;
 pub mod node;
+pub mod passthrough;
 pub mod relay;
 pub mod rt;
 pub mod schedule;
