@@ -43,7 +43,7 @@ impl common::Service for Controller {
             s.scenario.runtime.stale_after,
         )?;
         let mut waiter = common::stage::waiter(&node, s, Role::Controller, Topic::Estimate)?;
-        let mut rss = common::telemetry::SettledRss::new(s.rate_hz, s.ticks);
+        let mut rss = common::telemetry::LoopRss::new(s.rate_hz, s.ticks);
         common::telemetry::announce_ready(&s.out, "controller", json!({}))
             .map_err(|e| ServiceError::Failed(format!("write ready file: {e}")))?;
         let mut end = End::LastTick;
@@ -71,29 +71,32 @@ impl common::Service for Controller {
                 }
             }
         }
+        rss.finish();
         let swaps: Vec<_> = tick
             .swaps
             .iter()
             .map(|r| json!({"version": r.version, "tick": r.tick, "latency_us": r.latency_ns as f64 / 1000.0}))
             .collect();
-        let extra = json!({
-            "received": tick.processed + tick.stale_estimates + tick.bad_estimates,
-            "published": tick.processed,
-            "gaps": tick.lost,
-            "out_of_order": tick.out_of_order,
-            "bad_estimates": tick.bad_estimates,
-            "stale_estimates": tick.stale_estimates,
-            "stale_episodes": tick.watch.episodes,
-            "faults": common::telemetry::faults_json("estimate", &tick.watch),
-            "rss_start_kib": rss.kib,
-            "gain_swaps": swaps,
-            "gains_rejected": tick.rejected,
-            "gain_version_final": tick.gain_version(),
-            "gains_final": tick.gains().as_array().iter().map(|r| r.to_vec()).collect::<Vec<_>>(),
-            "end": format!("{end:?}"),
-            "core": placement.core,
-            "realtime": common::stage::realtime(),
-        });
+        let extra = common::telemetry::merged(
+            rss.json(),
+            json!({
+                "received": tick.processed + tick.stale_estimates + tick.bad_estimates,
+                "published": tick.processed,
+                "gaps": tick.lost,
+                "out_of_order": tick.out_of_order,
+                "bad_estimates": tick.bad_estimates,
+                "stale_estimates": tick.stale_estimates,
+                "stale_episodes": tick.watch.episodes,
+                "faults": common::telemetry::faults_json("estimate", &tick.watch),
+                "gain_swaps": swaps,
+                "gains_rejected": tick.rejected,
+                "gain_version_final": tick.gain_version(),
+                "gains_final": tick.gains().as_array().iter().map(|r| r.to_vec()).collect::<Vec<_>>(),
+                "end": format!("{end:?}"),
+                "core": placement.core,
+                "realtime": common::stage::realtime(),
+            }),
+        );
         common::telemetry::write_report(
             &s.out,
             "controller",

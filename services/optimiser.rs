@@ -127,6 +127,7 @@ impl common::Service for Optimiser {
             "gains": gains.to_table(),
             "outcome": outcome,
             "rss_start_kib": rss_start_kib,
+            "rss_end_kib": common::telemetry::rss_kib(),
         });
         common::telemetry::write_report(&s.out, "optimiser", started, &[], extra)
             .map_err(|e| ServiceError::Failed(format!("write telemetry: {e}")))

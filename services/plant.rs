@@ -153,7 +153,7 @@ impl common::Service for Plant {
         };
 
         let t0 = (now_ns() + 20_000_000) / 1_000_000 * 1_000_000;
-        let mut rss = common::telemetry::SettledRss::new(s.rate_hz, s.ticks);
+        let mut rss = common::telemetry::LoopRss::new(s.rate_hz, s.ticks);
         common::telemetry::announce_ready(
             &s.out,
             "plant",
@@ -244,6 +244,7 @@ impl common::Service for Plant {
             sleep_until_ns(now_ns() + 100_000);
         }
 
+        rss.finish();
         let mut header = vec!["seq".to_string(), "t_s".to_string()];
         header.extend((0..N).map(|i| format!("x{i}")));
         header.extend((0..P).map(|i| format!("u{i}")));
@@ -256,33 +257,35 @@ impl common::Service for Plant {
             .filter(|(k, _)| *k != u64::MAX)
             .map(|(k, v)| json!({"seq": k, "x": &v[..N]}))
             .collect();
-        let extra = json!({
-            "ticks": ticks_done,
-            "ticks_planned": s.ticks,
-            "rate_hz": s.rate_hz,
-            "wait": s.wait.as_str(),
-            "deadline_misses": misses,
-            "late_controls": late,
-            "gaps": seq.lost,
-            "out_of_order": seq.out_of_order,
-            "received": seq.received,
-            "published": published,
-            "stale_controls": stale_controls,
-            "zero_input_ticks": zero_input_ticks,
-            "stale_episodes": watch.episodes,
-            "faults": common::telemetry::faults_json("control", &watch),
-            "t0_ns": t0,
-            "period_ns": period,
-            "rss_start_kib": rss.kib,
-            "last_control_received": got_last,
-            "gain_version_final": gain_version,
-            "gain_version_changes": version_changes.iter().map(|(v, t)| json!({"version": v, "tick": t})).collect::<Vec<_>>(),
-            "state_final": x.as_slice(),
-            "state_tail": tail,
-            "interrupted": stop_requested(),
-            "core": placement.core,
-            "realtime": common::stage::realtime(),
-        });
+        let extra = common::telemetry::merged(
+            rss.json(),
+            json!({
+                "ticks": ticks_done,
+                "ticks_planned": s.ticks,
+                "rate_hz": s.rate_hz,
+                "wait": s.wait.as_str(),
+                "deadline_misses": misses,
+                "late_controls": late,
+                "gaps": seq.lost,
+                "out_of_order": seq.out_of_order,
+                "received": seq.received,
+                "published": published,
+                "stale_controls": stale_controls,
+                "zero_input_ticks": zero_input_ticks,
+                "stale_episodes": watch.episodes,
+                "faults": common::telemetry::faults_json("control", &watch),
+                "t0_ns": t0,
+                "period_ns": period,
+                "last_control_received": got_last,
+                "gain_version_final": gain_version,
+                "gain_version_changes": version_changes.iter().map(|(v, t)| json!({"version": v, "tick": t})).collect::<Vec<_>>(),
+                "state_final": x.as_slice(),
+                "state_tail": tail,
+                "interrupted": stop_requested(),
+                "core": placement.core,
+                "realtime": common::stage::realtime(),
+            }),
+        );
         common::telemetry::write_report(&s.out, "plant", started, &[&wake, &e2e], extra)
             .map_err(|e| ServiceError::Failed(format!("write telemetry: {e}")))
     }

@@ -3,14 +3,19 @@
 //! No timing thresholds: only counts, kinds, orders and values of the summary, the ready files,
 //! the time series and /dev/shm.
 
+#[path = "common/loop_run.rs"]
+mod loop_run;
+
 use std::io::Read;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, ExitStatus, Stdio};
 use std::sync::Mutex;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
+
+use loop_run::{col, csv, obsloop, out_dir, run_id, shm_entries};
 
 /// Two loops at once would share the two cores' spin slots: run the loops one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
@@ -24,24 +29,6 @@ const RUN_LIMIT: Duration = Duration::from_secs(120);
 
 const PROCESSES: [&str; 5] = ["sensor", "ekf", "controller", "optimiser", "plant"];
 
-fn run_id(tag: &str) -> String {
-    let ns = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_nanos();
-    format!("test-{tag}-{}-{}", std::process::id(), ns % 1_000_000_000)
-}
-
-fn out_dir(id: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("obsloop-{id}"));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
-fn obsloop() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_obsloop"))
-}
-
 /// A service binary next to `obsloop`.
 fn service(name: &str) -> Command {
     let bin = Path::new(env!("CARGO_BIN_EXE_obsloop"))
@@ -52,17 +39,6 @@ fn service(name: &str) -> Command {
         bin.display()
     );
     Command::new(bin)
-}
-
-fn shm_entries(id: &str) -> Vec<String> {
-    std::fs::read_dir("/dev/shm")
-        .map(|d| {
-            d.flatten()
-                .map(|e| e.file_name().to_string_lossy().into_owned())
-                .filter(|n| n.contains(id))
-                .collect()
-        })
-        .unwrap_or_default()
 }
 
 /// CLOCK_MONOTONIC in ns, the clock of the ready files' `t0_ns`.
@@ -222,6 +198,18 @@ impl Finished {
     }
 }
 
+/// `obsloop run --json` of `duration` seconds under `id` into `dir`, with `extra` flags.
+fn start_run(id: &str, dir: &Path, duration: &str, extra: &[&str]) -> Proc {
+    Proc::spawn(
+        &format!("obsloop run {id}"),
+        obsloop()
+            .args(["run", "--duration", duration, "--json", "--run-id", id])
+            .args(extra)
+            .arg("--out")
+            .arg(dir),
+    )
+}
+
 /// Every complete line of `<dir>/<name>.ready` (one per start of that process).
 fn ready_lines(dir: &Path, name: &str) -> Vec<Value> {
     std::fs::read_to_string(dir.join(format!("{name}.ready")))
@@ -331,28 +319,6 @@ fn process<'a>(s: &'a Value, name: &str) -> &'a Value {
         .unwrap_or_else(|| panic!("no process {name}: {}", s["processes"]))
 }
 
-/// Rows of timeseries.csv as (header, rows).
-fn csv(dir: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
-    let text = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
-    let mut lines = text.lines();
-    let header = lines.next().unwrap().split(',').map(String::from).collect();
-    let rows = lines
-        .map(|l| {
-            l.split(',')
-                .map(|c| c.parse().unwrap_or(f64::NAN))
-                .collect()
-        })
-        .collect();
-    (header, rows)
-}
-
-fn col(header: &[String], name: &str) -> usize {
-    header
-        .iter()
-        .position(|h| h == name)
-        .unwrap_or_else(|| panic!("no column {name} in {header:?}"))
-}
-
 /// Checks that the plant applied exactly u = 0 strictly inside each of its stale episodes,
 /// that there was at least one such row, and that `zero_input_ticks` covers them.
 fn check_zero_input(s: &Value, dir: &Path) {
@@ -415,23 +381,7 @@ fn killed_process_is_restarted_and_the_loop_recovers(victim: &str) {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let id = run_id(&format!("kill-{victim}"));
     let dir = out_dir(&id);
-    let mut run = Proc::spawn(
-        "obsloop run",
-        obsloop()
-            .args([
-                "run",
-                "--duration",
-                "4",
-                "--restart",
-                "--json",
-                "--gain-delay",
-                "0.3",
-                "--run-id",
-                &id,
-                "--out",
-            ])
-            .arg(&dir),
-    );
+    let mut run = start_run(&id, &dir, "4", &["--restart", "--gain-delay", "0.3"]);
     let (t0, period) = plant_clock(&mut run, &dir);
     let killed = pid_of(&wait_ready(&mut run, &dir, victim, 1)[0]);
     sleep_until_ns(t0 + 1_500_000_000);
@@ -625,23 +575,7 @@ fn killed_optimiser_is_restarted_and_publishes_again() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let id = run_id("kill-optimiser");
     let dir = out_dir(&id);
-    let mut run = Proc::spawn(
-        "obsloop run",
-        obsloop()
-            .args([
-                "run",
-                "--duration",
-                "4",
-                "--restart",
-                "--json",
-                "--gain-delay",
-                "0.3",
-                "--run-id",
-                &id,
-                "--out",
-            ])
-            .arg(&dir),
-    );
+    let mut run = start_run(&id, &dir, "4", &["--restart", "--gain-delay", "0.3"]);
     let (t0, _) = plant_clock(&mut run, &dir);
     let killed = pid_of(&wait_ready(&mut run, &dir, "optimiser", 1)[0]);
     // v1 has been published by then (0.3 s after the optimiser's start, before tick 0).
@@ -733,12 +667,7 @@ fn a_service_started_again_by_hand_rejoins() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let id = run_id("by-hand");
     let dir = out_dir(&id);
-    let mut run = Proc::spawn(
-        "obsloop run",
-        obsloop()
-            .args(["run", "--duration", "4", "--json", "--run-id", &id, "--out"])
-            .arg(&dir),
-    );
+    let mut run = start_run(&id, &dir, "4", &[]);
     let (t0, _) = plant_clock(&mut run, &dir);
     let killed = pid_of(&wait_ready(&mut run, &dir, "ekf", 1)[0]);
     sleep_until_ns(t0 + 1_500_000_000);
@@ -832,20 +761,7 @@ fn sigterm_and_sigint_leave_no_process_and_no_shared_memory() {
     for (sig, tag) in [(libc::SIGTERM, "sigterm"), (libc::SIGINT, "sigint")] {
         let id = run_id(tag);
         let dir = out_dir(&id);
-        let mut run = Proc::spawn(
-            &format!("obsloop run ({tag})"),
-            obsloop()
-                .args([
-                    "run",
-                    "--duration",
-                    "30",
-                    "--json",
-                    "--run-id",
-                    &id,
-                    "--out",
-                ])
-                .arg(&dir),
-        );
+        let mut run = start_run(&id, &dir, "30", &[]);
         let pids: Vec<(&str, i32)> = PROCESSES
             .iter()
             .map(|n| (*n, pid_of(&wait_ready(&mut run, &dir, n, 1)[0])))
@@ -880,20 +796,7 @@ fn a_crashed_run_leaves_nothing_that_stops_the_next() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let id = run_id("crash");
     let dir = out_dir(&id);
-    let mut run = Proc::spawn(
-        "obsloop run (to crash)",
-        obsloop()
-            .args([
-                "run",
-                "--duration",
-                "30",
-                "--json",
-                "--run-id",
-                &id,
-                "--out",
-            ])
-            .arg(&dir),
-    );
+    let mut run = start_run(&id, &dir, "30", &[]);
     let pids: Vec<i32> = PROCESSES
         .iter()
         .map(|n| pid_of(&wait_ready(&mut run, &dir, n, 1)[0]))
@@ -915,13 +818,7 @@ fn a_crashed_run_leaves_nothing_that_stops_the_next() {
 
     // The same run id again, at once: it runs, and afterwards nothing of either is left.
     let dir2 = out_dir(&format!("{id}-again"));
-    let again = Proc::spawn(
-        "obsloop run (after the crash)",
-        obsloop()
-            .args(["run", "--duration", "1", "--json", "--run-id", &id, "--out"])
-            .arg(&dir2),
-    )
-    .finish();
+    let again = start_run(&id, &dir2, "1", &[]).finish();
     assert!(
         again.status.success(),
         "the run after the crash failed ({}):\n{}",

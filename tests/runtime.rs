@@ -1,43 +1,19 @@
 //! The whole loop as processes: `obsloop run` for a few seconds, then its summary, time series
 //! and shared memory are checked. No timing thresholds: only counts and versions.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+#[path = "common/loop_run.rs"]
+mod loop_run;
+
+use std::path::Path;
+use std::process::Output;
 use std::sync::Mutex;
 
 use serde_json::Value;
 
+use loop_run::{col, csv, obsloop, out_dir, run_id, shm_entries};
+
 /// Two loops at once would share the two cores' spin slots: run the loops one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());
-
-fn run_id(tag: &str) -> String {
-    let ns = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .unwrap()
-        .as_nanos();
-    format!("test-{tag}-{}-{}", std::process::id(), ns % 1_000_000_000)
-}
-
-fn out_dir(id: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("obsloop-{id}"));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
-fn obsloop() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_obsloop"))
-}
-
-fn shm_entries(id: &str) -> Vec<String> {
-    std::fs::read_dir("/dev/shm")
-        .map(|d| {
-            d.flatten()
-                .map(|e| e.file_name().to_string_lossy().into_owned())
-                .filter(|n| n.contains(id))
-                .collect()
-        })
-        .unwrap_or_default()
-}
 
 fn parse(out: &Output) -> Value {
     let text = String::from_utf8_lossy(&out.stdout);
@@ -47,28 +23,6 @@ fn parse(out: &Output) -> Value {
             String::from_utf8_lossy(&out.stderr)
         )
     })
-}
-
-/// Rows of timeseries.csv as (header, rows).
-fn csv(dir: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
-    let text = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
-    let mut lines = text.lines();
-    let header = lines.next().unwrap().split(',').map(String::from).collect();
-    let rows = lines
-        .map(|l| {
-            l.split(',')
-                .map(|c| c.parse().unwrap_or(f64::NAN))
-                .collect()
-        })
-        .collect();
-    (header, rows)
-}
-
-fn col(header: &[String], name: &str) -> usize {
-    header
-        .iter()
-        .position(|h| h == name)
-        .unwrap_or_else(|| panic!("no column {name} in {header:?}"))
 }
 
 fn check_common(s: &Value, id: &str) {

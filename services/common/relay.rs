@@ -64,13 +64,13 @@ pub struct RelayStats {
     pub watch: Watchdog,
     pub end: End,
     pub last: Header,
-    pub rss: super::telemetry::SettledRss,
+    pub rss: super::telemetry::LoopRss,
 }
 
 impl RelayStats {
     /// The counters every relay reports.
     pub fn report(&self, input: Topic) -> serde_json::Value {
-        serde_json::json!({
+        let counters = serde_json::json!({
             "received": self.seq.received,
             "published": self.published,
             "gaps": self.seq.lost,
@@ -78,8 +78,8 @@ impl RelayStats {
             "stale_episodes": self.watch.episodes,
             "faults": super::telemetry::faults_json(input.as_str(), &self.watch),
             "end": format!("{:?}", self.end),
-            "rss_start_kib": self.rss.kib,
-        })
+        });
+        super::telemetry::merged(counters, self.rss.json())
     }
 }
 
@@ -119,7 +119,7 @@ pub fn run<In: Stamped, Out: Stamped>(
         watch: Watchdog::new(s.scenario.runtime.stale_after),
         end: End::LastTick,
         last: Header::default(),
-        rss: super::telemetry::SettledRss::new(s.rate_hz, s.ticks),
+        rss: super::telemetry::LoopRss::new(s.rate_hz, s.ticks),
     };
     let mut schedule = Schedule::new(s.ticks);
     super::telemetry::announce_ready(&s.out, role.name(), serde_json::json!({}))
@@ -185,5 +185,6 @@ pub fn run<In: Stamped, Out: Stamped>(
             }
         }
     }
+    stats.rss.finish();
     Ok(stats)
 }

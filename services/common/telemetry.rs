@@ -87,7 +87,6 @@ pub fn write_report(
     let mut obj = json!({
         "name": name,
         "pid": std::process::id(),
-        "rss_end_kib": rss_kib(),
         "histograms": hists.iter().map(|h| (h.name.to_string(), h.summary_us())).collect::<serde_json::Map<_, _>>(),
     });
     if let (Value::Object(o), Value::Object(e)) = (&mut obj, extra) {
@@ -155,28 +154,45 @@ pub fn rss_kib() -> u64 {
     pages * page / 1024
 }
 
-/// Resident memory once the loop has settled: taken at the first input for a tick at least one
-/// second (or half the run) in, when every peer's segment is mapped, so that comparing it with
-/// the end shows growth, not start-up.
+/// Resident memory over the loop, sampled twice while every peer is connected: once it has
+/// settled (the first input at least one second, or a quarter of the run, in: every peer's
+/// segment is mapped by then) and as long before the end, so the two show growth, not start-up
+/// or teardown (a peer that exits first takes its mapped segment with it).
 #[derive(Debug, Clone, Copy)]
-pub struct SettledRss {
-    at_seq: u64,
-    pub kib: Option<u64>,
+pub struct LoopRss {
+    start_seq: u64,
+    end_seq: u64,
+    start: Option<u64>,
+    end: Option<u64>,
 }
 
-impl SettledRss {
+impl LoopRss {
     pub fn new(rate_hz: f64, ticks: u64) -> Self {
+        let lead = (rate_hz as u64).min(ticks / 4);
         Self {
-            at_seq: (rate_hz as u64).min(ticks / 2),
-            kib: None,
+            start_seq: lead,
+            end_seq: ticks.saturating_sub(lead).max(lead),
+            start: None,
+            end: None,
         }
     }
 
     #[inline]
     pub fn see(&mut self, seq: u64) {
-        if self.kib.is_none() && seq >= self.at_seq {
-            self.kib = Some(rss_kib());
+        if self.start.is_none() && seq >= self.start_seq {
+            self.start = Some(rss_kib());
+        } else if self.end.is_none() && seq >= self.end_seq {
+            self.end = Some(rss_kib());
         }
+    }
+
+    /// Call once the loop is over: the end sample, if the loop never got that far.
+    pub fn finish(&mut self) {
+        self.end.get_or_insert_with(rss_kib);
+    }
+
+    pub fn json(&self) -> Value {
+        json!({"rss_start_kib": self.start, "rss_end_kib": self.end})
     }
 }
 

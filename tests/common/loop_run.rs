@@ -1,0 +1,60 @@
+//! What the whole-loop tests share: unique run ids and directories, the `obsloop` binary, the
+//! run's shared-memory files and its time series.
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+/// A run id no other test (or test process) uses.
+pub fn run_id(tag: &str) -> String {
+    let ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .unwrap()
+        .as_nanos();
+    format!("test-{tag}-{}-{}", std::process::id(), ns % 1_000_000_000)
+}
+
+/// A fresh run directory for `id`.
+pub fn out_dir(id: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("obsloop-{id}"));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+pub fn obsloop() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_obsloop"))
+}
+
+/// Every /dev/shm file naming the run.
+pub fn shm_entries(id: &str) -> Vec<String> {
+    std::fs::read_dir("/dev/shm")
+        .map(|d| {
+            d.flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .filter(|n| n.contains(id))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Rows of timeseries.csv as (header, rows).
+pub fn csv(dir: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
+    let text = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
+    let mut lines = text.lines();
+    let header = lines.next().unwrap().split(',').map(String::from).collect();
+    let rows = lines
+        .map(|l| {
+            l.split(',')
+                .map(|c| c.parse().unwrap_or(f64::NAN))
+                .collect()
+        })
+        .collect();
+    (header, rows)
+}
+
+pub fn col(header: &[String], name: &str) -> usize {
+    header
+        .iter()
+        .position(|h| h == name)
+        .unwrap_or_else(|| panic!("no column {name} in {header:?}"))
+}
