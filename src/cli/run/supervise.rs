@@ -222,8 +222,6 @@ pub fn launch(plan: &Plan) -> Result<Value, CliError> {
                     "obsloop run: {name} (pid {pid}) died ({how}) at tick {}",
                     tick_at(&plan, t_ns).map_or("-".into(), |t| t.to_string())
                 );
-                // The survivors' ports stop counting the dead one only once it is cleaned up.
-                transport::cleanup_dead_nodes(&config);
                 let plant_running = procs.iter().any(|q| q.name == "plant" && q.exit.is_none());
                 if name == "plant" {
                     procs[i].exit = Some(st);
@@ -254,6 +252,9 @@ pub fn launch(plan: &Plan) -> Result<Value, CliError> {
                 } else {
                     procs[i].exit = Some(st);
                 }
+                // The survivors' ports stop counting the dead one only once it is cleaned up;
+                // done after the restart (which cleans up too), not to delay it by ~30 ms.
+                transport::cleanup_dead_nodes(&config);
             }
         }
         let loop_done = LOOP_PROCESSES
