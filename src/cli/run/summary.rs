@@ -104,7 +104,7 @@ fn all_faults(
 }
 
 /// For each restart of a loop process: its new instance's ready time, and the first plant
-/// recovery (fresh control again) after it.
+/// recovery (fresh control again) after that.
 fn recoveries(
     dir: &Path,
     launcher: &[LauncherFault],
@@ -125,7 +125,7 @@ fn recoveries(
             .iter()
             .filter(|p| p["kind"] == "recovery")
             .filter_map(|p| p["t_ns"].as_u64())
-            .find(|&t| t >= f.t_ns);
+            .find(|&t| t >= ready.unwrap_or(f.t_ns));
         out.push(json!({
             "process": f.process,
             "ready_tick": ready.and_then(tick_of),
