@@ -375,16 +375,25 @@ fn restarts(s: &Value, name: &str) -> u64 {
     s["restarts"][name].as_u64().unwrap_or(0)
 }
 
-/// Kills `victim` about 1.5 s into a 4 s run with `--restart`, and checks the restart, the
-/// stale episode it caused and the recovery.
-fn killed_process_is_restarted_and_the_loop_recovers(victim: &str) {
-    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+/// A 4 s `--restart` run whose `victim` was SIGKILLed, and what it reported.
+struct Killed {
+    id: String,
+    dir: std::path::PathBuf,
+    killed: i32,
+    t0: u64,
+    period: u64,
+    summary: Value,
+}
+
+/// Runs 4 s with `--restart` and SIGKILLs `victim` `after_ns` past tick 0; the run must still
+/// succeed.
+fn kill_under_restart(victim: &str, after_ns: u64) -> Killed {
     let id = run_id(&format!("kill-{victim}"));
     let dir = out_dir(&id);
     let mut run = start_run(&id, &dir, "4", &["--restart", "--gain-delay", "0.3"]);
     let (t0, period) = plant_clock(&mut run, &dir);
     let killed = pid_of(&wait_ready(&mut run, &dir, victim, 1)[0]);
-    sleep_until_ns(t0 + 1_500_000_000);
+    sleep_until_ns(t0 + after_ns);
     run.expect_running("the kill");
     send_signal(killed, libc::SIGKILL);
     let done = run.finish();
@@ -395,7 +404,23 @@ fn killed_process_is_restarted_and_the_loop_recovers(victim: &str) {
         done.stdout,
         done.stderr
     );
-    let s = done.json();
+    let summary = done.json();
+    Killed {
+        id,
+        dir,
+        killed,
+        t0,
+        period,
+        summary,
+    }
+}
+
+/// Kills `victim` about 1.5 s into a 4 s run with `--restart`, and checks the restart, the
+/// stale episode it caused and the recovery.
+fn killed_process_is_restarted_and_the_loop_recovers(victim: &str) {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let k = kill_under_restart(victim, 1_500_000_000);
+    let (id, dir, killed, t0, period, s) = (k.id, k.dir, k.killed, k.t0, k.period, k.summary);
     let all = &s["faults"];
 
     assert_eq!(
@@ -573,24 +598,9 @@ fn killed_controller_is_restarted_and_the_loop_recovers() {
 #[test]
 fn killed_optimiser_is_restarted_and_publishes_again() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let id = run_id("kill-optimiser");
-    let dir = out_dir(&id);
-    let mut run = start_run(&id, &dir, "4", &["--restart", "--gain-delay", "0.3"]);
-    let (t0, _) = plant_clock(&mut run, &dir);
-    let killed = pid_of(&wait_ready(&mut run, &dir, "optimiser", 1)[0]);
     // v1 has been published by then (0.3 s after the optimiser's start, before tick 0).
-    sleep_until_ns(t0 + 800_000_000);
-    run.expect_running("the kill");
-    send_signal(killed, libc::SIGKILL);
-    let done = run.finish();
-    assert!(
-        done.status.success(),
-        "obsloop run failed ({}):\n{}\nstderr:\n{}",
-        done.status,
-        done.stdout,
-        done.stderr
-    );
-    let s = done.json();
+    let k = kill_under_restart("optimiser", 800_000_000);
+    let (id, dir, s) = (k.id, k.dir, k.summary);
     let all = &s["faults"];
     assert_eq!(s["ticks"], 4000, "ticks {}", s["ticks"]);
     for name in PROCESSES {
