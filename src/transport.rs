@@ -500,15 +500,35 @@ pub fn runs_in(shm_dir: &std::path::Path) -> Vec<String> {
     ids
 }
 
+/// A run whose shared memory changed this recently may still be starting its first node.
+const STARTING_UP: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// Whether any of the run's files under `shm_dir` was modified within `age`.
+fn touched_within(shm_dir: &std::path::Path, run_id: &str, age: std::time::Duration) -> bool {
+    let prefix = resource_prefix(run_id);
+    std::fs::read_dir(shm_dir)
+        .into_iter()
+        .flatten()
+        .flatten()
+        .any(|e| {
+            e.file_name().to_string_lossy().starts_with(&prefix)
+                && e.metadata()
+                    .and_then(|m| m.modified())
+                    .ok()
+                    .and_then(|t| t.elapsed().ok())
+                    .is_none_or(|d| d < age)
+        })
+}
+
 /// Clears what crashed runs left: for every run in `/dev/shm` with no live node, dead nodes'
 /// resources are removed and then the run's last management segment. Returns the run ids
-/// cleared. A run with any live process is never touched.
+/// cleared. A run with any live process, or touched in the last `STARTING_UP`, is left alone.
 pub fn clear_crashed_runs() -> Vec<String> {
     let shm = std::path::Path::new("/dev/shm");
     let mut cleared = Vec::new();
     for id in runs_in(shm) {
         let Ok(c) = config(&id) else { continue };
-        if any_node_alive(&c) {
+        if any_node_alive(&c) || touched_within(shm, &id, STARTING_UP) {
             continue;
         }
         cleanup_dead_nodes(&c);
@@ -552,6 +572,30 @@ pub fn open_gain_status<S: Service>(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn runs_are_found_by_their_prefix_and_fresh_ones_spared() {
+        let dir = std::env::temp_dir().join(format!("obsloop-runs-in-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for f in [
+            "iox2_obsloop.run-a.abc.data",
+            "iox2_obsloop.run-a.def.global_mgmt",
+            "iox2_obsloop.run_b.x",
+            "iox2_other.run-c.x",
+            "unrelated",
+        ] {
+            std::fs::write(dir.join(f), b"").unwrap();
+        }
+        assert_eq!(runs_in(&dir), ["run-a", "run_b"]);
+        let hour = std::time::Duration::from_secs(3600);
+        assert!(touched_within(&dir, "run-a", hour));
+        assert!(!touched_within(&dir, "run-a", std::time::Duration::ZERO));
+        assert!(!touched_within(&dir, "run-c", hour));
+        remove_run_segments(&dir, "run-a");
+        assert!(!dir.join("iox2_obsloop.run-a.def.global_mgmt").exists());
+        assert!(dir.join("iox2_obsloop.run-a.abc.data").exists());
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     #[test]
     fn run_ids_are_checked() {
