@@ -260,6 +260,61 @@ impl<const N: usize> Evaluation<N> {
     pub fn theorem1_violated(&self) -> bool {
         self.theorem1_margin <= 0.0
     }
+
+    /// Reads the result off the integrated state `y`: the trajectories first, `J` at `j_at`,
+    /// the Gramian in `y[gramian]`.
+    pub(crate) fn from_state(
+        y: &[f64],
+        j_at: usize,
+        gramian: core::ops::Range<usize>,
+        margin: MarginMonitor,
+        stats: Stats,
+    ) -> Self {
+        Self {
+            j: y[j_at],
+            gramian: Gramian::from_matrix(SMatrix::from_column_slice(&y[gramian])),
+            theorem1_margin: margin.min,
+            theorem1_margin_t: margin.at,
+            x_final: SVector::from_column_slice(&y[..N]),
+            stats,
+        }
+    }
+}
+
+/// Theorem 1 monitor: the smallest `l1 − w·l2` over the accepted integration steps, and when.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct MarginMonitor {
+    min: f64,
+    at: f64,
+}
+
+impl MarginMonitor {
+    pub(crate) fn new() -> Self {
+        Self {
+            min: f64::INFINITY,
+            at: 0.0,
+        }
+    }
+
+    /// Observes the state `y` (led by its [`Trajectories`]) at time `t` under gains `k`.
+    #[inline]
+    pub(crate) fn observe<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>(
+        &mut self,
+        lqr: &Lqr<N, P>,
+        model: &H,
+        k: &[[f64; P]; 4],
+        w: &CostWeights,
+        t: f64,
+        y: &[f64],
+    ) {
+        let s = Trajectories::<f64, N>::read(y, |_, v| v);
+        let u = tv_opt_ctrl(lqr, k, &s.x);
+        let m = l1(lqr, &s.x, &u) - w.w * l2(model, w, t, &s.pert);
+        if m < self.min {
+            self.min = m;
+            self.at = t;
+        }
+    }
 }
 
 /// Integrates eqs. `AugStateEq` and `EmpObsGram` for one gain set; reusable across evaluations
@@ -336,26 +391,14 @@ impl<'a, const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
         };
         let (lqr, model, weights) = (self.lqr, self.model, self.weights);
         let k = *gains.as_array();
-        let mut margin = (f64::INFINITY, 0.0);
+        let mut margin = MarginMonitor::new();
         let stats = self
             .integrator
             .integrate(&mut sys, 0.0, weights.tf, y, self.tol, |t, y| {
-                let s = Trajectories::<f64, N>::read(y, |_, v| v);
-                let u = tv_opt_ctrl(lqr, &k, &s.x);
-                let m = l1(lqr, &s.x, &u) - weights.w * l2(model, &weights, t, &s.pert);
-                if m < margin.0 {
-                    margin = (m, t);
-                }
+                margin.observe(lqr, model, &k, &weights, t, y);
                 ControlFlow::Continue(())
             })?;
-        Ok(Evaluation {
-            j: y[traj],
-            gramian: Gramian::from_matrix(SMatrix::from_column_slice(&y[cost..total])),
-            theorem1_margin: margin.0,
-            theorem1_margin_t: margin.1,
-            x_final: SVector::from_column_slice(&y[..N]),
-            stats,
-        })
+        Ok(Evaluation::from_state(y, traj, cost..total, margin, stats))
     }
 }
 

@@ -15,11 +15,10 @@
 
 use std::ops::ControlFlow;
 
-use nalgebra::{SMatrix, SVector};
+use nalgebra::SVector;
 
-use crate::controller::tv_opt_ctrl;
 use crate::cost::{
-    CostWeights, Evaluation, Gramian, Trajectories, aug_state_eq, emp_obs_gram_integrand, l1, l2,
+    CostWeights, Evaluation, MarginMonitor, Trajectories, aug_state_eq, emp_obs_gram_integrand,
 };
 use crate::gains::Gains;
 use crate::measurement::Measurement;
@@ -149,27 +148,15 @@ impl<'a, const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
             w: self.weights,
         };
         let (lqr, model, weights) = (self.lqr, self.model, self.weights);
-        let mut margin = (f64::INFINITY, 0.0);
+        let mut margin = MarginMonitor::new();
         let stats = self
             .integrator
             .integrate(&mut sys, 0.0, weights.tf, y, self.tol, |t, y| {
-                let s = Trajectories::<f64, N>::read(y, |_, v| v);
-                let u = tv_opt_ctrl(lqr, k, &s.x);
-                let m = l1(lqr, &s.x, &u) - weights.w * l2(model, &weights, t, &s.pert);
-                if m < margin.0 {
-                    margin = (m, t);
-                }
+                margin.observe(lqr, model, k, &weights, t, y);
                 ControlFlow::Continue(())
             })?;
         Ok(Gradient {
-            evaluation: Evaluation {
-                j: y[traj],
-                gramian: Gramian::from_matrix(SMatrix::from_column_slice(&y[traj + 1..sens])),
-                theorem1_margin: margin.0,
-                theorem1_margin_t: margin.1,
-                x_final: SVector::from_column_slice(&y[..N]),
-                stats,
-            },
+            evaluation: Evaluation::from_state(y, traj, traj + 1..sens, margin, stats),
             dj_dk: eps_at(y, sens + traj * 4 * P),
         })
     }
