@@ -17,6 +17,7 @@ pub mod optimiser;
 pub mod plant;
 pub mod pool_rc;
 pub mod real;
+pub mod rng;
 pub mod scenario;
 pub mod sensitivity;
 pub mod sensor;

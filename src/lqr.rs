@@ -705,15 +705,8 @@ fn reconstructs(m: &DMatrix<f64>, u: &DMatrix<f64>, t: &DMatrix<f64>) -> bool {
 /// Deterministic pseudo-random orthogonal matrix (Q factor of a splitmix64-filled matrix), so
 /// that results do not depend on a global RNG and failures are reproducible.
 fn scrambling_orthogonal(n: usize, seed: u64) -> DMatrix<f64> {
-    let mut state = seed;
-    let filler = DMatrix::<f64>::from_fn(n, n, |_, _| {
-        state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        (z >> 11) as f64 / (1u64 << 53) as f64 - 0.5
-    });
+    let mut rng = crate::rng::SplitMix64(seed);
+    let filler = DMatrix::<f64>::from_fn(n, n, |_, _| rng.next_f64() - 0.5);
     filler.qr().q()
 }
 
@@ -762,13 +755,12 @@ fn quasi_triangular_eigenvalues(t: &DMatrix<f64>) -> Vec<Complex<f64>> {
 mod tests {
     use super::*;
 
+    /// Uniform in [−1, 1), advancing the splitmix64 `state`.
     fn splitmix(state: &mut u64) -> f64 {
-        *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = *state;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        2.0 * ((z >> 11) as f64 / (1u64 << 53) as f64) - 1.0
+        let mut r = crate::rng::SplitMix64(*state);
+        let v = 2.0 * r.next_f64() - 1.0;
+        *state = r.0;
+        v
     }
 
     fn random_matrix(rows: usize, cols: usize, state: &mut u64) -> DMatrix<f64> {

@@ -699,28 +699,19 @@ pub enum SynthesisError {
     },
 }
 
-/// splitmix64: deterministic uniform numbers in `[0, 1)` for the perturbed starts.
-struct SplitMix(u64);
-impl SplitMix {
-    fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
-
 /// The start and `restarts` perturbed copies, in normalised coordinates. Each perturbed start
 /// is halfway between the given start and a uniform point of the box, drawn independently for
 /// every input (so no two inputs share gains: identical gains keep `holonomic` on the
 /// unobservable ray), with `k1` at least a tenth of its range (at `k1 = 0` the gradient in
 /// `k2…k4` vanishes).
 pub fn starts(start: &[f64], restarts: usize, p: usize, seed: u64) -> Vec<Vec<f64>> {
-    let mut rng = SplitMix(seed);
+    let mut rng = crate::rng::SplitMix64(seed);
     let mut out = vec![start.to_vec()];
     for _ in 0..restarts {
-        let mut z: Vec<f64> = start.iter().map(|s| 0.5 * s + 0.5 * rng.next()).collect();
+        let mut z: Vec<f64> = start
+            .iter()
+            .map(|s| 0.5 * s + 0.5 * rng.next_f64())
+            .collect();
         for v in z.iter_mut().take(p) {
             *v = v.max(0.1);
         }

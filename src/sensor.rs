@@ -20,16 +20,9 @@ pub struct Gaussian {
 impl Gaussian {
     pub fn new(seed: u64) -> Self {
         // SplitMix64 expands the seed so that nearby seeds give unrelated xoshiro states.
-        let mut z = seed;
-        let mut next = || {
-            z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut v = z;
-            v = (v ^ (v >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            v = (v ^ (v >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            v ^ (v >> 31)
-        };
+        let mut z = crate::rng::SplitMix64(seed);
         Self {
-            s: [next(), next(), next(), next()],
+            s: [z.next_u64(), z.next_u64(), z.next_u64(), z.next_u64()],
             spare: None,
         }
     }

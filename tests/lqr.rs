@@ -3,21 +3,21 @@
 
 use nalgebra::{Complex, DMatrix, DVector, Schur};
 use obsloop::lqr::{CareError, care_residual, solve_care};
+use obsloop::rng::SplitMix64;
 
 // ---------------------------------------------------------------------------------------
 // helpers
 
 /// splitmix64 mapped to a uniform sample in [−1, 1).
-struct Rng(u64);
+struct Rng(SplitMix64);
 
 impl Rng {
+    fn seeded(seed: u64) -> Self {
+        Self(SplitMix64(seed))
+    }
+
     fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^= z >> 31;
-        2.0 * ((z >> 11) as f64 / (1u64 << 53) as f64) - 1.0
+        2.0 * self.0.next_f64() - 1.0
     }
 
     fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
@@ -55,7 +55,7 @@ fn eye(n: usize) -> DMatrix<f64> {
 /// orthogonal similarity instead of hanging.
 fn eigenvalues(a: &DMatrix<f64>) -> Vec<Complex<f64>> {
     let n = a.nrows();
-    let mut rng = Rng(0x5EED);
+    let mut rng = Rng::seeded(0x5EED);
     for attempt in 0..4 {
         let m = if attempt == 0 {
             a.clone()
@@ -106,7 +106,7 @@ fn potter_reference(
 
     let hc = h.map(|x| Complex::new(x, 0.0));
     let scale = h.norm();
-    let mut rng = Rng(0xDEAD_BEEF);
+    let mut rng = Rng::seeded(0xDEAD_BEEF);
     let mut v = DMatrix::<Complex<f64>>::zeros(2 * n, n);
     for (col, lambda) in stable.iter().enumerate() {
         // A tiny offset keeps the shifted matrix numerically invertible.
@@ -354,7 +354,7 @@ fn double_integrator_closed_form_including_extreme_weights() {
 fn input_rescaling_leaves_p_unchanged() {
     // (B, R) → (βB, β²R) describes the same cost, so P must not move, and the scale-aware
     // PBH test must not call the scaled pair unstabilisable.
-    let mut rng = Rng(5);
+    let mut rng = Rng::seeded(5);
     let n = 6;
     let a = rng.matrix(n, n) + eye(n) * 0.5;
     let b = rng.matrix(n, 2);
@@ -373,7 +373,7 @@ fn input_rescaling_leaves_p_unchanged() {
 
 #[test]
 fn kleinman_reference_agrees_for_small_systems() {
-    let mut rng = Rng(99);
+    let mut rng = Rng::seeded(99);
     for n in 1..=8 {
         for p in input_counts(n, &[|_| 1, |n| n.div_ceil(2), |n| n]) {
             let a = rng.matrix(n, n) + eye(n) * 0.4;
@@ -467,7 +467,7 @@ fn dense_with_unstable_modes(rng: &mut Rng, n: usize, unstable: usize) -> DMatri
 
 #[test]
 fn random_dense_unstable_systems() {
-    let mut rng = Rng(1);
+    let mut rng = Rng::seeded(1);
     let mut stats = Stats::default();
     for n in 2..=50 {
         for p in input_counts(n, &[|_| 1, |_| 2, |n| n.div_ceil(3), |n| n]) {
@@ -492,7 +492,7 @@ fn ill_conditioned_single_input_systems() {
     // One input against most of the spectrum unstable: κ(P) grows exponentially with n
     // (1e13 by n = 20). Whatever the solver returns must still be a verified stabilising
     // solution; refusing with NoConvergence is allowed once precision runs out.
-    let mut rng = Rng(4);
+    let mut rng = Rng::seeded(4);
     let mut solved = 0;
     for n in (4..=50).step_by(2) {
         let a = dense_with_unstable_modes(&mut rng, n, (2 * n) / 3);
@@ -524,7 +524,7 @@ fn ill_conditioned_single_input_systems() {
 
 #[test]
 fn random_lightly_damped_systems() {
-    let mut rng = Rng(2);
+    let mut rng = Rng::seeded(2);
     let mut stats = Stats::default();
     for n in 2..=50 {
         for p in input_counts(n, &[|_| 1, |n| n / 4]) {
@@ -571,7 +571,7 @@ fn random_lightly_damped_systems() {
 
 #[test]
 fn random_stabilisable_but_uncontrollable_systems() {
-    let mut rng = Rng(3);
+    let mut rng = Rng::seeded(3);
     let mut stats = Stats::default();
     for n in 2..=50 {
         // The last k states are stable and unreachable from the input.
@@ -825,7 +825,7 @@ fn unstabilisable_marginal_and_complex_modes() {
     ));
 
     // A growing oscillation that the input cannot reach, hidden by a change of basis.
-    let mut rng = Rng(17);
+    let mut rng = Rng::seeded(17);
     let a = m(3, 3, &[0.1, 2.0, 0.0, -2.0, 0.1, 0.0, 0.0, 0.0, -1.0]);
     let b = m(3, 1, &[0.0, 0.0, 1.0]);
     let (t, t_inv) = rng.similarity(3);
@@ -847,7 +847,7 @@ fn unstabilisable_marginal_and_complex_modes() {
 
 #[test]
 fn uncontrollable_unstable_mode_in_a_larger_system() {
-    let mut rng = Rng(23);
+    let mut rng = Rng::seeded(23);
     let n = 20;
     let mut a = rng.matrix(n, n);
     for j in 0..n - 1 {

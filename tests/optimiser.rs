@@ -208,13 +208,12 @@ fn projected_gradient_synthesis_also_beats_lqr() {
     assert!(pg.optimum.gramian.min_eig > 100.0 * pg.lqr.gramian.min_eig);
 }
 
-/// splitmix64 in [0, 1).
+/// splitmix64 in [0, 1), advancing `state`.
 fn uniform(state: &mut u64) -> f64 {
-    *state = state.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    let mut z = *state;
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+    let mut r = obsloop::rng::SplitMix64(*state);
+    let v = r.next_f64();
+    *state = r.0;
+    v
 }
 
 fn random_box_gains<const P: usize>(state: &mut u64, bounds: &[[f64; 2]; 4]) -> Gains<P> {

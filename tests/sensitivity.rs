@@ -6,33 +6,19 @@ use nalgebra::SVector;
 use obsloop::cost::scenario_evaluator;
 use obsloop::gains::Gains;
 use obsloop::ode::Tolerances;
+use obsloop::rng::SplitMix64;
 use obsloop::scenario::{Fixed, Scenario};
 use obsloop::sensitivity::{gradient, scenario_sensitivity};
-
-/// splitmix64: a deterministic stream of uniform numbers in [0, 1).
-struct Rng(u64);
-impl Rng {
-    fn next(&mut self) -> f64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn range(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.next()
-    }
-}
 
 fn fixed<const N: usize, const P: usize, const M: usize>(name: &str) -> Fixed<N, P, M> {
     Fixed::new(&Scenario::load(name).unwrap()).unwrap()
 }
 
 /// Random gains strictly inside the valid set, far enough from its bounds for the stencil.
-fn random_gains<const P: usize>(rng: &mut Rng) -> [[f64; P]; 4] {
+fn random_gains<const P: usize>(rng: &mut SplitMix64) -> [[f64; P]; 4] {
     let ranges = [(0.1, 1.0), (0.5, 5.0), (-3.0, 3.0), (0.1, 1.4)];
     let per_input: [[f64; 4]; P] =
-        std::array::from_fn(|_| ranges.map(|(lo, hi)| rng.range(lo, hi)));
+        std::array::from_fn(|_| ranges.map(|(lo, hi)| rng.uniform(lo, hi)));
     std::array::from_fn(|j| std::array::from_fn(|i| per_input[i][j]))
 }
 
@@ -76,12 +62,12 @@ fn compare<const P: usize>(ad: &[[f64; P]; 4], fd: &[[f64; P]; 4]) -> (f64, f64)
 
 fn check<const N: usize, const P: usize, const M: usize>(
     name: &str,
-    mut x0: impl FnMut(&mut Rng) -> SVector<f64, N>,
+    mut x0: impl FnMut(&mut SplitMix64) -> SVector<f64, N>,
     cases: usize,
     seed: u64,
 ) {
     let s = fixed::<N, P, M>(name);
-    let mut rng = Rng(seed);
+    let mut rng = SplitMix64(seed);
     let mut sens = scenario_sensitivity(&s);
     sens.tol = Tolerances::TIGHT;
     let mut worst = 0.0f64;
@@ -122,8 +108,8 @@ fn holonomic_gradient_matches_sixth_order_differences() {
     check::<2, 2, 1>(
         "holonomic",
         |r| {
-            let sign = if r.next() < 0.5 { -1.0 } else { 1.0 };
-            SVector::from([sign * r.range(2.0, 5.0), r.range(-5.0, 5.0)])
+            let sign = if r.next_f64() < 0.5 { -1.0 } else { 1.0 };
+            SVector::from([sign * r.uniform(2.0, 5.0), r.uniform(-5.0, 5.0)])
         },
         4,
         7,
@@ -135,7 +121,13 @@ fn consensus_gradient_matches_sixth_order_differences() {
     // x1 largest keeps x1 away from 0 along the closed loop, where the ratios are defined.
     check::<3, 1, 2>(
         "consensus",
-        |r| SVector::from([r.range(2.0, 3.0), r.range(0.5, 2.0), r.range(0.5, 2.0)]),
+        |r| {
+            SVector::from([
+                r.uniform(2.0, 3.0),
+                r.uniform(0.5, 2.0),
+                r.uniform(0.5, 2.0),
+            ])
+        },
         4,
         11,
     );
