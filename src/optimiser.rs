@@ -160,6 +160,10 @@ pub trait Solver {
     ) -> Result<Minimum, P::Error>;
 }
 
+fn max_abs(v: &[f64]) -> f64 {
+    v.iter().fold(0.0f64, |m, x| m.max(x.abs()))
+}
+
 /// Shared state of both solvers: the iterate, the arc search and the stopping tests.
 struct Search<'a, P: Problem> {
     p: &'a mut P,
@@ -263,6 +267,35 @@ impl<'a, P: Problem> Search<'a, P> {
         None
     }
 
+    /// `−∇f`, and a first trial step along it that is a unit move in the box's normalised
+    /// scale.
+    fn steepest(&self) -> (Vec<f64>, f64) {
+        let gmax = max_abs(&self.g);
+        let s0 = if gmax > 0.0 { 0.1 / gmax } else { 1.0 };
+        (self.g.iter().map(|v| -v).collect(), s0)
+    }
+
+    /// Reports iteration `it` after an accepted step; whether progress has stalled.
+    fn report(&self, it: usize, progress: &mut dyn FnMut(&Iterate)) -> bool {
+        progress(&Iterate {
+            iteration: it + 1,
+            f: self.f,
+            projected_gradient: self.pg(),
+        });
+        self.stalls >= 3
+    }
+
+    /// The result once every iteration has been used.
+    fn out_of_iterations(self) -> Minimum {
+        let t = if self.converged() {
+            Termination::Gradient
+        } else {
+            Termination::MaxIterations
+        };
+        let n = self.opts.max_iterations;
+        self.finish(n, t)
+    }
+
     fn finish(self, iterations: usize, termination: Termination) -> Minimum {
         let projected_gradient = self.pg();
         Minimum {
@@ -295,23 +328,16 @@ impl Solver for ProjectedGradient {
         progress: &mut dyn FnMut(&Iterate),
     ) -> Result<Minimum, P::Error> {
         let mut st = Search::start(p, bounds, x0, opts)?;
-        // First trial step: a unit move in the box's normalised scale.
-        let gmax = st.g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let mut s0 = if gmax > 0.0 { 0.1 / gmax } else { 1.0 };
+        let mut s0 = st.steepest().1;
         for it in 0..opts.max_iterations {
             if st.converged() {
                 return Ok(st.finish(it, Termination::Gradient));
             }
-            let d: Vec<f64> = st.g.iter().map(|v| -v).collect();
+            let (d, _) = st.steepest();
             let Some(step) = st.arc_search(&d, s0) else {
                 return Ok(st.finish(it, Termination::LineSearch));
             };
-            progress(&Iterate {
-                iteration: it + 1,
-                f: st.f,
-                projected_gradient: st.pg(),
-            });
-            if st.stalls >= 3 {
+            if st.report(it, progress) {
                 return Ok(st.finish(it + 1, Termination::NoProgress));
             }
             // Barzilai–Borwein: sᵀs / sᵀy, a curvature-scaled trial step for the next search.
@@ -323,13 +349,7 @@ impl Solver for ProjectedGradient {
                 (step.scale * 2.0).min(1e10)
             };
         }
-        let n = opts.max_iterations;
-        let t = if st.converged() {
-            Termination::Gradient
-        } else {
-            Termination::MaxIterations
-        };
-        Ok(st.finish(n, t))
+        Ok(st.out_of_iterations())
     }
 }
 
@@ -415,7 +435,7 @@ impl Solver for ProjectedBfgs {
         let mut st = Search::start(p, bounds, x0, opts)?;
         // Initial model: a steepest-descent step that moves at most a tenth of the box.
         let unit_model = |g: &[f64]| {
-            let gmax = g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let gmax = max_abs(g);
             DMatrix::<f64>::identity(dim, dim) * if gmax > 0.0 { gmax / 0.1 } else { 1.0 }
         };
         let mut b = unit_model(&st.g);
@@ -436,9 +456,8 @@ impl Solver for ProjectedBfgs {
                     // Model gone bad: restart from scaled steepest descent.
                     b = unit_model(&st.g);
                     first = true;
-                    let gmax = st.g.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-                    let d: Vec<f64> = st.g.iter().map(|v| -v).collect();
-                    match st.arc_search(&d, if gmax > 0.0 { 0.1 / gmax } else { 1.0 }) {
+                    let (d, s0) = st.steepest();
+                    match st.arc_search(&d, s0) {
                         Some(s) => s,
                         None => return Ok(st.finish(it, Termination::LineSearch)),
                     }
@@ -446,22 +465,11 @@ impl Solver for ProjectedBfgs {
             };
             Self::update(&mut b, &step, first);
             first = false;
-            progress(&Iterate {
-                iteration: it + 1,
-                f: st.f,
-                projected_gradient: st.pg(),
-            });
-            if st.stalls >= 3 {
+            if st.report(it, progress) {
                 return Ok(st.finish(it + 1, Termination::NoProgress));
             }
         }
-        let n = opts.max_iterations;
-        let t = if st.converged() {
-            Termination::Gradient
-        } else {
-            Termination::MaxIterations
-        };
-        Ok(st.finish(n, t))
+        Ok(st.out_of_iterations())
     }
 }
 
