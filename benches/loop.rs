@@ -250,7 +250,7 @@ fn raw_hop(run: &str) -> Value {
     last.h.flags = FLAG_LAST;
     let _ = ping.send_copy(last);
     let _ = child.wait();
-    remove_prefix(run);
+    obsloop::transport::remove_run_files(std::path::Path::new("/dev/shm"), run);
     unpin();
     hist.summary_us()
 }
@@ -290,19 +290,6 @@ fn hop_echo(run: &str) {
             pong.send_copy(m).expect("send");
         }
         std::hint::spin_loop();
-    }
-}
-
-fn remove_prefix(run: &str) {
-    let prefix = obsloop::transport::resource_prefix(run);
-    for e in std::fs::read_dir("/dev/shm")
-        .into_iter()
-        .flatten()
-        .flatten()
-    {
-        if e.file_name().to_string_lossy().starts_with(&prefix) {
-            let _ = std::fs::remove_file(e.path());
-        }
     }
 }
 

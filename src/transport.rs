@@ -503,21 +503,25 @@ pub fn runs_in(shm_dir: &std::path::Path) -> Vec<String> {
 /// A run whose shared memory changed this recently may still be starting its first node.
 const STARTING_UP: std::time::Duration = std::time::Duration::from_secs(10);
 
-/// Whether any of the run's files under `shm_dir` was modified within `age`.
-fn touched_within(shm_dir: &std::path::Path, run_id: &str, age: std::time::Duration) -> bool {
+/// The run's files under `shm_dir` (none if it cannot be read).
+fn run_files(shm_dir: &std::path::Path, run_id: &str) -> impl Iterator<Item = std::fs::DirEntry> {
     let prefix = resource_prefix(run_id);
     std::fs::read_dir(shm_dir)
         .into_iter()
         .flatten()
         .flatten()
-        .any(|e| {
-            e.file_name().to_string_lossy().starts_with(&prefix)
-                && e.metadata()
-                    .and_then(|m| m.modified())
-                    .ok()
-                    .and_then(|t| t.elapsed().ok())
-                    .is_none_or(|d| d < age)
-        })
+        .filter(move |e| e.file_name().to_string_lossy().starts_with(&prefix))
+}
+
+/// Whether any of the run's files under `shm_dir` was modified within `age`.
+fn touched_within(shm_dir: &std::path::Path, run_id: &str, age: std::time::Duration) -> bool {
+    run_files(shm_dir, run_id).any(|e| {
+        e.metadata()
+            .and_then(|m| m.modified())
+            .ok()
+            .and_then(|t| t.elapsed().ok())
+            .is_none_or(|d| d < age)
+    })
 }
 
 /// Clears what crashed runs left: for every run in `/dev/shm` with no live node, dead nodes'
@@ -543,15 +547,18 @@ pub fn clear_crashed_runs() -> Vec<String> {
 /// Removes the iceoryx2 management segment of a run whose processes have all exited (iceoryx2
 /// keeps one per resource prefix for good; ours names the run).
 pub fn remove_run_segments(shm_dir: &std::path::Path, run_id: &str) {
-    let prefix = resource_prefix(run_id);
-    let Ok(dir) = std::fs::read_dir(shm_dir) else {
-        return;
-    };
-    for e in dir.flatten() {
-        let name = e.file_name().to_string_lossy().into_owned();
-        if name.starts_with(&prefix) && name.ends_with(".global_mgmt") {
+    for e in run_files(shm_dir, run_id) {
+        if e.file_name().to_string_lossy().ends_with(".global_mgmt") {
             let _ = std::fs::remove_file(e.path());
         }
+    }
+}
+
+/// Removes every file of a run that only this process used and whose nodes are gone (tests and
+/// benchmarks that run iceoryx2 in-process).
+pub fn remove_run_files(shm_dir: &std::path::Path, run_id: &str) {
+    for e in run_files(shm_dir, run_id) {
+        let _ = std::fs::remove_file(e.path());
     }
 }
 

@@ -186,16 +186,7 @@ fn main() {
         .with_dims(Body(id.clone()))
         .unwrap();
     // The node is gone; iceoryx2's per-prefix management segment would stay for good.
-    let prefix = obsloop::transport::resource_prefix(&id);
-    for e in std::fs::read_dir("/dev/shm")
-        .into_iter()
-        .flatten()
-        .flatten()
-    {
-        if e.file_name().to_string_lossy().starts_with(&prefix) {
-            let _ = std::fs::remove_file(e.path());
-        }
-    }
+    obsloop::transport::remove_run_files(std::path::Path::new("/dev/shm"), &id);
     println!(
         "controller_alloc: 10000 ticks (receive, gains, compute, publish), zero allocations: ok"
     );

@@ -369,14 +369,7 @@ struct Cleanup {
 
 impl Drop for Cleanup {
     fn drop(&mut self) {
-        let shm = std::path::Path::new("/dev/shm");
-        obsloop::transport::remove_run_segments(shm, &self.run_id);
-        let prefix = obsloop::transport::resource_prefix(&self.run_id);
-        for e in std::fs::read_dir(shm).into_iter().flatten().flatten() {
-            if e.file_name().to_string_lossy().starts_with(&prefix) {
-                let _ = std::fs::remove_file(e.path());
-            }
-        }
+        obsloop::transport::remove_run_files(std::path::Path::new("/dev/shm"), &self.run_id);
         let _ = std::fs::remove_dir_all(&self.out);
     }
 }
