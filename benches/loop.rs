@@ -26,7 +26,7 @@ use obsloop::scenario::{Fixed, Scenario, WithDims};
 use obsloop::sim::Stages;
 use obsloop::stage::Stage;
 use obsloop::transport::{
-    ControlMsg, EstimateMsg, FLAG_LAST, Header, MeasurementMsg, StateMsg, Topic, open_topic,
+    ControlMsg, EstimateMsg, FLAG_LAST, MeasurementMsg, StateMsg, Topic, open_topic,
 };
 use serde_json::{Value, json};
 
@@ -395,19 +395,7 @@ impl WithDims for UdsPlant {
                 misses += 1;
             }
             plant.step(&u, &mut x);
-            let mut m = StateMsg {
-                h: Header {
-                    seq: k,
-                    t_tick_ns: tk,
-                    t_sample_ns: now_ns(),
-                    period_ns: period,
-                    flags: if k + 1 == ticks { FLAG_LAST } else { 0 },
-                    ..Header::default()
-                },
-                ..StateMsg::default()
-            };
-            m.x.set(&x);
-            m.u_applied.set(&u);
+            let mut m = StateMsg::for_tick(k, ticks, (tk, now_ns(), period), &x, &u);
             m.h.t_pub_ns = now_ns();
             let _ = self.sock.send_to(bytes(&m), &sensor);
         }

@@ -19,8 +19,7 @@ use obsloop::fault::Watchdog;
 use obsloop::scenario::{Fixed, WaitStrategy};
 use obsloop::stage::Stage;
 use obsloop::transport::{
-    ControlMsg, EstimateMsg, FLAG_LAST, Header, MAX_DIM, MeasurementMsg, StateMsg, Topic,
-    open_event, open_topic,
+    ControlMsg, EstimateMsg, MAX_DIM, MeasurementMsg, StateMsg, Topic, open_event, open_topic,
 };
 use serde_json::json;
 
@@ -187,19 +186,7 @@ impl common::Service for Plant {
                 u
             };
             plant.step(&u_applied, &mut x);
-            let mut msg = StateMsg {
-                h: Header {
-                    seq: k,
-                    t_tick_ns: tk,
-                    t_sample_ns: now_ns(),
-                    period_ns: period,
-                    flags: if k + 1 == s.ticks { FLAG_LAST } else { 0 },
-                    ..Header::default()
-                },
-                ..StateMsg::default()
-            };
-            msg.x.set(&x);
-            msg.u_applied.set(&u_applied);
+            let mut msg = StateMsg::for_tick(k, s.ticks, (tk, now_ns(), period), &x, &u_applied);
             msg.h.t_pub_ns = now_ns();
             publ.loan_uninit()
                 .map_err(failed("loan state"))?

@@ -166,6 +166,33 @@ impl Header {
     }
 }
 
+impl StateMsg {
+    /// The plant's message for tick `seq` of `ticks`, due at `t_tick_ns` and sampled at
+    /// `t_sample_ns` (`t_pub_ns` is the publisher's to set).
+    pub fn for_tick<const N: usize, const P: usize>(
+        seq: u64,
+        ticks: u64,
+        (t_tick_ns, t_sample_ns, period_ns): (u64, u64, u64),
+        x: &nalgebra::SVector<f64, N>,
+        u_applied: &nalgebra::SVector<f64, P>,
+    ) -> Self {
+        let mut m = Self {
+            h: Header {
+                seq,
+                t_tick_ns,
+                t_sample_ns,
+                period_ns,
+                flags: if seq + 1 == ticks { FLAG_LAST } else { 0 },
+                ..Header::default()
+            },
+            ..Self::default()
+        };
+        m.x.set(x);
+        m.u_applied.set(u_applied);
+        m
+    }
+}
+
 /// Plant → sensor: the true state `x_k` and the control applied over `[t_{k−1}, t_k]`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
