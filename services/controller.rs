@@ -80,10 +80,10 @@ impl common::Service for Controller {
         let extra = common::telemetry::merged(
             rss.json(),
             json!({
-                "received": tick.processed + tick.stale_estimates + tick.bad_estimates,
+                "received": tick.seq.received,
                 "published": tick.processed,
-                "gaps": tick.lost,
-                "out_of_order": tick.out_of_order,
+                "gaps": tick.seq.lost,
+                "out_of_order": tick.seq.out_of_order,
                 "bad_estimates": tick.bad_estimates,
                 "stale_estimates": tick.stale_estimates,
                 "stale_episodes": tick.watch.episodes,

@@ -168,7 +168,7 @@ impl WithDims for Body {
             [(1, 100), (2, 5200)]
         );
         assert_eq!(tick.rejected, 1);
-        assert_eq!(tick.lost, 0);
+        assert_eq!(tick.seq.lost, 0);
         assert_eq!(
             allocs_per_phase[1],
             ("measured", 0),

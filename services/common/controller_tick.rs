@@ -32,6 +32,7 @@ use obsloop::transport::{
 
 use super::args::{ServiceError, failed};
 use super::clock::now_ns;
+use super::relay::SeqCheck;
 use super::schedule::Schedule;
 use super::telemetry::Hist;
 
@@ -60,7 +61,6 @@ pub struct ControllerTick<const N: usize, const P: usize> {
     max_seen: u64,
     /// An accepted set not yet used: (version, its publish time).
     pending: Option<(u64, u64)>,
-    expected: Option<u64>,
     u: SVector<f64, P>,
     /// Estimate publish → control publish.
     pub delay: Hist,
@@ -68,8 +68,8 @@ pub struct ControllerTick<const N: usize, const P: usize> {
     pub swap: Hist,
     pub swaps: heapless::Vec<SwapRecord, MAX_SWAPS>,
     pub rejected: u64,
-    pub lost: u64,
-    pub out_of_order: u64,
+    /// Estimates received: gaps, steps back and count.
+    pub seq: SeqCheck,
     pub bad_estimates: u64,
     /// Estimates not acted on because they were stale on arrival.
     pub stale_estimates: u64,
@@ -163,14 +163,12 @@ impl<const N: usize, const P: usize> ControllerTick<N, P> {
             version: 0,
             max_seen: 0,
             pending: None,
-            expected: None,
             u: SVector::zeros(),
             delay: Hist::new("controller"),
             swap: Hist::new("swap"),
             swaps: heapless::Vec::new(),
             rejected: 0,
-            lost: 0,
-            out_of_order: 0,
+            seq: SeqCheck::default(),
             bad_estimates: 0,
             stale_estimates: 0,
             processed: 0,
@@ -231,12 +229,7 @@ impl<const N: usize, const P: usize> ControllerTick<N, P> {
     #[inline]
     fn on_estimate(&mut self, est: &EstimateMsg) -> Result<bool, ServiceError> {
         let seq = est.h.seq;
-        match self.expected {
-            Some(e) if seq > e => self.lost += seq - e,
-            Some(e) if seq < e => self.out_of_order += 1,
-            _ => {}
-        }
-        self.expected = Some(seq.max(self.expected.unwrap_or(0)) + 1);
+        self.seq.see(seq);
         if est.h.is_last() {
             self.finished = true;
         }
