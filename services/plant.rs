@@ -159,7 +159,6 @@ impl common::Service for Plant {
             json!({"t0_ns": t0, "period_ns": period, "ticks": s.ticks}),
         )
         .map_err(|e| ServiceError::Failed(format!("write ready file: {e}")))?;
-        let mut published = 0u64;
         let mut ticks_done = 0;
         for k in 0..s.ticks {
             if stop_requested() {
@@ -193,7 +192,6 @@ impl common::Service for Plant {
                 .write_payload(msg)
                 .send()
                 .map_err(failed("send state"))?;
-            published += 1;
             if let Some(n) = &notifier {
                 let _ = n.notify();
             }
@@ -256,7 +254,8 @@ impl common::Service for Plant {
                 "gaps": seq.lost,
                 "out_of_order": seq.out_of_order,
                 "received": seq.received,
-                "published": published,
+                // Every tick publishes its state once (a failed send ends the process).
+                "published": ticks_done,
                 "stale_controls": stale_controls,
                 "zero_input_ticks": zero_input_ticks,
                 "stale_episodes": watch.episodes,
