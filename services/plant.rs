@@ -260,8 +260,6 @@ impl common::Service for Plant {
                 "zero_input_ticks": zero_input_ticks,
                 "stale_episodes": watch.episodes,
                 "faults": common::telemetry::faults_json("control", &watch),
-                "t0_ns": t0,
-                "period_ns": period,
                 "last_control_received": got_last,
                 "gain_version_final": gain_version,
                 "gain_version_changes": version_changes.iter().map(|(v, t)| json!({"version": v, "tick": t})).collect::<Vec<_>>(),

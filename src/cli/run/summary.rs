@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use obsloop::fault::FaultKind;
+use obsloop::fault::{FaultKind, TickClock};
 use serde_json::{Value, json};
 
 use super::{CliError, HISTOGRAMS, LOOP_PROCESSES, PROCESSES, Plan};
@@ -54,6 +54,15 @@ pub fn ready_lines(dir: &Path, name: &str) -> Vec<Value> {
         .lines()
         .filter_map(|l| serde_json::from_str(l).ok())
         .collect()
+}
+
+/// The plant's tick grid, from the first line of its ready file (written before tick 0).
+pub fn plant_clock(dir: &Path) -> Option<TickClock> {
+    let first = ready_lines(dir, "plant").into_iter().next()?;
+    Some(TickClock {
+        t0_ns: first["t0_ns"].as_u64()?,
+        period_ns: first["period_ns"].as_u64().filter(|&p| p > 0)?,
+    })
 }
 
 /// Removes what an earlier run left in the same directory (telemetry, ready files), so this
@@ -178,14 +187,8 @@ pub fn summarise(
         .sum();
     let ticks = u(&plant["ticks"]);
     let misses = u(&plant["deadline_misses"]);
-    let (t0, period) = (plant["t0_ns"].as_u64(), plant["period_ns"].as_u64());
-    let first_ready = ready_lines(&plan.out, "plant").into_iter().next();
-    let t0 = t0.or_else(|| first_ready.as_ref()?["t0_ns"].as_u64());
-    let period = period.or_else(|| first_ready.as_ref()?["period_ns"].as_u64());
-    let tick_of = move |t_ns: u64| -> Option<u64> {
-        let (t0, p) = (t0?, period?);
-        (p > 0).then(|| t_ns.saturating_sub(t0) / p)
-    };
+    let clock = plant_clock(&plan.out);
+    let tick_of = move |t_ns: u64| clock.map(|c| c.tick_at(t_ns));
     let faults = all_faults(&t, launcher_faults, &tick_of);
     let plant_faults: Vec<Value> = plant["faults"].as_array().cloned().unwrap_or_default();
     let recoveries = recoveries(&plan.out, launcher_faults, &plant_faults, &tick_of);

@@ -128,14 +128,6 @@ fn describe(st: &ExitStatus) -> String {
     }
 }
 
-/// The plant's tick at `t_ns`, once it has announced its schedule.
-fn tick_at(plan: &Plan, t_ns: u64) -> Option<u64> {
-    let ready = super::summary::ready_lines(&plan.out, "plant");
-    let first = ready.first()?;
-    let (t0, period) = (first["t0_ns"].as_u64()?, first["period_ns"].as_u64()?);
-    (period > 0).then(|| t_ns.saturating_sub(t0) / period)
-}
-
 /// Runs the loop and returns the JSON summary (also written to `<run dir>/summary.json`).
 pub fn launch(plan: &Plan) -> Result<Value, CliError> {
     let mut plan = plan.clone();
@@ -220,7 +212,8 @@ pub fn launch(plan: &Plan) -> Result<Value, CliError> {
                 });
                 eprintln!(
                     "obsloop run: {name} (pid {pid}) died ({how}) at tick {}",
-                    tick_at(&plan, t_ns).map_or("-".into(), |t| t.to_string())
+                    super::summary::plant_clock(&plan.out)
+                        .map_or("-".into(), |c| c.tick_at(t_ns).to_string())
                 );
                 let plant_running = procs.iter().any(|q| q.name == "plant" && q.exit.is_none());
                 if name == "plant" {
