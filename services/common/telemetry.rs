@@ -62,9 +62,6 @@ pub fn write_report(
     extra: Value,
 ) -> std::io::Result<()> {
     let elapsed = started.elapsed().unwrap_or_default();
-    let base = started
-        .duration_since(SystemTime::UNIX_EPOCH)
-        .unwrap_or_default();
     let mut buf = Vec::new();
     {
         let mut ser = V2Serializer::new();
@@ -82,16 +79,13 @@ pub fn write_report(
                 .map_err(|e| std::io::Error::other(format!("{e:?}")))?;
         }
     }
-    let _ = base;
     std::fs::write(dir.join(format!("{name}.hlog")), buf)?;
-    let mut obj = json!({
+    let obj = json!({
         "name": name,
         "pid": std::process::id(),
         "histograms": hists.iter().map(|h| (h.name.to_string(), h.summary_us())).collect::<serde_json::Map<_, _>>(),
     });
-    if let (Value::Object(o), Value::Object(e)) = (&mut obj, extra) {
-        o.extend(e);
-    }
+    let obj = merged(obj, extra);
     let mut f = std::fs::File::create(dir.join(format!("{name}.json")))?;
     f.write_all(
         serde_json::to_string_pretty(&obj)
@@ -199,10 +193,10 @@ impl LoopRss {
 /// Appends `{"pid", "t_ns", ...extra}` to `<dir>/<name>.ready`: this instance has its ports
 /// open. One line per start, so the launcher (and tests) can tell a restarted instance's.
 pub fn announce_ready(dir: &Path, name: &str, extra: Value) -> std::io::Result<()> {
-    let mut obj = json!({"pid": std::process::id(), "t_ns": super::clock::now_ns()});
-    if let (Value::Object(o), Value::Object(e)) = (&mut obj, extra) {
-        o.extend(e);
-    }
+    let obj = merged(
+        json!({"pid": std::process::id(), "t_ns": super::clock::now_ns()}),
+        extra,
+    );
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
