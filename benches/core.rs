@@ -9,10 +9,11 @@ use nalgebra::SVector;
 use obsloop::controller::tv_opt_ctrl;
 use obsloop::cost::scenario_evaluator;
 use obsloop::gains::Gains;
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 
 fn bench(c: &mut Criterion) {
-    let h: Fixed<2, 2, 1> = Fixed::new(&Scenario::load("holonomic").unwrap()).unwrap();
+    let h: SizedScenario<2, 2, 1> =
+        SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap();
     let g = Gains::new([[1.0, 0.2], [0.5, 0.5], [1.5, 0.3], [1.5, 0.0]]).unwrap();
     let x = SVector::<f64, 2>::new(4.0, 3.5);
     c.bench_function("u(x) holonomic", |b| {
@@ -22,7 +23,8 @@ fn bench(c: &mut Criterion) {
     c.bench_function("J+Gramian holonomic (DOP853, default tol)", |b| {
         b.iter(|| ev.evaluate(black_box(&g)).unwrap().j)
     });
-    let cs: Fixed<3, 1, 2> = Fixed::new(&Scenario::load("consensus").unwrap()).unwrap();
+    let cs: SizedScenario<3, 1, 2> =
+        SizedScenario::new(&Scenario::load("consensus").unwrap()).unwrap();
     let gc = Gains::new([[0.7], [1.0], [2.0], [0.3]]).unwrap();
     let mut evc = scenario_evaluator(&cs);
     c.bench_function("J+Gramian consensus (DOP853, default tol)", |b| {

@@ -7,12 +7,13 @@ use nalgebra::SVector;
 use obsloop::ekf::{Ekf, EkfInput, Estimate};
 use obsloop::gains::Gains;
 use obsloop::measurement::Model;
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sim::Stages;
 use obsloop::stage::Stage;
 
 fn ekf_step(c: &mut Criterion) {
-    let s: Fixed<2, 2, 1> = Fixed::new(&Scenario::load("holonomic").unwrap()).unwrap();
+    let s: SizedScenario<2, 2, 1> =
+        SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap();
     let mut ekf: Ekf<2, 2, 1, Model<2, 1>> = Stages::new(&s, Gains::LQR, s.x0, 1).ekf;
     // Alternating controls keep the state oscillating in a well-conditioned region however many
     // iterations criterion runs.

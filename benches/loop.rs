@@ -22,7 +22,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use nalgebra::SVector;
-use obsloop::scenario::{Fixed, Scenario, WithDims};
+use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 use obsloop::sim::Stages;
 use obsloop::stage::Stage;
 use obsloop::transport::{
@@ -347,10 +347,10 @@ fn uds_pipeline(rate: f64, duration: f64, tag: &str) -> Value {
     v
 }
 
-fn stages<const N: usize, const P: usize, const M: usize>(
-    f: &Fixed<N, P, M>,
+fn stages<const N: usize, const NU: usize, const M: usize>(
+    f: &SizedScenario<N, NU, M>,
     rate: f64,
-) -> Stages<N, P, M> {
+) -> Stages<N, NU, M> {
     let mut f = f.clone();
     f.ekf.sample_period = 1.0 / rate;
     Stages::new(&f, f.gains, f.x0, 1)
@@ -365,7 +365,10 @@ struct UdsPlant {
 
 impl WithDims for UdsPlant {
     type Output = Value;
-    fn run<const N: usize, const P: usize, const M: usize>(self, f: &Fixed<N, P, M>) -> Value {
+    fn run<const N: usize, const NU: usize, const M: usize>(
+        self,
+        f: &SizedScenario<N, NU, M>,
+    ) -> Value {
         let period = (1e9 / self.rate) as u64;
         let ticks = (self.duration * self.rate) as u64;
         let mut plant = stages(f, self.rate).plant;
@@ -375,7 +378,7 @@ impl WithDims for UdsPlant {
         let mut wake = Hist::new("wake");
         let (mut misses, mut buf) = (0u64, [0u8; 512]);
         let mut x = SVector::<f64, N>::zeros();
-        let mut u = SVector::<f64, P>::zeros();
+        let mut u = SVector::<f64, NU>::zeros();
         let t0 = now_ns() + 50_000_000;
         for k in 0..ticks {
             let tk = t0 + k * period;
@@ -386,7 +389,7 @@ impl WithDims for UdsPlant {
                 if let Some(c) = from_bytes::<ControlMsg>(&buf[..n]) {
                     e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
                     if c.h.seq < k {
-                        u = c.u.get::<P>().unwrap_or(u);
+                        u = c.u.get::<NU>().unwrap_or(u);
                     }
                     got |= c.h.seq + 1 == k;
                 }
@@ -425,7 +428,7 @@ struct UdsStage {
 
 impl WithDims for UdsStage {
     type Output = ();
-    fn run<const N: usize, const P: usize, const M: usize>(self, f: &Fixed<N, P, M>) {
+    fn run<const N: usize, const NU: usize, const M: usize>(self, f: &SizedScenario<N, NU, M>) {
         let (me, next) = match self.role.as_str() {
             "uds-sensor" => ("sensor", "ekf"),
             "uds-ekf" => ("ekf", "controller"),
@@ -437,7 +440,7 @@ impl WithDims for UdsStage {
         let mut st = stages(f, 1000.0);
         let mut reading = obsloop::sensor::Reading::<M>::default();
         let mut est = obsloop::ekf::Estimate::<N, M>::default();
-        let mut u = SVector::<f64, P>::zeros();
+        let mut u = SVector::<f64, NU>::zeros();
         let mut buf = [0u8; 512];
         loop {
             let Ok(n) = s.recv(&mut buf) else { return };
@@ -464,10 +467,10 @@ impl WithDims for UdsStage {
                     let Some(m) = from_bytes::<MeasurementMsg>(&buf[..n]) else {
                         continue;
                     };
-                    let input = obsloop::ekf::EkfInput::<P, M> {
+                    let input = obsloop::ekf::EkfInput::<NU, M> {
                         y: m.y.get::<M>().unwrap_or_else(SVector::zeros),
                         valid: true,
-                        u: m.u_applied.get::<P>().unwrap_or_else(SVector::zeros),
+                        u: m.u_applied.get::<NU>().unwrap_or_else(SVector::zeros),
                     };
                     st.ekf.step(&input, &mut est);
                     let mut o = EstimateMsg {

@@ -9,17 +9,20 @@ use criterion::{Criterion, criterion_group, criterion_main};
 
 use obsloop::cost::scenario_evaluator;
 use obsloop::optimiser::{SynthesisOptions, optimise_scenario};
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sensitivity::scenario_sensitivity;
 
-fn scenario<const N: usize, const P: usize, const M: usize>(name: &str) -> Fixed<N, P, M> {
-    let mut s: Fixed<N, P, M> = Fixed::new(&Scenario::load(name).unwrap()).unwrap();
+fn scenario<const N: usize, const NU: usize, const M: usize>(
+    name: &str,
+) -> SizedScenario<N, NU, M> {
+    let mut s: SizedScenario<N, NU, M> =
+        SizedScenario::new(&Scenario::load(name).unwrap()).unwrap();
     s.optimiser.restarts = 0;
     s
 }
 
-fn bench_one<const N: usize, const P: usize, const M: usize>(c: &mut Criterion, name: &str) {
-    let s = scenario::<N, P, M>(name);
+fn bench_one<const N: usize, const NU: usize, const M: usize>(c: &mut Criterion, name: &str) {
+    let s = scenario::<N, NU, M>(name);
     let g = s.start_gains();
     let mut ev = scenario_evaluator(&s);
     c.bench_function(&format!("J {name}"), |b| {

@@ -7,7 +7,7 @@ mod common;
 use std::process::ExitCode;
 use std::time::SystemTime;
 
-use obsloop::scenario::{Fixed, WaitStrategy};
+use obsloop::scenario::{SizedScenario, WaitStrategy};
 use obsloop::transport::Topic;
 use serde_json::json;
 
@@ -26,9 +26,9 @@ struct Controller;
 impl common::Service for Controller {
     const NAME: &'static str = "controller";
 
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         s: &Settings,
-        f: &Fixed<N, P, M>,
+        f: &SizedScenario<N, NU, M>,
     ) -> Result<(), ServiceError> {
         let started = SystemTime::now();
         let placement = common::stage::place(Role::Controller, s);

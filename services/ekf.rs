@@ -7,7 +7,7 @@ mod common;
 use std::process::ExitCode;
 use std::time::SystemTime;
 
-use obsloop::scenario::Fixed;
+use obsloop::scenario::SizedScenario;
 use obsloop::transport::{MeasurementMsg, Topic};
 use serde_json::json;
 
@@ -24,9 +24,9 @@ struct Ekf;
 impl common::Service for Ekf {
     const NAME: &'static str = "ekf";
 
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         s: &Settings,
-        f: &Fixed<N, P, M>,
+        f: &SizedScenario<N, NU, M>,
     ) -> Result<(), ServiceError> {
         let started = SystemTime::now();
         let placement = common::stage::place(Role::Ekf, s);

@@ -10,7 +10,7 @@ use std::time::SystemTime;
 
 use iceoryx2::port::update_connections::UpdateConnections;
 use obsloop::gains::Gains;
-use obsloop::scenario::Fixed;
+use obsloop::scenario::SizedScenario;
 use obsloop::transport::{
     GainsMsg, STATUS_IN_EFFECT, STATUS_PENDING, Topic, open_topic, read_gain_status,
 };
@@ -28,9 +28,9 @@ fn main() -> ExitCode {
 /// scenario's `[optimiser]` start and box (offline: this process is not part of the loop). If
 /// the optimisation fails, the `[optimiser] start` gains are published instead and the reason
 /// is reported.
-fn optimise<const N: usize, const P: usize, const M: usize>(
-    f: &Fixed<N, P, M>,
-) -> (Gains<P>, String) {
+fn optimise<const N: usize, const NU: usize, const M: usize>(
+    f: &SizedScenario<N, NU, M>,
+) -> (Gains<NU>, String) {
     let opts = obsloop::optimiser::SynthesisOptions::default();
     match obsloop::optimiser::optimise_scenario(f, &opts, &mut |_| {}) {
         Ok(syn) => (
@@ -68,9 +68,9 @@ impl common::Service for Optimiser {
         Ok(())
     }
 
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         s: &Settings,
-        f: &Fixed<N, P, M>,
+        f: &SizedScenario<N, NU, M>,
     ) -> Result<(), ServiceError> {
         let started = SystemTime::now();
         let node = common::node::create(s.run_id(), "optimiser")?;

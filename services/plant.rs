@@ -16,7 +16,7 @@ use std::time::SystemTime;
 use iceoryx2::prelude::*;
 use nalgebra::SVector;
 use obsloop::fault::Watchdog;
-use obsloop::scenario::{Fixed, WaitStrategy};
+use obsloop::scenario::{SizedScenario, WaitStrategy};
 use obsloop::stage::Stage;
 use obsloop::transport::{
     ControlMsg, EstimateMsg, MAX_DIM, MeasurementMsg, StateMsg, Topic, open_event, open_topic,
@@ -46,9 +46,9 @@ struct Plant;
 impl common::Service for Plant {
     const NAME: &'static str = "plant";
 
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         s: &Settings,
-        f: &Fixed<N, P, M>,
+        f: &SizedScenario<N, NU, M>,
     ) -> Result<(), ServiceError> {
         let started = SystemTime::now();
         let placement = common::stage::place(Role::Plant, s);
@@ -111,7 +111,7 @@ impl common::Service for Plant {
         let (mut misses, mut late, mut gain_version) = (0u64, 0u64, 0u64);
         let mut version_changes: Vec<(u64, u64)> = Vec::with_capacity(64);
         let mut x = SVector::<f64, N>::zeros();
-        let mut u = SVector::<f64, P>::zeros();
+        let mut u = SVector::<f64, NU>::zeros();
         let mut applied_seq: Option<u64> = None;
         let (mut zero_input_ticks, mut stale_controls) = (0u64, 0u64);
         let mut watch = Watchdog::new(s.scenario.runtime.stale_after);
@@ -119,7 +119,7 @@ impl common::Service for Plant {
         // A control is applied if it is the newest for a past tick and not stale itself.
         let mut on_control = |c: &ControlMsg,
                               k: u64,
-                              u: &mut SVector<f64, P>,
+                              u: &mut SVector<f64, NU>,
                               gv: &mut u64,
                               got: &mut bool,
                               watch: &mut Watchdog| {
@@ -129,7 +129,7 @@ impl common::Service for Plant {
                 if watch.is_stale(c.h.seq, k) {
                     stale_controls += 1;
                 } else {
-                    if let Some(v) = c.u.get::<P>() {
+                    if let Some(v) = c.u.get::<NU>() {
                         *u = v;
                     }
                     applied_seq = Some(c.h.seq);
@@ -201,8 +201,8 @@ impl common::Service for Plant {
                 row[0] = k as f64;
                 row[1] = (tk - t0) as f64 * 1e-9;
                 row[2..2 + N].copy_from_slice(x.as_slice());
-                row[2 + N..2 + N + P].copy_from_slice(u_applied.as_slice());
-                row[2 + N + P] = gain_version as f64;
+                row[2 + N..2 + N + NU].copy_from_slice(u_applied.as_slice());
+                row[2 + N + NU] = gain_version as f64;
                 series.push(row);
             }
             rss.see(k);
@@ -232,10 +232,10 @@ impl common::Service for Plant {
         rss.finish();
         let mut header = vec!["seq".to_string(), "t_s".to_string()];
         header.extend((0..N).map(|i| format!("x{i}")));
-        header.extend((0..P).map(|i| format!("u{i}")));
+        header.extend((0..NU).map(|i| format!("u{i}")));
         header.push("gain_version".into());
         series
-            .write_csv(&s.out.join("plant.csv"), &header, 3 + N + P)
+            .write_csv(&s.out.join("plant.csv"), &header, 3 + N + NU)
             .map_err(|e| ServiceError::Failed(format!("write plant.csv: {e}")))?;
         let tail: Vec<_> = tail
             .iter()

@@ -6,7 +6,7 @@ mod common;
 use std::process::ExitCode;
 use std::time::SystemTime;
 
-use obsloop::scenario::Fixed;
+use obsloop::scenario::SizedScenario;
 use obsloop::transport::{StateMsg, Topic};
 use serde_json::json;
 
@@ -23,9 +23,9 @@ struct Sensor;
 impl common::Service for Sensor {
     const NAME: &'static str = "sensor";
 
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         s: &Settings,
-        f: &Fixed<N, P, M>,
+        f: &SizedScenario<N, NU, M>,
     ) -> Result<(), ServiceError> {
         let started = SystemTime::now();
         let placement = common::stage::place(Role::Sensor, s);

@@ -11,8 +11,8 @@ use crate::system::Lqr;
 /// `S_ii(x) = k1_i · exp(−k2_i/‖x‖) · sin²(k3_i‖x‖ + k4_i)` (the diagonal of `S` in eq.
 /// `TV_opt_ctrl`), given `‖x‖ > 0`.
 #[inline]
-pub fn s_diag<T: Real, const P: usize>(k: &[[T; P]; 4], norm: T) -> [T; P] {
-    let mut s = [T::zero(); P];
+pub fn s_diag<T: Real, const NU: usize>(k: &[[T; NU]; 4], norm: T) -> [T; NU] {
+    let mut s = [T::zero(); NU];
     for (i, si) in s.iter_mut().enumerate() {
         let sn = (k[2][i] * norm + k[3][i]).sin();
         *si = k[0][i] * (-k[1][i] / norm).exp() * sn * sn;
@@ -35,24 +35,24 @@ pub fn norm<T: Real, const N: usize>(x: &SVector<T, N>) -> T {
 /// At `x = 0` the formula is `0·S(0)` with `S(0)` undefined (`k2/0`); the limit is 0 because
 /// `BᵀPx → 0` while `S` stays bounded by `k1`, so the origin returns 0 rather than NaN.
 #[inline]
-pub fn tv_opt_ctrl<T: Real, const N: usize, const P: usize>(
-    lqr: &Lqr<N, P>,
-    k: &[[T; P]; 4],
+pub fn tv_opt_ctrl<T: Real, const N: usize, const NU: usize>(
+    lqr: &Lqr<N, NU>,
+    k: &[[T; NU]; 4],
     x: &SVector<T, N>,
-) -> SVector<T, P> {
-    let mut u = SVector::<T, P>::zeros();
+) -> SVector<T, NU> {
+    let mut u = SVector::<T, NU>::zeros();
     let r = norm(x);
     if r.re() == 0.0 {
         return u;
     }
-    let mut v = [T::zero(); P];
+    let mut v = [T::zero(); NU];
     for (i, vi) in v.iter_mut().enumerate() {
         for j in 0..N {
             *vi += x[j] * lqr.bt_p[(i, j)];
         }
     }
     let s = s_diag(k, r);
-    for i in 0..P {
+    for i in 0..NU {
         let mut ui = v[i] * s[i];
         for (j, vj) in v.iter().enumerate() {
             ui += *vj * lqr.r_inv[(i, j)];
@@ -64,9 +64,9 @@ pub fn tv_opt_ctrl<T: Real, const N: usize, const P: usize>(
 
 /// The closed-loop vector field `ẋ = (A − B(R⁻¹ + S(x))BᵀP) x` (constraint of eq. `ModCost`).
 #[inline]
-pub fn closed_loop<T: Real, const N: usize, const P: usize>(
-    lqr: &Lqr<N, P>,
-    k: &[[T; P]; 4],
+pub fn closed_loop<T: Real, const N: usize, const NU: usize>(
+    lqr: &Lqr<N, NU>,
+    k: &[[T; NU]; 4],
     x: &SVector<T, N>,
 ) -> SVector<T, N> {
     let u = tv_opt_ctrl(lqr, k, x);
@@ -76,7 +76,7 @@ pub fn closed_loop<T: Real, const N: usize, const P: usize>(
         for j in 0..N {
             d += x[j] * lqr.a[(i, j)];
         }
-        for j in 0..P {
+        for j in 0..NU {
             d += u[j] * lqr.b[(i, j)];
         }
         dx[i] = d;
@@ -86,44 +86,44 @@ pub fn closed_loop<T: Real, const N: usize, const P: usize>(
 
 /// The controller stage: estimate in, control out, with gains that can be swapped between ticks.
 #[derive(Debug, Clone)]
-pub struct Controller<const N: usize, const P: usize> {
-    lqr: Lqr<N, P>,
-    gains: Gains<P>,
+pub struct Controller<const N: usize, const NU: usize> {
+    lqr: Lqr<N, NU>,
+    gains: Gains<NU>,
 }
 
-impl<const N: usize, const P: usize> Controller<N, P> {
-    pub fn new(lqr: Lqr<N, P>, gains: Gains<P>) -> Self {
+impl<const N: usize, const NU: usize> Controller<N, NU> {
+    pub fn new(lqr: Lqr<N, NU>, gains: Gains<NU>) -> Self {
         Self { lqr, gains }
     }
 
     /// O(1), allocation-free: a `Gains` is already validated, so a swap can never install a bad set.
     #[inline]
-    pub fn set_gains(&mut self, gains: Gains<P>) {
+    pub fn set_gains(&mut self, gains: Gains<NU>) {
         self.gains = gains;
     }
 
-    pub fn gains(&self) -> &Gains<P> {
+    pub fn gains(&self) -> &Gains<NU> {
         &self.gains
     }
 
-    pub fn lqr(&self) -> &Lqr<N, P> {
+    pub fn lqr(&self) -> &Lqr<N, NU> {
         &self.lqr
     }
 
     /// `u(x)` with the current gains.
     #[inline]
-    pub fn control(&self, x: &SVector<f64, N>) -> SVector<f64, P> {
+    pub fn control(&self, x: &SVector<f64, N>) -> SVector<f64, NU> {
         tv_opt_ctrl(&self.lqr, self.gains.as_array(), x)
     }
 }
 
-impl<const N: usize, const P: usize> Stage for Controller<N, P> {
+impl<const N: usize, const NU: usize> Stage for Controller<N, NU> {
     type Input = SVector<f64, N>;
-    type Output = SVector<f64, P>;
+    type Output = SVector<f64, NU>;
 
     /// A non-finite estimate yields zero control: the loop never actuates a NaN.
     #[inline]
-    fn step(&mut self, x_hat: &SVector<f64, N>, u: &mut SVector<f64, P>) {
+    fn step(&mut self, x_hat: &SVector<f64, N>, u: &mut SVector<f64, NU>) {
         if x_hat.iter().all(|v| v.is_finite()) {
             *u = self.control(x_hat);
         } else {
@@ -133,9 +133,9 @@ impl<const N: usize, const P: usize> Stage for Controller<N, P> {
 }
 
 /// `V̇(x) = 2xᵀP ẋ` for the closed loop, the quantity Proposition 1 proves negative.
-pub fn lyapunov_rate<const N: usize, const P: usize>(
-    lqr: &Lqr<N, P>,
-    gains: &Gains<P>,
+pub fn lyapunov_rate<const N: usize, const NU: usize>(
+    lqr: &Lqr<N, NU>,
+    gains: &Gains<NU>,
     x: &SVector<f64, N>,
 ) -> f64 {
     let dx = closed_loop(lqr, gains.as_array(), x);

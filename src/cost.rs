@@ -42,10 +42,10 @@ impl From<&crate::scenario::CostSettings> for CostWeights {
 
 /// Eq. `l1_l2_costs`, first line: `l1 = xᵀQx + uᵀRu`.
 #[inline]
-pub fn l1<T: Real, const N: usize, const P: usize>(
-    lqr: &Lqr<N, P>,
+pub fn l1<T: Real, const N: usize, const NU: usize>(
+    lqr: &Lqr<N, NU>,
     x: &SVector<T, N>,
-    u: &SVector<T, P>,
+    u: &SVector<T, NU>,
 ) -> T {
     quad(&lqr.q, x) + quad(&lqr.r, u)
 }
@@ -97,10 +97,10 @@ pub fn l2<T: Real, const N: usize, const M: usize>(
 /// SRS)BᵀPx`, so this is the paper's expression without forming the matrix (a test checks the
 /// identity).
 #[inline]
-pub fn gamma<T: Real, const N: usize, const P: usize, const M: usize>(
-    lqr: &Lqr<N, P>,
+pub fn gamma<T: Real, const N: usize, const NU: usize, const M: usize>(
+    lqr: &Lqr<N, NU>,
     model: &impl Measurement<N, M>,
-    k: &[[T; P]; 4],
+    k: &[[T; NU]; 4],
     w: &CostWeights,
     t: f64,
     x: &SVector<T, N>,
@@ -182,10 +182,10 @@ impl<T: Real, const N: usize> Trajectories<T, N> {
 /// `ẋ = (A − B(R⁻¹ + S(x))BᵀP)x`, and `ẋ_{n+1} = Γ` (eq. `NewVar`). Returns `(d/dt of the
 /// trajectories, Γ)`.
 #[inline]
-pub fn aug_state_eq<T: Real, const N: usize, const P: usize, const M: usize>(
-    lqr: &Lqr<N, P>,
+pub fn aug_state_eq<T: Real, const N: usize, const NU: usize, const M: usize>(
+    lqr: &Lqr<N, NU>,
     model: &impl Measurement<N, M>,
-    k: &[[T; P]; 4],
+    k: &[[T; NU]; 4],
     w: &CostWeights,
     t: f64,
     s: &Trajectories<T, N>,
@@ -298,11 +298,11 @@ impl MarginMonitor {
 
     /// Observes the state `y` (led by its [`Trajectories`]) at time `t` under gains `k`.
     #[inline]
-    pub(crate) fn observe<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>(
+    pub(crate) fn observe<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
         &mut self,
-        lqr: &Lqr<N, P>,
+        lqr: &Lqr<N, NU>,
         model: &H,
-        k: &[[f64; P]; 4],
+        k: &[[f64; NU]; 4],
         w: &CostWeights,
         t: f64,
         y: &[f64],
@@ -319,8 +319,8 @@ impl MarginMonitor {
 
 /// Integrates eqs. `AugStateEq` and `EmpObsGram` for one gain set; reusable across evaluations
 /// (the integrator's workspace is allocated once).
-pub struct CostEvaluator<'a, const N: usize, const P: usize, const M: usize, H> {
-    pub lqr: &'a Lqr<N, P>,
+pub struct CostEvaluator<'a, const N: usize, const NU: usize, const M: usize, H> {
+    pub lqr: &'a Lqr<N, NU>,
     pub model: &'a H,
     pub weights: CostWeights,
     pub x0: SVector<f64, N>,
@@ -335,15 +335,15 @@ const fn layout(n: usize) -> (usize, usize, usize) {
     (traj, traj + 1, traj + 1 + n * n)
 }
 
-struct AugOde<'a, const N: usize, const P: usize, const M: usize, H> {
-    lqr: &'a Lqr<N, P>,
+struct AugOde<'a, const N: usize, const NU: usize, const M: usize, H> {
+    lqr: &'a Lqr<N, NU>,
     model: &'a H,
-    k: [[f64; P]; 4],
+    k: [[f64; NU]; 4],
     w: CostWeights,
 }
 
-impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> OdeSystem
-    for AugOde<'_, N, P, M, H>
+impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> OdeSystem
+    for AugOde<'_, N, NU, M, H>
 {
     #[inline]
     fn rhs(&mut self, t: f64, y: &[f64], dy: &mut [f64]) {
@@ -357,11 +357,11 @@ impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> OdeSy
     }
 }
 
-impl<'a, const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
-    CostEvaluator<'a, N, P, M, H>
+impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
+    CostEvaluator<'a, N, NU, M, H>
 {
     pub fn new(
-        lqr: &'a Lqr<N, P>,
+        lqr: &'a Lqr<N, NU>,
         model: &'a H,
         weights: CostWeights,
         x0: SVector<f64, N>,
@@ -378,7 +378,7 @@ impl<'a, const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
     }
 
     /// `J`, the Gramian and the Theorem 1 margin for gain set `gains`.
-    pub fn evaluate(&mut self, gains: &Gains<P>) -> Result<Evaluation<N>, OdeError> {
+    pub fn evaluate(&mut self, gains: &Gains<NU>) -> Result<Evaluation<N>, OdeError> {
         let (traj, cost, total) = layout(N);
         let y = &mut self.y[..];
         y.fill(0.0);
@@ -403,8 +403,8 @@ impl<'a, const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
 }
 
 /// The evaluator for a scenario's system, measurement and `[cost]` settings.
-pub fn scenario_evaluator<const N: usize, const P: usize, const M: usize>(
-    s: &crate::scenario::Fixed<N, P, M>,
-) -> CostEvaluator<'_, N, P, M, crate::measurement::Model<N, M>> {
+pub fn scenario_evaluator<const N: usize, const NU: usize, const M: usize>(
+    s: &crate::scenario::SizedScenario<N, NU, M>,
+) -> CostEvaluator<'_, N, NU, M, crate::measurement::Model<N, M>> {
     CostEvaluator::new(&s.lqr, &s.model, CostWeights::from(&s.cost), s.x0)
 }

@@ -30,15 +30,15 @@ pub enum Skip {
 
 /// EKF stage input: the reading at sample `k` and the control applied over `[k−1, k]`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct EkfInput<const P: usize, const M: usize> {
+pub struct EkfInput<const NU: usize, const M: usize> {
     pub y: SVector<f64, M>,
     /// `false`: the sensor could not measure (the update is skipped).
     pub valid: bool,
     /// `u_{k−1}`; ignored on the first step (nothing has been applied yet).
-    pub u: SVector<f64, P>,
+    pub u: SVector<f64, NU>,
 }
 
-impl<const P: usize, const M: usize> Default for EkfInput<P, M> {
+impl<const NU: usize, const M: usize> Default for EkfInput<NU, M> {
     fn default() -> Self {
         Self {
             y: SVector::zeros(),
@@ -76,9 +76,9 @@ impl<const N: usize, const M: usize> Default for Estimate<N, M> {
 
 /// The filter. `H` is the measurement model (the scenario's [`Model`] by default).
 #[derive(Debug, Clone)]
-pub struct Ekf<const N: usize, const P: usize, const M: usize, H = Model<N, M>> {
+pub struct Ekf<const N: usize, const NU: usize, const M: usize, H = Model<N, M>> {
     model: H,
-    disc: Discrete<N, P>,
+    disc: Discrete<N, NU>,
     r: SMatrix<f64, M, M>,
     x: SVector<f64, N>,
     p: SMatrix<f64, N, N>,
@@ -95,14 +95,14 @@ fn symmetrise<const N: usize>(m: &SMatrix<f64, N, N>) -> SMatrix<f64, N, N> {
     (m + m.transpose()) * 0.5
 }
 
-impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> Ekf<N, P, M, H> {
+impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<N, NU, M, H> {
     /// `disc` is the loop period's discretisation (its `qd` is the filter's process noise),
     /// `noise_std` the measurement noise (`R = diag(noise_std²)`), `x_hat0, p0` the prior at
     /// the first sample (paper: `1.25·x0`, `I`). `p0` must be symmetric positive definite (the
     /// scenario validates it).
     pub fn new(
         model: H,
-        disc: Discrete<N, P>,
+        disc: Discrete<N, NU>,
         noise_std: &SVector<f64, M>,
         x_hat0: SVector<f64, N>,
         p0: SMatrix<f64, N, N>,
@@ -159,14 +159,14 @@ impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> Ekf<N
     pub fn model(&self) -> &H {
         &self.model
     }
-    pub fn discrete(&self) -> &Discrete<N, P> {
+    pub fn discrete(&self) -> &Discrete<N, NU> {
         &self.disc
     }
 
     /// Time update over one period with `u` held: `x̂⁻ = Ad x̂ + Bd u`, `P⁻ = Ad P Adᵀ + Qd`.
     /// A non-finite `u` is taken as 0, which is what the plant applies in that case.
     #[inline]
-    pub fn predict(&mut self, u: &SVector<f64, P>) {
+    pub fn predict(&mut self, u: &SVector<f64, NU>) {
         let u = if u.iter().all(|v| v.is_finite()) {
             *u
         } else {
@@ -230,16 +230,16 @@ impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> Ekf<N
     }
 }
 
-impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> Stage
-    for Ekf<N, P, M, H>
+impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Stage
+    for Ekf<N, NU, M, H>
 {
-    type Input = EkfInput<P, M>;
+    type Input = EkfInput<NU, M>;
     type Output = Estimate<N, M>;
 
     /// Predicts with `u_{k−1}` (except on the first step, whose prior is already at `t_0`), then
     /// updates with `y_k`.
     #[inline]
-    fn step(&mut self, input: &EkfInput<P, M>, out: &mut Estimate<N, M>) {
+    fn step(&mut self, input: &EkfInput<NU, M>, out: &mut Estimate<N, M>) {
         if self.started {
             self.predict(&input.u);
         }

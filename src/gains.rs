@@ -47,19 +47,19 @@ pub const GAIN_NAMES: [&str; 4] = ["k1", "k2", "k3", "k4"];
 
 /// A validated gain set for `P` inputs: `k[j][i]` is `k_{(j+1)_i}` in the paper's notation.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Gains<const P: usize> {
-    k: [[f64; P]; 4],
+pub struct Gains<const NU: usize> {
+    k: [[f64; NU]; 4],
 }
 
-impl<const P: usize> Gains<P> {
+impl<const NU: usize> Gains<NU> {
     /// Pure LQR: `k1 = 0`, so `S ≡ 0` (`k2 = 1` keeps the set inside the optimiser's default box).
     pub const LQR: Self = Self {
-        k: [[0.0; P], [1.0; P], [0.0; P], [0.0; P]],
+        k: [[0.0; NU], [1.0; NU], [0.0; NU], [0.0; NU]],
     };
 
     /// Validates `k1_i ≥ 0`, `k2_i ≥ 0`, `k4_i ∈ [0, π/2]` (closed: optimal gains sit on π/2), all
     /// finite.
-    pub fn new(k: [[f64; P]; 4]) -> Result<Self, GainError> {
+    pub fn new(k: [[f64; NU]; 4]) -> Result<Self, GainError> {
         for (j, row) in k.iter().enumerate() {
             for (index, &value) in row.iter().enumerate() {
                 let name = GAIN_NAMES[j];
@@ -86,12 +86,12 @@ impl<const P: usize> Gains<P> {
 
     /// Validates lists of any length (from a file or a message) against `P` inputs.
     pub fn from_slices(k: [&[f64]; 4]) -> Result<Self, GainError> {
-        let mut out = [[0.0; P]; 4];
+        let mut out = [[0.0; NU]; 4];
         for (j, src) in k.iter().enumerate() {
-            if src.len() != P {
+            if src.len() != NU {
                 return Err(GainError::Length {
                     name: GAIN_NAMES[j],
-                    expected: P,
+                    expected: NU,
                     got: src.len(),
                 });
             }
@@ -114,7 +114,7 @@ impl<const P: usize> Gains<P> {
     }
 
     /// `k[j][i]`: gain `k_{j+1}` of input `i`.
-    pub fn as_array(&self) -> &[[f64; P]; 4] {
+    pub fn as_array(&self) -> &[[f64; NU]; 4] {
         &self.k
     }
 }

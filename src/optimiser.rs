@@ -27,7 +27,7 @@ use crate::cost::{CostEvaluator, CostWeights, Evaluation};
 use crate::gains::{GAIN_NAMES, Gains};
 use crate::measurement::Measurement;
 use crate::ode::{OdeError, Tolerances};
-use crate::scenario::{Fixed, OptimiserSettings};
+use crate::scenario::{OptimiserSettings, SizedScenario};
 use crate::sensitivity::SensitivityEvaluator;
 use crate::system::Lqr;
 
@@ -150,14 +150,14 @@ pub trait Solver {
     /// Minimises `p` over `bounds` from `x0` (projected into the box first). An evaluation error
     /// at a trial point counts as an infinite cost (the step is shortened); only an error at
     /// the start is returned.
-    fn minimise<P: Problem>(
+    fn minimise<Pb: Problem>(
         &self,
-        p: &mut P,
+        p: &mut Pb,
         bounds: &Bounds,
         x0: &[f64],
         opts: &Options,
         progress: &mut dyn FnMut(&Iterate),
-    ) -> Result<Minimum, P::Error>;
+    ) -> Result<Minimum, Pb::Error>;
 }
 
 fn max_abs(v: &[f64]) -> f64 {
@@ -165,8 +165,8 @@ fn max_abs(v: &[f64]) -> f64 {
 }
 
 /// Shared state of both solvers: the iterate, the arc search and the stopping tests.
-struct Search<'a, P: Problem> {
-    p: &'a mut P,
+struct Search<'a, Pb: Problem> {
+    p: &'a mut Pb,
     bounds: &'a Bounds,
     opts: &'a Options,
     x: Vec<f64>,
@@ -185,13 +185,13 @@ struct Step {
     scale: f64,
 }
 
-impl<'a, P: Problem> Search<'a, P> {
+impl<'a, Pb: Problem> Search<'a, Pb> {
     fn start(
-        p: &'a mut P,
+        p: &'a mut Pb,
         bounds: &'a Bounds,
         x0: &[f64],
         opts: &'a Options,
-    ) -> Result<Self, P::Error> {
+    ) -> Result<Self, Pb::Error> {
         let d = p.dim();
         let mut x = x0.to_vec();
         bounds.project(&mut x);
@@ -319,14 +319,14 @@ impl Solver for ProjectedGradient {
         "projected-gradient"
     }
 
-    fn minimise<P: Problem>(
+    fn minimise<Pb: Problem>(
         &self,
-        p: &mut P,
+        p: &mut Pb,
         bounds: &Bounds,
         x0: &[f64],
         opts: &Options,
         progress: &mut dyn FnMut(&Iterate),
-    ) -> Result<Minimum, P::Error> {
+    ) -> Result<Minimum, Pb::Error> {
         let mut st = Search::start(p, bounds, x0, opts)?;
         let mut s0 = st.steepest().1;
         for it in 0..opts.max_iterations {
@@ -423,14 +423,14 @@ impl Solver for ProjectedBfgs {
         "projected-bfgs"
     }
 
-    fn minimise<P: Problem>(
+    fn minimise<Pb: Problem>(
         &self,
-        p: &mut P,
+        p: &mut Pb,
         bounds: &Bounds,
         x0: &[f64],
         opts: &Options,
         progress: &mut dyn FnMut(&Iterate),
-    ) -> Result<Minimum, P::Error> {
+    ) -> Result<Minimum, Pb::Error> {
         let dim = p.dim();
         let mut st = Search::start(p, bounds, x0, opts)?;
         // Initial model: a steepest-descent step that moves at most a tenth of the box.
@@ -479,32 +479,32 @@ impl Solver for ProjectedBfgs {
 /// `J` as a function of box-normalised gains `z ∈ [0, 1]^{4P}`, `k = lo + z·(hi − lo)` (index
 /// `j·P + i` is `k_{j+1,i}`). Normalising makes the four gains, whose ranges differ by a factor
 /// of 20, equally scaled for the solvers.
-pub struct GainProblem<'a, const N: usize, const P: usize, const M: usize, H> {
-    pub sens: SensitivityEvaluator<'a, N, P, M, H>,
+pub struct GainProblem<'a, const N: usize, const NU: usize, const M: usize, H> {
+    pub sens: SensitivityEvaluator<'a, N, NU, M, H>,
     pub bounds: [[f64; 2]; 4],
     /// The last evaluation, for the caller's monitors.
-    pub last: Option<crate::sensitivity::Gradient<N, P>>,
+    pub last: Option<crate::sensitivity::Gradient<N, NU>>,
 }
 
-impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
-    GainProblem<'_, N, P, M, H>
+impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
+    GainProblem<'_, N, NU, M, H>
 {
     fn width(&self, j: usize) -> f64 {
         self.bounds[j][1] - self.bounds[j][0]
     }
 
-    pub fn to_gains(&self, z: &[f64]) -> [[f64; P]; 4] {
+    pub fn to_gains(&self, z: &[f64]) -> [[f64; NU]; 4] {
         std::array::from_fn(|j| {
-            std::array::from_fn(|i| self.bounds[j][0] + z[j * P + i] * self.width(j))
+            std::array::from_fn(|i| self.bounds[j][0] + z[j * NU + i] * self.width(j))
         })
     }
 
-    pub fn to_unit(&self, k: &[[f64; P]; 4]) -> Vec<f64> {
-        let mut z = vec![0.0; 4 * P];
+    pub fn to_unit(&self, k: &[[f64; NU]; 4]) -> Vec<f64> {
+        let mut z = vec![0.0; 4 * NU];
         for j in 0..4 {
-            for i in 0..P {
+            for i in 0..NU {
                 let w = self.width(j);
-                z[j * P + i] = if w > 0.0 {
+                z[j * NU + i] = if w > 0.0 {
                     (k[j][i] - self.bounds[j][0]) / w
                 } else {
                     0.0
@@ -516,11 +516,11 @@ impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
 
     /// Bounds in normalised coordinates: `[0, 1]`, or `[0, 0]` for a gain whose box is a point.
     pub fn unit_bounds(&self) -> Bounds {
-        let mut b = Bounds::unit(4 * P);
+        let mut b = Bounds::unit(4 * NU);
         for j in 0..4 {
             if self.width(j) == 0.0 {
-                for i in 0..P {
-                    b.hi[j * P + i] = 0.0;
+                for i in 0..NU {
+                    b.hi[j * NU + i] = 0.0;
                 }
             }
         }
@@ -528,19 +528,19 @@ impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
     }
 }
 
-impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> Problem
-    for GainProblem<'_, N, P, M, H>
+impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Problem
+    for GainProblem<'_, N, NU, M, H>
 {
     type Error = OdeError;
     fn dim(&self) -> usize {
-        4 * P
+        4 * NU
     }
     fn cost_gradient(&mut self, z: &[f64], grad: &mut [f64]) -> Result<f64, OdeError> {
         let k = self.to_gains(z);
         let r = self.sens.evaluate_raw(&k)?;
         for j in 0..4 {
-            for i in 0..P {
-                grad[j * P + i] = r.dj_dk[j][i] * self.width(j);
+            for i in 0..NU {
+                grad[j * NU + i] = r.dj_dk[j][i] * self.width(j);
             }
         }
         self.last = Some(r);
@@ -664,11 +664,11 @@ pub struct StartOutcome {
 
 /// The synthesised gains and everything the CLI reports.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Synthesis<const N: usize, const P: usize> {
-    pub gains: Gains<P>,
+pub struct Synthesis<const N: usize, const NU: usize> {
+    pub gains: Gains<NU>,
     /// Evaluation of `gains` at the final weights.
     pub optimum: Evaluation<N>,
-    pub gradient: [[f64; P]; 4],
+    pub gradient: [[f64; NU]; 4],
     /// Pure LQR (`k1 = 0`) at the final weights: `J_lqr` and its Gramian.
     pub lqr: Evaluation<N>,
     /// The final `w` and `α` (after the Theorem 1 rule).
@@ -733,16 +733,16 @@ pub fn starts(start: &[f64], restarts: usize, p: usize, seed: u64) -> Vec<Vec<f6
 /// and continues from that result (the paper's rule after Theorem 1). Reports the Hessian of
 /// the result and `J_lqr` at the final weights.
 #[allow(clippy::too_many_arguments)]
-pub fn optimise_gains<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>(
-    lqr: &Lqr<N, P>,
+pub fn optimise_gains<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+    lqr: &Lqr<N, NU>,
     model: &H,
     weights: CostWeights,
     x0: nalgebra::SVector<f64, N>,
     settings: &OptimiserSettings,
     opts: &SynthesisOptions,
     progress: &mut dyn FnMut(&Progress),
-) -> Result<Synthesis<N, P>, SynthesisError> {
-    let start = Gains::<P>::from_table(&settings.start)?;
+) -> Result<Synthesis<N, NU>, SynthesisError> {
+    let start = Gains::<NU>::from_table(&settings.start)?;
     for ((name, [lo, hi]), row) in GAIN_NAMES.iter().zip(settings.bounds).zip(start.as_array()) {
         for &v in row {
             if !(lo..=hi).contains(&v) {
@@ -770,7 +770,7 @@ pub fn optimise_gains<const N: usize, const P: usize, const M: usize, H: Measure
     let mut candidates = starts(
         &problem.to_unit(start.as_array()),
         settings.restarts,
-        P,
+        NU,
         opts.seed,
     );
     let mut iterations = 0;
@@ -822,7 +822,7 @@ pub fn optimise_gains<const N: usize, const P: usize, const M: usize, H: Measure
             Some(b) => b,
             None => {
                 let source = problem
-                    .cost_gradient(&candidates[0], &mut vec![0.0; 4 * P])
+                    .cost_gradient(&candidates[0], &mut vec![0.0; 4 * NU])
                     .err()
                     .unwrap_or(OdeError::NonFinite { t: 0.0 });
                 return Err(SynthesisError::Integration {
@@ -879,11 +879,11 @@ pub fn optimise_gains<const N: usize, const P: usize, const M: usize, H: Measure
 }
 
 /// [`optimise_gains`] for a scenario's system, measurement, `[cost]` and `[optimiser]` tables.
-pub fn optimise_scenario<const N: usize, const P: usize, const M: usize>(
-    s: &Fixed<N, P, M>,
+pub fn optimise_scenario<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
     opts: &SynthesisOptions,
     progress: &mut dyn FnMut(&Progress),
-) -> Result<Synthesis<N, P>, SynthesisError> {
+) -> Result<Synthesis<N, NU>, SynthesisError> {
     optimise_gains(
         &s.lqr,
         &s.model,
@@ -897,10 +897,10 @@ pub fn optimise_scenario<const N: usize, const P: usize, const M: usize>(
 
 /// Central differences of the exact gradient on the free gains: those not held at a bound by an
 /// outward gradient. Steps may leave the box (the formulas are smooth across it).
-fn hessian<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>(
-    sens: &mut SensitivityEvaluator<'_, N, P, M, H>,
-    k: &[[f64; P]; 4],
-    grad: &[[f64; P]; 4],
+fn hessian<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+    sens: &mut SensitivityEvaluator<'_, N, NU, M, H>,
+    k: &[[f64; NU]; 4],
+    grad: &[[f64; NU]; 4],
     bounds: &[[f64; 2]; 4],
     m: &Minimum,
     rel_step: f64,
@@ -910,7 +910,7 @@ fn hessian<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
     for j in 0..4 {
         let [lo, hi] = bounds[j];
         let width = hi - lo;
-        for i in 0..P {
+        for i in 0..NU {
             let v = k[j][i];
             let g = grad[j][i];
             let tol = 1e-9 * width.max(1.0);

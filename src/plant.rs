@@ -11,11 +11,11 @@ use crate::stage::Stage;
 
 /// The exact discretisation of `ẋ = Ax + Bu` over `T` with `u` held: `x⁺ = Ad x + Bd u`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Discrete<const N: usize, const P: usize> {
+pub struct Discrete<const N: usize, const NU: usize> {
     /// `Ad = e^{AT}`.
     pub ad: SMatrix<f64, N, N>,
     /// `Bd = ∫₀ᵀ e^{As} ds · B`.
-    pub bd: SMatrix<f64, N, P>,
+    pub bd: SMatrix<f64, N, NU>,
     /// Covariance of the noise accumulated over one period (`∫₀ᵀ e^{As} Qc e^{Aᵀs} ds`).
     pub qd: SMatrix<f64, N, N>,
     pub period: f64,
@@ -24,18 +24,18 @@ pub struct Discrete<const N: usize, const P: usize> {
 /// Zero-order hold: `exp([[A, B], [0, 0]]·T) = [[Ad, Bd], [0, I]]`.
 ///
 /// Computed once at construction (it allocates), never on the hot path.
-pub fn zoh<const N: usize, const P: usize>(
+pub fn zoh<const N: usize, const NU: usize>(
     a: &SMatrix<f64, N, N>,
-    b: &SMatrix<f64, N, P>,
+    b: &SMatrix<f64, N, NU>,
     period: f64,
-) -> (SMatrix<f64, N, N>, SMatrix<f64, N, P>) {
-    let mut m = DMatrix::<f64>::zeros(N + P, N + P);
+) -> (SMatrix<f64, N, N>, SMatrix<f64, N, NU>) {
+    let mut m = DMatrix::<f64>::zeros(N + NU, N + NU);
     m.view_mut((0, 0), (N, N)).copy_from(&(a * period));
-    m.view_mut((0, N), (N, P)).copy_from(&(b * period));
+    m.view_mut((0, N), (N, NU)).copy_from(&(b * period));
     let e = m.exp();
     (
         e.fixed_view::<N, N>(0, 0).into_owned(),
-        e.fixed_view::<N, P>(0, N).into_owned(),
+        e.fixed_view::<N, NU>(0, N).into_owned(),
     )
 }
 
@@ -60,11 +60,11 @@ pub fn van_loan<const N: usize>(
     (qd + qd.transpose()) * 0.5
 }
 
-impl<const N: usize, const P: usize> Discrete<N, P> {
+impl<const N: usize, const NU: usize> Discrete<N, NU> {
     /// `Qc = q·I` (`q` = `ekf.process_noise`, 0 for none). `period` must be finite and > 0.
     pub fn new(
         a: &SMatrix<f64, N, N>,
-        b: &SMatrix<f64, N, P>,
+        b: &SMatrix<f64, N, NU>,
         process_noise: f64,
         period: f64,
     ) -> Self {
@@ -83,7 +83,7 @@ impl<const N: usize, const P: usize> Discrete<N, P> {
 
     /// `Ad x + Bd u`.
     #[inline]
-    pub fn propagate(&self, x: &SVector<f64, N>, u: &SVector<f64, P>) -> SVector<f64, N> {
+    pub fn propagate(&self, x: &SVector<f64, N>, u: &SVector<f64, NU>) -> SVector<f64, N> {
         self.ad * x + self.bd * u
     }
 }
@@ -94,17 +94,17 @@ impl<const N: usize, const P: usize> Discrete<N, P> {
 /// later `step(u_{k−1})` advances one period and publishes `x_k`. With process noise, `x_k`
 /// gets a draw from `N(0, Qd)`.
 #[derive(Debug, Clone)]
-pub struct Plant<const N: usize, const P: usize> {
-    disc: Discrete<N, P>,
+pub struct Plant<const N: usize, const NU: usize> {
+    disc: Discrete<N, NU>,
     x: SVector<f64, N>,
     started: bool,
     /// Lower Cholesky factor of `Qd`, when there is process noise.
     noise: Option<(SMatrix<f64, N, N>, Gaussian)>,
 }
 
-impl<const N: usize, const P: usize> Plant<N, P> {
+impl<const N: usize, const NU: usize> Plant<N, NU> {
     /// A noise-free plant (`Qd` of `disc` ignored).
-    pub fn new(disc: Discrete<N, P>, x0: SVector<f64, N>) -> Self {
+    pub fn new(disc: Discrete<N, NU>, x0: SVector<f64, N>) -> Self {
         Self {
             disc,
             x: x0,
@@ -115,7 +115,7 @@ impl<const N: usize, const P: usize> Plant<N, P> {
 
     /// A plant with process noise `N(0, disc.qd)` per period, drawn from a stream seeded by
     /// `seed`. A zero or non-positive-definite `Qd` gives a noise-free plant.
-    pub fn with_noise(disc: Discrete<N, P>, x0: SVector<f64, N>, seed: u64) -> Self {
+    pub fn with_noise(disc: Discrete<N, NU>, x0: SVector<f64, N>, seed: u64) -> Self {
         let noise = disc.qd.cholesky().map(|c| (c.l(), Gaussian::new(seed)));
         Self {
             noise,
@@ -127,18 +127,18 @@ impl<const N: usize, const P: usize> Plant<N, P> {
         &self.x
     }
 
-    pub fn discrete(&self) -> &Discrete<N, P> {
+    pub fn discrete(&self) -> &Discrete<N, NU> {
         &self.disc
     }
 }
 
-impl<const N: usize, const P: usize> Stage for Plant<N, P> {
-    type Input = SVector<f64, P>;
+impl<const N: usize, const NU: usize> Stage for Plant<N, NU> {
+    type Input = SVector<f64, NU>;
     type Output = SVector<f64, N>;
 
     /// A non-finite control is applied as zero: the plant never absorbs a NaN.
     #[inline]
-    fn step(&mut self, u: &SVector<f64, P>, x_next: &mut SVector<f64, N>) {
+    fn step(&mut self, u: &SVector<f64, NU>, x_next: &mut SVector<f64, N>) {
         if self.started {
             let u = if u.iter().all(|v| v.is_finite()) {
                 *u

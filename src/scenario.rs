@@ -693,7 +693,7 @@ impl Scenario {
         macro_rules! arms {
             ($(($n:literal, $p:literal, $m:literal)),*) => {
                 match (self.n(), self.p(), self.m()) {
-                    $(($n, $p, $m) => Ok(v.run(&Fixed::<$n, $p, $m>::new(self)?)),)*
+                    $(($n, $p, $m) => Ok(v.run(&SizedScenario::<$n, $p, $m>::new(self)?)),)*
                     (n, p, m) => Err(ScenarioError::field("system", format!("(n, p, m) = ({n}, {p}, {m}) is not compiled in"))),
                 }
             };
@@ -765,12 +765,12 @@ fn default_start(p: usize) -> GainsTable {
 
 /// The scenario at compile-time sizes: what every generic algorithm receives.
 #[derive(Debug, Clone)]
-pub struct Fixed<const N: usize, const P: usize, const M: usize> {
+pub struct SizedScenario<const N: usize, const NU: usize, const M: usize> {
     pub name: String,
-    pub lqr: Lqr<N, P>,
+    pub lqr: Lqr<N, NU>,
     pub model: Model<N, M>,
     pub noise_std: SVector<f64, M>,
-    pub gains: Gains<P>,
+    pub gains: Gains<NU>,
     pub x0: SVector<f64, N>,
     pub cost: CostSettings,
     pub optimiser: OptimiserSettings,
@@ -779,14 +779,14 @@ pub struct Fixed<const N: usize, const P: usize, const M: usize> {
     pub runtime: RuntimeSettings,
 }
 
-impl<const N: usize, const P: usize, const M: usize> Fixed<N, P, M> {
+impl<const N: usize, const NU: usize, const M: usize> SizedScenario<N, NU, M> {
     /// # Panics
     /// If the scenario's sizes are not `(N, P, M)` (a dispatch bug).
     pub fn new(sc: &Scenario) -> Result<Self, ScenarioError> {
         assert_eq!(
             (sc.n(), sc.p(), sc.m()),
-            (N, P, M),
-            "Fixed::new: dimension dispatch mismatch"
+            (N, NU, M),
+            "SizedScenario::new: dimension dispatch mismatch"
         );
         let model = match &sc.measurement {
             MeasurementSpec::Ratio { num, den } => Model::Ratio(Ratio {
@@ -821,7 +821,7 @@ impl<const N: usize, const P: usize, const M: usize> Fixed<N, P, M> {
     }
 
     /// The optimiser's start as a validated gain set.
-    pub fn start_gains(&self) -> Gains<P> {
+    pub fn start_gains(&self) -> Gains<NU> {
         Gains::from_table(&self.optimiser.start).expect("validated at load")
     }
 }
@@ -829,8 +829,8 @@ impl<const N: usize, const P: usize, const M: usize> Fixed<N, P, M> {
 /// Generic code run at a scenario's compile-time sizes (see [`Scenario::with_dims`]).
 pub trait WithDims {
     type Output;
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         self,
-        s: &Fixed<N, P, M>,
+        s: &SizedScenario<N, NU, M>,
     ) -> Self::Output;
 }

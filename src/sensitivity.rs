@@ -24,19 +24,19 @@ use crate::gains::Gains;
 use crate::measurement::Measurement;
 use crate::ode::{Integrator, Method, OdeError, OdeSystem, Tolerances};
 use crate::real::Dual;
-use crate::scenario::Fixed;
+use crate::scenario::SizedScenario;
 use crate::system::Lqr;
 
 /// `J`, its gradient with respect to every gain, and the rest of the evaluation (Gramian,
 /// Theorem 1 margin) from the same integration.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Gradient<const N: usize, const P: usize> {
+pub struct Gradient<const N: usize, const NU: usize> {
     pub evaluation: Evaluation<N>,
     /// `dj_dk[j][i] = ∂J/∂k_{j+1,i}`, the layout of [`Gains::as_array`].
-    pub dj_dk: [[f64; P]; 4],
+    pub dj_dk: [[f64; NU]; 4],
 }
 
-impl<const N: usize, const P: usize> Gradient<N, P> {
+impl<const N: usize, const NU: usize> Gradient<N, NU> {
     pub fn j(&self) -> f64 {
         self.evaluation.j
     }
@@ -52,33 +52,33 @@ const fn layout(n: usize, p: usize) -> (usize, usize, usize) {
 }
 
 #[inline]
-fn eps_at<const P: usize>(y: &[f64], at: usize) -> [[f64; P]; 4] {
-    std::array::from_fn(|j| std::array::from_fn(|i| y[at + j * P + i]))
+fn eps_at<const NU: usize>(y: &[f64], at: usize) -> [[f64; NU]; 4] {
+    std::array::from_fn(|j| std::array::from_fn(|i| y[at + j * NU + i]))
 }
 
 #[inline]
-fn put_eps<const P: usize>(dy: &mut [f64], at: usize, eps: &[[f64; P]; 4]) {
+fn put_eps<const NU: usize>(dy: &mut [f64], at: usize, eps: &[[f64; NU]; 4]) {
     for (j, row) in eps.iter().enumerate() {
-        dy[at + j * P..at + (j + 1) * P].copy_from_slice(row);
+        dy[at + j * NU..at + (j + 1) * NU].copy_from_slice(row);
     }
 }
 
 /// Eq. `XK_0_dot` together with eqs. `AugStateEq` and `EmpObsGram`.
-struct SensOde<'a, const N: usize, const P: usize, const M: usize, H> {
-    lqr: &'a Lqr<N, P>,
+struct SensOde<'a, const N: usize, const NU: usize, const M: usize, H> {
+    lqr: &'a Lqr<N, NU>,
     model: &'a H,
-    k: [[Dual<4, P>; P]; 4],
+    k: [[Dual<4, NU>; NU]; 4],
     w: CostWeights,
 }
 
-impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> OdeSystem
-    for SensOde<'_, N, P, M, H>
+impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> OdeSystem
+    for SensOde<'_, N, NU, M, H>
 {
     #[inline]
     fn rhs(&mut self, t: f64, y: &[f64], dy: &mut [f64]) {
-        let (traj, sens, _) = layout(N, P);
-        let width = 4 * P;
-        let s = Trajectories::<Dual<4, P>, N>::read(y, |idx, v| Dual {
+        let (traj, sens, _) = layout(N, NU);
+        let width = 4 * NU;
+        let s = Trajectories::<Dual<4, NU>, N>::read(y, |idx, v| Dual {
             re: v,
             eps: eps_at(y, sens + idx * width),
         });
@@ -97,8 +97,8 @@ impl<const N: usize, const P: usize, const M: usize, H: Measurement<N, M>> OdeSy
 
 /// Integrates `J`, `∂J/∂k`, the Gramian and the Theorem 1 margin for one gain set; reusable
 /// across evaluations (the integrator's workspace and the state are allocated once).
-pub struct SensitivityEvaluator<'a, const N: usize, const P: usize, const M: usize, H> {
-    pub lqr: &'a Lqr<N, P>,
+pub struct SensitivityEvaluator<'a, const N: usize, const NU: usize, const M: usize, H> {
+    pub lqr: &'a Lqr<N, NU>,
     pub model: &'a H,
     pub weights: CostWeights,
     pub x0: SVector<f64, N>,
@@ -107,16 +107,16 @@ pub struct SensitivityEvaluator<'a, const N: usize, const P: usize, const M: usi
     y: Vec<f64>,
 }
 
-impl<'a, const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
-    SensitivityEvaluator<'a, N, P, M, H>
+impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
+    SensitivityEvaluator<'a, N, NU, M, H>
 {
     pub fn new(
-        lqr: &'a Lqr<N, P>,
+        lqr: &'a Lqr<N, NU>,
         model: &'a H,
         weights: CostWeights,
         x0: SVector<f64, N>,
     ) -> Self {
-        let total = layout(N, P).2;
+        let total = layout(N, NU).2;
         Self {
             lqr,
             model,
@@ -129,15 +129,15 @@ impl<'a, const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
     }
 
     /// `J` and `∂J/∂k` for a validated gain set.
-    pub fn evaluate(&mut self, gains: &Gains<P>) -> Result<Gradient<N, P>, OdeError> {
+    pub fn evaluate(&mut self, gains: &Gains<NU>) -> Result<Gradient<N, NU>, OdeError> {
         self.evaluate_raw(gains.as_array())
     }
 
     /// `J` and `∂J/∂k` for any real gains, valid or not: the formulas are smooth across the
     /// validity bounds, and a finite-difference Hessian at `k1 = 0` or `k4 = π/2` needs points
     /// just beyond them. Never hand such gains to the loop.
-    pub fn evaluate_raw(&mut self, k: &[[f64; P]; 4]) -> Result<Gradient<N, P>, OdeError> {
-        let (traj, sens, _) = layout(N, P);
+    pub fn evaluate_raw(&mut self, k: &[[f64; NU]; 4]) -> Result<Gradient<N, NU>, OdeError> {
+        let (traj, sens, _) = layout(N, NU);
         let y = &mut self.y[..];
         y.fill(0.0);
         Trajectories::initial(&self.x0, self.weights.eps).write(|i, v| y[i] = v);
@@ -157,23 +157,23 @@ impl<'a, const N: usize, const P: usize, const M: usize, H: Measurement<N, M>>
             })?;
         Ok(Gradient {
             evaluation: Evaluation::from_state(y, traj, traj + 1..sens, margin, stats),
-            dj_dk: eps_at(y, sens + traj * 4 * P),
+            dj_dk: eps_at(y, sens + traj * 4 * NU),
         })
     }
 }
 
 /// The sensitivity evaluator for a scenario's system, measurement and `[cost]` settings.
-pub fn scenario_sensitivity<const N: usize, const P: usize, const M: usize>(
-    s: &Fixed<N, P, M>,
-) -> SensitivityEvaluator<'_, N, P, M, crate::measurement::Model<N, M>> {
+pub fn scenario_sensitivity<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+) -> SensitivityEvaluator<'_, N, NU, M, crate::measurement::Model<N, M>> {
     SensitivityEvaluator::new(&s.lqr, &s.model, CostWeights::from(&s.cost), s.x0)
 }
 
 /// `J` and `∂J/∂k` of `gains` in scenario `s`, at default tolerances (one-off use; loops should
 /// keep a [`SensitivityEvaluator`]).
-pub fn gradient<const N: usize, const P: usize, const M: usize>(
-    s: &Fixed<N, P, M>,
-    gains: &Gains<P>,
-) -> Result<Gradient<N, P>, OdeError> {
+pub fn gradient<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    gains: &Gains<NU>,
+) -> Result<Gradient<N, NU>, OdeError> {
     scenario_sensitivity(s).evaluate(gains)
 }

@@ -17,7 +17,7 @@ use crate::controller::Controller;
 use crate::ekf::{Ekf, EkfInput, Estimate};
 use crate::gains::Gains;
 use crate::plant::{Discrete, Plant};
-use crate::scenario::Fixed;
+use crate::scenario::SizedScenario;
 use crate::sensor::{Reading, Sensor};
 use crate::stage::Stage;
 
@@ -41,18 +41,23 @@ pub const PLANT_SEED_OFFSET: u64 = 0x005E_ED0F_91A7;
 
 /// The four stages of a scenario, built the same way for the simulation and the runtime.
 #[derive(Debug, Clone)]
-pub struct Stages<const N: usize, const P: usize, const M: usize> {
-    pub plant: Plant<N, P>,
+pub struct Stages<const N: usize, const NU: usize, const M: usize> {
+    pub plant: Plant<N, NU>,
     pub sensor: Sensor<N, M>,
-    pub ekf: Ekf<N, P, M>,
-    pub controller: Controller<N, P>,
+    pub ekf: Ekf<N, NU, M>,
+    pub controller: Controller<N, NU>,
 }
 
-impl<const N: usize, const P: usize, const M: usize> Stages<N, P, M> {
+impl<const N: usize, const NU: usize, const M: usize> Stages<N, NU, M> {
     /// The paper's settings from the scenario: period `ekf.sample_period`, `x̂0 =
     /// ekf.x_hat0_scale·x0`, `P0 = ekf.p0`, process noise `ekf.process_noise·I` in both the plant
     /// and the filter. The sensor draws from `seed`, the plant from `seed + PLANT_SEED_OFFSET`.
-    pub fn new(s: &Fixed<N, P, M>, gains: Gains<P>, x0: SVector<f64, N>, seed: u64) -> Self {
+    pub fn new(
+        s: &SizedScenario<N, NU, M>,
+        gains: Gains<NU>,
+        x0: SVector<f64, N>,
+        seed: u64,
+    ) -> Self {
         let disc = Discrete::new(&s.lqr.a, &s.lqr.b, s.ekf.process_noise, s.ekf.sample_period);
         Self {
             plant: Plant::with_noise(disc, x0, seed.wrapping_add(PLANT_SEED_OFFSET)),
@@ -65,20 +70,20 @@ impl<const N: usize, const P: usize, const M: usize> Stages<N, P, M> {
 
 /// The stages plus the messages between them.
 #[derive(Debug, Clone)]
-pub struct Loop<const N: usize, const P: usize, const M: usize> {
-    pub stages: Stages<N, P, M>,
+pub struct Loop<const N: usize, const NU: usize, const M: usize> {
+    pub stages: Stages<N, NU, M>,
     /// Feed the controller the EKF estimate (`true`) or the true state.
     pub use_estimate: bool,
     pub x: SVector<f64, N>,
     pub reading: Reading<M>,
-    pub ekf_input: EkfInput<P, M>,
+    pub ekf_input: EkfInput<NU, M>,
     pub estimate: Estimate<N, M>,
     /// The control of the last tick (`u_{k−1}` at the start of tick `k`; 0 before tick 0).
-    pub u: SVector<f64, P>,
+    pub u: SVector<f64, NU>,
 }
 
-impl<const N: usize, const P: usize, const M: usize> Loop<N, P, M> {
-    pub fn new(stages: Stages<N, P, M>, use_estimate: bool) -> Self {
+impl<const N: usize, const NU: usize, const M: usize> Loop<N, NU, M> {
+    pub fn new(stages: Stages<N, NU, M>, use_estimate: bool) -> Self {
         Self {
             stages,
             use_estimate,
@@ -229,9 +234,9 @@ pub enum SimError {
 
 /// Runs the closed loop of scenario `s` with `gains` from `t = 0` to `tf` (samples `0..=K`,
 /// `K = round(tf / T)`).
-pub fn simulate<const N: usize, const P: usize, const M: usize>(
-    s: &Fixed<N, P, M>,
-    gains: Gains<P>,
+pub fn simulate<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    gains: Gains<NU>,
     opts: &SimOptions,
 ) -> Result<SimRun, SimError> {
     let x0 = match &opts.x0 {
@@ -318,7 +323,7 @@ pub fn simulate<const N: usize, const P: usize, const M: usize>(
     };
     let mut j = 0.0;
     for k in 0..steps {
-        let u = SVector::<f64, P>::from_column_slice(&run.u[k]);
+        let u = SVector::<f64, NU>::from_column_slice(&run.u[k]);
         j += 0.5 * period * (xqx(&run.x[k]) + xqx(&run.x[k + 1]))
             + period * (u.transpose() * r * u)[0];
     }

@@ -28,22 +28,22 @@ impl LinearSystem {
 
 /// Everything the controller, the cost and the sensitivities need, sized at compile time.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Lqr<const N: usize, const P: usize> {
+pub struct Lqr<const N: usize, const NU: usize> {
     pub a: SMatrix<f64, N, N>,
-    pub b: SMatrix<f64, N, P>,
+    pub b: SMatrix<f64, N, NU>,
     pub q: SMatrix<f64, N, N>,
-    pub r: SMatrix<f64, P, P>,
+    pub r: SMatrix<f64, NU, NU>,
     /// The stabilising solution of eq. `CARE`.
     pub p: SMatrix<f64, N, N>,
     /// `K = R⁻¹BᵀP` (eq. `u_LQR`: `u = −Kx`).
-    pub k: SMatrix<f64, P, N>,
-    pub bt_p: SMatrix<f64, P, N>,
-    pub r_inv: SMatrix<f64, P, P>,
+    pub k: SMatrix<f64, NU, N>,
+    pub bt_p: SMatrix<f64, NU, N>,
+    pub r_inv: SMatrix<f64, NU, NU>,
     /// Relative residual of eq. `CARE` at `p`.
     pub care_residual: f64,
 }
 
-impl<const N: usize, const P: usize> Lqr<N, P> {
+impl<const N: usize, const NU: usize> Lqr<N, NU> {
     /// Solves eq. `CARE` for `sys` and fixes the sizes. The caller has checked `sys` is `N×P`.
     ///
     /// # Panics
@@ -51,13 +51,13 @@ impl<const N: usize, const P: usize> Lqr<N, P> {
     pub fn new(sys: &LinearSystem) -> Result<Self, CareError> {
         assert_eq!(
             (sys.n(), sys.p()),
-            (N, P),
+            (N, NU),
             "Lqr::new: dimension dispatch mismatch"
         );
         let sol = sys.solve_care()?;
         let fix = |m: &DMatrix<f64>| m.fixed_view::<N, N>(0, 0).into_owned();
-        let b = sys.b.fixed_view::<N, P>(0, 0).into_owned();
-        let r = sys.r.fixed_view::<P, P>(0, 0).into_owned();
+        let b = sys.b.fixed_view::<N, NU>(0, 0).into_owned();
+        let r = sys.r.fixed_view::<NU, NU>(0, 0).into_owned();
         let p = fix(&sol.p);
         let r_inv = r
             .try_inverse()
@@ -68,7 +68,7 @@ impl<const N: usize, const P: usize> Lqr<N, P> {
             q: fix(&sys.q),
             r,
             p,
-            k: sol.k.fixed_view::<P, N>(0, 0).into_owned(),
+            k: sol.k.fixed_view::<NU, N>(0, 0).into_owned(),
             bt_p: b.transpose() * p,
             r_inv,
             care_residual: sol.residual,

@@ -169,12 +169,12 @@ impl Header {
 impl StateMsg {
     /// The plant's message for tick `seq` of `ticks`, due at `t_tick_ns` and sampled at
     /// `t_sample_ns` (`t_pub_ns` is the publisher's to set).
-    pub fn for_tick<const N: usize, const P: usize>(
+    pub fn for_tick<const N: usize, const NU: usize>(
         seq: u64,
         ticks: u64,
         (t_tick_ns, t_sample_ns, period_ns): (u64, u64, u64),
         x: &nalgebra::SVector<f64, N>,
-        u_applied: &nalgebra::SVector<f64, P>,
+        u_applied: &nalgebra::SVector<f64, NU>,
     ) -> Self {
         let mut m = Self {
             h: Header {

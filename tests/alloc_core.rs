@@ -4,7 +4,7 @@ use nalgebra::SVector;
 
 use obsloop::controller::Controller;
 use obsloop::gains::Gains;
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::stage::Stage;
 
 #[path = "common/counting_alloc.rs"]
@@ -15,7 +15,8 @@ static A: counting_alloc::Counting = counting_alloc::Counting;
 
 #[test]
 fn controller_step_allocates_nothing() {
-    let s: Fixed<2, 2, 1> = Fixed::new(&Scenario::load("holonomic").unwrap()).unwrap();
+    let s: SizedScenario<2, 2, 1> =
+        SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap();
     let g = Gains::new([[1.0, 0.2], [0.5, 0.5], [1.5, 0.3], [1.5, 0.0]]).unwrap();
     let mut c = Controller::new(s.lqr, g);
     let mut u = SVector::<f64, 2>::zeros();

@@ -14,7 +14,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use nalgebra::SVector;
-use obsloop::scenario::{Fixed, Scenario, WithDims};
+use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 use obsloop::transport::{ControlMsg, EstimateMsg, GainsMsg, Header, Topic, open_topic};
 
 use common::controller_tick::ControllerTick;
@@ -48,11 +48,11 @@ struct Body(String);
 
 impl WithDims for Body {
     type Output = ();
-    fn run<const N: usize, const P: usize, const M: usize>(self, f: &Fixed<N, P, M>) {
+    fn run<const N: usize, const NU: usize, const M: usize>(self, f: &SizedScenario<N, NU, M>) {
         let id = self.0;
         let node = common::node::create(&id, "alloc-test").unwrap();
         let ctrl = obsloop::controller::Controller::new(f.lqr, f.gains);
-        let mut tick = ControllerTick::<N, P>::new(&node, &id, ctrl, true, u64::MAX, 3).unwrap();
+        let mut tick = ControllerTick::<N, NU>::new(&node, &id, ctrl, true, u64::MAX, 3).unwrap();
         let est_pub = open_topic::<_, EstimateMsg>(&node, &id, Topic::Estimate)
             .unwrap()
             .publisher_builder()
@@ -122,7 +122,7 @@ impl WithDims for Body {
                     .expect("a control per estimate")
                     .payload();
                 assert_eq!(c.h.seq, seq);
-                assert!(c.u.get::<P>().unwrap().iter().all(|v| v.is_finite()));
+                assert!(c.u.get::<NU>().unwrap().iter().all(|v| v.is_finite()));
                 let version = match (phase, i) {
                     ("warm-up", ..100) => 0,
                     ("warm-up", _) | ("measured", ..5000) => 1,

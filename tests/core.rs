@@ -10,14 +10,14 @@ use obsloop::cost::{CostEvaluator, CostWeights, l1, scenario_evaluator};
 use obsloop::gains::Gains;
 use obsloop::measurement::{Linear, Model};
 use obsloop::ode::Tolerances;
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 
-fn holonomic() -> Fixed<2, 2, 1> {
-    Fixed::new(&Scenario::load("holonomic").unwrap()).unwrap()
+fn holonomic() -> SizedScenario<2, 2, 1> {
+    SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap()
 }
 
-fn consensus() -> Fixed<3, 1, 2> {
-    Fixed::new(&Scenario::load("consensus").unwrap()).unwrap()
+fn consensus() -> SizedScenario<3, 1, 2> {
+    SizedScenario::new(&Scenario::load("consensus").unwrap()).unwrap()
 }
 
 #[test]
@@ -59,7 +59,7 @@ fn control_is_finite_arbitrarily_close_to_origin() {
 }
 
 /// Eq. `Gamma`'s first term written as the paper writes it.
-fn gamma_literal(s: &Fixed<2, 2, 1>, g: &Gains<2>, x: &SVector<f64, 2>) -> f64 {
+fn gamma_literal(s: &SizedScenario<2, 2, 1>, g: &Gains<2>, x: &SVector<f64, 2>) -> f64 {
     let sd = s_diag(g.as_array(), x.norm());
     let sm = SMatrix::<f64, 2, 2>::from_diagonal(&SVector::from(sd));
     let pb = s.lqr.p * s.lqr.b;

@@ -3,7 +3,7 @@
 use nalgebra::SVector;
 use obsloop::ekf::{EkfInput, Estimate};
 use obsloop::gains::Gains;
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sensor::Reading;
 use obsloop::sim::{HOLONOMIC_HAND_TUNED, Stages};
 use obsloop::stage::Stage;
@@ -17,9 +17,9 @@ static A: counting_alloc::Counting = counting_alloc::Counting;
 use counting_alloc::allocations;
 
 /// Runs `ticks` ticks of plant, sensor and EKF and returns the allocations they made.
-fn count_steps<const N: usize, const P: usize, const M: usize>(
-    s: &Fixed<N, P, M>,
-    gains: Gains<P>,
+fn count_steps<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    gains: Gains<NU>,
     x0: SVector<f64, N>,
     ticks: usize,
 ) -> u64 {
@@ -27,7 +27,7 @@ fn count_steps<const N: usize, const P: usize, const M: usize>(
     let mut x = SVector::<f64, N>::zeros();
     let mut reading = Reading::<M>::default();
     let mut est = Estimate::<N, M>::default();
-    let mut u = SVector::<f64, P>::zeros();
+    let mut u = SVector::<f64, NU>::zeros();
     let before = allocations();
     for _ in 0..ticks {
         st.plant.step(&u, &mut x);
@@ -53,7 +53,8 @@ fn plant_sensor_and_ekf_steps_do_not_allocate() {
     assert!(allocations() > before);
     drop(v);
 
-    let holonomic: Fixed<2, 2, 1> = Fixed::new(&Scenario::load("holonomic").unwrap()).unwrap();
+    let holonomic: SizedScenario<2, 2, 1> =
+        SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap();
     let g = Gains::new(HOLONOMIC_HAND_TUNED).unwrap();
     assert_eq!(count_steps(&holonomic, g, holonomic.x0, 400), 0);
     // Through the singular ratio (every update skipped) as well.
@@ -64,6 +65,6 @@ fn plant_sensor_and_ekf_steps_do_not_allocate() {
 
     let mut sc = Scenario::load("consensus").unwrap();
     sc.ekf.process_noise = 0.01; // exercises the plant's process-noise draw too
-    let consensus: Fixed<3, 1, 2> = Fixed::new(&sc).unwrap();
+    let consensus: SizedScenario<3, 1, 2> = SizedScenario::new(&sc).unwrap();
     assert_eq!(count_steps(&consensus, Gains::LQR, consensus.x0, 400), 0);
 }

@@ -11,12 +11,12 @@ use proptest::prelude::*;
 use obsloop::controller::Controller;
 use obsloop::gains::Gains;
 use obsloop::plant::Discrete;
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::stage::Stage;
 use obsloop::transport::{GainsMsg, MAX_DIM};
 
-fn holonomic() -> Fixed<2, 2, 1> {
-    Fixed::new(&Scenario::load("holonomic").unwrap()).unwrap()
+fn holonomic() -> SizedScenario<2, 2, 1> {
+    SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap()
 }
 
 /// The paper's conditions, written independently of `Gains::new`.

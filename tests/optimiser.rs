@@ -12,16 +12,16 @@ use obsloop::optimiser::{
     Bounds, Curvature, Iterate, Options, Problem, ProjectedBfgs, ProjectedGradient, Solver,
     SynthesisError, SynthesisOptions, optimise_scenario,
 };
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 
-fn fixed<const N: usize, const P: usize, const M: usize>(name: &str) -> Fixed<N, P, M> {
-    Fixed::new(&Scenario::load(name).unwrap()).unwrap()
+fn fixed<const N: usize, const NU: usize, const M: usize>(name: &str) -> SizedScenario<N, NU, M> {
+    SizedScenario::new(&Scenario::load(name).unwrap()).unwrap()
 }
 
 /// A single start keeps these tests fast; the CLI default uses restarts.
-fn single_start<const N: usize, const P: usize, const M: usize>(
-    mut s: Fixed<N, P, M>,
-) -> Fixed<N, P, M> {
+fn single_start<const N: usize, const NU: usize, const M: usize>(
+    mut s: SizedScenario<N, NU, M>,
+) -> SizedScenario<N, NU, M> {
     s.optimiser.restarts = 0;
     s
 }
@@ -61,9 +61,9 @@ impl Problem for Rosenbrock {
     }
 }
 
-fn solve<S: Solver, P: Problem>(
+fn solve<S: Solver, Pb: Problem>(
     s: &S,
-    p: &mut P,
+    p: &mut Pb,
     b: &Bounds,
     x0: &[f64],
     iters: usize,
@@ -216,7 +216,7 @@ fn uniform(state: &mut u64) -> f64 {
     v
 }
 
-fn random_box_gains<const P: usize>(state: &mut u64, bounds: &[[f64; 2]; 4]) -> Gains<P> {
+fn random_box_gains<const NU: usize>(state: &mut u64, bounds: &[[f64; 2]; 4]) -> Gains<NU> {
     let k = std::array::from_fn(|j| {
         std::array::from_fn(|_| bounds[j][0] + (bounds[j][1] - bounds[j][0]) * uniform(state))
     });

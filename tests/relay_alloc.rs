@@ -21,7 +21,7 @@ mod counting_alloc;
 
 use std::path::PathBuf;
 
-use obsloop::scenario::{Fixed, WithDims};
+use obsloop::scenario::{SizedScenario, WithDims};
 use obsloop::sim::Loop;
 use obsloop::transport::{
     EstimateMsg, FLAG_INVALID, FLAG_LAST, Header, MAX_DIM, MeasurementMsg, StateMsg, Topic, Vec8,
@@ -284,7 +284,7 @@ struct Body<'a> {
 
 impl WithDims for Body<'_> {
     type Output = ();
-    fn run<const N: usize, const P: usize, const M: usize>(self, f: &Fixed<N, P, M>) {
+    fn run<const N: usize, const NU: usize, const M: usize>(self, f: &SizedScenario<N, NU, M>) {
         let s = self.s;
         let what = format!("{:?}/{:?}", self.which, s.wait);
         // The upstream: the in-process loop with the stages the services build.

@@ -7,34 +7,34 @@ use obsloop::cost::scenario_evaluator;
 use obsloop::gains::Gains;
 use obsloop::ode::Tolerances;
 use obsloop::rng::SplitMix64;
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sensitivity::{gradient, scenario_sensitivity};
 
-fn fixed<const N: usize, const P: usize, const M: usize>(name: &str) -> Fixed<N, P, M> {
-    Fixed::new(&Scenario::load(name).unwrap()).unwrap()
+fn fixed<const N: usize, const NU: usize, const M: usize>(name: &str) -> SizedScenario<N, NU, M> {
+    SizedScenario::new(&Scenario::load(name).unwrap()).unwrap()
 }
 
 /// Random gains strictly inside the valid set, far enough from its bounds for the stencil.
-fn random_gains<const P: usize>(rng: &mut SplitMix64) -> [[f64; P]; 4] {
+fn random_gains<const NU: usize>(rng: &mut SplitMix64) -> [[f64; NU]; 4] {
     let ranges = [(0.1, 1.0), (0.5, 5.0), (-3.0, 3.0), (0.1, 1.4)];
-    let per_input: [[f64; 4]; P] =
+    let per_input: [[f64; 4]; NU] =
         std::array::from_fn(|_| ranges.map(|(lo, hi)| rng.uniform(lo, hi)));
     std::array::from_fn(|j| std::array::from_fn(|i| per_input[i][j]))
 }
 
 /// Sixth-order central difference of `J` in gain `(j, i)`.
-fn fd_gradient<const N: usize, const P: usize, const M: usize>(
-    s: &Fixed<N, P, M>,
+fn fd_gradient<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
     x0: SVector<f64, N>,
-    k: &[[f64; P]; 4],
-) -> [[f64; P]; 4] {
+    k: &[[f64; NU]; 4],
+) -> [[f64; NU]; 4] {
     let mut ev = scenario_evaluator(s);
     ev.x0 = x0;
     ev.tol = Tolerances::TIGHT;
     let h = 2e-3;
-    let mut out = [[0.0; P]; 4];
+    let mut out = [[0.0; NU]; 4];
     for j in 0..4 {
-        for i in 0..P {
+        for i in 0..NU {
             let mut f = |m: f64| {
                 let mut kk = *k;
                 kk[j][i] += m * h;
@@ -49,7 +49,7 @@ fn fd_gradient<const N: usize, const P: usize, const M: usize>(
 
 /// Largest component-wise relative error, each component relative to `max(|fd|, 1e-3‖fd‖∞)` so
 /// a component that vanishes is judged against the gradient's scale; and the norm-wise error.
-fn compare<const P: usize>(ad: &[[f64; P]; 4], fd: &[[f64; P]; 4]) -> (f64, f64) {
+fn compare<const NU: usize>(ad: &[[f64; NU]; 4], fd: &[[f64; NU]; 4]) -> (f64, f64) {
     let scale = fd.iter().flatten().fold(0.0f64, |m, v| m.max(v.abs()));
     let mut worst = 0.0f64;
     let mut err_inf = 0.0f64;
@@ -60,19 +60,19 @@ fn compare<const P: usize>(ad: &[[f64; P]; 4], fd: &[[f64; P]; 4]) -> (f64, f64)
     (worst, err_inf / scale)
 }
 
-fn check<const N: usize, const P: usize, const M: usize>(
+fn check<const N: usize, const NU: usize, const M: usize>(
     name: &str,
     mut x0: impl FnMut(&mut SplitMix64) -> SVector<f64, N>,
     cases: usize,
     seed: u64,
 ) {
-    let s = fixed::<N, P, M>(name);
+    let s = fixed::<N, NU, M>(name);
     let mut rng = SplitMix64(seed);
     let mut sens = scenario_sensitivity(&s);
     sens.tol = Tolerances::TIGHT;
     let mut worst = 0.0f64;
     for case in 0..cases {
-        let k = random_gains::<P>(&mut rng);
+        let k = random_gains::<NU>(&mut rng);
         let start = if case == 0 { s.x0 } else { x0(&mut rng) };
         sens.x0 = start;
         let g = sens.evaluate_raw(&k).unwrap();

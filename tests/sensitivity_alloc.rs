@@ -3,7 +3,7 @@
 //! the final Gramian eigen-decomposition, so their count does not grow with the number of steps.
 
 use obsloop::ode::Tolerances;
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sensitivity::scenario_sensitivity;
 
 #[path = "common/counting_alloc.rs"]
@@ -14,7 +14,8 @@ static A: counting_alloc::Counting = counting_alloc::Counting;
 
 #[test]
 fn allocations_do_not_grow_with_the_number_of_steps() {
-    let s: Fixed<2, 2, 1> = Fixed::new(&Scenario::load("holonomic").unwrap()).unwrap();
+    let s: SizedScenario<2, 2, 1> =
+        SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap();
     let k = [[0.5, 0.1], [1.0, 1.0], [1.0, 1.0], [0.5, 0.5]];
     let mut sens = scenario_sensitivity(&s);
     let mut count = |tol: Tolerances| {

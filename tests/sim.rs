@@ -3,11 +3,11 @@
 
 use nalgebra::SVector;
 use obsloop::gains::Gains;
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sim::{HOLONOMIC_HAND_TUNED, Loop, SimOptions, SimRun, Stages, simulate};
 
-fn holonomic() -> Fixed<2, 2, 1> {
-    Fixed::new(&Scenario::load("holonomic").unwrap()).unwrap()
+fn holonomic() -> SizedScenario<2, 2, 1> {
+    SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap()
 }
 
 fn run(gains: Gains<2>, seed: u64, use_estimate: bool) -> SimRun {

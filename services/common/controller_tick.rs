@@ -47,8 +47,8 @@ pub struct SwapRecord {
     pub latency_ns: u64,
 }
 
-pub struct ControllerTick<const N: usize, const P: usize> {
-    ctrl: Controller<N, P>,
+pub struct ControllerTick<const N: usize, const NU: usize> {
+    ctrl: Controller<N, NU>,
     estimates: Subscriber<Ipc, EstimateMsg, ()>,
     gains: Subscriber<Ipc, GainsMsg, ()>,
     controls: Publisher<Ipc, ControlMsg, ()>,
@@ -61,7 +61,7 @@ pub struct ControllerTick<const N: usize, const P: usize> {
     max_seen: u64,
     /// An accepted set not yet used: (version, its publish time).
     pending: Option<(u64, u64)>,
-    u: SVector<f64, P>,
+    u: SVector<f64, NU>,
     /// Estimate publish → control publish.
     pub delay: Hist,
     /// Gain publish → first control computed with it.
@@ -117,13 +117,13 @@ fn status_board(node: &Node<Ipc>, run_id: &str) -> Result<Board, ServiceError> {
     }
 }
 
-impl<const N: usize, const P: usize> ControllerTick<N, P> {
+impl<const N: usize, const NU: usize> ControllerTick<N, NU> {
     /// Opens the controller's ports on `node` (`notify`: also wake the plant's listener) for a
     /// run of `ticks` ticks whose inputs go stale after `stale_after`.
     pub fn new(
         node: &Node<Ipc>,
         run_id: &str,
-        ctrl: Controller<N, P>,
+        ctrl: Controller<N, NU>,
         notify: bool,
         ticks: u64,
         stale_after: u32,
@@ -183,7 +183,7 @@ impl<const N: usize, const P: usize> ControllerTick<N, P> {
         self.version
     }
 
-    pub fn gains(&self) -> &Gains<P> {
+    pub fn gains(&self) -> &Gains<NU> {
         self.ctrl.gains()
     }
 
@@ -320,7 +320,7 @@ impl<const N: usize, const P: usize> ControllerTick<N, P> {
                 );
                 None
             } else {
-                match msg.slices().map(Gains::<P>::from_slices) {
+                match msg.slices().map(Gains::<NU>::from_slices) {
                     Some(Ok(g)) => Some(g),
                     Some(Err(e)) => {
                         let _ = write!(reason, "{e}");

@@ -21,7 +21,7 @@ use std::marker::PhantomData;
 use std::process::ExitCode;
 
 use clap::Parser;
-use obsloop::scenario::{Fixed, WithDims};
+use obsloop::scenario::{SizedScenario, WithDims};
 
 use args::{ServiceArgs, ServiceError, Settings};
 
@@ -33,9 +33,9 @@ pub trait Service {
     fn check(_s: &Settings) -> Result<(), ServiceError> {
         Ok(())
     }
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         s: &Settings,
-        f: &Fixed<N, P, M>,
+        f: &SizedScenario<N, NU, M>,
     ) -> Result<(), ServiceError>;
 }
 
@@ -59,9 +59,9 @@ struct Dispatch<'a, S>(&'a Settings, PhantomData<S>);
 
 impl<S: Service> WithDims for Dispatch<'_, S> {
     type Output = Result<(), ServiceError>;
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         self,
-        f: &Fixed<N, P, M>,
+        f: &SizedScenario<N, NU, M>,
     ) -> Self::Output {
         S::run(self.0, f)
     }

@@ -49,8 +49,8 @@ pub const MAX_GAP_PREDICTIONS: u64 = 100_000;
 /// Time-series row: seq, x̂ (MAX_DIM), σ (MAX_DIM).
 pub const EKF_ROW: usize = 1 + 2 * MAX_DIM;
 
-pub struct EkfRelay<const N: usize, const P: usize, const M: usize> {
-    pub ekf: Ekf<N, P, M>,
+pub struct EkfRelay<const N: usize, const NU: usize, const M: usize> {
+    pub ekf: Ekf<N, NU, M>,
     est: Estimate<N, M>,
     previous_seq: Option<u64>,
     /// Predict-only steps taken for ticks that never arrived.
@@ -62,8 +62,8 @@ pub struct EkfRelay<const N: usize, const P: usize, const M: usize> {
     decim: u64,
 }
 
-impl<const N: usize, const P: usize, const M: usize> EkfRelay<N, P, M> {
-    pub fn new(ekf: Ekf<N, P, M>, ticks: u64) -> Self {
+impl<const N: usize, const NU: usize, const M: usize> EkfRelay<N, NU, M> {
+    pub fn new(ekf: Ekf<N, NU, M>, ticks: u64) -> Self {
         let decim = decimation(ticks);
         Self {
             ekf,
@@ -83,10 +83,10 @@ impl<const N: usize, const P: usize, const M: usize> EkfRelay<N, P, M> {
     /// `stale_after` ticks that is its safe zero input.
     #[inline]
     pub fn on_measurement(&mut self, m: &MeasurementMsg) -> EstimateMsg {
-        let input = EkfInput::<P, M> {
+        let input = EkfInput::<NU, M> {
             y: m.y.get::<M>().unwrap_or_else(SVector::zeros),
             valid: m.h.flags & FLAG_INVALID == 0 && m.y.len as usize == M,
-            u: m.u_applied.get::<P>().unwrap_or_else(SVector::zeros),
+            u: m.u_applied.get::<NU>().unwrap_or_else(SVector::zeros),
         };
         if let Some(p) = self.previous_seq {
             let missed = m.h.seq.saturating_sub(p + 1).min(MAX_GAP_PREDICTIONS);

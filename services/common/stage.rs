@@ -2,7 +2,7 @@
 //! built exactly as the in-process simulation builds them, and the input waiter.
 
 use iceoryx2::prelude::*;
-use obsloop::scenario::{Fixed, WaitStrategy};
+use obsloop::scenario::{SizedScenario, WaitStrategy};
 use obsloop::sim::Stages;
 use obsloop::transport::Ipc;
 use obsloop::transport::{Topic, open_event};
@@ -40,10 +40,10 @@ pub fn place(role: Role, s: &Settings) -> Placement {
 
 /// The run's four stages, built by the same constructor as `obsloop simulate`, at the loop's
 /// period.
-pub fn stages<const N: usize, const P: usize, const M: usize>(
+pub fn stages<const N: usize, const NU: usize, const M: usize>(
     s: &Settings,
-    f: &Fixed<N, P, M>,
-) -> Stages<N, P, M> {
+    f: &SizedScenario<N, NU, M>,
+) -> Stages<N, NU, M> {
     let mut f = f.clone();
     f.ekf.sample_period = s.period_ns as f64 * 1e-9;
     Stages::new(&f, f.gains, f.x0, s.args.seed)

@@ -6,7 +6,7 @@ use serde_json::{Value, json};
 
 use obsloop::controller::tv_opt_ctrl;
 use obsloop::cost::{Evaluation, scenario_evaluator};
-use obsloop::scenario::{Fixed, Scenario, WithDims};
+use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 use obsloop::sensitivity::gradient;
 
 use super::{CliError, print_json};
@@ -34,9 +34,9 @@ struct Evaluate;
 
 impl WithDims for Evaluate {
     type Output = Result<Value, CliError>;
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         self,
-        s: &Fixed<N, P, M>,
+        s: &SizedScenario<N, NU, M>,
     ) -> Self::Output {
         let ev: Evaluation<N> = scenario_evaluator(s)
             .evaluate(&s.gains)
@@ -48,7 +48,7 @@ impl WithDims for Evaluate {
         let g = &ev.gramian;
         Ok(json!({
             "scenario": s.name,
-            "n": N, "p_inputs": P, "m": M,
+            "n": N, "p_inputs": NU, "m": M,
             "p": rows(&s.lqr.p),
             "k_lqr": rows(&s.lqr.k),
             "care_residual": s.lqr.care_residual,

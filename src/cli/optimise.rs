@@ -13,7 +13,7 @@ use obsloop::gains::{GAIN_NAMES, GainsTable};
 use obsloop::optimiser::{
     Method, Progress, Synthesis, SynthesisError, SynthesisOptions, optimise_scenario,
 };
-use obsloop::scenario::{Fixed, Scenario, WithDims};
+use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 
 use super::{CliError, print_json};
 
@@ -56,9 +56,9 @@ fn table_json(t: &GainsTable) -> Value {
     json!({ "k1": t.k1, "k2": t.k2, "k3": t.k3, "k4": t.k4 })
 }
 
-fn report<const N: usize, const P: usize, const M: usize>(
-    s: &Fixed<N, P, M>,
-    r: &Synthesis<N, P>,
+fn report<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    r: &Synthesis<N, NU>,
     elapsed: f64,
 ) -> Value {
     let name = |&(j, i): &(usize, usize)| format!("{}[{i}]", GAIN_NAMES[j]);
@@ -97,9 +97,9 @@ fn report<const N: usize, const P: usize, const M: usize>(
 
 impl WithDims for Optimise<'_> {
     type Output = Result<(Value, GainsTable), CliError>;
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         self,
-        f: &Fixed<N, P, M>,
+        f: &SizedScenario<N, NU, M>,
     ) -> Self::Output {
         let mut s = f.clone();
         if let Some(r) = self.args.restarts {

@@ -18,7 +18,7 @@ use obsloop::controller::{closed_loop, tv_opt_ctrl};
 use obsloop::cost::{CostWeights, Evaluation, emp_obs_gram_integrand, scenario_evaluator};
 use obsloop::gains::Gains;
 use obsloop::optimiser::{SynthesisOptions, optimise_gains};
-use obsloop::scenario::{Fixed, Scenario};
+use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sim::{HOLONOMIC_HAND_TUNED, SimOptions, SimRun, SimSummary, simulate};
 
 use super::CliError;
@@ -77,9 +77,9 @@ fn rk4<const N: usize>(
 /// λ_min)` samples. Each perturbed trajectory runs under its own closed loop, as in eq. `ModCost`.
 ///
 /// Three states only: nalgebra's symmetric eigensolver needs a concrete size.
-fn gramian_curve<const P: usize, const M: usize>(
-    s: &Fixed<3, P, M>,
-    gains: &Gains<P>,
+fn gramian_curve<const NU: usize, const M: usize>(
+    s: &SizedScenario<3, NU, M>,
+    gains: &Gains<NU>,
 ) -> Vec<(f64, f64, f64)> {
     let eps = s.cost.eps;
     let k = gains.as_array();
@@ -198,11 +198,11 @@ fn ekf_panels(run: &SimRun, what: &str) -> Vec<Panel> {
 }
 
 /// One gain set compared in the figures and tables.
-struct Column<const P: usize> {
+struct Column<const NU: usize> {
     name: String,
     /// File-name tag of its EKF figures.
     tag: &'static str,
-    gains: Gains<P>,
+    gains: Gains<NU>,
     /// Where the gains came from, for the report.
     source: String,
 }
@@ -219,9 +219,9 @@ fn e3(v: f64) -> String {
     format!("{v:.3e}")
 }
 
-fn gains_text<const P: usize>(g: &Gains<P>) -> String {
+fn gains_text<const NU: usize>(g: &Gains<NU>) -> String {
     let k = g.as_array();
-    let f = |row: &[f64; P]| {
+    let f = |row: &[f64; NU]| {
         let v: Vec<String> = row.iter().map(|x| format!("{x:.4}")).collect();
         format!("[{}]", v.join(", "))
     };
@@ -236,12 +236,12 @@ fn gains_text<const P: usize>(g: &Gains<P>) -> String {
 
 /// The LQR column, the primary augmented set (`--gains`, else the optimiser, else hand-tuned),
 /// and the hand-tuned set when it is not already the primary.
-fn columns<const N: usize, const P: usize, const M: usize>(
-    s: &Fixed<N, P, M>,
-    given: Option<(Gains<P>, String)>,
-    hand_tuned: Gains<P>,
+fn columns<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    given: Option<(Gains<NU>, String)>,
+    hand_tuned: Gains<NU>,
     hand_tuned_name: &str,
-) -> Vec<Column<P>> {
+) -> Vec<Column<NU>> {
     let mut cols = vec![Column {
         name: "LQR".into(),
         tag: "LQR",
@@ -314,9 +314,9 @@ fn columns<const N: usize, const P: usize, const M: usize>(
     cols
 }
 
-fn results<const N: usize, const P: usize, const M: usize>(
-    s: &Fixed<N, P, M>,
-    cols: &[Column<P>],
+fn results<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    cols: &[Column<NU>],
     seed: u64,
 ) -> Result<Vec<(Results<N>, SimRun, SimRun)>, CliError> {
     let mut eval = scenario_evaluator(s);
@@ -348,7 +348,7 @@ fn results<const N: usize, const P: usize, const M: usize>(
 }
 
 /// The comparison table of one scenario, one column per gain set.
-fn table<const N: usize, const P: usize>(cols: &[Column<P>], res: &[Results<N>]) -> String {
+fn table<const N: usize, const NU: usize>(cols: &[Column<NU>], res: &[Results<N>]) -> String {
     type Cell<const N: usize> = fn(&Results<N>) -> String;
     let rows: [(&str, Cell<N>); 13] = [
         (
@@ -433,7 +433,7 @@ pub fn main(args: Args) -> Result<(), CliError> {
     let out = |name: &str| -> PathBuf { args.out.join(name) };
     let fail = |e: String| CliError::Failed(e);
 
-    let h: Fixed<2, 2, 1> = Fixed::new(&Scenario::load("holonomic")?)?;
+    let h: SizedScenario<2, 2, 1> = SizedScenario::new(&Scenario::load("holonomic")?)?;
     let given = match &args.gains {
         Some(path) => Some((
             gains_for::<2>(&read_gains_file(path)?, &format!("--gains {path}"))?,
@@ -539,7 +539,7 @@ pub fn main(args: Args) -> Result<(), CliError> {
     }
 
     // Consensus.
-    let cs: Fixed<3, 1, 2> = Fixed::new(&Scenario::load("consensus")?)?;
+    let cs: SizedScenario<3, 1, 2> = SizedScenario::new(&Scenario::load("consensus")?)?;
     let c_hand = Gains::new(CONSENSUS_HAND_TUNED).map_err(|e| fail(e.to_string()))?;
     let c_cols = columns(
         &cs,

@@ -3,7 +3,7 @@
 use std::path::Path;
 
 use obsloop::gains::{Gains, GainsTable};
-use obsloop::scenario::{Fixed, Scenario, WithDims};
+use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 use obsloop::sim::{SimOptions, SimRun, simulate};
 
 use super::{CliError, print_json};
@@ -46,7 +46,7 @@ pub fn read_gains_file(path: &str) -> Result<GainsTable, CliError> {
 }
 
 /// Validates `table` for `P` inputs; `origin` names where it came from in the error.
-pub fn gains_for<const P: usize>(table: &GainsTable, origin: &str) -> Result<Gains<P>, CliError> {
+pub fn gains_for<const NU: usize>(table: &GainsTable, origin: &str) -> Result<Gains<NU>, CliError> {
     Gains::from_table(table).map_err(|e| CliError::Input(format!("{origin}: {e}")))
 }
 
@@ -57,12 +57,12 @@ struct Run {
 
 impl WithDims for Run {
     type Output = Result<SimRun, CliError>;
-    fn run<const N: usize, const P: usize, const M: usize>(
+    fn run<const N: usize, const NU: usize, const M: usize>(
         self,
-        s: &Fixed<N, P, M>,
+        s: &SizedScenario<N, NU, M>,
     ) -> Self::Output {
         let gains = match &self.gains {
-            Some((t, origin)) => gains_for::<P>(t, origin)?,
+            Some((t, origin)) => gains_for::<NU>(t, origin)?,
             None => s.gains,
         };
         simulate(s, gains, &self.opts).map_err(|e| CliError::Input(e.to_string()))
