@@ -18,6 +18,7 @@ fn ekf_step(c: &mut Criterion) {
     // Alternating controls keep the state oscillating in a well-conditioned region however many
     // iterations criterion runs.
     let inputs = [0.3, -0.3].map(|d| EkfInput {
+        seq: 0,
         y: SVector::<f64, 1>::new(1.01),
         valid: true,
         u: SVector::<f64, 2>::new(d, -d),

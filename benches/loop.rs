@@ -12,9 +12,6 @@
 //! writes `runs/bench-loop-<time>.json`. The same executable is re-run as the baselines' peer
 //! processes (selected by `OBSLOOP_BENCH_ROLE`).
 
-#[path = "../services/common/mod.rs"]
-mod common;
-
 use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -22,16 +19,16 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use nalgebra::SVector;
+use obsloop::runtime::msg::{ControlMsg, EstimateMsg, FLAG_LAST, MeasurementMsg, StateMsg};
+use obsloop::runtime::topics::{Topic, open_topic};
+use obsloop::runtime::{node, placement, shm, signal};
 use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 use obsloop::sim::Stages;
 use obsloop::stage::Stage;
-use obsloop::transport::{
-    ControlMsg, EstimateMsg, FLAG_LAST, MeasurementMsg, StateMsg, Topic, open_topic,
-};
 use serde_json::{Value, json};
 
-use common::clock::{now_ns, spin_until_ns, wait_until_ns};
-use common::telemetry::Hist;
+use obsloop::runtime::clock::{now_ns, spin_until_ns, wait_until_ns};
+use obsloop::runtime::telemetry::Hist;
 
 const ROLE: &str = "OBSLOOP_BENCH_ROLE";
 const RUN: &str = "OBSLOOP_BENCH_RUN";
@@ -46,8 +43,8 @@ fn arg(name: &str) -> Option<String> {
 
 fn main() {
     if let Ok(role) = std::env::var(ROLE) {
-        common::signal::install();
-        common::clock::set_timer_slack_1ns();
+        signal::install();
+        obsloop::runtime::clock::set_timer_slack_1ns();
         let run = std::env::var(RUN).expect("run id");
         match role.as_str() {
             "hop-echo" => hop_echo(&run),
@@ -212,10 +209,10 @@ fn spawn_self(role: &str, run: &str) -> Child {
 
 /// The floor: one iceoryx2 hop between busy-polling processes on different cores.
 fn raw_hop(run: &str) -> Value {
-    common::node::quiet_logs();
+    node::quiet_logs();
     let mut child = spawn_self("hop-echo", run);
-    common::rt::pin(0);
-    let node = common::node::create(run, "hop-ping").expect("node");
+    placement::pin(0);
+    let node = node::create(run, "hop-ping").expect("node");
     let ping_f = open_topic::<_, StateMsg>(&node, run, Topic::State).expect("ping topic");
     let pong_f = open_topic::<_, StateMsg>(&node, run, Topic::Measurement).expect("pong topic");
     let ping = ping_f.publisher_builder().create().expect("ping publisher");
@@ -250,9 +247,9 @@ fn raw_hop(run: &str) -> Value {
     last.h.flags = FLAG_LAST;
     let _ = ping.send_copy(last);
     let _ = child.wait();
-    obsloop::transport::remove_run_files(std::path::Path::new("/dev/shm"), run);
+    shm::remove_run_files(std::path::Path::new("/dev/shm"), run);
     unpin();
-    hist.summary_us()
+    hist.summary_json()
 }
 
 /// Back to every core, so the processes started after the hop baseline are not confined to
@@ -261,7 +258,7 @@ fn unpin() {
     // SAFETY: a zeroed cpu_set_t is a valid empty set; CPU_SET stays within it.
     unsafe {
         let mut set: libc::cpu_set_t = std::mem::zeroed();
-        for c in 0..common::rt::num_cores().min(libc::CPU_SETSIZE as usize) {
+        for c in 0..placement::num_cores().min(libc::CPU_SETSIZE as usize) {
             libc::CPU_SET(c, &mut set);
         }
         libc::sched_setaffinity(0, size_of::<libc::cpu_set_t>(), &set);
@@ -269,8 +266,8 @@ fn unpin() {
 }
 
 fn hop_echo(run: &str) {
-    common::rt::pin(1);
-    let node = common::node::create(run, "hop-echo").expect("node");
+    placement::pin(1);
+    let node = node::create(run, "hop-echo").expect("node");
     let ping = open_topic::<_, StateMsg>(&node, run, Topic::State)
         .expect("ping")
         .subscriber_builder()
@@ -284,7 +281,7 @@ fn hop_echo(run: &str) {
     loop {
         if let Some(s) = ping.receive().expect("receive") {
             let m = *s.payload();
-            if m.h.is_last() || common::signal::stop_requested() {
+            if m.h.is_last() || signal::stop_requested() {
                 return;
             }
             pong.send_copy(m).expect("send");
@@ -372,7 +369,7 @@ impl WithDims for UdsPlant {
         let period = (1e9 / self.rate) as u64;
         let ticks = (self.duration * self.rate) as u64;
         let mut plant = stages(f, self.rate).plant;
-        let (lead, _) = common::layout::leads_ns(period);
+        let (lead, _) = placement::leads_ns(period);
         let sensor = sock(&self.dir, "sensor");
         let mut e2e = Hist::new("e2e");
         let mut wake = Hist::new("wake");
@@ -408,7 +405,7 @@ impl WithDims for UdsPlant {
                 e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
             }
         }
-        json!({"e2e": e2e.summary_us(), "wake": wake.summary_us(), "deadline_misses": misses, "miss_rate": misses as f64 / (ticks.max(2) - 1) as f64})
+        json!({"e2e": e2e.summary_json(), "wake": wake.summary_json(), "deadline_misses": misses, "miss_rate": misses as f64 / (ticks.max(2) - 1) as f64})
     }
 }
 
@@ -468,6 +465,7 @@ impl WithDims for UdsStage {
                         continue;
                     };
                     let input = obsloop::ekf::EkfInput::<NU, M> {
+                        seq: m.h.seq,
                         y: m.y.get::<M>().unwrap_or_else(SVector::zeros),
                         valid: true,
                         u: m.u_applied.get::<NU>().unwrap_or_else(SVector::zeros),
@@ -500,7 +498,7 @@ impl WithDims for UdsStage {
                     m.h.is_last()
                 }
             };
-            if last || common::signal::stop_requested() {
+            if last || signal::stop_requested() {
                 return;
             }
         }

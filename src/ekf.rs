@@ -15,6 +15,9 @@ use crate::measurement::{Measurement, Model};
 use crate::plant::Discrete;
 use crate::stage::Stage;
 
+/// A longer gap is predicted through this many ticks only (the covariance has long saturated).
+pub const MAX_GAP_PREDICTIONS: u64 = 100_000;
+
 /// Why the last update was skipped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Skip {
@@ -31,6 +34,10 @@ pub enum Skip {
 /// EKF stage input: the reading at sample `k` and the control applied over `[k−1, k]`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EkfInput<const NU: usize, const M: usize> {
+    /// The sample's tick `k`. Ticks between the previous input's and this one never reached the
+    /// filter (a dropped measurement, a sensor outage): it predicts through them with `u`. A
+    /// repeated or older tick means no gap.
+    pub seq: u64,
     pub y: SVector<f64, M>,
     /// `false`: the sensor could not measure (the update is skipped).
     pub valid: bool,
@@ -41,6 +48,7 @@ pub struct EkfInput<const NU: usize, const M: usize> {
 impl<const NU: usize, const M: usize> Default for EkfInput<NU, M> {
     fn default() -> Self {
         Self {
+            seq: 0,
             y: SVector::zeros(),
             valid: false,
             u: SVector::zeros(),
@@ -82,7 +90,9 @@ pub struct Ekf<const N: usize, const NU: usize, const M: usize, H = Model<N, M>>
     r: SMatrix<f64, M, M>,
     x: SVector<f64, N>,
     p: SMatrix<f64, N, N>,
-    started: bool,
+    /// The newest sample's tick; `None` before the first.
+    previous_seq: Option<u64>,
+    gap_predictions: u64,
     innovation: SVector<f64, M>,
     nis: f64,
     last_skip: Option<Skip>,
@@ -113,7 +123,8 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
             r: SMatrix::from_diagonal(&noise_std.component_mul(noise_std)),
             x: x_hat0,
             p: symmetrise(&p0),
-            started: false,
+            previous_seq: None,
+            gap_predictions: 0,
             innovation: SVector::zeros(),
             nis: 0.0,
             last_skip: None,
@@ -151,6 +162,10 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
     /// Updates skipped so far.
     pub fn skipped_count(&self) -> u64 {
         self.skipped
+    }
+    /// Predict-only steps taken for ticks that never arrived.
+    pub fn gap_predictions(&self) -> u64 {
+        self.gap_predictions
     }
     /// Updates applied so far.
     pub fn update_count(&self) -> u64 {
@@ -237,13 +252,20 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Stag
     type Output = Estimate<N, M>;
 
     /// Predicts with `u_{k−1}` (except on the first step, whose prior is already at `t_0`), then
-    /// updates with `y_k`.
+    /// updates with `y_k`. Ticks that never reached the filter since the previous sample are
+    /// predicted through first, with the same `u`: the input the plant reports for the newest
+    /// interval, which during an outage longer than `stale_after` ticks is its safe zero input.
     #[inline]
     fn step(&mut self, input: &EkfInput<NU, M>, out: &mut Estimate<N, M>) {
-        if self.started {
+        if let Some(p) = self.previous_seq {
+            let missed = input.seq.saturating_sub(p + 1).min(MAX_GAP_PREDICTIONS);
+            for _ in 0..missed {
+                self.predict(&input.u);
+            }
+            self.gap_predictions += missed;
             self.predict(&input.u);
         }
-        self.started = true;
+        self.previous_seq = Some(self.previous_seq.map_or(input.seq, |p| p.max(input.seq)));
         let skip = self.update(&input.y, input.valid);
         out.x_hat = self.x;
         out.sigma = self.sigma();

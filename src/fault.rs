@@ -1,12 +1,13 @@
 //! Stale-input detection and the fault log every loop stage keeps.
 //!
 //! One rule everywhere: an input produced for plant tick `j` is stale at tick `k` when
-//! `k − j > stale_after`. The plant applies it to its control, the controller to its estimate,
-//! the sensor and the EKF to their inputs. Ticks, not clock readings, so the rule means the same
-//! at every rate and in the in-process simulation.
+//! `k − j > stale_after`. The runtime's stage runner applies it to every stage's input: the
+//! plant's control, the sensor's state, the EKF's measurement, the controller's estimate. Ticks,
+//! not clock readings, so the rule means the same at every rate.
 
 /// What happened. `Death` and `Restart` are recorded by the launcher; the stages record the rest.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
 pub enum FaultKind {
     Death,
     Restart,

@@ -33,7 +33,7 @@ pub enum GainError {
 }
 
 /// A gain set as written in files and messages: plain lists, not yet validated.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GainsTable {
     pub k1: Vec<f64>,

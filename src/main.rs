@@ -29,8 +29,10 @@ enum Command {
     /// Regenerate the paper's figures and a report.
     Reproduce(cli::reproduce::Args),
     /// Run the real-time loop as separate processes over iceoryx2 (the default command).
+    #[cfg(feature = "runtime")]
     Run(cli::run::Args),
     /// Gain sets for a running loop.
+    #[cfg(feature = "runtime")]
     Gains(cli::gains::Args),
 }
 
@@ -41,9 +43,16 @@ fn main() -> ExitCode {
         Some(Command::Optimise(a)) => cli::optimise::main(a),
         Some(Command::Simulate(a)) => cli::simulate::main(a),
         Some(Command::Reproduce(a)) => cli::reproduce::main(a),
+        #[cfg(feature = "runtime")]
         Some(Command::Run(a)) => cli::run::main(a),
+        #[cfg(feature = "runtime")]
         Some(Command::Gains(a)) => cli::gains::main(a),
+        #[cfg(feature = "runtime")]
         None => cli::run::main(cli::run::Args::defaults()),
+        #[cfg(not(feature = "runtime"))]
+        None => Err(cli::CliError::Input(
+            "built without the `runtime` feature: give a command (evaluate, optimise, simulate, reproduce)".into(),
+        )),
     };
     match result {
         Ok(()) => ExitCode::SUCCESS,

@@ -213,7 +213,8 @@ pub struct EkfSettings {
 }
 
 /// How downstream processes wait for their input.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum WaitStrategy {
     Event,
     Spin,

@@ -9,6 +9,9 @@
 //!    `[k, k+1]`.
 //!
 //! [`Loop::tick`] is exactly these four `Stage::step` calls; nothing else happens in between.
+//! [`Loop::tick_dropping`] loses the tick's measurement on its way to the EKF, as a lost sample
+//! does in the runtime: neither the EKF nor the controller runs, the plant holds `u_{k−1}`, and
+//! the EKF predicts through the gap at its next sample.
 
 use nalgebra::SVector;
 use serde::Serialize;
@@ -28,7 +31,7 @@ use crate::stage::Stage;
 /// inputs alike and keep the state on the ray). `k4 = π/2` makes `S_11 = k1·e^{−k2/‖x‖}cos²(k3‖x‖)`
 /// largest at the start; `k3 = 1.5` gives about one oscillation of `S` over `‖x‖ ∈ [0, 5.7]`.
 /// With the paper's EKF settings the estimate error falls by more than 10³ over 10 s for every
-/// seed tried, at J ≈ 36 against LQR's 32.
+/// seed tried, at a higher J than LQR's (`obsloop reproduce` reports both).
 pub const HOLONOMIC_HAND_TUNED: [[f64; 2]; 4] = [
     [2.0, 0.0],
     [0.5, 0.5],
@@ -58,7 +61,18 @@ impl<const N: usize, const NU: usize, const M: usize> Stages<N, NU, M> {
         x0: SVector<f64, N>,
         seed: u64,
     ) -> Self {
-        let disc = Discrete::new(&s.lqr.a, &s.lqr.b, s.ekf.process_noise, s.ekf.sample_period);
+        Self::at_period(s, gains, x0, seed, s.ekf.sample_period)
+    }
+
+    /// The same at another period (s): the real-time loop's `1 / rate_hz`.
+    pub fn at_period(
+        s: &SizedScenario<N, NU, M>,
+        gains: Gains<NU>,
+        x0: SVector<f64, N>,
+        seed: u64,
+        period: f64,
+    ) -> Self {
+        let disc = Discrete::new(&s.lqr.a, &s.lqr.b, s.ekf.process_noise, period);
         Self {
             plant: Plant::with_noise(disc, x0, seed.wrapping_add(PLANT_SEED_OFFSET)),
             sensor: Sensor::new(s.model, s.noise_std, seed),
@@ -80,6 +94,8 @@ pub struct Loop<const N: usize, const NU: usize, const M: usize> {
     pub estimate: Estimate<N, M>,
     /// The control of the last tick (`u_{k−1}` at the start of tick `k`; 0 before tick 0).
     pub u: SVector<f64, NU>,
+    /// The next tick.
+    pub k: u64,
 }
 
 impl<const N: usize, const NU: usize, const M: usize> Loop<N, NU, M> {
@@ -92,16 +108,32 @@ impl<const N: usize, const NU: usize, const M: usize> Loop<N, NU, M> {
             ekf_input: EkfInput::default(),
             estimate: Estimate::default(),
             u: SVector::zeros(),
+            k: 0,
         }
     }
 
     /// One tick: plant, sensor, EKF, controller (see the module doc).
     #[inline]
     pub fn tick(&mut self) {
+        self.step(true);
+    }
+
+    /// One tick whose measurement never reaches the EKF (see the module doc).
+    pub fn tick_dropping(&mut self) {
+        self.step(false);
+    }
+
+    #[inline]
+    fn step(&mut self, delivered: bool) {
         let st = &mut self.stages;
         st.plant.step(&self.u, &mut self.x);
         st.sensor.step(&self.x, &mut self.reading);
+        self.k += 1;
+        if !delivered {
+            return;
+        }
         self.ekf_input = EkfInput {
+            seq: self.k - 1,
             y: self.reading.y,
             valid: self.reading.valid,
             u: self.u,
@@ -125,6 +157,8 @@ pub struct SimOptions {
     pub x0: Option<Vec<f64>>,
     /// Horizon (default: the scenario's `cost.tf`).
     pub tf: Option<f64>,
+    /// Ticks whose measurement is lost before the EKF (the EKF predicts through them).
+    pub dropped: Vec<u64>,
 }
 
 impl Default for SimOptions {
@@ -134,6 +168,7 @@ impl Default for SimOptions {
             use_estimate: false,
             x0: None,
             tf: None,
+            dropped: Vec::new(),
         }
     }
 }
@@ -292,7 +327,11 @@ pub fn simulate<const N: usize, const NU: usize, const M: usize>(
         },
     };
     for k in 0..samples {
-        lp.tick();
+        if opts.dropped.contains(&(k as u64)) {
+            lp.tick_dropping();
+        } else {
+            lp.tick();
+        }
         run.t.push(k as f64 * period);
         run.x.push(lp.x.as_slice().to_vec());
         run.x_hat.push(lp.estimate.x_hat.as_slice().to_vec());

@@ -7,11 +7,8 @@ use obsloop::gains::Gains;
 use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::stage::Stage;
 
-#[path = "common/counting_alloc.rs"]
-mod counting_alloc;
-
 #[global_allocator]
-static A: counting_alloc::Counting = counting_alloc::Counting;
+static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
 
 #[test]
 fn controller_step_allocates_nothing() {
@@ -21,7 +18,7 @@ fn controller_step_allocates_nothing() {
     let mut c = Controller::new(s.lqr, g);
     let mut u = SVector::<f64, 2>::zeros();
     let mut acc = 0.0;
-    let allocs = counting_alloc::allocations_during(|| {
+    let allocs = obsloop::alloc_count::allocations_during(|| {
         for i in 0..10_000 {
             let x = SVector::<f64, 2>::new(4.0 - i as f64 * 1e-3, 4.0 + i as f64 * 1e-4);
             c.step(&x, &mut u);

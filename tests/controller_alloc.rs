@@ -1,23 +1,24 @@
-//! The controller process's real per-tick path (`ControllerTick::tick`: receive the estimate,
-//! take a queued gain set, compute, publish), run 10 000 times over iceoryx2 under a counting
-//! allocator after warm-up, including the ticks that swap in a new gain set and that refuse a
-//! stale one.
+//! The controller process's real per-tick path (the stage runner's `Runner::wake` with the
+//! `ControllerTask`: take a queued gain set, receive the estimate, compute, publish, post the
+//! outcome), run 10 000 times over iceoryx2 under a counting allocator after warm-up, including
+//! the ticks that swap in a new gain set and that refuse a stale one.
 //!
 //! Zero allocations, counted process-wide, including inside iceoryx2: its `ipc::Service` would
-//! allocate one `Rc` per loaned sample, which `obsloop::transport::Ipc` takes from a recycling
-//! pool instead (`src/pool_rc.rs`; `tests/pool_rc_alloc.rs` shows the difference).
-
-#[path = "../services/common/mod.rs"]
-mod common;
+//! allocate one `Rc` per loaned sample, which `obsloop::runtime::Ipc` takes from a recycling
+//! pool instead (`src/runtime/pool_rc.rs`; `tests/pool_rc_alloc.rs` shows the difference).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use nalgebra::SVector;
+use obsloop::runtime::msg::{ControlMsg, EstimateMsg, GainsMsg, Header};
+use obsloop::runtime::runner::Runner;
+use obsloop::runtime::settings::{LoopArgs, Settings};
+use obsloop::runtime::tasks::ControllerTask;
+use obsloop::runtime::topics::{Topic, open_topic};
+use obsloop::runtime::{clock, node, shm};
+use obsloop::scenario::WaitStrategy;
 use obsloop::scenario::{Scenario, SizedScenario, WithDims};
-use obsloop::transport::{ControlMsg, EstimateMsg, GainsMsg, Header, Topic, open_topic};
-
-use common::controller_tick::ControllerTick;
 
 struct Counting;
 static COUNTING: AtomicBool = AtomicBool::new(false);
@@ -50,9 +51,17 @@ impl WithDims for Body {
     type Output = ();
     fn run<const N: usize, const NU: usize, const M: usize>(self, f: &SizedScenario<N, NU, M>) {
         let id = self.0;
-        let node = common::node::create(&id, "alloc-test").unwrap();
+        // Event: the runner also notifies the plant's listener after each control.
+        let args = LoopArgs {
+            wait: Some(WaitStrategy::Event),
+            duration: Some(1e6),
+            out: Some(std::env::temp_dir().join(&id)),
+            ..LoopArgs::for_scenario("holonomic")
+        };
+        let s = Settings::resolve(args, id.clone(), false, false).unwrap();
+        let node = node::create(&id, "alloc-test").unwrap();
         let ctrl = obsloop::controller::Controller::new(f.lqr, f.gains);
-        let mut tick = ControllerTick::<N, NU>::new(&node, &id, ctrl, true, u64::MAX, 3).unwrap();
+        let mut tick = Runner::new(&node, &s, ControllerTask::<N, NU>::new(ctrl)).unwrap();
         let est_pub = open_topic::<_, EstimateMsg>(&node, &id, Topic::Estimate)
             .unwrap()
             .publisher_builder()
@@ -94,7 +103,7 @@ impl WithDims for Body {
                     h: Header {
                         seq,
                         // Fresh: this tick is happening now (the controller drops stale ones).
-                        t_tick_ns: common::clock::now_ns(),
+                        t_tick_ns: clock::now_ns(),
                         t_pub_ns: 1,
                         period_ns: 1_000_000,
                         ..Header::default()
@@ -108,7 +117,7 @@ impl WithDims for Body {
 
                 let before = ALLOCS.load(Ordering::SeqCst);
                 COUNTING.store(true, Ordering::SeqCst);
-                let published = tick.tick().unwrap();
+                let published = tick.wake().unwrap();
                 COUNTING.store(false, Ordering::SeqCst);
                 let spent = ALLOCS.load(Ordering::SeqCst) - before;
                 if spent > 0 && heavy.len() < heavy.capacity() {
@@ -148,7 +157,7 @@ impl WithDims for Body {
         est_pub.send_copy(old).unwrap();
         ALLOCS.store(0, Ordering::SeqCst);
         COUNTING.store(true, Ordering::SeqCst);
-        let stale_published = tick.tick().unwrap();
+        let stale_published = tick.wake().unwrap();
         let past_end = tick.idle();
         COUNTING.store(false, Ordering::SeqCst);
         let stale_allocs = ALLOCS.load(Ordering::SeqCst);
@@ -157,17 +166,18 @@ impl WithDims for Body {
             "a control was published for a stale estimate"
         );
         assert!(ctl_sub.receive().unwrap().is_none());
-        assert_eq!(tick.stale_estimates, 1);
+        assert_eq!(tick.stale_inputs, 1);
         assert!(!past_end);
         assert_eq!(stale_allocs, 0, "the stale path allocated");
         assert_eq!(
-            tick.swaps
+            tick.task
+                .swaps
                 .iter()
                 .map(|s| (s.version, s.tick))
                 .collect::<Vec<_>>(),
             [(1, 100), (2, 5200)]
         );
-        assert_eq!(tick.rejected, 1);
+        assert_eq!(tick.task.rejected, 1);
         assert_eq!(tick.seq.lost, 0);
         assert_eq!(
             allocs_per_phase[1],
@@ -186,7 +196,7 @@ fn main() {
         .with_dims(Body(id.clone()))
         .unwrap();
     // The node is gone; iceoryx2's per-prefix management segment would stay for good.
-    obsloop::transport::remove_run_files(std::path::Path::new("/dev/shm"), &id);
+    shm::remove_run_files(std::path::Path::new("/dev/shm"), &id);
     println!(
         "controller_alloc: 10000 ticks (receive, gains, compute, publish), zero allocations: ok"
     );

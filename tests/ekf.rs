@@ -146,6 +146,7 @@ fn linear_measurement_matches_plain_kalman_filter() {
         kf.update(&DVector::from_column_slice(y.as_slice()));
         ekf.step(
             &EkfInput {
+                seq: 0,
                 y,
                 valid: true,
                 u: u_prev,
@@ -194,7 +195,15 @@ fn nis_is_chi_square_on_a_consistent_linear_problem() {
         }
         let y =
             c * x + noise_std.component_mul(&SVector::<f64, 2>::from_fn(|_, _| g.next_normal()));
-        ekf.step(&EkfInput { y, valid: true, u }, &mut est);
+        ekf.step(
+            &EkfInput {
+                seq: 0,
+                y,
+                valid: true,
+                u,
+            },
+            &mut est,
+        );
         if k >= 100 {
             sum += est.nis;
             count += 1;
@@ -222,6 +231,7 @@ fn unusable_measurements_are_skipped_and_counted_never_nan() {
     // Prediction sits on x1 = 0: h = x2/x1 undefined there.
     ekf.step(
         &EkfInput {
+            seq: 0,
             y: SVector::<f64, 1>::new(1.0),
             valid: true,
             u: SVector::zeros(),
@@ -236,6 +246,7 @@ fn unusable_measurements_are_skipped_and_counted_never_nan() {
     for (y, valid) in [(f64::NAN, true), (1.0, false), (f64::INFINITY, true)] {
         ekf.step(
             &EkfInput {
+                seq: 0,
                 y: SVector::<f64, 1>::new(y),
                 valid,
                 u,
@@ -257,6 +268,7 @@ fn unusable_measurements_are_skipped_and_counted_never_nan() {
     // A usable reading is applied.
     ekf.step(
         &EkfInput {
+            seq: 0,
             y: SVector::<f64, 1>::new(1.5),
             valid: true,
             u: SVector::zeros(),
@@ -285,7 +297,15 @@ fn stress(noise_std: f64, p0: f64) -> (u64, Vec<Skip>) {
         let u = SVector::<f64, 2>::new(tk.cos(), tk.sin());
         let x = ekf.x_hat();
         let y = SVector::<f64, 1>::new(x[1] / x[0] + noise_std * (k as f64).sin());
-        ekf.step(&EkfInput { y, valid: true, u }, &mut est);
+        ekf.step(
+            &EkfInput {
+                seq: 0,
+                y,
+                valid: true,
+                u,
+            },
+            &mut est,
+        );
         let p = ekf.covariance();
         assert_eq!(*p, p.transpose(), "step {k}: P not symmetric");
         assert!(
@@ -334,6 +354,7 @@ fn bearing_innovation_is_wrapped() {
     let mut est = Estimate::default();
     ekf.step(
         &EkfInput {
+            seq: 0,
             y,
             valid: true,
             u: SVector::zeros(),

@@ -8,13 +8,10 @@ use obsloop::sensor::Reading;
 use obsloop::sim::{HOLONOMIC_HAND_TUNED, Stages};
 use obsloop::stage::Stage;
 
-#[path = "common/counting_alloc.rs"]
-mod counting_alloc;
-
 #[global_allocator]
-static A: counting_alloc::Counting = counting_alloc::Counting;
+static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
 
-use counting_alloc::allocations;
+use obsloop::alloc_count::allocations;
 
 /// Runs `ticks` ticks of plant, sensor and EKF and returns the allocations they made.
 fn count_steps<const N: usize, const NU: usize, const M: usize>(
@@ -33,6 +30,7 @@ fn count_steps<const N: usize, const NU: usize, const M: usize>(
         st.plant.step(&u, &mut x);
         st.sensor.step(&x, &mut reading);
         let input = EkfInput {
+            seq: 0,
             y: reading.y,
             valid: reading.valid,
             u,

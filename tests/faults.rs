@@ -3,8 +3,7 @@
 //! No timing thresholds: only counts, kinds, orders and values of the summary, the ready files,
 //! the time series and /dev/shm.
 
-#[path = "common/loop_run.rs"]
-mod loop_run;
+mod common;
 
 use std::io::Read;
 use std::path::Path;
@@ -15,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-use loop_run::{col, csv, obsloop, out_dir, run_id, shm_entries};
+use common::{col, csv, obsloop, out_dir, run_id, shm_entries};
 
 /// Two loops at once would share the two cores' spin slots: run the loops one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());

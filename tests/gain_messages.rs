@@ -11,9 +11,9 @@ use proptest::prelude::*;
 use obsloop::controller::Controller;
 use obsloop::gains::Gains;
 use obsloop::plant::Discrete;
+use obsloop::runtime::msg::{GainsMsg, MAX_DIM};
 use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::stage::Stage;
-use obsloop::transport::{GainsMsg, MAX_DIM};
 
 fn holonomic() -> SizedScenario<2, 2, 1> {
     SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap()

@@ -4,13 +4,10 @@ use std::ops::ControlFlow;
 
 use obsloop::ode::{Integrator, Method, OdeSystem, Tolerances};
 
-#[path = "common/counting_alloc.rs"]
-mod counting_alloc;
-
 #[global_allocator]
-static A: counting_alloc::Counting = counting_alloc::Counting;
+static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
 
-use counting_alloc::allocations_during;
+use obsloop::alloc_count::allocations_during;
 
 /// A damped chain of oscillators plus a cost quadrature, like a closed loop with its `J`.
 struct Chain;

@@ -1,4 +1,4 @@
-//! A loan/send/receive cycle over `obsloop::pool_rc::Ipc` allocates nothing once warmed up,
+//! A loan/send/receive cycle over `obsloop::runtime::pool_rc::Ipc` allocates nothing once warmed up,
 //! where the same cycle over `ipc::Service` allocates on every loan (iceoryx2 issue #101), and
 //! the two service types talk to each other: measured with a counting global allocator.
 
@@ -7,14 +7,12 @@ use iceoryx2::node::{Node, NodeBuilder};
 use iceoryx2::prelude::ipc;
 use iceoryx2::service::Service;
 
-use obsloop::pool_rc;
-use obsloop::transport::{self, ControlMsg, Topic};
-
-#[path = "common/counting_alloc.rs"]
-mod counting_alloc;
+use obsloop::runtime::msg::ControlMsg;
+use obsloop::runtime::topics::{self, Topic};
+use obsloop::runtime::{pool_rc, shm};
 
 #[global_allocator]
-static A: counting_alloc::Counting = counting_alloc::Counting;
+static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
 
 const WARM_UP: u64 = 100;
 const CYCLES: u64 = 10_000;
@@ -28,7 +26,7 @@ struct Run {
 impl Run {
     fn new(tag: &str) -> Self {
         let id = format!("poolrc-{}-{tag}", std::process::id());
-        let config = transport::config(&id).unwrap();
+        let config = topics::config(&id).unwrap();
         Self { id, config }
     }
 
@@ -42,7 +40,7 @@ impl Run {
 
 impl Drop for Run {
     fn drop(&mut self) {
-        transport::remove_run_segments(std::path::Path::new("/dev/shm"), &self.id);
+        shm::remove_run_segments(std::path::Path::new("/dev/shm"), &self.id);
     }
 }
 
@@ -58,7 +56,7 @@ fn message(seq: u64) -> ControlMsg {
 fn steady_state_allocations<S: Service>(tag: &str) -> (u64, u64) {
     let run = Run::new(tag);
     let node = run.node::<S>();
-    let topic = transport::open_topic::<S, ControlMsg>(&node, &run.id, Topic::Control).unwrap();
+    let topic = topics::open_topic::<S, ControlMsg>(&node, &run.id, Topic::Control).unwrap();
     let publisher = topic.publisher_builder().create().unwrap();
     let subscriber = topic.subscriber_builder().create().unwrap();
 
@@ -75,7 +73,7 @@ fn steady_state_allocations<S: Service>(tag: &str) -> (u64, u64) {
     for seq in 0..WARM_UP {
         cycle(seq);
     }
-    let allocations = counting_alloc::allocations_during(|| {
+    let allocations = obsloop::alloc_count::allocations_during(|| {
         for seq in WARM_UP..WARM_UP + CYCLES {
             cycle(seq);
         }
@@ -114,10 +112,9 @@ fn pool_rc_and_ipc_nodes_exchange_samples() {
     let plain = run.node::<ipc::Service>();
     let pooled = run.node::<pool_rc::Ipc>();
     let plain_topic =
-        transport::open_topic::<ipc::Service, ControlMsg>(&plain, &run.id, Topic::Control).unwrap();
+        topics::open_topic::<ipc::Service, ControlMsg>(&plain, &run.id, Topic::Control).unwrap();
     let pooled_topic =
-        transport::open_topic::<pool_rc::Ipc, ControlMsg>(&pooled, &run.id, Topic::Control)
-            .unwrap();
+        topics::open_topic::<pool_rc::Ipc, ControlMsg>(&pooled, &run.id, Topic::Control).unwrap();
     let plain_pub = plain_topic.publisher_builder().create().unwrap();
     let plain_sub = plain_topic.subscriber_builder().create().unwrap();
     let pooled_pub = pooled_topic.publisher_builder().create().unwrap();

@@ -1,53 +1,53 @@
-//! The pass-through stages' message handling (`relay::run`, as `obsloop-sensor` and
-//! `obsloop-ekf` run it: wait with the run's strategy, drain, run the stage, publish, record the
-//! delay histogram, the settled RSS and staleness) allocates nothing after warm-up, over real
-//! iceoryx2 shared memory and under every wait strategy.
+//! The pass-through stages' message handling, as `obsloop-sensor` and `obsloop-ekf` run it (the
+//! stage runner, `obsloop::runtime::runner::Runner`, with the `SensorTask` or `EkfTask`: wait
+//! with the run's strategy, drain, run the stage, publish, record the delay histogram, the
+//! settled RSS and staleness) allocates nothing after warm-up, over real iceoryx2 shared memory
+//! and under every wait strategy.
 //!
 //! A feeder thread with its own node plays the upstream stage: it runs the in-process loop
 //! (`obsloop::sim::Loop`, the stages built as the services build them) and publishes that loop's
 //! plant states (sensor test) or measurements (EKF test) at 1 kHz for 2000 ticks, the last with
-//! `FLAG_LAST`, and drains the relay's output. The relay runs in the test thread; the shared
-//! allocator counts per thread, so only the relay's own allocations are seen. The window runs from
-//! the stage closure's first input with `seq ≥ WARM_UP` to its last input, so the start-up before
-//! the loop (ports, `announce_ready`) and the teardown after it stay outside.
+//! `FLAG_LAST`, and drains the runner's output. The EKF test loses one measurement on the way
+//! (tick `DROPPED`), as the in-process loop does with `Loop::tick_dropping`: the EKF predicts
+//! through the gap in both. The runner runs in the test thread; the shared allocator counts per
+//! thread, so only the runner's own allocations are seen. The window runs from the task's first
+//! input with `seq ≥ WARM_UP` to its last input, so the start-up before the loop (ports,
+//! `announce_ready`) and the teardown after it stay outside.
 //!
-//! The relay's outputs must also be the in-process loop's, bit for bit and in order: the relay ran
+//! The runner's outputs must also be the in-process loop's, bit for bit and in order: it ran
 //! the real stage once per input and forwarded every header.
-
-#[path = "../services/common/mod.rs"]
-mod common;
-#[path = "common/counting_alloc.rs"]
-mod counting_alloc;
 
 use std::path::PathBuf;
 
-use obsloop::scenario::{SizedScenario, WithDims};
-use obsloop::sim::Loop;
-use obsloop::transport::{
-    EstimateMsg, FLAG_INVALID, FLAG_LAST, Header, MAX_DIM, MeasurementMsg, StateMsg, Topic, Vec8,
-    open_event, open_topic,
+use obsloop::alloc_count::allocations;
+use obsloop::runtime::clock::{now_ns, sleep_until_ns};
+use obsloop::runtime::msg::{
+    EstimateMsg, FLAG_INVALID, FLAG_LAST, Header, MAX_DIM, MeasurementMsg, StateMsg, Values,
 };
-
-use common::args::{ServiceArgs, Settings};
-use common::clock::{now_ns, sleep_until_ns};
-use common::layout::Role;
-use common::passthrough::{EkfRelay, SensorRelay};
-use common::relay::{RelayStats, Stamped};
-use common::schedule::End;
-use counting_alloc::allocations;
+use obsloop::runtime::report::{Detail, End};
+use obsloop::runtime::runner::{At, Emit, Runner, Stamped, Task};
+use obsloop::runtime::service::stages;
+use obsloop::runtime::settings::{LoopArgs, Settings};
+use obsloop::runtime::tasks::{EkfTask, SensorTask};
+use obsloop::runtime::topics::{open_event, open_topic};
+use obsloop::runtime::{Process, node, shm};
+use obsloop::scenario::{SizedScenario, WaitStrategy, WithDims};
+use obsloop::sim::Loop;
 
 #[global_allocator]
-static A: counting_alloc::Counting = counting_alloc::Counting;
+static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
 
 /// Inputs before the counted window: the pooled sample references and every lazily set-up
 /// piece of the ports are in place well before this.
 const WARM_UP: u64 = 200;
-/// How long the feeder waits for the relay to come up, or for its last output.
+/// The tick whose measurement the EKF test loses (inside the counted window).
+const DROPPED: u64 = 700;
+/// How long the feeder waits for the runner to come up, or for its last output.
 const PATIENCE_NS: u64 = 30_000_000_000;
 /// Iterations with allocations listed in a failure message.
 const LISTED: usize = 16;
 
-/// The relay thread's allocation counter, read at the top of the stage closure.
+/// The runner thread's allocation counter, read at the top of the task's `process`.
 #[derive(Debug, Default)]
 struct Window {
     /// At the first input with `seq ≥ WARM_UP`.
@@ -55,7 +55,7 @@ struct Window {
     /// At the last input.
     end: Option<u64>,
     prev: u64,
-    /// `(seq, n)`: `n` allocations between the closure's previous input and `seq`.
+    /// `(seq, n)`: `n` allocations between the task's previous input and `seq`.
     hits: [(u64, u64); LISTED],
     listed: usize,
     /// Inputs handled inside the window.
@@ -63,7 +63,7 @@ struct Window {
 }
 
 impl Window {
-    /// Called once per input, on the relay thread; allocates nothing itself.
+    /// Called once per input, on the runner thread; allocates nothing itself.
     #[inline]
     fn see(&mut self, h: &Header) {
         let now = allocations();
@@ -89,43 +89,87 @@ impl Window {
     }
 }
 
-/// What one relay run produced.
-struct Outcome<Out> {
-    stats: RelayStats,
+/// A task with the allocation window around it: what the runner runs, measured.
+struct Probe<T> {
+    inner: T,
     window: Window,
-    /// The relay's outputs, as the feeder received them.
-    received: Vec<Out>,
-    /// The in-process loop's outputs with the headers the relay must have forwarded
-    /// (`t_pub_ns` aside).
-    expected: Vec<Out>,
 }
 
-/// Runs `stage` under `relay::run` in this thread against a feeder thread that publishes
-/// `source()`'s inputs (one per tick) and collects the outputs.
-fn relay<In: Stamped + Send, Out: Stamped + Send>(
+impl<T: Task> Task for Probe<T> {
+    type Input = T::Input;
+    type Output = T::Output;
+    const PROCESS: Process = T::PROCESS;
+    const DROP_STALE: bool = T::DROP_STALE;
+
+    #[inline]
+    fn process(&mut self, input: &T::Input, at: &At, output: &mut T::Output) -> Emit {
+        self.window.see(input.header());
+        self.inner.process(input, at, output)
+    }
+
+    fn report(&self) -> Detail {
+        self.inner.report()
+    }
+}
+
+/// What one runner run produced.
+struct Outcome<Out> {
+    end: End,
+    received_inputs: u64,
+    published: u64,
+    lost: u64,
+    out_of_order: u64,
+    last: Header,
+    delays: u64,
+    stale_episodes: u64,
+    window: Window,
+    /// The runner's outputs, as the feeder received them.
+    received: Vec<Out>,
+    /// The in-process loop's outputs with the headers the runner must have forwarded
+    /// (`t_pub_ns` aside).
+    expected: Vec<Out>,
+    /// What the task reported.
+    detail: Detail,
+}
+
+/// Runs `task` under the stage runner in this thread against a feeder thread that publishes
+/// `source()`'s inputs (one per tick; `None` for a lost one) and collects the outputs.
+fn relay<T: Task>(
     s: &Settings,
-    role: Role,
-    input: Topic,
-    output: Topic,
-    source: impl FnMut() -> (In, Out) + Send,
-    mut stage: impl FnMut(&In) -> Out,
-) -> Outcome<Out> {
+    source: impl FnMut() -> Option<(T::Input, T::Output)> + Send,
+    task: T,
+) -> Outcome<T::Output>
+where
+    T::Input: Send,
+    T::Output: Send,
+{
     std::thread::scope(|scope| {
-        let feeder = scope.spawn(|| feed(s, role, input, output, source));
-        let node = common::node::create(s.run_id(), role.name()).unwrap();
+        let feeder = scope.spawn(|| feed::<T::Input, T::Output>(s, T::PROCESS, source));
+        let node = node::create(s.run_id(), T::PROCESS.name()).unwrap();
         // The counter must see this thread's allocations at all, or a zero proves nothing.
         let probe =
-            counting_alloc::allocations_during(|| drop(std::hint::black_box(vec![1u8; 16])));
+            obsloop::alloc_count::allocations_during(|| drop(std::hint::black_box(vec![1u8; 16])));
         assert!(probe > 0, "the counting allocator missed an allocation");
-        let mut window = Window::default();
-        let stats = common::relay::run(&node, s, role, input, output, "relay", |m: &In| {
-            window.see(m.header());
-            stage(m)
-        });
+        let probe = Probe {
+            inner: task,
+            window: Window::default(),
+        };
+        let mut runner = Runner::new(&node, s, probe).unwrap();
+        let end = runner
+            .run(&node)
+            .unwrap_or_else(|e| panic!("the runner failed: {e}"));
         let (received, expected) = feeder.join().expect("feeder thread panicked");
         Outcome {
-            stats: stats.unwrap_or_else(|e| panic!("relay::run failed: {e}")),
-            window,
+            end,
+            received_inputs: runner.seq.received,
+            published: runner.published,
+            lost: runner.seq.lost,
+            out_of_order: runner.seq.out_of_order,
+            last: runner.last,
+            delays: runner.delay.h.len(),
+            stale_episodes: runner.watch.episodes,
+            detail: runner.task.report(),
+            window: std::mem::take(&mut runner.task.window),
             received,
             expected,
         }
@@ -136,13 +180,12 @@ fn relay<In: Stamped + Send, Out: Stamped + Send>(
 /// its tick time (notifying the input's event for `event`), draining the output as it goes.
 fn feed<In: Stamped, Out: Stamped>(
     s: &Settings,
-    role: Role,
-    input: Topic,
-    output: Topic,
-    mut source: impl FnMut() -> (In, Out),
+    role: Process,
+    mut source: impl FnMut() -> Option<(In, Out)>,
 ) -> (Vec<Out>, Vec<Out>) {
+    let (input, output) = (role.input().unwrap(), role.output().unwrap());
     let id = s.run_id();
-    let node = common::node::create(id, "feeder").unwrap();
+    let node = node::create(id, "feeder").unwrap();
     // Opening after the relay has its ports avoids racing it to create the services.
     let ready = s.out.join(format!("{}.ready", role.name()));
     let give_up = now_ns() + PATIENCE_NS;
@@ -174,7 +217,9 @@ fn feed<In: Stamped, Out: Stamped>(
     let (mut received, mut expected) = (Vec::with_capacity(n), Vec::with_capacity(n));
     let t0 = now_ns() + 2 * s.period_ns;
     for seq in 0..s.ticks {
-        let (mut msg, mut out) = source();
+        let Some((mut msg, mut out)) = source() else {
+            continue;
+        };
         let t_tick_ns = t0 + seq * s.period_ns;
         sleep_until_ns(t_tick_ns);
         *msg.header_mut() = Header {
@@ -208,38 +253,39 @@ fn feed<In: Stamped, Out: Stamped>(
 }
 
 /// A vector's length and bits (NaN-proof equality).
-fn bits(v: &Vec8) -> (u32, [u64; MAX_DIM]) {
+fn bits(v: &Values) -> (u32, [u64; MAX_DIM]) {
     (v.len, v.v.map(f64::to_bits))
 }
 
 /// Checks a run's counts, headers, payloads (`payload`: the bits that must match) and the
-/// allocation window.
+/// allocation window; `dropped` inputs never reached the runner.
 fn verify<Out: Stamped, K: PartialEq + core::fmt::Debug>(
     what: &str,
     o: &Outcome<Out>,
     ticks: u64,
+    dropped: u64,
     payload: impl Fn(&Out) -> K,
 ) {
-    let st = &o.stats;
     eprintln!(
         "{what}: end {:?}, received {}, published {}, window {:?} allocations over {} inputs, \
          stale episodes {}",
-        st.end,
-        st.seq.received,
-        st.published,
+        o.end,
+        o.received_inputs,
+        o.published,
         o.window.allocations(),
         o.window.inputs,
-        st.watch.episodes,
+        o.stale_episodes,
     );
-    assert_eq!(st.end, End::LastTick, "{what}: the loop ended early");
-    assert_eq!(st.seq.received, ticks, "{what}: inputs received");
-    assert_eq!(st.published, ticks, "{what}: outputs published");
-    assert_eq!((st.seq.lost, st.seq.out_of_order), (0, 0), "{what}: gaps");
-    assert_eq!(st.last.seq, ticks - 1);
-    assert!(st.last.is_last());
-    assert_eq!(st.delay.h.len(), ticks, "{what}: delays recorded");
+    let delivered = ticks - dropped;
+    assert_eq!(o.end, End::LastTick, "{what}: the loop ended early");
+    assert_eq!(o.received_inputs, delivered, "{what}: inputs received");
+    assert_eq!(o.published, delivered, "{what}: outputs published");
+    assert_eq!((o.lost, o.out_of_order), (dropped, 0), "{what}: gaps");
+    assert_eq!(o.last.seq, ticks - 1);
+    assert!(o.last.is_last());
+    assert_eq!(o.delays, delivered, "{what}: delays recorded");
 
-    assert_eq!(o.expected.len() as u64, ticks);
+    assert_eq!(o.expected.len() as u64, delivered);
     assert_eq!(
         o.received.len(),
         o.expected.len(),
@@ -260,7 +306,7 @@ fn verify<Out: Stamped, K: PartialEq + core::fmt::Debug>(
     let w = &o.window;
     assert_eq!(
         w.inputs,
-        ticks - WARM_UP - 1,
+        delivered - WARM_UP - 1,
         "{what}: inputs inside the window"
     );
     assert_eq!(
@@ -288,7 +334,7 @@ impl WithDims for Body<'_> {
         let s = self.s;
         let what = format!("{:?}/{:?}", self.which, s.wait);
         // The upstream: the in-process loop with the stages the services build.
-        let mut lp = Loop::new(common::stage::stages(s, f), true);
+        let mut lp = Loop::new(stages(s, f), true);
         match self.which {
             Which::Sensor => {
                 let source = move || {
@@ -304,25 +350,20 @@ impl WithDims for Body<'_> {
                     if !lp.reading.valid {
                         out.h.flags |= FLAG_INVALID;
                     }
-                    (input, out)
+                    Some((input, out))
                 };
-                // What services/sensor.rs runs.
-                let mut r = SensorRelay::new(common::stage::stages(s, f).sensor);
-                let stage = |m: &StateMsg| r.on_state(m);
-                let o = relay(
-                    s,
-                    Role::Sensor,
-                    Topic::State,
-                    Topic::Measurement,
-                    source,
-                    stage,
-                );
-                verify(&what, &o, s.ticks, |m: &MeasurementMsg| {
+                // What obsloop-sensor runs.
+                let o = relay(s, source, SensorTask::new(stages(s, f).sensor));
+                verify(&what, &o, s.ticks, 0, |m: &MeasurementMsg| {
                     (bits(&m.y), bits(&m.u_applied))
                 });
             }
             Which::Ekf => {
                 let source = move || {
+                    if lp.k == DROPPED {
+                        lp.tick_dropping();
+                        return None;
+                    }
                     lp.tick();
                     let mut input = MeasurementMsg::default();
                     input.y.set(&lp.reading.y);
@@ -333,26 +374,18 @@ impl WithDims for Body<'_> {
                     let mut out = EstimateMsg::default();
                     out.x_hat.set(&lp.estimate.x_hat);
                     out.sigma.set(&lp.estimate.sigma);
-                    (input, out)
+                    Some((input, out))
                 };
-                // What services/ekf.rs runs (its gap prediction and time series included).
-                let mut r = EkfRelay::new(common::stage::stages(s, f).ekf, s.ticks);
-                let mut gap_predictions = 0;
-                let stage = |m: &MeasurementMsg| {
-                    let out = r.on_measurement(m);
-                    gap_predictions = r.gap_predictions;
-                    out
+                // What obsloop-ekf runs (its gap prediction and time series included).
+                let o = relay(s, source, EkfTask::new(stages(s, f).ekf, s.ticks));
+                let Detail::Ekf(report) = &o.detail else {
+                    panic!("an EKF task reported {:?}", o.detail)
                 };
-                let o = relay(
-                    s,
-                    Role::Ekf,
-                    Topic::Measurement,
-                    Topic::Estimate,
-                    source,
-                    stage,
+                assert_eq!(
+                    report.gap_predictions, 1,
+                    "{what}: the lost tick predicted through"
                 );
-                assert_eq!(gap_predictions, 0);
-                verify(&what, &o, s.ticks, |m: &EstimateMsg| {
+                verify(&what, &o, s.ticks, 1, |m: &EstimateMsg| {
                     (bits(&m.x_hat), bits(&m.sigma))
                 });
             }
@@ -369,61 +402,56 @@ struct Cleanup {
 
 impl Drop for Cleanup {
     fn drop(&mut self) {
-        obsloop::transport::remove_run_files(std::path::Path::new("/dev/shm"), &self.run_id);
+        shm::remove_run_files(std::path::Path::new("/dev/shm"), &self.run_id);
         let _ = std::fs::remove_dir_all(&self.out);
     }
 }
 
-fn check(which: Which, wait: &str) {
-    let run_id = format!("relayalloc-{}-{which:?}-{wait}", std::process::id()).to_lowercase();
+fn check(which: Which, wait: WaitStrategy) {
+    let run_id = format!("relayalloc-{}-{which:?}-{wait:?}", std::process::id()).to_lowercase();
     let out = std::env::temp_dir().join(&run_id);
     let _cleanup = Cleanup {
         run_id: run_id.clone(),
         out: out.clone(),
     };
-    let s = Settings::resolve(ServiceArgs {
-        scenario: "holonomic".into(),
-        run_id,
+    let args = LoopArgs {
         rate_hz: Some(1000.0),
         duration: Some(2.0),
-        wait: Some(wait.into()),
+        wait: Some(wait),
         out: Some(out),
-        pin: false,
-        rt: false,
-        seed: 1,
-        gain_delay: None,
-    })
-    .unwrap();
+        ..LoopArgs::for_scenario("holonomic")
+    };
+    let s = Settings::resolve(args, run_id, false, false).unwrap();
     assert_eq!(s.ticks, 2000);
     s.scenario.with_dims(Body { s: &s, which }).unwrap();
 }
 
 #[test]
 fn sensor_relay_spin_allocates_nothing_after_warm_up() {
-    check(Which::Sensor, "spin");
+    check(Which::Sensor, WaitStrategy::Spin);
 }
 
 #[test]
 fn sensor_relay_event_allocates_nothing_after_warm_up() {
-    check(Which::Sensor, "event");
+    check(Which::Sensor, WaitStrategy::Event);
 }
 
 #[test]
 fn sensor_relay_hybrid_allocates_nothing_after_warm_up() {
-    check(Which::Sensor, "hybrid");
+    check(Which::Sensor, WaitStrategy::Hybrid);
 }
 
 #[test]
 fn ekf_relay_spin_allocates_nothing_after_warm_up() {
-    check(Which::Ekf, "spin");
+    check(Which::Ekf, WaitStrategy::Spin);
 }
 
 #[test]
 fn ekf_relay_event_allocates_nothing_after_warm_up() {
-    check(Which::Ekf, "event");
+    check(Which::Ekf, WaitStrategy::Event);
 }
 
 #[test]
 fn ekf_relay_hybrid_allocates_nothing_after_warm_up() {
-    check(Which::Ekf, "hybrid");
+    check(Which::Ekf, WaitStrategy::Hybrid);
 }

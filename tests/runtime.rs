@@ -1,8 +1,7 @@
 //! The whole loop as processes: `obsloop run` for a few seconds, then its summary, time series
 //! and shared memory are checked. No timing thresholds: only counts and versions.
 
-#[path = "common/loop_run.rs"]
-mod loop_run;
+mod common;
 
 use std::path::Path;
 use std::process::Output;
@@ -10,7 +9,7 @@ use std::sync::Mutex;
 
 use serde_json::Value;
 
-use loop_run::{col, csv, obsloop, out_dir, run_id, shm_entries};
+use common::{col, csv, obsloop, out_dir, run_id, shm_entries};
 
 /// Two loops at once would share the two cores' spin slots: run the loops one at a time.
 static SERIAL: Mutex<()> = Mutex::new(());

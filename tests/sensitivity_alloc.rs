@@ -6,11 +6,8 @@ use obsloop::ode::Tolerances;
 use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sensitivity::scenario_sensitivity;
 
-#[path = "common/counting_alloc.rs"]
-mod counting_alloc;
-
 #[global_allocator]
-static A: counting_alloc::Counting = counting_alloc::Counting;
+static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
 
 #[test]
 fn allocations_do_not_grow_with_the_number_of_steps() {
@@ -22,7 +19,7 @@ fn allocations_do_not_grow_with_the_number_of_steps() {
         sens.tol = tol;
         sens.evaluate_raw(&k).unwrap();
         let mut r = None;
-        let allocs = counting_alloc::allocations_during(|| r = Some(sens.evaluate_raw(&k)));
+        let allocs = obsloop::alloc_count::allocations_during(|| r = Some(sens.evaluate_raw(&k)));
         (allocs, r.unwrap().unwrap().evaluation.stats.rhs_evals)
     };
     let (loose, loose_evals) = count(Tolerances::new(1e-6, 1e-8));

@@ -120,6 +120,7 @@ fn singular_ratio_never_produces_nan() {
             use_estimate,
             x0: Some(vec![0.0, 4.0]),
             tf: None,
+            ..SimOptions::default()
         };
         let r = simulate(&f, gains, &opts).unwrap();
         for series in [&r.x_hat, &r.sigma, &r.u, &r.y] {

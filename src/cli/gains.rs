@@ -4,10 +4,11 @@
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
-use iceoryx2::prelude::*;
 use obsloop::gains::GainsTable;
-use obsloop::transport::Ipc;
-use obsloop::transport::{self, GainsMsg, STATUS_IN_EFFECT, Topic, open_topic, read_gain_status};
+use obsloop::runtime::gain_status::read_gain_status;
+use obsloop::runtime::msg::{GainOutcome, GainsMsg};
+use obsloop::runtime::topics::{self, Topic, open_topic};
+use obsloop::runtime::{clock, node, shm};
 use serde::Deserialize;
 
 use super::CliError;
@@ -45,10 +46,6 @@ struct GainFile {
     gains: GainsTable,
 }
 
-fn failed<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> CliError {
-    move |e| CliError::Failed(format!("{what}: {e:?}"))
-}
-
 pub fn main(args: Args) -> Result<(), CliError> {
     match args.command {
         GainsCommand::Push(p) => push(p),
@@ -56,7 +53,7 @@ pub fn main(args: Args) -> Result<(), CliError> {
 }
 
 fn push(a: PushArgs) -> Result<(), CliError> {
-    transport::validate_run_id(&a.run_id).map_err(|e| CliError::Input(format!("--run-id: {e}")))?;
+    topics::validate_run_id(&a.run_id)?;
     if !(a.timeout.is_finite() && a.timeout >= 0.0) {
         return Err(CliError::Input(format!(
             "--timeout: must be >= 0 seconds, got {}",
@@ -83,45 +80,29 @@ fn push(a: PushArgs) -> Result<(), CliError> {
 
     // A live run has shared memory under its prefix; without it, creating a node would only
     // leave iceoryx2's management segment behind.
-    let prefix = transport::resource_prefix(&a.run_id);
-    let live = std::fs::read_dir("/dev/shm")
-        .map(|d| {
-            d.flatten()
-                .any(|e| e.file_name().to_string_lossy().starts_with(&prefix))
-        })
-        .unwrap_or(true);
+    let shm_dir = std::path::Path::new("/dev/shm");
+    let live =
+        std::fs::read_dir(shm_dir).is_err() || shm::run_files(shm_dir, &a.run_id).next().is_some();
     if !live {
         return Err(CliError::Failed(format!(
             "no run `{}` is live on this machine",
             a.run_id
         )));
     }
-    set_log_level_from_env_or(LogLevel::Error);
-    let config = transport::config(&a.run_id).map_err(|e| CliError::Input(e.to_string()))?;
-    let node = NodeBuilder::new()
-        .config(&config)
-        .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<Ipc>()
-        .map_err(failed("create node"))?;
-    let gains = open_topic::<_, GainsMsg>(&node, &a.run_id, Topic::Gains)
-        .map_err(|e| CliError::Failed(e.to_string()))?;
+    let node = node::create(&a.run_id, "gains-push")?;
+    let gains = open_topic::<_, GainsMsg>(&node, &a.run_id, Topic::Gains)?;
     let no_controller =
         |_| CliError::Failed(format!("no controller is running for run `{}`", a.run_id));
     let status = read_gain_status(&node, &a.run_id).map_err(no_controller)?;
     let publ = gains
         .publisher_builder()
         .create()
-        .map_err(failed("gains publisher"))?;
+        .map_err(CliError::failed("gains publisher"))?;
     // The status board says which versions are taken.
     msg.version = a.version.unwrap_or(status.max_seen_version + 1);
-    let mut ts = libc::timespec {
-        tv_sec: 0,
-        tv_nsec: 0,
-    };
-    // SAFETY: valid out-pointer.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    msg.t_pub_ns = ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64;
-    publ.send_copy(msg).map_err(failed("send gains"))?;
+    msg.t_pub_ns = clock::now_ns();
+    publ.send_copy(msg)
+        .map_err(CliError::failed("send gains"))?;
 
     let until = Instant::now() + Duration::from_secs_f64(a.timeout);
     while Instant::now() < until {
@@ -129,8 +110,8 @@ fn push(a: PushArgs) -> Result<(), CliError> {
             std::thread::sleep(Duration::from_millis(5));
             continue;
         };
-        if s.version == msg.version && s.accepted != transport::STATUS_PENDING {
-            if s.accepted == STATUS_IN_EFFECT {
+        if s.version == msg.version && s.outcome() != Some(GainOutcome::Pending) {
+            if s.outcome() == Some(GainOutcome::InEffect) {
                 println!(
                     "gain set v{} took effect at tick {} ({:.1} µs after publication)",
                     s.version,

@@ -2,40 +2,19 @@
 
 pub mod evaluate;
 pub mod figures;
+#[cfg(feature = "runtime")]
 pub mod gains;
 pub mod optimise;
 pub mod reproduce;
+#[cfg(feature = "runtime")]
 pub mod run;
 pub mod simulate;
 
-use obsloop::scenario::ScenarioError;
-
-/// A failed command: bad input exits 2, anything else 1.
-#[derive(Debug, thiserror::Error)]
-pub enum CliError {
-    #[error("{0}")]
-    Input(String),
-    #[error("{0}")]
-    Failed(String),
-}
-
-impl CliError {
-    pub fn exit_code(&self) -> u8 {
-        match self {
-            Self::Input(_) => 2,
-            Self::Failed(_) => 1,
-        }
-    }
-}
-
-impl From<ScenarioError> for CliError {
-    fn from(e: ScenarioError) -> Self {
-        Self::Input(format!("scenario: {e}"))
-    }
-}
+/// A failed command: bad input exits 2, anything else 1 (the library's one error type).
+pub use obsloop::Error as CliError;
 
 /// Prints `value` as pretty JSON on stdout.
-pub fn print_json(value: &serde_json::Value) {
+pub fn print_json(value: &impl serde::Serialize) {
     println!(
         "{}",
         serde_json::to_string_pretty(value).unwrap_or_default()

@@ -78,8 +78,7 @@ pub fn main(args: Args) -> Result<(), CliError> {
     let opts = SimOptions {
         seed: args.seed,
         use_estimate: args.estimate,
-        x0: None,
-        tf: None,
+        ..SimOptions::default()
     };
     let run = sc.with_dims(Run { gains, opts })??;
     if let Some(path) = &args.csv {

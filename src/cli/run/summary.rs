@@ -1,55 +1,49 @@
-//! The run's summary: every process's telemetry file (`<name>.json`, written at its exit) and
-//! the launcher's own fault records merged into one JSON object, the table printed from it, and
+//! The run's summary: every process's report (`<name>.json`, written at its exit) and the
+//! launcher's own fault records merged into one [`RunSummary`], the table printed from it, and
 //! the joined time series.
 
 use std::collections::BTreeMap;
 use std::path::Path;
 
 use obsloop::fault::{FaultKind, TickClock};
-use serde_json::{Value, json};
+use obsloop::runtime::Process;
+use obsloop::runtime::report::{
+    ControllerReport, Detail, EkfReport, LatencySummary, Memory, PlantReport, ProcessEnd,
+    ProcessReport, Ready, Recovery, RunFault, RunSummary,
+};
 
-use super::{CliError, HISTOGRAMS, LOOP_PROCESSES, PROCESSES, Plan};
+use super::{CliError, Plan};
 
 /// A fault the launcher saw itself (a death, a restart).
 #[derive(Debug, Clone)]
 pub struct LauncherFault {
-    pub process: &'static str,
+    pub process: Process,
     pub kind: FaultKind,
     pub t_ns: u64,
     pub detail: String,
 }
 
-/// How the last instance of a process ended.
-#[derive(Debug, Clone)]
-pub struct ProcessEnd {
-    pub name: &'static str,
-    pub pid: u32,
-    /// `None` when killed by a signal.
-    pub exit_code: Option<i32>,
-    pub restarts: u32,
-}
-
 /// Faults listed in the table (all are in summary.json).
 const MAX_FAULT_LINES: usize = 20;
 
-/// The data path's hops as (sender, receiver): what one publishes the next receives.
-const HOPS: [(&str, &str); 4] = [
-    ("plant", "sensor"),
-    ("sensor", "ekf"),
-    ("ekf", "controller"),
-    ("controller", "plant"),
+/// Histograms in the summary, in table order: (name, process that recorded it).
+const HISTOGRAMS: [(&str, Process); 6] = [
+    ("wake", Process::Plant),
+    ("sensor", Process::Sensor),
+    ("ekf", Process::Ekf),
+    ("controller", Process::Controller),
+    ("e2e", Process::Plant),
+    ("swap", Process::Controller),
 ];
 
-fn read_json(dir: &Path, name: &str) -> Value {
-    std::fs::read_to_string(dir.join(format!("{name}.json")))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or(Value::Null)
+fn read_report(dir: &Path, p: Process) -> Option<ProcessReport> {
+    let text = std::fs::read_to_string(dir.join(format!("{}.json", p.name()))).ok()?;
+    serde_json::from_str(&text).ok()
 }
 
 /// The lines of `<dir>/<name>.ready`, one per started instance.
-pub fn ready_lines(dir: &Path, name: &str) -> Vec<Value> {
-    std::fs::read_to_string(dir.join(format!("{name}.ready")))
+pub fn ready_lines(dir: &Path, p: Process) -> Vec<Ready> {
+    std::fs::read_to_string(dir.join(format!("{}.ready", p.name())))
         .unwrap_or_default()
         .lines()
         .filter_map(|l| serde_json::from_str(l).ok())
@@ -58,58 +52,136 @@ pub fn ready_lines(dir: &Path, name: &str) -> Vec<Value> {
 
 /// The plant's tick grid, from the first line of its ready file (written before tick 0).
 pub fn plant_clock(dir: &Path) -> Option<TickClock> {
-    let first = ready_lines(dir, "plant").into_iter().next()?;
+    let first = ready_lines(dir, Process::Plant).into_iter().next()?;
     Some(TickClock {
-        t0_ns: first["t0_ns"].as_u64()?,
-        period_ns: first["period_ns"].as_u64().filter(|&p| p > 0)?,
+        t0_ns: first.t0_ns?,
+        period_ns: first.period_ns.filter(|&p| p > 0)?,
     })
 }
 
-/// Removes what an earlier run left in the same directory (telemetry, ready files), so this
+/// Removes what an earlier run left in the same directory (reports, ready files), so this
 /// run's summary is built from this run's processes only.
 pub fn clear_previous(dir: &Path) {
-    for n in PROCESSES {
+    for p in Process::ALL {
         for ext in ["json", "ready", "hlog", "csv"] {
-            let _ = std::fs::remove_file(dir.join(format!("{n}.{ext}")));
+            let _ = std::fs::remove_file(dir.join(format!("{}.{ext}", p.name())));
         }
     }
 }
 
-fn u(v: &Value) -> u64 {
-    v.as_u64().unwrap_or(0)
-}
+/// Every process's report, by process (absent: it wrote none).
+struct Reports(BTreeMap<Process, ProcessReport>);
 
-fn floats(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .map(|a| a.iter().filter_map(Value::as_f64).collect())
-        .unwrap_or_default()
-}
+impl Reports {
+    fn read(dir: &Path) -> Self {
+        Self(
+            Process::ALL
+                .into_iter()
+                .filter_map(|p| Some((p, read_report(dir, p)?)))
+                .collect(),
+        )
+    }
 
-/// Every fault of the run, sorted by time: the launcher's and each process's own.
-fn all_faults(
-    t: &BTreeMap<&str, Value>,
-    launcher: &[LauncherFault],
-    tick_of: &dyn Fn(u64) -> Option<u64>,
-) -> Vec<Value> {
-    let mut v: Vec<(u64, Value)> = launcher
-        .iter()
-        .map(|f| {
-            (
-                f.t_ns,
-                json!({"process": f.process, "kind": f.kind.as_str(), "tick": tick_of(f.t_ns), "t_ns": f.t_ns, "detail": f.detail}),
-            )
+    fn counter(&self, p: Process, f: impl Fn(&obsloop::runtime::report::Counters) -> u64) -> u64 {
+        self.0.get(&p).and_then(|r| r.counters).map_or(0, |c| f(&c))
+    }
+
+    fn plant(&self) -> PlantReport {
+        match self.0.get(&Process::Plant).map(|r| &r.detail) {
+            Some(Detail::Plant(p)) => p.clone(),
+            _ => PlantReport::default(),
+        }
+    }
+
+    fn ekf(&self) -> EkfReport {
+        match self.0.get(&Process::Ekf).map(|r| &r.detail) {
+            Some(Detail::Ekf(e)) => e.clone(),
+            _ => EkfReport::default(),
+        }
+    }
+
+    fn controller(&self) -> ControllerReport {
+        match self.0.get(&Process::Controller).map(|r| &r.detail) {
+            Some(Detail::Controller(c)) => c.clone(),
+            _ => ControllerReport::default(),
+        }
+    }
+
+    fn latency(&self) -> BTreeMap<String, LatencySummary> {
+        HISTOGRAMS
+            .iter()
+            .map(|(h, p)| {
+                let v = self.0.get(p).and_then(|r| r.histograms.get(*h)).copied();
+                (h.to_string(), v.unwrap_or_default())
+            })
+            .collect()
+    }
+
+    /// Published − received per hop of the data path; `None` where an end died or reported
+    /// nothing (a killed instance reports nothing, so the loss is unknown).
+    fn lost_by_hop(&self, died: &dyn Fn(Process) -> bool) -> BTreeMap<String, Option<u64>> {
+        let hops = Process::LOOP
+            .iter()
+            .zip(Process::LOOP.iter().cycle().skip(1));
+        hops.map(|(&from, &to)| {
+            let known =
+                !died(from) && !died(to) && self.0.contains_key(&from) && self.0.contains_key(&to);
+            let lost = known.then(|| {
+                self.counter(from, |c| c.published)
+                    .saturating_sub(self.counter(to, |c| c.received))
+            });
+            (format!("{from}->{to}"), lost)
         })
-        .collect();
-    for (name, tel) in t {
-        for f in tel["faults"].as_array().into_iter().flatten() {
-            let t_ns = u(&f["t_ns"]);
-            let mut f = f.clone();
-            f["process"] = json!(name);
-            v.push((t_ns, f));
-        }
+        .collect()
     }
-    v.sort_by_key(|(t, _)| *t);
-    v.into_iter().map(|(_, f)| f).collect()
+
+    /// Every fault of the run, sorted by time: the launcher's and each process's own.
+    fn faults(
+        &self,
+        launcher: &[LauncherFault],
+        tick_of: &dyn Fn(u64) -> Option<u64>,
+    ) -> Vec<RunFault> {
+        let mut v: Vec<RunFault> = launcher
+            .iter()
+            .map(|f| RunFault {
+                process: f.process,
+                kind: f.kind,
+                tick: tick_of(f.t_ns),
+                t_ns: f.t_ns,
+                detail: f.detail.clone(),
+            })
+            .collect();
+        for (p, r) in &self.0 {
+            v.extend(r.faults.iter().map(|f| RunFault {
+                process: *p,
+                kind: f.kind,
+                tick: Some(f.tick),
+                t_ns: f.t_ns,
+                detail: f.detail.clone(),
+            }));
+        }
+        v.sort_by_key(|f| f.t_ns);
+        v
+    }
+
+    /// ‖x̂ − x‖ at the EKF's last estimate, against the plant's state of the same tick.
+    fn estimate_error_final(&self) -> Option<f64> {
+        let ekf = self.ekf();
+        let seq = ekf.last_seq?;
+        let x = self
+            .plant()
+            .state_tail
+            .into_iter()
+            .find(|r| r.seq == seq)?
+            .x;
+        Some(
+            x.iter()
+                .zip(&ekf.x_hat_final)
+                .map(|(a, b)| (a - b).powi(2))
+                .sum::<f64>()
+                .sqrt(),
+        )
+    }
 }
 
 /// For each restart of a loop process: its new instance's ready time, and the first plant
@@ -117,143 +189,107 @@ fn all_faults(
 fn recoveries(
     dir: &Path,
     launcher: &[LauncherFault],
-    plant_faults: &[Value],
+    faults: &[RunFault],
     tick_of: &dyn Fn(u64) -> Option<u64>,
-) -> Vec<Value> {
-    let mut out = Vec::new();
-    for f in launcher.iter().filter(|f| f.kind == FaultKind::Restart) {
-        if !LOOP_PROCESSES.contains(&f.process) {
-            continue;
-        }
-        let pid = f.detail.trim_start_matches("pid ").parse::<u64>().ok();
-        let ready = ready_lines(dir, f.process)
-            .into_iter()
-            .find(|l| l["pid"].as_u64() == pid)
-            .and_then(|l| l["t_ns"].as_u64());
-        let resumed = plant_faults
-            .iter()
-            .filter(|p| p["kind"] == "recovery")
-            .filter_map(|p| p["t_ns"].as_u64())
-            .find(|&t| t >= ready.unwrap_or(f.t_ns));
-        out.push(json!({
-            "process": f.process,
-            "ready_tick": ready.and_then(tick_of),
-            "resumed_tick": resumed.and_then(tick_of),
-            "resume_ms": ready.zip(resumed).map(|(r, s)| s.saturating_sub(r) as f64 * 1e-6),
-        }));
-    }
-    out
+) -> Vec<Recovery> {
+    let plant_recoveries: Vec<u64> = faults
+        .iter()
+        .filter(|f| f.process == Process::Plant && f.kind == FaultKind::Recovery)
+        .map(|f| f.t_ns)
+        .collect();
+    launcher
+        .iter()
+        .filter(|f| f.kind == FaultKind::Restart && f.process.is_loop_stage())
+        .map(|f| {
+            let pid = f.detail.trim_start_matches("pid ").parse::<u32>().ok();
+            let ready = ready_lines(dir, f.process)
+                .into_iter()
+                .find(|l| Some(l.pid) == pid)
+                .map(|l| l.t_ns);
+            let resumed = plant_recoveries
+                .iter()
+                .copied()
+                .find(|&t| t >= ready.unwrap_or(f.t_ns));
+            Recovery {
+                process: f.process,
+                ready_tick: ready.and_then(tick_of),
+                resumed_tick: resumed.and_then(tick_of),
+                resume_ms: ready
+                    .zip(resumed)
+                    .map(|(r, s)| s.saturating_sub(r) as f64 * 1e-6),
+            }
+        })
+        .collect()
 }
 
-/// Builds the summary from the processes' telemetry files and the launcher's records.
+/// Builds the summary from the processes' reports and the launcher's records.
 pub fn summarise(
     plan: &Plan,
-    processes: &[ProcessEnd],
+    processes: Vec<ProcessEnd>,
     launcher_faults: &[LauncherFault],
-    restarts: &BTreeMap<&str, u32>,
     interrupted: bool,
-) -> Result<Value, CliError> {
-    let t: BTreeMap<&str, Value> = PROCESSES
-        .iter()
-        .map(|n| (*n, read_json(&plan.out, n)))
-        .collect();
-    let plant = &t["plant"];
-    let mut latency = serde_json::Map::new();
-    for (h, p) in HISTOGRAMS {
-        let v = t[p]["histograms"][h].clone();
-        let v = if v.is_null() {
-            json!({"count": 0, "p50": 0.0, "p90": 0.0, "p99": 0.0, "p999": 0.0, "max": 0.0})
-        } else {
-            v
-        };
-        latency.insert(h.to_string(), v);
-    }
-    // A hop's loss is only known when neither end died: a killed instance reports nothing.
-    let died = |n: &str| launcher_faults.iter().any(|f| f.process == n);
-    let mut lost_by_hop = serde_json::Map::new();
-    for (from, to) in HOPS {
-        let v = if died(from) || died(to) || t[from].is_null() || t[to].is_null() {
-            Value::Null
-        } else {
-            json!(u(&t[from]["published"]).saturating_sub(u(&t[to]["received"])))
-        };
-        lost_by_hop.insert(format!("{from}->{to}"), v);
-    }
-    let lost: u64 = lost_by_hop.values().filter_map(Value::as_u64).sum();
-    let lost_controls = lost_by_hop["controller->plant"].clone();
-    let out_of_order: u64 = LOOP_PROCESSES
-        .iter()
-        .map(|n| u(&t[n]["out_of_order"]))
-        .sum();
-    let ticks = u(&plant["ticks"]);
-    let misses = u(&plant["deadline_misses"]);
-    let clock = plant_clock(&plan.out);
+) -> Result<RunSummary, CliError> {
+    let s = &plan.s;
+    let reports = Reports::read(&s.out);
+    let plant = reports.plant();
+    let controller = reports.controller();
+    let died = |p: Process| launcher_faults.iter().any(|f| f.process == p);
+    let lost_by_hop = reports.lost_by_hop(&died);
+    let clock = plant_clock(&s.out);
     let tick_of = move |t_ns: u64| clock.map(|c| c.tick_at(t_ns));
-    let faults = all_faults(&t, launcher_faults, &tick_of);
-    let plant_faults: Vec<Value> = plant["faults"].as_array().cloned().unwrap_or_default();
-    let recoveries = recoveries(&plan.out, launcher_faults, &plant_faults, &tick_of);
-    // ‖x̂ − x‖ at the EKF's last estimate, against the plant's state of the same tick.
-    let last_seq = t["ekf"]["last_seq"].as_u64();
-    let x_hat = floats(&t["ekf"]["x_hat_final"]);
-    let estimate_error_final = last_seq.and_then(|s| {
-        plant["state_tail"]
-            .as_array()?
+    let faults = reports.faults(launcher_faults, &tick_of);
+    let ticks = plant.ticks;
+    let misses = plant.deadline_misses;
+    Ok(RunSummary {
+        run_id: s.run_id.clone(),
+        scenario: s.args.scenario.clone(),
+        ticks,
+        rate_hz: s.rate_hz,
+        duration_s: s.duration_s,
+        wait: s.wait,
+        pinned: s.pin,
+        realtime: s.rt && reports.0.get(&Process::Plant).is_some_and(|r| r.realtime),
+        deadline_misses: misses,
+        deadline_miss_rate: if ticks > 1 {
+            misses as f64 / (ticks - 1) as f64
+        } else {
+            0.0
+        },
+        late_controls: plant.late_controls,
+        lost_samples: lost_by_hop.values().flatten().sum(),
+        lost_controls: lost_by_hop.get("controller->plant").copied().flatten(),
+        lost_by_hop,
+        out_of_order_samples: Process::LOOP
             .iter()
-            .find(|r| r["seq"].as_u64() == Some(s))
-            .map(|r| {
-                let x = floats(&r["x"]);
-                x.iter()
-                    .zip(&x_hat)
-                    .map(|(a, b)| (a - b).powi(2))
-                    .sum::<f64>()
-                    .sqrt()
+            .map(|&p| reports.counter(p, |c| c.out_of_order))
+            .sum(),
+        zero_input_ticks: plant.zero_input_ticks,
+        stale_estimates: reports.counter(Process::Controller, |c| c.stale_inputs),
+        gain_swaps: controller.gain_swaps.clone(),
+        gains_rejected: controller.gains_rejected,
+        invalid_gains_rejected: controller.gains_rejected,
+        gain_version_final: plant.gain_version_final,
+        gain_version_changes: plant.gain_version_changes.clone(),
+        latency_us: reports.latency(),
+        estimate_error_final: reports.estimate_error_final(),
+        estimate_final: reports.ekf().x_hat_final,
+        state_final: plant.state_final.clone(),
+        recoveries: recoveries(&s.out, launcher_faults, &faults, &tick_of),
+        faults,
+        restarts: processes.iter().map(|p| (p.name, p.restarts)).collect(),
+        memory: reports
+            .0
+            .iter()
+            .map(|(p, r)| Memory {
+                name: *p,
+                rss_start_kib: r.rss_start_kib,
+                rss_end_kib: r.rss_end_kib,
             })
-    });
-    let procs: Vec<Value> = processes
-        .iter()
-        .map(|p| json!({"name": p.name, "pid": p.pid, "exit_code": p.exit_code, "restarts": p.restarts}))
-        .collect();
-    let memory: Vec<Value> = PROCESSES
-        .iter()
-        .filter(|n| !t[*n].is_null())
-        .map(|n| json!({"name": n, "rss_start_kib": t[*n]["rss_start_kib"], "rss_end_kib": t[*n]["rss_end_kib"]}))
-        .collect();
-    let rejected = u(&t["controller"]["gains_rejected"]);
-    Ok(json!({
-        "run_id": plan.run_id,
-        "scenario": plan.scenario,
-        "ticks": ticks,
-        "rate_hz": plan.rate_hz,
-        "duration_s": plan.duration_s,
-        "wait": plan.wait.as_str(),
-        "pinned": plan.pin,
-        "realtime": plan.rt && t["plant"]["realtime"].as_bool().unwrap_or(false),
-        "deadline_misses": misses,
-        "deadline_miss_rate": if ticks > 1 { misses as f64 / (ticks - 1) as f64 } else { 0.0 },
-        "late_controls": u(&plant["late_controls"]),
-        "lost_samples": lost,
-        "lost_by_hop": lost_by_hop,
-        "out_of_order_samples": out_of_order,
-        "lost_controls": lost_controls,
-        "zero_input_ticks": u(&plant["zero_input_ticks"]),
-        "stale_estimates": u(&t["controller"]["stale_estimates"]),
-        "gain_swaps": t["controller"]["gain_swaps"].clone(),
-        "gains_rejected": rejected,
-        "invalid_gains_rejected": rejected,
-        "gain_version_final": u(&plant["gain_version_final"]),
-        "gain_version_changes": plant["gain_version_changes"].clone(),
-        "latency_us": latency,
-        "estimate_error_final": estimate_error_final,
-        "estimate_final": x_hat,
-        "state_final": plant["state_final"].clone(),
-        "faults": faults,
-        "restarts": restarts,
-        "recoveries": recoveries,
-        "memory": memory,
-        "processes": procs,
-        "interrupted": interrupted,
-        "run_dir": plan.out.display().to_string(),
-    }))
+            .collect(),
+        processes,
+        interrupted,
+        run_dir: s.out.display().to_string(),
+    })
 }
 
 /// `timeseries.csv`: the plant's rows joined with the EKF's on `seq`.
@@ -299,131 +335,114 @@ pub(super) fn merge_time_series(dir: &Path) -> std::io::Result<()> {
 }
 
 /// The human-readable report.
-pub fn print_table(s: &Value) {
-    let f = |v: &Value| v.as_f64().unwrap_or(0.0);
+pub fn print_table(s: &RunSummary) {
     println!(
         "obsloop run {}: {}, {} ticks at {} Hz, wait {}{}{}",
-        s["run_id"].as_str().unwrap_or(""),
-        s["scenario"].as_str().unwrap_or(""),
-        u(&s["ticks"]),
-        f(&s["rate_hz"]),
-        s["wait"].as_str().unwrap_or(""),
-        if s["pinned"].as_bool() == Some(true) {
-            ", pinned"
-        } else {
-            ""
-        },
-        if s["realtime"].as_bool() == Some(true) {
-            ", SCHED_FIFO"
-        } else {
-            ""
-        },
+        s.run_id,
+        s.scenario,
+        s.ticks,
+        s.rate_hz,
+        s.wait.as_str(),
+        if s.pinned { ", pinned" } else { "" },
+        if s.realtime { ", SCHED_FIFO" } else { "" },
     );
     println!(
         "{:<12} {:>8} {:>9} {:>9} {:>9} {:>9} {:>10}",
         "latency µs", "count", "p50", "p90", "p99", "p99.9", "max"
     );
     for (h, _) in HISTOGRAMS {
-        let v = &s["latency_us"][h];
+        let v = s.latency_us.get(h).copied().unwrap_or_default();
         println!(
-            "{:<12} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.1}",
-            h,
-            u(&v["count"]),
-            f(&v["p50"]),
-            f(&v["p90"]),
-            f(&v["p99"]),
-            f(&v["p999"]),
-            f(&v["max"])
+            "{h:<12} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>10.1}",
+            v.count, v.p50, v.p90, v.p99, v.p999, v.max
         );
     }
     println!(
         "deadline misses {} ({:.3} %), lost samples {}, out of order {}",
-        u(&s["deadline_misses"]),
-        100.0 * f(&s["deadline_miss_rate"]),
-        u(&s["lost_samples"]),
-        u(&s["out_of_order_samples"])
+        s.deadline_misses,
+        100.0 * s.deadline_miss_rate,
+        s.lost_samples,
+        s.out_of_order_samples
     );
-    let swaps = s["gain_swaps"].as_array().cloned().unwrap_or_default();
-    if swaps.is_empty() {
+    print_gains_and_faults(s);
+    print_health(s);
+    println!("run directory: {}", s.run_dir);
+}
+
+fn print_gains_and_faults(s: &RunSummary) {
+    if s.gain_swaps.is_empty() {
         println!("gain swaps: none");
     }
-    for w in swaps {
+    for w in &s.gain_swaps {
         println!(
             "gain swap: v{} took effect at tick {} ({:.1} µs after publication)",
-            u(&w["version"]),
-            u(&w["tick"]),
-            f(&w["latency_us"])
+            w.version, w.tick, w.latency_us
         );
     }
-    if u(&s["gains_rejected"]) > 0 {
-        println!("gain sets rejected: {}", u(&s["gains_rejected"]));
+    if s.invalid_gains_rejected > 0 {
+        println!("gain sets rejected: {}", s.invalid_gains_rejected);
     }
-    let faults = s["faults"].as_array().cloned().unwrap_or_default();
-    if !faults.is_empty() {
-        println!("faults: {}", faults.len());
+    if !s.faults.is_empty() {
+        println!("faults: {}", s.faults.len());
     }
-    for f in faults.iter().take(MAX_FAULT_LINES) {
+    for f in s.faults.iter().take(MAX_FAULT_LINES) {
+        let tick = f.tick.map_or("-".into(), |t| t.to_string());
+        let kind = serde_json::to_value(f.kind).unwrap_or_default();
         println!(
-            "  tick {:>7}  {:<10} {:<11} {}",
-            f["tick"].as_u64().map_or("-".into(), |t| t.to_string()),
-            f["process"].as_str().unwrap_or(""),
-            f["kind"].as_str().unwrap_or(""),
-            f["detail"].as_str().unwrap_or("")
+            "  tick {tick:>7}  {:<10} {:<11} {}",
+            f.process.name(),
+            kind.as_str().unwrap_or(""),
+            f.detail
         );
     }
-    if faults.len() > MAX_FAULT_LINES {
+    if s.faults.len() > MAX_FAULT_LINES {
         println!(
             "  ... {} more in summary.json",
-            faults.len() - MAX_FAULT_LINES
+            s.faults.len() - MAX_FAULT_LINES
         );
     }
-    if u(&s["zero_input_ticks"]) > 0 {
+    if s.zero_input_ticks > 0 {
         println!(
             "plant held zero input for {} ticks (stale control)",
-            u(&s["zero_input_ticks"])
+            s.zero_input_ticks
         );
     }
-    for r in s["recoveries"].as_array().into_iter().flatten() {
-        match r["resume_ms"].as_f64() {
+    for r in &s.recoveries {
+        match r.resume_ms {
             Some(ms) => println!(
                 "{} restarted: loop resumed {ms:.1} ms after it was ready",
-                r["process"].as_str().unwrap_or("")
+                r.process
             ),
             None => println!(
                 "{} restarted: the loop did not resume before the end",
-                r["process"].as_str().unwrap_or("")
+                r.process
             ),
         }
     }
-    match s["estimate_error_final"].as_f64() {
+}
+
+fn print_health(s: &RunSummary) {
+    match s.estimate_error_final {
         Some(e) => println!("estimate error ‖x̂ − x‖ at the end: {e:.4}"),
         None => println!("estimate error at the end: unavailable"),
     }
-    for p in s["processes"].as_array().into_iter().flatten() {
-        if p["exit_code"].as_i64() != Some(0) {
-            println!(
-                "process {} (pid {}) exited with {}",
-                p["name"].as_str().unwrap_or(""),
-                p["pid"],
-                p["exit_code"]
-            );
-        }
+    for p in s.processes.iter().filter(|p| p.exit_code != Some(0)) {
+        let code = p.exit_code.map_or("null".into(), |c| c.to_string());
+        println!("process {} (pid {}) exited with {code}", p.name, p.pid);
     }
-    let mem: Vec<String> = s["memory"]
-        .as_array()
-        .into_iter()
-        .flatten()
+    let mem: Vec<String> = s
+        .memory
+        .iter()
         .map(|m| {
             format!(
                 "{} {}→{}",
-                m["name"].as_str().unwrap_or(""),
-                u(&m["rss_start_kib"]),
-                u(&m["rss_end_kib"])
+                m.name,
+                m.rss_start_kib.unwrap_or(0),
+                m.rss_end_kib.unwrap_or(0)
             )
         })
         .collect();
     if !mem.is_empty() {
         println!("resident memory KiB (loop start→end): {}", mem.join(", "));
     }
-    println!("run directory: {}", s["run_dir"].as_str().unwrap_or(""));
 }

@@ -4,27 +4,19 @@
 //! under `--restart` it is started again with the same arguments. A plant death ends the run:
 //! the plant is the loop's clock and its state.
 
-use std::collections::BTreeMap;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::PathBuf;
 use std::process::{Command, ExitStatus, Stdio};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
+use iceoryx2::config::Config;
 use obsloop::fault::FaultKind;
-use obsloop::transport;
-use serde_json::Value;
+use obsloop::runtime::report::{ProcessEnd, RunSummary};
+use obsloop::runtime::{Process, clock, shm, signal, topics};
 
-use super::summary::{LauncherFault, summarise};
-use super::{CliError, LOOP_PROCESSES, PROCESSES, Plan, service_binary};
-
-// The services' own SIGINT/SIGTERM flag and clock: the launcher stops and timestamps the same
-// way they do.
-#[allow(dead_code)]
-#[path = "../../../services/common/clock.rs"]
-mod clock;
-#[path = "../../../services/common/signal.rs"]
-mod signal;
+use super::summary::{LauncherFault, plant_clock, summarise};
+use super::{CliError, Plan, service_binary};
 
 /// A process that keeps dying is given up on after this many restarts.
 pub const MAX_RESTARTS: u32 = 5;
@@ -58,8 +50,8 @@ fn widen_affinity() {
 }
 
 /// Asks the kernel to keep every core out of deep idle states for as long as the returned file
-/// is open (PM QoS, as cyclictest does): an idle core that halts takes 50–70 µs to wake on this
-/// kind of VM, 14–21 µs without deep idle. Fails (with the reason) where not permitted.
+/// is open (PM QoS, as cyclictest does): an idle core that halts is slow to wake (README,
+/// "Wait strategies"). Fails (with the reason) where not permitted.
 fn hold_cpu_dma_latency() -> Result<std::fs::File, String> {
     use std::io::Write;
     let mut f = std::fs::OpenOptions::new()
@@ -78,7 +70,7 @@ fn send_signal(pid: u32, sig: libc::c_int) {
 
 /// One of the run's processes: its current instance and what became of the earlier ones.
 struct Proc {
-    name: &'static str,
+    name: Process,
     bin: PathBuf,
     pid: u32,
     restarts: u32,
@@ -97,7 +89,7 @@ fn spawn(
     tx: &mpsc::Sender<Exit>,
 ) -> Result<u32, CliError> {
     let mut cmd = Command::new(bin);
-    cmd.args(plan.command_line(seed_offset))
+    cmd.args(plan.s.service_command_line(seed_offset))
         .stdin(Stdio::null())
         .stdout(Stdio::null());
     // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
@@ -128,25 +120,223 @@ fn describe(st: &ExitStatus) -> String {
     }
 }
 
-/// Runs the loop and returns the JSON summary (also written to `<run dir>/summary.json`).
-pub fn launch(plan: &Plan) -> Result<Value, CliError> {
-    let mut plan = plan.clone();
-    if plan.rt
+/// Real-time priority and the cores' idle states, as far as permitted: returns the file that
+/// holds `/dev/cpu_dma_latency` for the run.
+fn prepare_host(plan: &mut Plan) -> Option<std::fs::File> {
+    if plan.s.rt
         && let Err(e) = realtime_permitted()
     {
         eprintln!(
             "obsloop run: warning: SCHED_FIFO not permitted ({e}); running without real-time priority"
         );
-        plan.rt = false;
+        plan.s.rt = false;
     }
-    let _latency_hold = if plan.rt {
-        hold_cpu_dma_latency()
-            .map_err(|e| eprintln!("obsloop run: warning: cannot hold /dev/cpu_dma_latency at 0 ({e}); cores may idle deeply"))
-            .ok()
-    } else {
-        None
-    };
-    let cleared = transport::clear_crashed_runs();
+    if !plan.s.rt {
+        return None;
+    }
+    hold_cpu_dma_latency()
+        .map_err(|e| eprintln!("obsloop run: warning: cannot hold /dev/cpu_dma_latency at 0 ({e}); cores may idle deeply"))
+        .ok()
+}
+
+/// The launcher's view of a run in progress.
+struct Supervisor {
+    plan: Plan,
+    config: Config,
+    procs: Vec<Proc>,
+    tx: mpsc::Sender<Exit>,
+    rx: mpsc::Receiver<Exit>,
+    faults: Vec<LauncherFault>,
+    terminated_at: Option<Instant>,
+    optimiser_stopped: bool,
+    killed: bool,
+}
+
+impl Supervisor {
+    fn new(plan: Plan) -> Result<Self, CliError> {
+        let config = topics::config(&plan.s.run_id)?;
+        let (tx, rx) = mpsc::channel::<Exit>();
+        Ok(Self {
+            plan,
+            config,
+            procs: Vec::new(),
+            tx,
+            rx,
+            faults: Vec::new(),
+            terminated_at: None,
+            optimiser_stopped: false,
+            killed: false,
+        })
+    }
+
+    fn signal_running(&self, sig: libc::c_int) {
+        for p in self.procs.iter().filter(|p| p.exit.is_none()) {
+            send_signal(p.pid, sig);
+        }
+    }
+
+    /// Starts every process; on failure stops those already started.
+    fn start_all(&mut self) -> Result<(), CliError> {
+        let bins: Vec<PathBuf> = Process::ALL
+            .iter()
+            .map(|&p| service_binary(p))
+            .collect::<Result<_, _>>()?;
+        for (i, (name, bin)) in Process::ALL.into_iter().zip(bins).enumerate() {
+            match spawn(&self.plan, &bin, 0, i, &self.tx) {
+                Ok(pid) => self.procs.push(Proc {
+                    name,
+                    bin,
+                    pid,
+                    restarts: 0,
+                    exit: None,
+                }),
+                Err(e) => {
+                    self.signal_running(libc::SIGTERM);
+                    while self.procs.iter().any(|p| p.exit.is_none()) {
+                        let Ok((i, _, st, _)) = self.rx.recv() else {
+                            break;
+                        };
+                        self.procs[i].exit = st.ok();
+                    }
+                    return Err(e);
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Watches until every process has exited.
+    fn watch(&mut self) {
+        let hard_deadline = Instant::now() + Duration::from_secs_f64(self.plan.s.duration_s + 45.0);
+        while self.procs.iter().any(|p| p.exit.is_none()) {
+            if let Ok((i, pid, st, t_ns)) = self.rx.recv_timeout(Duration::from_millis(10))
+                && pid == self.procs[i].pid
+            {
+                let st = st.unwrap_or_else(|_| ExitStatus::from_raw(1 << 8));
+                self.on_exit(i, pid, st, t_ns);
+            }
+            self.stop_optimiser_after_loop();
+            self.enforce_stop(hard_deadline);
+        }
+        shm::cleanup_dead_nodes(&self.config);
+    }
+
+    fn on_exit(&mut self, i: usize, pid: u32, st: ExitStatus, t_ns: u64) {
+        let name = self.procs[i].name;
+        let stopping =
+            self.terminated_at.is_some() || (name == Process::Optimiser && self.optimiser_stopped);
+        if st.success() || stopping {
+            self.procs[i].exit = Some(st);
+            return;
+        }
+        let how = describe(&st);
+        self.faults.push(LauncherFault {
+            process: name,
+            kind: FaultKind::Death,
+            t_ns,
+            detail: how.clone(),
+        });
+        eprintln!(
+            "obsloop run: {name} (pid {pid}) died ({how}) at tick {}",
+            plant_clock(&self.plan.s.out).map_or("-".into(), |c| c.tick_at(t_ns).to_string())
+        );
+        let plant_running = self
+            .procs
+            .iter()
+            .any(|q| q.name == Process::Plant && q.exit.is_none());
+        if name == Process::Plant {
+            self.procs[i].exit = Some(st);
+            eprintln!("obsloop run: the plant is the loop; stopping the run");
+            self.terminated_at.get_or_insert(Instant::now());
+            self.signal_running(libc::SIGTERM);
+        } else if self.plan.restart && plant_running && self.procs[i].restarts < MAX_RESTARTS {
+            self.restart(i, st);
+        } else {
+            self.procs[i].exit = Some(st);
+        }
+        // The survivors' ports stop counting the dead one only once it is cleaned up; done
+        // after the restart (which cleans up too), so as not to delay it.
+        shm::cleanup_dead_nodes(&self.config);
+    }
+
+    fn restart(&mut self, i: usize, st: ExitStatus) {
+        let p = &mut self.procs[i];
+        p.restarts += 1;
+        match spawn(&self.plan, &p.bin, u64::from(p.restarts), i, &self.tx) {
+            Ok(new_pid) => {
+                p.pid = new_pid;
+                self.faults.push(LauncherFault {
+                    process: p.name,
+                    kind: FaultKind::Restart,
+                    t_ns: clock::now_ns(),
+                    detail: format!("pid {new_pid}"),
+                });
+                eprintln!("obsloop run: restarted {} as pid {new_pid}", p.name);
+            }
+            Err(e) => {
+                eprintln!("obsloop run: {e}");
+                p.exit = Some(st);
+            }
+        }
+    }
+
+    /// The optimiser runs until told: once every loop stage has exited.
+    fn stop_optimiser_after_loop(&mut self) {
+        let loop_done = Process::LOOP
+            .iter()
+            .all(|n| self.procs.iter().any(|p| p.name == *n && p.exit.is_some()));
+        if loop_done && !self.optimiser_stopped {
+            self.optimiser_stopped = true;
+            if let Some(p) = self
+                .procs
+                .iter()
+                .find(|p| p.name == Process::Optimiser && p.exit.is_none())
+            {
+                send_signal(p.pid, libc::SIGTERM);
+            }
+        }
+    }
+
+    /// SIGTERM everyone on Ctrl-C or overrun; SIGKILL whoever ignores it for 5 s.
+    fn enforce_stop(&mut self, hard_deadline: Instant) {
+        let now = Instant::now();
+        if self.terminated_at.is_none() && (signal::stop_requested() || now > hard_deadline) {
+            if now > hard_deadline {
+                eprintln!("obsloop run: the run overran its time limit; stopping every process");
+            }
+            self.signal_running(libc::SIGTERM);
+            self.terminated_at = Some(now);
+        }
+        if let Some(t) = self.terminated_at
+            && now > t + Duration::from_secs(5)
+            && !self.killed
+        {
+            self.killed = true;
+            for p in self.procs.iter().filter(|p| p.exit.is_none()) {
+                eprintln!("obsloop run: {} ignored SIGTERM; killing it", p.name);
+                send_signal(p.pid, libc::SIGKILL);
+            }
+        }
+    }
+
+    fn ends(&self) -> Vec<ProcessEnd> {
+        self.procs
+            .iter()
+            .map(|p| ProcessEnd {
+                name: p.name,
+                pid: p.pid,
+                exit_code: p.exit.and_then(|s| s.code()),
+                restarts: p.restarts,
+            })
+            .collect()
+    }
+}
+
+/// Runs the loop and returns its summary (also written to `<run dir>/summary.json`).
+pub fn launch(plan: &Plan) -> Result<RunSummary, CliError> {
+    let mut plan = plan.clone();
+    let _latency_hold = prepare_host(&mut plan);
+    let cleared = shm::clear_crashed_runs();
     if !cleared.is_empty() {
         eprintln!(
             "obsloop run: removed shared memory left by {} crashed run(s): {}",
@@ -154,158 +344,19 @@ pub fn launch(plan: &Plan) -> Result<Value, CliError> {
             cleared.join(", ")
         );
     }
-    let config =
-        transport::config(&plan.run_id).map_err(|e| CliError::Input(format!("--run-id: {e}")))?;
-    super::summary::clear_previous(&plan.out);
-    let bins: Vec<PathBuf> = PROCESSES
-        .iter()
-        .map(|n| service_binary(n))
-        .collect::<Result<_, _>>()?;
+    super::summary::clear_previous(&plan.s.out);
     widen_affinity();
     signal::install();
-    let (tx, rx) = mpsc::channel::<Exit>();
-    let mut procs: Vec<Proc> = Vec::new();
-    for (i, (name, bin)) in PROCESSES.iter().zip(&bins).enumerate() {
-        match spawn(&plan, bin, 0, i, &tx) {
-            Ok(pid) => procs.push(Proc {
-                name,
-                bin: bin.clone(),
-                pid,
-                restarts: 0,
-                exit: None,
-            }),
-            Err(e) => {
-                for p in &procs {
-                    send_signal(p.pid, libc::SIGTERM);
-                }
-                while procs.iter().any(|p| p.exit.is_none()) {
-                    let Ok((i, _, st, _)) = rx.recv() else { break };
-                    procs[i].exit = st.ok();
-                }
-                return Err(e);
-            }
-        }
-    }
-
-    let mut faults: Vec<LauncherFault> = Vec::new();
-    let hard_deadline = Instant::now() + Duration::from_secs_f64(plan.duration_s + 45.0);
-    let mut terminated_at: Option<Instant> = None;
-    let mut optimiser_stopped = false;
-    let mut killed = false;
-    while procs.iter().any(|p| p.exit.is_none()) {
-        if let Ok((i, pid, st, t_ns)) = rx.recv_timeout(Duration::from_millis(10)) {
-            if pid != procs[i].pid {
-                continue;
-            }
-            let st = st.unwrap_or_else(|_| ExitStatus::from_raw(1 << 8));
-            let name = procs[i].name;
-            let stopping = terminated_at.is_some() || (name == "optimiser" && optimiser_stopped);
-            if st.success() || stopping {
-                procs[i].exit = Some(st);
-            } else {
-                let how = describe(&st);
-                faults.push(LauncherFault {
-                    process: name,
-                    kind: FaultKind::Death,
-                    t_ns,
-                    detail: how.clone(),
-                });
-                eprintln!(
-                    "obsloop run: {name} (pid {pid}) died ({how}) at tick {}",
-                    super::summary::plant_clock(&plan.out)
-                        .map_or("-".into(), |c| c.tick_at(t_ns).to_string())
-                );
-                let plant_running = procs.iter().any(|q| q.name == "plant" && q.exit.is_none());
-                if name == "plant" {
-                    procs[i].exit = Some(st);
-                    eprintln!("obsloop run: the plant is the loop; stopping the run");
-                    terminated_at.get_or_insert(Instant::now());
-                    for q in procs.iter().filter(|q| q.exit.is_none()) {
-                        send_signal(q.pid, libc::SIGTERM);
-                    }
-                } else if plan.restart && plant_running && procs[i].restarts < MAX_RESTARTS {
-                    let p = &mut procs[i];
-                    p.restarts += 1;
-                    match spawn(&plan, &p.bin, u64::from(p.restarts), i, &tx) {
-                        Ok(new_pid) => {
-                            p.pid = new_pid;
-                            faults.push(LauncherFault {
-                                process: name,
-                                kind: FaultKind::Restart,
-                                t_ns: clock::now_ns(),
-                                detail: format!("pid {new_pid}"),
-                            });
-                            eprintln!("obsloop run: restarted {name} as pid {new_pid}");
-                        }
-                        Err(e) => {
-                            eprintln!("obsloop run: {e}");
-                            p.exit = Some(st);
-                        }
-                    }
-                } else {
-                    procs[i].exit = Some(st);
-                }
-                // The survivors' ports stop counting the dead one only once it is cleaned up;
-                // done after the restart (which cleans up too), not to delay it by ~30 ms.
-                transport::cleanup_dead_nodes(&config);
-            }
-        }
-        let loop_done = LOOP_PROCESSES
-            .iter()
-            .all(|n| procs.iter().any(|p| p.name == *n && p.exit.is_some()));
-        if loop_done && !optimiser_stopped {
-            optimiser_stopped = true;
-            if let Some(p) = procs
-                .iter()
-                .find(|p| p.name == "optimiser" && p.exit.is_none())
-            {
-                send_signal(p.pid, libc::SIGTERM);
-            }
-        }
-        let now = Instant::now();
-        if terminated_at.is_none() && (signal::stop_requested() || now > hard_deadline) {
-            if now > hard_deadline {
-                eprintln!("obsloop run: the run overran its time limit; stopping every process");
-            }
-            for p in procs.iter().filter(|p| p.exit.is_none()) {
-                send_signal(p.pid, libc::SIGTERM);
-            }
-            terminated_at = Some(now);
-        }
-        if let Some(t) = terminated_at
-            && now > t + Duration::from_secs(5)
-            && !killed
-        {
-            killed = true;
-            for p in procs.iter().filter(|p| p.exit.is_none()) {
-                eprintln!("obsloop run: {} ignored SIGTERM; killing it", p.name);
-                send_signal(p.pid, libc::SIGKILL);
-            }
-        }
-    }
-    transport::cleanup_dead_nodes(&config);
-    let processes: Vec<super::summary::ProcessEnd> = procs
-        .iter()
-        .map(|p| super::summary::ProcessEnd {
-            name: p.name,
-            pid: p.pid,
-            exit_code: p.exit.and_then(|s| s.code()),
-            restarts: p.restarts,
-        })
-        .collect();
-    let restarts: BTreeMap<&str, u32> = procs.iter().map(|p| (p.name, p.restarts)).collect();
-    let summary = summarise(
-        &plan,
-        &processes,
-        &faults,
-        &restarts,
-        signal::stop_requested(),
-    )?;
+    let mut sup = Supervisor::new(plan)?;
+    sup.start_all()?;
+    sup.watch();
+    let plan = &sup.plan;
+    let summary = summarise(plan, sup.ends(), &sup.faults, signal::stop_requested())?;
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
-    std::fs::write(plan.out.join("summary.json"), text)
+    std::fs::write(plan.s.out.join("summary.json"), text)
         .map_err(|e| CliError::Failed(format!("write summary.json: {e}")))?;
-    transport::remove_run_segments(std::path::Path::new("/dev/shm"), &plan.run_id);
-    if let Err(e) = super::summary::merge_time_series(&plan.out) {
+    shm::remove_run_segments(std::path::Path::new("/dev/shm"), &plan.s.run_id);
+    if let Err(e) = super::summary::merge_time_series(&plan.s.out) {
         eprintln!("obsloop run: warning: could not write timeseries.csv: {e}");
     }
     Ok(summary)

@@ -1,6 +1,5 @@
 //! What the whole-loop tests share: unique run ids and directories, the `obsloop` binary, the
 //! run's shared-memory files and its time series.
-#![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

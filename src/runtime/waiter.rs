@@ -11,12 +11,19 @@
 //! its input for staleness and the run's end: an upstream that goes quiet mid-run (killed,
 //! restarting) never blocks a stage.
 
+use iceoryx2::node::Node;
 use iceoryx2::port::listener::Listener;
-use obsloop::transport::Header;
-use obsloop::transport::Ipc;
+
+use crate::error::Error;
+use crate::scenario::WaitStrategy;
 
 use super::clock::{now_ns, sleep_until_ns};
+use super::msg::Header;
+use super::placement::{GUARD_NS, leads_ns, num_cores, placement, realtime};
+use super::settings::Settings;
 use super::signal::stop_requested;
+use super::topics::{Topic, open_event};
+use super::{Ipc, Process};
 
 /// Give up on an upstream that never starts after this long.
 pub const SILENT_BEFORE_FIRST_NS: u64 = 30_000_000_000;
@@ -60,6 +67,36 @@ fn done(started_ns: u64, seen_any: bool, slot_over: bool) -> Option<Outcome> {
 }
 
 impl Waiter {
+    /// The waiter of `role` for its `input` under the run's strategy and layout.
+    pub fn for_stage(
+        node: &Node<Ipc>,
+        s: &Settings,
+        role: Process,
+        input: Topic,
+    ) -> Result<Self, Error> {
+        let p = placement(role, s.wait, num_cores());
+        let mode = match s.wait {
+            WaitStrategy::Spin => Mode::Spin,
+            WaitStrategy::Event => Mode::Event(Box::new(
+                open_event(node, s.run_id(), input)?
+                    .listener_builder()
+                    .create()
+                    .map_err(Error::failed("listener"))?,
+            )),
+            WaitStrategy::Hybrid => {
+                let (_, lead_ns) = leads_ns(s.period_ns);
+                // Without SCHED_FIFO the core-mate must not wake while the first stage spins.
+                let (lead_ns, offset_ns) = if p.second_on_core && !realtime() {
+                    (0, GUARD_NS)
+                } else {
+                    (lead_ns, 0)
+                };
+                Mode::Hybrid { lead_ns, offset_ns }
+            }
+        };
+        Ok(Self::new(mode, s.period_ns))
+    }
+
     pub fn new(mode: Mode, period_ns: u64) -> Self {
         Self {
             mode,

@@ -1,6 +1,6 @@
 //! Latency histograms recorded in the loop (fixed bounds: recording never allocates) and the
 //! per-process report written once, at exit: `<name>.hlog` (HdrHistogram interval log, values
-//! in ns) and `<name>.json` (percentiles in µs plus counters), read by `obsloop run`.
+//! in ns) and `<name>.json` (a [`ProcessReport`]), read by `obsloop run`.
 
 use std::io::Write;
 use std::path::Path;
@@ -9,7 +9,9 @@ use std::time::{Duration, SystemTime};
 use hdrhistogram::Histogram;
 use hdrhistogram::serialization::V2Serializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
-use serde_json::{Value, json};
+
+use super::Process;
+use super::report::{LatencySummary, ProcessReport, Ready, StageFault};
 
 /// Highest recordable latency: 60 s in ns (larger values saturate).
 pub const MAX_NS: u64 = 60_000_000_000;
@@ -39,28 +41,36 @@ impl Hist {
         self.h.saturating_record(ns.max(1));
     }
 
-    /// `{count, p50, p90, p99, p999, max}` in µs.
-    pub fn summary_us(&self) -> Value {
+    /// The percentiles, in µs.
+    pub fn summary_us(&self) -> LatencySummary {
         let q = |p: f64| self.h.value_at_quantile(p) as f64 / 1000.0;
-        json!({
-            "count": self.h.len(),
-            "p50": q(0.5),
-            "p90": q(0.9),
-            "p99": q(0.99),
-            "p999": q(0.999),
-            "max": self.h.max() as f64 / 1000.0,
-        })
+        LatencySummary {
+            count: self.h.len(),
+            p50: q(0.5),
+            p90: q(0.9),
+            p99: q(0.99),
+            p999: q(0.999),
+            max: self.h.max() as f64 / 1000.0,
+        }
     }
 }
 
-/// Writes `<dir>/<name>.hlog` and `<dir>/<name>.json` (`extra` merged into the JSON object).
+impl Hist {
+    /// The percentiles as JSON.
+    pub fn summary_json(&self) -> serde_json::Value {
+        serde_json::to_value(self.summary_us()).unwrap_or_default()
+    }
+}
+
+/// Writes `<dir>/<name>.hlog` (the histograms) and `<dir>/<name>.json` (`report`, with the
+/// histograms' percentiles filled in).
 pub fn write_report(
     dir: &Path,
-    name: &str,
     started: SystemTime,
     hists: &[&Hist],
-    extra: Value,
+    mut report: ProcessReport,
 ) -> std::io::Result<()> {
+    let name = report.name.name();
     let elapsed = started.elapsed().unwrap_or_default();
     let mut buf = Vec::new();
     {
@@ -80,19 +90,12 @@ pub fn write_report(
         }
     }
     std::fs::write(dir.join(format!("{name}.hlog")), buf)?;
-    let obj = json!({
-        "name": name,
-        "pid": std::process::id(),
-        "histograms": hists.iter().map(|h| (h.name.to_string(), h.summary_us())).collect::<serde_json::Map<_, _>>(),
-    });
-    let obj = merged(obj, extra);
-    let mut f = std::fs::File::create(dir.join(format!("{name}.json")))?;
-    f.write_all(
-        serde_json::to_string_pretty(&obj)
-            .unwrap_or_default()
-            .as_bytes(),
-    )?;
-    Ok(())
+    report.histograms = hists
+        .iter()
+        .map(|h| (h.name.to_string(), h.summary_us()))
+        .collect();
+    let text = serde_json::to_string_pretty(&report).map_err(std::io::Error::other)?;
+    std::fs::write(dir.join(format!("{name}.json")), text)
 }
 
 /// A preallocated table of time-series rows: `push` never allocates; rows beyond the capacity
@@ -185,39 +188,34 @@ impl LoopRss {
         self.end.get_or_insert_with(rss_kib);
     }
 
-    pub fn json(&self) -> Value {
-        json!({"rss_start_kib": self.start, "rss_end_kib": self.end})
+    /// `(at start, at end)` in KiB.
+    pub fn kib(&self) -> (Option<u64>, Option<u64>) {
+        (self.start, self.end)
     }
 }
 
-/// Appends `{"pid", "t_ns", ...extra}` to `<dir>/<name>.ready`: this instance has its ports
-/// open. One line per start, so the launcher (and tests) can tell a restarted instance's.
-pub fn announce_ready(dir: &Path, name: &str, extra: Value) -> std::io::Result<()> {
-    let obj = merged(
-        json!({"pid": std::process::id(), "t_ns": super::clock::now_ns()}),
-        extra,
-    );
+/// Appends a [`Ready`] line to `<dir>/<name>.ready`: this instance has its ports open. One line
+/// per start, so the launcher (and tests) can tell a restarted instance's.
+pub fn announce_ready(dir: &Path, name: Process, mut ready: Ready) -> std::io::Result<()> {
+    ready.pid = std::process::id();
+    ready.t_ns = super::clock::now_ns();
+    let line = serde_json::to_string(&ready).map_err(std::io::Error::other)?;
     let mut f = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
-        .open(dir.join(format!("{name}.ready")))?;
-    writeln!(f, "{obj}")
+        .open(dir.join(format!("{}.ready", name.name())))?;
+    writeln!(f, "{line}")
 }
 
 /// A watchdog's fault log as report entries (`detail`: the watched input).
-pub fn faults_json(input: &str, w: &obsloop::fault::Watchdog) -> Value {
-    Value::Array(
-        w.faults()
-            .iter()
-            .map(|f| json!({"kind": f.kind.as_str(), "tick": f.tick, "t_ns": f.t_ns, "detail": input}))
-            .collect(),
-    )
-}
-
-/// `a` with `b`'s fields added (both JSON objects).
-pub fn merged(mut a: Value, b: Value) -> Value {
-    if let (Value::Object(o), Value::Object(e)) = (&mut a, b) {
-        o.extend(e);
-    }
-    a
+pub fn faults_of(input: &str, w: &crate::fault::Watchdog) -> Vec<StageFault> {
+    w.faults()
+        .iter()
+        .map(|f| StageFault {
+            kind: f.kind,
+            tick: f.tick,
+            t_ns: f.t_ns,
+            detail: input.to_string(),
+        })
+        .collect()
 }

@@ -1,9 +1,9 @@
 //! One iceoryx2 node per process, under the run's configuration.
 
+use crate::error::Error;
 use iceoryx2::prelude::*;
-use obsloop::transport::Ipc;
 
-use super::args::{ServiceError, failed};
+use super::Ipc;
 
 /// Quiet iceoryx2 (its config-file warning) unless `IOX2_LOG_LEVEL` asks otherwise.
 pub fn quiet_logs() {
@@ -12,14 +12,14 @@ pub fn quiet_logs() {
 
 /// A node named `<name>` with signal handling left to [`super::signal`]; stale resources of
 /// dead nodes of this run are removed first.
-pub fn create(run_id: &str, name: &str) -> Result<Node<Ipc>, ServiceError> {
+pub fn create(run_id: &str, name: &str) -> Result<Node<Ipc>, Error> {
     quiet_logs();
-    let config = obsloop::transport::config(run_id)?;
-    obsloop::transport::cleanup_dead_nodes(&config);
+    let config = super::topics::config(run_id)?;
+    super::shm::cleanup_dead_nodes(&config);
     NodeBuilder::new()
-        .name(&NodeName::new(name).map_err(failed("node name"))?)
+        .name(&NodeName::new(name).map_err(Error::failed("node name"))?)
         .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Ipc>()
-        .map_err(failed("create node"))
+        .map_err(Error::failed("create node"))
 }

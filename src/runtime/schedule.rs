@@ -1,8 +1,9 @@
 //! Where a stage is on the plant's tick grid, learned from the first message it receives, and
 //! how its loop ended.
 
-use obsloop::fault::TickClock;
-use obsloop::transport::Header;
+use crate::fault::TickClock;
+
+use super::msg::Header;
 
 use super::clock::now_ns;
 

@@ -1,12 +1,10 @@
 //! A global allocator that counts the allocations (and reallocations) made on the current
-//! thread, shared by the allocation tests. Per thread, so the test harness's own threads cannot
+//! thread, for the allocation tests (`tests/*_alloc.rs`). Per thread, so the test harness's own threads cannot
 //! disturb a count.
 //!
-//! Include with `#[path = "common/counting_alloc.rs"] mod counting_alloc;` and install it with
-//! `#[global_allocator] static A: counting_alloc::Counting = counting_alloc::Counting;`.
-
-// Each test crate that includes this uses only part of it.
-#![allow(dead_code)]
+//! A test installs it with
+//! `#[global_allocator] static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;`
+//! and reads [`allocations`] around the code under test.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;

@@ -1,0 +1,45 @@
+//! The real-time runtime: the loop's processes over iceoryx2 shared memory (cargo feature
+//! `runtime`, on by default).
+//!
+//! Where things are:
+//! - [`runner`]: the one stage runner (waiting, sequence checks, staleness, transport, telemetry,
+//!   shutdown) and the [`runner::Task`] trait every stage implements;
+//! - [`tasks`]: the plant, sensor, EKF and controller as tasks of the runner;
+//! - [`waiter`]: how a downstream stage waits for its input (hybrid, event, spin);
+//! - [`placement`]: which core and priority each process gets, pinning, SCHED_FIFO;
+//! - [`msg`]: every payload (the message contract); [`topics`]: service names and QoS;
+//!   [`gain_status`]: the gain-outcome blackboard; [`shm`]: shared-memory clean-up;
+//! - [`settings`]: the arguments every process shares and their one validation;
+//! - [`report`]: what each process reports and the run summary; [`telemetry`]: histograms,
+//!   time series and the report files;
+//! - [`service`]: the whole `main` of a service binary; [`optimiser`]: the optimiser process.
+
+pub mod clock;
+pub mod gain_status;
+pub mod msg;
+pub mod node;
+pub mod optimiser;
+pub mod placement;
+pub mod pool_rc;
+pub mod process;
+pub mod report;
+pub mod runner;
+pub mod schedule;
+pub mod service;
+pub mod settings;
+pub mod shm;
+pub mod signal;
+pub mod tasks;
+pub mod telemetry;
+pub mod topics;
+pub mod waiter;
+
+#[cfg(test)]
+mod tests;
+
+pub use process::Process;
+
+/// The iceoryx2 service type every obsloop process uses: `ipc::Service` with its per-sample
+/// reference count taken from a recycling pool, so publishing allocates nothing after warm-up
+/// ([`pool_rc`]). Shared memory is laid out as with `ipc::Service`, so the two interoperate.
+pub use pool_rc::Ipc;

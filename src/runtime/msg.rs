@@ -1,0 +1,294 @@
+//! The payloads of the loop's topics: fixed-size `#[repr(C)]` structs (the message contract
+//! every process shares; external processes must match their layout byte for byte).
+//!
+//! Every loop payload starts with a [`Header`] carrying the plant tick's sequence number and its
+//! CLOCK_MONOTONIC sample time, so any process can measure a stage delay with one subtraction.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+use super::topics::TransportError;
+
+/// Largest state, input or output dimension a message can carry.
+pub const MAX_DIM: usize = 8;
+/// Longest reason text a gain status carries (longer ones are truncated at a char boundary).
+pub const REASON_LEN: usize = 160;
+
+/// `Header::flags`: the plant's final tick; every stage forwards it and then exits.
+pub const FLAG_LAST: u32 = 1;
+/// `Header::flags`: the sensor could not measure (`Reading::valid == false`).
+pub const FLAG_INVALID: u32 = 2;
+
+/// A fixed-capacity vector of `f64` (the used length plus `MAX_DIM` slots).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("obsloop::Values")]
+pub struct Values {
+    pub len: u32,
+    pub _pad: u32,
+    pub v: [f64; MAX_DIM],
+}
+
+impl Default for Values {
+    fn default() -> Self {
+        Self {
+            len: 0,
+            _pad: 0,
+            v: [0.0; MAX_DIM],
+        }
+    }
+}
+
+impl Values {
+    pub fn from_slice(s: &[f64]) -> Result<Self, TransportError> {
+        if s.len() > MAX_DIM {
+            return Err(TransportError::TooLong(s.len()));
+        }
+        let mut v = Self {
+            len: s.len() as u32,
+            ..Self::default()
+        };
+        v.v[..s.len()].copy_from_slice(s);
+        Ok(v)
+    }
+
+    /// Copies a statically sized vector in; `K ≤ MAX_DIM` is checked at compile time.
+    #[inline]
+    pub fn set<const K: usize>(&mut self, x: &nalgebra::SVector<f64, K>) {
+        const { assert!(K <= MAX_DIM) };
+        self.len = K as u32;
+        self.v[..K].copy_from_slice(x.as_slice());
+    }
+
+    /// The first `K` values; `None` if this vector does not hold exactly `K`.
+    #[inline]
+    pub fn get<const K: usize>(&self) -> Option<nalgebra::SVector<f64, K>> {
+        (self.len as usize == K && K <= MAX_DIM)
+            .then(|| nalgebra::SVector::<f64, K>::from_column_slice(&self.v[..K]))
+    }
+
+    pub fn as_slice(&self) -> &[f64] {
+        &self.v[..(self.len as usize).min(MAX_DIM)]
+    }
+}
+
+/// What every loop message starts with.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("obsloop::Header")]
+pub struct Header {
+    /// The plant tick this message belongs to.
+    pub seq: u64,
+    /// The tick's scheduled time `t0 + seq·T` (CLOCK_MONOTONIC ns): downstream stages derive
+    /// their wake-up schedule from it.
+    pub t_tick_ns: u64,
+    /// When the plant sampled the state (CLOCK_MONOTONIC ns).
+    pub t_sample_ns: u64,
+    /// When this message's stage published it (CLOCK_MONOTONIC ns).
+    pub t_pub_ns: u64,
+    /// When the previous stage published its input (0 for the plant).
+    pub t_prev_pub_ns: u64,
+    /// The tick period (ns).
+    pub period_ns: u64,
+    pub flags: u32,
+    pub _pad: u32,
+}
+
+impl Header {
+    pub fn is_last(&self) -> bool {
+        self.flags & FLAG_LAST != 0
+    }
+}
+
+impl StateMsg {
+    /// The plant's message for tick `seq` of `ticks`, due at `t_tick_ns` and sampled at
+    /// `t_sample_ns` (`t_pub_ns` is the publisher's to set).
+    pub fn for_tick<const N: usize, const NU: usize>(
+        seq: u64,
+        ticks: u64,
+        (t_tick_ns, t_sample_ns, period_ns): (u64, u64, u64),
+        x: &nalgebra::SVector<f64, N>,
+        u_applied: &nalgebra::SVector<f64, NU>,
+    ) -> Self {
+        let mut m = Self {
+            h: Header {
+                seq,
+                t_tick_ns,
+                t_sample_ns,
+                period_ns,
+                flags: if seq + 1 == ticks { FLAG_LAST } else { 0 },
+                ..Header::default()
+            },
+            ..Self::default()
+        };
+        m.x.set(x);
+        m.u_applied.set(u_applied);
+        m
+    }
+}
+
+/// Plant → sensor: the true state `x_k` and the control applied over `[t_{k−1}, t_k]`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("obsloop::StateMsg")]
+pub struct StateMsg {
+    pub h: Header,
+    pub x: Values,
+    pub u_applied: Values,
+}
+
+/// Sensor → EKF: `y_k = h(x_k) + v_k` (`FLAG_INVALID` if unmeasurable) and the forwarded control.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("obsloop::MeasurementMsg")]
+pub struct MeasurementMsg {
+    pub h: Header,
+    pub y: Values,
+    pub u_applied: Values,
+}
+
+/// EKF → controller: `x̂_k`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("obsloop::EstimateMsg")]
+pub struct EstimateMsg {
+    pub h: Header,
+    pub x_hat: Values,
+    pub sigma: Values,
+}
+
+/// Controller → plant: `u_k`, and which gain set computed it.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("obsloop::ControlMsg")]
+pub struct ControlMsg {
+    pub h: Header,
+    pub u: Values,
+    pub gain_version: u64,
+}
+
+/// A versioned gain set, not yet validated: `k[j][i]` is `k_{j+1}` of input `i < inputs`.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("obsloop::GainsMsg")]
+pub struct GainsMsg {
+    /// Must exceed every version the controller has seen, or the set is refused.
+    pub version: u64,
+    pub t_pub_ns: u64,
+    pub inputs: u32,
+    pub _pad: u32,
+    pub k: [[f64; MAX_DIM]; 4],
+}
+
+impl GainsMsg {
+    /// The four lists as slices (`inputs` long), ready for `Gains::from_slices`.
+    pub fn slices(&self) -> Option<[&[f64]; 4]> {
+        let n = self.inputs as usize;
+        (n <= MAX_DIM).then(|| {
+            [
+                &self.k[0][..n],
+                &self.k[1][..n],
+                &self.k[2][..n],
+                &self.k[3][..n],
+            ]
+        })
+    }
+
+    pub fn from_lists(version: u64, k: [&[f64]; 4]) -> Result<Self, TransportError> {
+        let n = k[0].len();
+        let mut m = Self {
+            version,
+            t_pub_ns: 0,
+            inputs: n as u32,
+            _pad: 0,
+            k: [[0.0; MAX_DIM]; 4],
+        };
+        for (j, list) in k.iter().enumerate() {
+            if list.len() > MAX_DIM || list.len() != n {
+                return Err(TransportError::TooLong(list.len()));
+            }
+            m.k[j][..n].copy_from_slice(list);
+        }
+        Ok(m)
+    }
+}
+
+/// Controller → whoever pushed gains: the outcome of the latest gain set (blackboard entry
+/// [`super::gain_status::STATUS_KEY`] of `gain_status`).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("obsloop::GainStatusMsg")]
+pub struct GainStatusMsg {
+    /// The version in use.
+    pub active_version: u64,
+    /// The highest version ever received (accepted or not): the next push must exceed it.
+    pub max_seen_version: u64,
+    /// The version this status is about.
+    pub version: u64,
+    /// A [`GainOutcome`] as `u32` (an enum field could hold an invalid value written by an
+    /// external process): read it with [`GainStatusMsg::outcome`].
+    pub outcome: u32,
+    pub reason_len: u32,
+    /// The tick whose control first used it (accepted only).
+    pub tick: u64,
+    /// Gain publish → first control computed with it (ns; accepted only).
+    pub latency_ns: u64,
+    pub reason: [u8; REASON_LEN],
+}
+
+impl Default for GainStatusMsg {
+    fn default() -> Self {
+        Self {
+            active_version: 0,
+            max_seen_version: 0,
+            version: 0,
+            outcome: GainOutcome::Rejected as u32,
+            reason_len: 0,
+            tick: 0,
+            latency_ns: 0,
+            reason: [0; REASON_LEN],
+        }
+    }
+}
+
+impl GainStatusMsg {
+    /// What became of the set; `None` for a value no obsloop controller writes.
+    pub fn outcome(&self) -> Option<GainOutcome> {
+        GainOutcome::from_u32(self.outcome)
+    }
+
+    /// Stores `text`, truncated to `REASON_LEN` bytes at a char boundary; no allocation.
+    pub fn set_reason(&mut self, text: &str) {
+        let mut end = text.len().min(REASON_LEN);
+        while !text.is_char_boundary(end) {
+            end -= 1;
+        }
+        self.reason[..end].copy_from_slice(&text.as_bytes()[..end]);
+        self.reason_len = end as u32;
+    }
+
+    pub fn reason(&self) -> &str {
+        let n = (self.reason_len as usize).min(REASON_LEN);
+        core::str::from_utf8(&self.reason[..n]).unwrap_or("")
+    }
+}
+
+/// What became of a gain set (`GainStatusMsg::outcome`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GainOutcome {
+    Rejected = 0,
+    InEffect = 1,
+    /// Accepted, no control computed with it yet.
+    Pending = 2,
+}
+
+impl GainOutcome {
+    pub fn from_u32(v: u32) -> Option<Self> {
+        match v {
+            0 => Some(Self::Rejected),
+            1 => Some(Self::InEffect),
+            2 => Some(Self::Pending),
+            _ => None,
+        }
+    }
+}

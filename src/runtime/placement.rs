@@ -1,0 +1,138 @@
+//! Which core, priority and wake-up slot each process gets.
+//!
+//! Two cores (anything below five): core 0 runs the plant then the EKF, core 1 the sensor then
+//! the controller. Under `hybrid` with SCHED_FIFO the first stage of a core has the higher
+//! priority, so the second one, woken at the same moment, stays runnable but off the CPU while
+//! the first spins and runs the instant it sleeps: at most one spinner per core. Without
+//! SCHED_FIFO the second stage of a core wakes `GUARD_NS` after the tick instead, when the first
+//! has already published and gone back to sleep.
+//!
+//! `event` puts all four on the last core (a same-core wake-up is several times cheaper than a
+//! cross-core one on a host whose idle cores halt), priorities falling along the data path. Five or more cores: one stage per core on
+//! cores 1–4, core 0 left to the launcher, the optimiser and the OS.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use crate::scenario::WaitStrategy;
+
+use super::Process;
+use super::settings::Settings;
+
+/// Lower stages of a core wake this long after the tick when not running SCHED_FIFO.
+pub const GUARD_NS: u64 = 20_000;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Placement {
+    pub core: usize,
+    pub priority: i32,
+    /// Whether this stage shares its core with an earlier stage that spins (`hybrid`).
+    pub second_on_core: bool,
+}
+
+pub fn placement(role: Process, wait: WaitStrategy, cores: usize) -> Placement {
+    let i = role.index();
+    if cores >= 5 {
+        return Placement {
+            core: 1 + i,
+            priority: 80,
+            second_on_core: false,
+        };
+    }
+    match wait {
+        WaitStrategy::Event => Placement {
+            core: cores.saturating_sub(1),
+            priority: 80 - 10 * i as i32,
+            second_on_core: false,
+        },
+        WaitStrategy::Spin | WaitStrategy::Hybrid => {
+            let (core, second) = match role {
+                Process::Plant => (0, false),
+                Process::Ekf => (0, true),
+                Process::Sensor => (1, false),
+                Process::Controller => (1, true),
+                Process::Optimiser => (0, false),
+            };
+            Placement {
+                core: core.min(cores.saturating_sub(1)),
+                priority: if second { 70 } else { 80 },
+                second_on_core: second,
+            }
+        }
+    }
+}
+
+/// How long before a tick the plant starts spinning for it, and downstream stages start polling.
+///
+/// At 1 kHz: 100 µs and 150 µs, longer than a timer wake-up is usually late (README, "Measured
+/// here"), so the spin absorbs it; at high rates at most a quarter period each, so spinning never
+/// fills a core (the kernel throttles a SCHED_FIFO task that does).
+pub fn leads_ns(period_ns: u64) -> (u64, u64) {
+    let plant = 100_000.min(period_ns / 4);
+    let stage = 150_000.min(period_ns / 4);
+    (plant, stage)
+}
+
+/// Whether this process ended up SCHED_FIFO.
+static REALTIME: AtomicBool = AtomicBool::new(false);
+
+pub fn realtime() -> bool {
+    REALTIME.load(Ordering::Relaxed)
+}
+
+/// Applies `--pin` / `--rt` for `role`. Spinning stages that share a core never go SCHED_FIFO
+/// (a FIFO spinner would starve its core-mate for good).
+pub fn place(role: Process, s: &Settings) -> Placement {
+    let cores = num_cores();
+    let p = placement(role, s.wait, cores);
+    let name = role.name();
+    if s.pin && !pin(p.core) {
+        eprintln!("obsloop-{name}: warning: could not pin to core {}", p.core);
+    }
+    let spin_shared = s.wait == WaitStrategy::Spin && role != Process::Plant && cores < 5;
+    if s.rt && !spin_shared {
+        match go_realtime(p.priority) {
+            Ok(()) => REALTIME.store(true, Ordering::Relaxed),
+            Err(e) => eprintln!("obsloop-{name}: warning: {e}; running without real-time priority"),
+        }
+    }
+    p
+}
+
+/// Pins the calling process to `core`; false if that core does not exist or pinning failed.
+///
+/// The core is named directly rather than looked up in `core_affinity::get_core_ids()`, which
+/// lists only the cores of the *inherited* mask (a parent started under `taskset` would
+/// otherwise make every other core unreachable).
+pub fn pin(core: usize) -> bool {
+    core < num_cores() && core_affinity::set_for_current(core_affinity::CoreId { id: core })
+}
+
+/// Online cores of the machine (not of the inherited affinity mask).
+pub fn num_cores() -> usize {
+    // SAFETY: sysconf with a constant name.
+    let n = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+    if n > 0 { n as usize } else { 1 }
+}
+
+/// SCHED_FIFO at `priority` and all memory locked. On failure the process keeps SCHED_OTHER
+/// and the error says why.
+pub fn go_realtime(priority: i32) -> Result<(), String> {
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
+    // SAFETY: pid 0 is the calling thread; `param` outlives the call.
+    if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } != 0 {
+        return Err(format!(
+            "SCHED_FIFO refused: {}",
+            std::io::Error::last_os_error()
+        ));
+    }
+    // SAFETY: flags only.
+    if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } != 0 {
+        return Err(format!(
+            "mlockall refused: {}",
+            std::io::Error::last_os_error()
+        ));
+    }
+    Ok(())
+}

@@ -1,0 +1,545 @@
+//! The one stage runner. A stage ([`Task`]) says what it does with one input message; the runner
+//! does everything else, the same way for every process of the loop:
+//!
+//! - **waiting**: downstream stages wait for their input with the run's strategy
+//!   ([`Waiter`]: hybrid, event or spin); the plant, a *source*, waits for its tick on the
+//!   absolute clock instead;
+//! - **receiving**: every queued sample is drained in order, copied out and released at once;
+//! - **sequence checks** ([`SeqCheck`]) and **staleness** (the [`Watchdog`] rule: an input for tick
+//!   `j` is stale at tick `k` when `k − j > stale_after`), with the stage's safe action;
+//! - **side input**: the controller's gain sets, taken at the tick boundary, and their outcome
+//!   on the `gain_status` board;
+//! - **publishing**: the header forwarded, loan/write/send, the event notified;
+//! - **telemetry**: the input→output delay histogram, resident memory, the report at exit;
+//! - **shutdown**: on the plant's last tick, SIGINT/SIGTERM, an upstream that never started, or
+//!   the run's end passing with upstream gone.
+//!
+//! The runner allocates nothing per tick: ports are opened, buffers sized and histograms bounded
+//! before the first input (`tests/relay_alloc.rs`, `tests/controller_alloc.rs`).
+
+use iceoryx2::node::Node;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::{PortFactory, ZeroCopySend};
+
+use crate::error::Error;
+use crate::fault::Watchdog;
+use crate::scenario::WaitStrategy;
+
+use super::clock::{now_ns, sleep_until_ns, wait_until_ns};
+use super::gain_status::StatusBoard;
+use super::msg::{ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, Header};
+use super::msg::{MeasurementMsg, StateMsg};
+use super::placement::{Placement, leads_ns, place, realtime};
+use super::report::{Counters, Detail, End, ProcessReport, Ready};
+use super::schedule::Schedule;
+use super::settings::Settings;
+use super::signal::stop_requested;
+use super::telemetry::{Hist, LoopRss, announce_ready, faults_of, write_report};
+use super::topics::{Topic, open_event, open_topic};
+use super::waiter::{Outcome, Waiter};
+use super::{Ipc, Process};
+
+/// A loop payload: it starts with a [`Header`].
+pub trait Stamped: Copy + core::fmt::Debug + ZeroCopySend + Default + 'static {
+    fn header(&self) -> &Header;
+    fn header_mut(&mut self) -> &mut Header;
+}
+
+macro_rules! stamped {
+    ($($t:ty),*) => {$(
+        impl Stamped for $t {
+            fn header(&self) -> &Header { &self.h }
+            fn header_mut(&mut self) -> &mut Header { &mut self.h }
+        }
+    )*};
+}
+stamped!(StateMsg, MeasurementMsg, EstimateMsg, ControlMsg);
+
+/// Sequence bookkeeping of one input: gaps are lost samples, steps back are out of order.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct SeqCheck {
+    expected: Option<u64>,
+    pub lost: u64,
+    pub out_of_order: u64,
+    pub received: u64,
+}
+
+impl SeqCheck {
+    #[inline]
+    pub fn see(&mut self, seq: u64) {
+        match self.expected {
+            Some(e) if seq > e => self.lost += seq - e,
+            Some(e) if seq < e => self.out_of_order += 1,
+            _ => {}
+        }
+        self.expected = Some(seq.max(self.expected.unwrap_or(0)) + 1);
+        self.received += 1;
+    }
+}
+
+/// Where the loop is when a task runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct At {
+    /// The plant tick in progress.
+    pub k: u64,
+    /// When tick `k` was due (CLOCK_MONOTONIC ns).
+    pub t_tick_ns: u64,
+    /// CLOCK_MONOTONIC ns.
+    pub now_ns: u64,
+    /// For an input: it is stale by the staleness rule. For a source's tick: its input is in a
+    /// stale episode (apply the safe action).
+    pub stale: bool,
+}
+
+/// Whether a task's output is to be published now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Emit {
+    Publish,
+    Nothing,
+}
+
+/// One stage of the loop, as the runner drives it. Implementations hold the library stage
+/// (`Stage::step`) and convert between messages and its input and output; they do no I/O.
+pub trait Task {
+    type Input: Stamped;
+    type Output: Stamped;
+    const PROCESS: Process;
+    /// Sources (the plant) are paced by the clock and publish once per tick; the others publish
+    /// per input.
+    const SOURCE: bool = false;
+    /// An input stale on arrival is dropped (the controller) or still handed over (the sensor
+    /// and the EKF, which must see every message in order).
+    const DROP_STALE: bool = false;
+    /// Whether the task takes gain sets at the tick boundary ([`Task::on_gains`]).
+    const TAKES_GAINS: bool = false;
+
+    /// One input. For a forwarding stage the runner then fills `output`'s header from the
+    /// input's; a source only records the input here.
+    fn process(&mut self, input: &Self::Input, at: &At, output: &mut Self::Output) -> Emit;
+
+    /// A source's tick, after the tick's inputs: fills the whole output, header included.
+    fn produce(&mut self, _at: &At, _output: &mut Self::Output) -> Emit {
+        Emit::Nothing
+    }
+
+    /// A gain set arrived: returns its outcome for the `gain_status` board.
+    fn on_gains(&mut self, _msg: &GainsMsg) -> Option<GainStatusMsg> {
+        None
+    }
+
+    /// The output went out (its `t_pub_ns` set): an outcome to post, if any (a swap in effect).
+    fn published(&mut self, _output: &Self::Output) -> Option<GainStatusMsg> {
+        None
+    }
+
+    /// Files the stage leaves in the run directory at the end (time series).
+    fn write_files(&self, _dir: &std::path::Path) -> std::io::Result<()> {
+        Ok(())
+    }
+
+    /// The stage's own histograms (beyond the runner's delay histogram).
+    fn histograms(&self) -> Vec<&Hist> {
+        Vec::new()
+    }
+
+    /// What the stage reports at the end. Runs once, after the loop: may allocate.
+    fn report(&self) -> Detail;
+}
+
+/// The gain-set side input: the subscriber and the board the outcomes go to.
+struct GainsSide {
+    sub: Subscriber<Ipc, GainsMsg, ()>,
+    board: StatusBoard,
+}
+
+/// What wakes the stage: its own clock (a source) or its input.
+enum Trigger {
+    Clock { lead_ns: u64 },
+    Input(Waiter),
+}
+
+/// A stage, its ports and the bookkeeping every stage shares.
+pub struct Runner<'s, T: Task> {
+    pub task: T,
+    s: &'s Settings,
+    input: Topic,
+    sub: Subscriber<Ipc, T::Input, ()>,
+    publ: Publisher<Ipc, T::Output, ()>,
+    notifier: Option<Notifier<Ipc>>,
+    gains: Option<GainsSide>,
+    trigger: Trigger,
+    pub seq: SeqCheck,
+    pub watch: Watchdog,
+    schedule: Schedule,
+    /// Input publish → output publish (forwarding stages); a source's wake-up lateness.
+    pub delay: Hist,
+    pub published: u64,
+    pub stale_inputs: u64,
+    rss: LoopRss,
+    /// The last input with `FLAG_LAST` arrived.
+    pub finished: bool,
+    /// The newest published header.
+    pub last: Header,
+    placement: Placement,
+}
+
+impl<'s, T: Task> Runner<'s, T> {
+    /// Places the process (core, priority) and opens its ports on `node`.
+    pub fn new(node: &Node<Ipc>, s: &'s Settings, task: T) -> Result<Self, Error> {
+        let role = T::PROCESS;
+        let placement = place(role, s);
+        let (input, output) = (role.input(), role.output());
+        let (Some(input), Some(output)) = (input, output) else {
+            return Err(Error::Failed(format!("{role} is not a loop stage")));
+        };
+        let run_id = s.run_id();
+        let sub = open_topic::<_, T::Input>(node, run_id, input)?
+            .subscriber_builder()
+            .create()
+            .map_err(Error::failed("subscriber"))?;
+        let publ = open_topic::<_, T::Output>(node, run_id, output)?
+            .publisher_builder()
+            .create()
+            .map_err(Error::failed("publisher"))?;
+        let notifier = match s.wait {
+            WaitStrategy::Event => Some(
+                open_event(node, run_id, output)?
+                    .notifier_builder()
+                    .create()
+                    .map_err(Error::failed("notifier"))?,
+            ),
+            _ => None,
+        };
+        let gains = if T::TAKES_GAINS {
+            Some(GainsSide {
+                sub: open_topic::<_, GainsMsg>(node, run_id, Topic::Gains)?
+                    .subscriber_builder()
+                    .create()
+                    .map_err(Error::failed("gains subscriber"))?,
+                board: StatusBoard::create(node, run_id)?,
+            })
+        } else {
+            None
+        };
+        let trigger = if T::SOURCE {
+            Trigger::Clock {
+                lead_ns: leads_ns(s.period_ns).0,
+            }
+        } else {
+            Trigger::Input(Waiter::for_stage(node, s, role, input)?)
+        };
+        let stale_after = s.scenario.runtime.stale_after;
+        Ok(Self {
+            task,
+            s,
+            input,
+            sub,
+            publ,
+            notifier,
+            gains,
+            trigger,
+            seq: SeqCheck::default(),
+            watch: Watchdog::new(stale_after),
+            schedule: Schedule::new(s.ticks),
+            delay: Hist::new(if T::SOURCE { "wake" } else { role.name() }),
+            published: 0,
+            stale_inputs: 0,
+            rss: LoopRss::new(s.rate_hz, s.ticks),
+            finished: false,
+            last: Header::default(),
+            placement,
+        })
+    }
+
+    /// Runs the loop to its end, then writes the process's report.
+    pub fn run(&mut self, node: &Node<Ipc>) -> Result<End, Error> {
+        let started = std::time::SystemTime::now();
+        let end = if T::SOURCE {
+            self.run_source(node)?
+        } else {
+            self.announce(Ready::default())?;
+            self.run_downstream()?
+        };
+        self.rss.finish();
+        self.task
+            .write_files(&self.s.out)
+            .map_err(|e| Error::Failed(format!("write time series: {e}")))?;
+        write_report(&self.s.out, started, &self.histograms(), self.report(end))
+            .map_err(|e| Error::Failed(format!("write telemetry: {e}")))?;
+        Ok(end)
+    }
+
+    fn announce(&self, ready: Ready) -> Result<(), Error> {
+        announce_ready(&self.s.out, T::PROCESS, ready)
+            .map_err(|e| Error::Failed(format!("write ready file: {e}")))
+    }
+
+    /// Whether an input is queued (what the wait strategies poll).
+    #[inline]
+    pub fn input_ready(&self) -> bool {
+        self.sub.has_samples().unwrap_or(false)
+    }
+
+    /// A downstream stage: wait, drain, repeat until the last tick has passed through.
+    fn run_downstream(&mut self) -> Result<End, Error> {
+        while !self.finished {
+            let outcome = match &mut self.trigger {
+                Trigger::Input(w) => w.wait(|| self.sub.has_samples().unwrap_or(false)),
+                Trigger::Clock { .. } => unreachable!("a source has no input waiter"),
+            };
+            match outcome {
+                Outcome::Ready => {
+                    self.wake()?;
+                }
+                Outcome::Idle => {
+                    if self.idle() {
+                        return Ok(End::RunOver);
+                    }
+                }
+                Outcome::Stop => return Ok(End::Stop),
+                Outcome::Silent => return Ok(End::NeverStarted),
+            }
+        }
+        Ok(End::LastTick)
+    }
+
+    /// One wake-up with input queued: side input first (the tick boundary), then every queued
+    /// input in order. Returns how many outputs were published.
+    #[inline]
+    pub fn wake(&mut self) -> Result<u64, Error> {
+        let before = self.published;
+        self.take_gains()?;
+        self.drain(None)?;
+        Ok(self.published - before)
+    }
+
+    /// A tick slot passed without input: flags the input stale when it is. Returns whether the
+    /// run's end has passed (upstream gone for good).
+    pub fn idle(&mut self) -> bool {
+        match self.schedule.now() {
+            Some((k, now)) => {
+                self.watch.check(k, now);
+                self.schedule.past_end(now)
+            }
+            None => false,
+        }
+    }
+
+    /// Handles every queued input; `tick` is the source's own tick (else the schedule's).
+    #[inline]
+    fn drain(&mut self, tick: Option<u64>) -> Result<(), Error> {
+        while let Some(sample) = self.sub.receive().map_err(Error::failed("receive"))? {
+            let msg = *sample.payload();
+            drop(sample);
+            self.on_input(&msg, tick)?;
+        }
+        Ok(())
+    }
+
+    #[inline]
+    fn on_input(&mut self, msg: &T::Input, tick: Option<u64>) -> Result<(), Error> {
+        let h = *msg.header();
+        self.seq.see(h.seq);
+        if !T::SOURCE {
+            self.rss.see(h.seq);
+        }
+        self.schedule.see(&h);
+        self.finished |= h.is_last();
+        let now = now_ns();
+        let k = tick
+            .or_else(|| self.schedule.now().map(|(k, _)| k))
+            .unwrap_or(h.seq);
+        let stale = self.watch.is_stale(h.seq, k);
+        if stale {
+            self.stale_inputs += 1;
+            if T::DROP_STALE {
+                self.watch.check(k, now);
+                return Ok(());
+            }
+        } else {
+            self.watch.fresh(h.seq, k, now);
+        }
+        let at = At {
+            k,
+            t_tick_ns: h.t_tick_ns,
+            now_ns: now,
+            stale,
+        };
+        let mut out = T::Output::default();
+        if self.task.process(msg, &at, &mut out) == Emit::Publish {
+            let oh = out.header_mut();
+            *oh = Header {
+                t_prev_pub_ns: h.t_pub_ns,
+                flags: oh.flags | h.flags,
+                ..h
+            };
+            self.publish(out)?;
+            self.delay.record_between(h.t_pub_ns, self.last.t_pub_ns);
+            if let Trigger::Input(w) = &mut self.trigger {
+                w.saw(&h);
+            }
+        }
+        Ok(())
+    }
+
+    /// Stamps the publish time, sends, notifies, and posts any outcome the task has for it.
+    #[inline]
+    fn publish(&mut self, mut out: T::Output) -> Result<(), Error> {
+        out.header_mut().t_pub_ns = now_ns();
+        self.publ
+            .loan_uninit()
+            .map_err(Error::failed("loan"))?
+            .write_payload(out)
+            .send()
+            .map_err(Error::failed("send"))?;
+        if let Some(n) = &self.notifier {
+            let _ = n.notify();
+        }
+        self.published += 1;
+        self.last = *out.header();
+        if let Some(st) = self.task.published(&out)
+            && let Some(g) = &self.gains
+        {
+            g.board.post(st);
+        }
+        Ok(())
+    }
+
+    /// Takes every queued gain set (the tick boundary) and posts each outcome.
+    #[inline]
+    fn take_gains(&mut self) -> Result<(), Error> {
+        let Some(g) = &self.gains else { return Ok(()) };
+        while let Some(sample) = g.sub.receive().map_err(Error::failed("receive gains"))? {
+            let msg = *sample.payload();
+            drop(sample);
+            if let Some(st) = self.task.on_gains(&msg) {
+                g.board.post(st);
+            }
+        }
+        Ok(())
+    }
+
+    /// A source: wait for the chain, then one tick per period on absolute deadlines.
+    fn run_source(&mut self, node: &Node<Ipc>) -> Result<End, Error> {
+        if !wait_for_chain(node, self.s)? {
+            return Ok(End::Stop);
+        }
+        let Trigger::Clock { lead_ns } = self.trigger else {
+            unreachable!("a source is clock-driven")
+        };
+        let period = self.s.period_ns;
+        let t0 = (now_ns() + 20_000_000) / 1_000_000 * 1_000_000;
+        self.announce(Ready {
+            t0_ns: Some(t0),
+            period_ns: Some(period),
+            ticks: Some(self.s.ticks),
+            ..Ready::default()
+        })?;
+        let mut end = End::LastTick;
+        let mut ticks_done = 0;
+        for k in 0..self.s.ticks {
+            if stop_requested() {
+                end = End::Stop;
+                break;
+            }
+            let tk = t0 + k * period;
+            wait_until_ns(tk, lead_ns);
+            self.source_tick(k, tk)?;
+            ticks_done = k + 1;
+        }
+        // The last tick's output has no next tick to meet; wait briefly to see its answer.
+        let t_end = now_ns() + (5 * period).max(20_000_000);
+        while now_ns() < t_end && !self.finished && !stop_requested() {
+            self.drain(Some(ticks_done))?;
+            sleep_until_ns(now_ns() + 100_000);
+        }
+        Ok(end)
+    }
+
+    /// Tick `k` of a source, due at `tk`: inputs, the staleness check, the output.
+    #[inline]
+    pub fn source_tick(&mut self, k: u64, tk: u64) -> Result<(), Error> {
+        let now = now_ns();
+        self.delay.record_between(tk, now);
+        self.drain(Some(k))?;
+        self.watch.check(k, now);
+        let at = At {
+            k,
+            t_tick_ns: tk,
+            now_ns: now_ns(),
+            stale: self.watch.stale(),
+        };
+        let mut out = T::Output::default();
+        if self.task.produce(&at, &mut out) == Emit::Publish {
+            self.publish(out)?;
+        }
+        self.rss.see(k);
+        Ok(())
+    }
+
+    fn histograms(&self) -> Vec<&Hist> {
+        let mut v = vec![&self.delay];
+        v.extend(self.task.histograms());
+        v
+    }
+
+    fn report(&self, end: End) -> ProcessReport {
+        let (rss_start_kib, rss_end_kib) = self.rss.kib();
+        ProcessReport {
+            name: T::PROCESS,
+            pid: std::process::id(),
+            histograms: Default::default(),
+            counters: Some(Counters {
+                received: self.seq.received,
+                published: self.published,
+                gaps: self.seq.lost,
+                out_of_order: self.seq.out_of_order,
+                stale_inputs: self.stale_inputs,
+                stale_episodes: self.watch.episodes,
+            }),
+            faults: faults_of(self.input.as_str(), &self.watch),
+            end: Some(end),
+            rss_start_kib,
+            rss_end_kib,
+            core: Some(self.placement.core),
+            realtime: realtime(),
+            detail: self.task.report(),
+        }
+    }
+}
+
+/// How long a source waits for every downstream process to connect.
+pub const CONNECT_TIMEOUT_NS: u64 = 30_000_000_000;
+
+/// Waits until the whole chain is connected, so nothing published before is lost. Returns
+/// `false` on a stop request.
+fn wait_for_chain(node: &Node<Ipc>, s: &Settings) -> Result<bool, Error> {
+    let run_id = s.run_id();
+    let state = open_topic::<_, StateMsg>(node, run_id, Topic::State)?;
+    let meas = open_topic::<_, MeasurementMsg>(node, run_id, Topic::Measurement)?;
+    let est = open_topic::<_, EstimateMsg>(node, run_id, Topic::Estimate)?;
+    let ctl = open_topic::<_, ControlMsg>(node, run_id, Topic::Control)?;
+    let t0 = now_ns();
+    loop {
+        let ready = state.dynamic_config().number_of_subscribers() >= 1
+            && meas.dynamic_config().number_of_publishers() >= 1
+            && meas.dynamic_config().number_of_subscribers() >= 1
+            && est.dynamic_config().number_of_publishers() >= 1
+            && est.dynamic_config().number_of_subscribers() >= 1
+            && ctl.dynamic_config().number_of_publishers() >= 1;
+        if ready {
+            return Ok(true);
+        }
+        if stop_requested() {
+            return Ok(false);
+        }
+        if now_ns() - t0 > CONNECT_TIMEOUT_NS {
+            return Err(Error::Failed(
+                "sensor, ekf and controller did not all connect within 30 s".into(),
+            ));
+        }
+        sleep_until_ns(now_ns() + 1_000_000);
+    }
+}

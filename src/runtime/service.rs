@@ -1,0 +1,73 @@
+//! The whole `main` of a service binary: signals, timer slack, arguments, the scenario's sizes,
+//! the stage built as the in-process simulation builds it, the runner, the exit code.
+
+use std::process::ExitCode;
+
+use clap::Parser;
+
+use crate::error::Error;
+use crate::scenario::{SizedScenario, WithDims};
+use crate::sim::Stages;
+
+use super::Process;
+use super::runner::{Runner, Task};
+use super::settings::{ServiceArgs, Settings};
+use super::tasks::{ControllerTask, EkfTask, PlantTask, SensorTask};
+
+/// Runs the process `p` with the command line's arguments: bad input exits 2, a run-time
+/// failure 1, success 0; errors go to stderr prefixed with the process name.
+pub fn main(p: Process) -> ExitCode {
+    match start(p) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("obsloop-{p}: {e}");
+            ExitCode::from(e.exit_code())
+        }
+    }
+}
+
+fn start(p: Process) -> Result<(), Error> {
+    super::signal::install();
+    super::clock::set_timer_slack_1ns();
+    let a = ServiceArgs::parse();
+    let s = Settings::resolve(a.run, a.run_id, a.pin, a.rt)?;
+    s.scenario.with_dims(Dispatch(p, &s))?
+}
+
+struct Dispatch<'a>(Process, &'a Settings);
+
+impl WithDims for Dispatch<'_> {
+    type Output = Result<(), Error>;
+    fn run<const N: usize, const NU: usize, const M: usize>(
+        self,
+        f: &SizedScenario<N, NU, M>,
+    ) -> Self::Output {
+        let Dispatch(p, s) = self;
+        if p == Process::Optimiser {
+            return super::optimiser::run(s, f);
+        }
+        let st = stages(s, f);
+        match p {
+            Process::Plant => run_stage(s, PlantTask::new(st.plant, s.ticks, s.period_ns)),
+            Process::Sensor => run_stage(s, SensorTask::new(st.sensor)),
+            Process::Ekf => run_stage(s, EkfTask::new(st.ekf, s.ticks)),
+            Process::Controller => run_stage(s, ControllerTask::new(st.controller)),
+            Process::Optimiser => unreachable!("handled above"),
+        }
+    }
+}
+
+/// The run's four stages, built by the same constructor as `obsloop simulate`, at the loop's
+/// period.
+pub fn stages<const N: usize, const NU: usize, const M: usize>(
+    s: &Settings,
+    f: &SizedScenario<N, NU, M>,
+) -> Stages<N, NU, M> {
+    Stages::at_period(f, f.gains, f.x0, s.args.seed, s.period_ns as f64 * 1e-9)
+}
+
+/// One loop stage as a process: its node, the runner, the report.
+pub fn run_stage<T: Task>(s: &Settings, task: T) -> Result<(), Error> {
+    let node = super::node::create(s.run_id(), T::PROCESS.name())?;
+    Runner::new(&node, s, task)?.run(&node).map(|_| ())
+}

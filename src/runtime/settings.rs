@@ -1,0 +1,182 @@
+//! The run's settings, from one set of arguments shared by `obsloop run` and every service,
+//! resolved against the scenario's `[runtime]` table with one validation.
+
+use std::path::PathBuf;
+
+use crate::error::Error;
+use crate::scenario::{Scenario, WaitStrategy, validate_rate};
+
+use super::topics::TransportError;
+
+impl From<TransportError> for Error {
+    fn from(e: TransportError) -> Self {
+        match e {
+            TransportError::RunId(_) => Self::Input(format!("--run-id: {e}")),
+            other => Self::Failed(other.to_string()),
+        }
+    }
+}
+
+/// What every process of a run is started with (beyond its run id).
+#[derive(Debug, Clone, clap::Args)]
+pub struct LoopArgs {
+    /// Built-in scenario name (holonomic, consensus) or path to a scenario TOML.
+    #[arg(long, default_value = "holonomic")]
+    pub scenario: String,
+    /// Run length in seconds (default: the scenario's `runtime.duration_s`).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Loop rate (default: the scenario's `runtime.rate_hz`).
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
+    /// How downstream stages wait (default: the scenario's `runtime.wait`).
+    #[arg(long, value_enum)]
+    pub wait: Option<WaitStrategy>,
+    /// Run directory: telemetry and the summary (default `runs/<run-id>`).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Noise seed (sensor; plant with process noise).
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Seconds until the optimiser publishes its gains (default: 30 % of the run, at most 0.5 s).
+    #[arg(long)]
+    pub gain_delay: Option<f64>,
+}
+
+impl LoopArgs {
+    /// The arguments of a bare command line for `scenario` (what clap gives with no flags).
+    pub fn for_scenario(scenario: &str) -> Self {
+        Self {
+            scenario: scenario.into(),
+            duration: None,
+            rate_hz: None,
+            wait: None,
+            out: None,
+            seed: 1,
+            gain_delay: None,
+        }
+    }
+}
+
+/// One service process: start each by hand with the same `--run-id` (and scenario, rate, wait)
+/// to run the loop without `obsloop run`.
+#[derive(Debug, Clone, clap::Parser)]
+pub struct ServiceArgs {
+    #[command(flatten)]
+    pub run: LoopArgs,
+    /// Names every service of the run; processes of one loop share it.
+    #[arg(long)]
+    pub run_id: String,
+    /// Pin to the layout's core.
+    #[arg(long)]
+    pub pin: bool,
+    /// SCHED_FIFO at the layout's priority, and mlockall.
+    #[arg(long)]
+    pub rt: bool,
+}
+
+/// The resolved settings of a run.
+#[derive(Debug, Clone)]
+pub struct Settings {
+    pub args: LoopArgs,
+    pub run_id: String,
+    pub scenario: Scenario,
+    pub rate_hz: f64,
+    pub period_ns: u64,
+    pub duration_s: f64,
+    pub ticks: u64,
+    pub wait: WaitStrategy,
+    pub out: PathBuf,
+    pub pin: bool,
+    pub rt: bool,
+}
+
+fn positive_seconds(field: &str, v: Option<f64>, allow_zero: bool) -> Result<(), Error> {
+    match v {
+        Some(d) if !(d.is_finite() && (d > 0.0 || (allow_zero && d == 0.0))) => {
+            Err(Error::Input(format!(
+                "{field}: must be a finite number of seconds {} 0, got {d}",
+                if allow_zero { ">=" } else { ">" }
+            )))
+        }
+        _ => Ok(()),
+    }
+}
+
+impl Settings {
+    /// Checks every argument against the scenario and creates the run directory.
+    pub fn resolve(args: LoopArgs, run_id: String, pin: bool, rt: bool) -> Result<Self, Error> {
+        super::topics::validate_run_id(&run_id)?;
+        let scenario = Scenario::load(&args.scenario)?;
+        let rate_hz = args.rate_hz.unwrap_or(scenario.runtime.rate_hz);
+        validate_rate("--rate-hz", rate_hz).map_err(|e| Error::Input(e.to_string()))?;
+        positive_seconds("--duration", args.duration, false)?;
+        positive_seconds("--gain-delay", args.gain_delay, true)?;
+        let duration_s = args.duration.unwrap_or(scenario.runtime.duration_s);
+        let wait = args.wait.unwrap_or(scenario.runtime.wait);
+        let out = args
+            .out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from("runs").join(&run_id));
+        std::fs::create_dir_all(&out)
+            .map_err(|e| Error::Failed(format!("cannot create {}: {e}", out.display())))?;
+        let out = out.canonicalize().unwrap_or(out);
+        Ok(Self {
+            period_ns: (1e9 / rate_hz).round() as u64,
+            ticks: (duration_s * rate_hz).round().max(1.0) as u64,
+            args,
+            run_id,
+            scenario,
+            rate_hz,
+            duration_s,
+            wait,
+            out,
+            pin,
+            rt,
+        })
+    }
+
+    pub fn run_id(&self) -> &str {
+        &self.run_id
+    }
+
+    /// When the optimiser publishes: `--gain-delay`, else 30 % of the run, at most 0.5 s.
+    pub fn gain_delay_s(&self) -> f64 {
+        self.args
+            .gain_delay
+            .unwrap_or((0.3 * self.duration_s).min(0.5))
+    }
+
+    /// The command line that gives a service these settings (`seed_offset` varies a restarted
+    /// sensor's noise).
+    pub fn service_command_line(&self, seed_offset: u64) -> Vec<String> {
+        let mut v: Vec<String> = [
+            "--scenario",
+            &self.args.scenario,
+            "--run-id",
+            &self.run_id,
+            "--rate-hz",
+            &self.rate_hz.to_string(),
+            "--duration",
+            &self.duration_s.to_string(),
+            "--wait",
+            self.wait.as_str(),
+            "--out",
+            &self.out.display().to_string(),
+            "--seed",
+            &self.args.seed.wrapping_add(seed_offset).to_string(),
+        ]
+        .map(String::from)
+        .into();
+        if self.pin {
+            v.push("--pin".into());
+        }
+        if self.rt {
+            v.push("--rt".into());
+        }
+        if let Some(d) = self.args.gain_delay {
+            v.extend(["--gain-delay".into(), d.to_string()]);
+        }
+        v
+    }
+}

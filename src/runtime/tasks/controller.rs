@@ -1,0 +1,182 @@
+//! The controller stage: `u = −(R⁻¹+S(x̂))BᵀPx̂` on every estimate, with gain sets hot-swapped at
+//! tick boundaries.
+//!
+//! A gain set is refused (reason on stderr and in `gain_status`, counted, last good gains kept)
+//! if its version does not exceed every version seen before, or if `Gains::from_slices` rejects
+//! it; an accepted one is swapped in O(1), with no lock and no allocation, and is in effect from
+//! the next control computed. An estimate already stale on arrival gets no control (the runner
+//! drops it); the plant then holds zero input by itself.
+
+use core::fmt::Write as _;
+
+use nalgebra::SVector;
+
+use crate::controller::Controller;
+use crate::gains::Gains;
+use crate::stage::Stage;
+
+use super::super::Process;
+use super::super::msg::{
+    ControlMsg, EstimateMsg, GainOutcome, GainStatusMsg, GainsMsg, REASON_LEN,
+};
+use super::super::report::{ControllerReport, Detail, Swap};
+use super::super::runner::{At, Emit, Task};
+use super::super::telemetry::Hist;
+
+/// Gain swaps remembered for the report (later ones are still applied, just not listed).
+pub const MAX_SWAPS: usize = 64;
+
+pub struct ControllerTask<const N: usize, const NU: usize> {
+    ctrl: Controller<N, NU>,
+    version: u64,
+    max_seen: u64,
+    /// An accepted set not yet used: (version, its publish time).
+    pending: Option<(u64, u64)>,
+    u: SVector<f64, NU>,
+    /// Gain publish → first control computed with it.
+    pub swap: Hist,
+    pub swaps: heapless::Vec<Swap, MAX_SWAPS>,
+    pub rejected: u64,
+    pub bad_estimates: u64,
+}
+
+impl<const N: usize, const NU: usize> ControllerTask<N, NU> {
+    pub fn new(ctrl: Controller<N, NU>) -> Self {
+        Self {
+            ctrl,
+            version: 0,
+            max_seen: 0,
+            pending: None,
+            u: SVector::zeros(),
+            swap: Hist::new("swap"),
+            swaps: heapless::Vec::new(),
+            rejected: 0,
+            bad_estimates: 0,
+        }
+    }
+
+    pub fn gain_version(&self) -> u64 {
+        self.version
+    }
+
+    pub fn gains(&self) -> &Gains<NU> {
+        self.ctrl.gains()
+    }
+
+    fn status(&self, version: u64, outcome: GainOutcome) -> GainStatusMsg {
+        GainStatusMsg {
+            active_version: self.version,
+            max_seen_version: self.max_seen,
+            version,
+            outcome: outcome as u32,
+            ..GainStatusMsg::default()
+        }
+    }
+
+    /// The set, validated; or why it is refused (no allocation either way).
+    fn validate(
+        &self,
+        msg: &GainsMsg,
+        previous_max: u64,
+        reason: &mut heapless::String<REASON_LEN>,
+    ) -> Option<Gains<NU>> {
+        if msg.version <= previous_max {
+            let _ = write!(
+                reason,
+                "version {} is not above {previous_max}, the highest seen",
+                msg.version
+            );
+            return None;
+        }
+        match msg.slices().map(Gains::<NU>::from_slices) {
+            Some(Ok(g)) => Some(g),
+            Some(Err(e)) => {
+                let _ = write!(reason, "{e}");
+                None
+            }
+            None => {
+                let _ = write!(reason, "{} inputs is more than a message holds", msg.inputs);
+                None
+            }
+        }
+    }
+}
+
+impl<const N: usize, const NU: usize> Task for ControllerTask<N, NU> {
+    type Input = EstimateMsg;
+    type Output = ControlMsg;
+    const PROCESS: Process = Process::Controller;
+    const DROP_STALE: bool = true;
+    const TAKES_GAINS: bool = true;
+
+    #[inline]
+    fn process(&mut self, est: &EstimateMsg, _at: &At, out: &mut ControlMsg) -> Emit {
+        match est.x_hat.get::<N>() {
+            // Controller::step turns a non-finite estimate into zero control.
+            Some(x_hat) => self.ctrl.step(&x_hat, &mut self.u),
+            None => {
+                self.bad_estimates += 1;
+                self.u.fill(0.0);
+            }
+        }
+        out.gain_version = self.version;
+        out.u.set(&self.u);
+        Emit::Publish
+    }
+
+    #[inline]
+    fn on_gains(&mut self, msg: &GainsMsg) -> Option<GainStatusMsg> {
+        let mut reason = heapless::String::<REASON_LEN>::new();
+        let previous_max = self.max_seen;
+        self.max_seen = self.max_seen.max(msg.version);
+        match self.validate(msg, previous_max, &mut reason) {
+            Some(g) => {
+                self.ctrl.set_gains(g);
+                self.version = msg.version;
+                self.pending = Some((msg.version, msg.t_pub_ns));
+                Some(self.status(msg.version, GainOutcome::Pending))
+            }
+            None => {
+                self.rejected += 1;
+                eprintln!(
+                    "obsloop-controller: gain set v{} rejected: {reason}",
+                    msg.version
+                );
+                let mut st = self.status(msg.version, GainOutcome::Rejected);
+                st.set_reason(&reason);
+                Some(st)
+            }
+        }
+    }
+
+    /// The first control computed with a new set: the swap is in effect.
+    #[inline]
+    fn published(&mut self, out: &ControlMsg) -> Option<GainStatusMsg> {
+        let (version, t_pub) = self.pending.take()?;
+        let latency_ns = out.h.t_pub_ns.saturating_sub(t_pub);
+        self.swap.record_ns(latency_ns);
+        let _ = self.swaps.push(Swap {
+            version,
+            tick: out.h.seq,
+            latency_us: latency_ns as f64 / 1000.0,
+        });
+        let mut st = self.status(version, GainOutcome::InEffect);
+        st.tick = out.h.seq;
+        st.latency_ns = latency_ns;
+        Some(st)
+    }
+
+    fn histograms(&self) -> Vec<&Hist> {
+        vec![&self.swap]
+    }
+
+    fn report(&self) -> Detail {
+        Detail::Controller(ControllerReport {
+            bad_estimates: self.bad_estimates,
+            gain_swaps: self.swaps.to_vec(),
+            gains_rejected: self.rejected,
+            gain_version_final: self.version,
+            gains_final: self.gains().as_array().iter().map(|r| r.to_vec()).collect(),
+        })
+    }
+}

@@ -1,0 +1,208 @@
+//! The plant stage, the loop's source: each tick `k` it applies the newest control computed for
+//! an earlier tick (a deadline miss if `u_{k−1}` itself has not arrived), advances `x` one period
+//! with it held (`crate::plant::Plant`, exact zero-order hold) and publishes `x_k`.
+//!
+//! Safe action: while its control input is stale (controller or a stage before it down), the
+//! plant holds zero input until a fresh control arrives. It never waits for the controller: the
+//! tick schedule is the only thing it follows.
+
+use std::path::Path;
+
+use nalgebra::SVector;
+
+use crate::plant::Plant;
+use crate::stage::Stage;
+
+use super::super::Process;
+use super::super::clock::now_ns;
+use super::super::msg::{ControlMsg, MAX_DIM, StateMsg};
+use super::super::report::{Detail, PlantReport, StateAt, VersionAt};
+use super::super::runner::{At, Emit, Task};
+use super::super::telemetry::{Hist, Series, decimation};
+
+/// Time-series row: seq, t (s), x (MAX_DIM), u (MAX_DIM), gain version.
+const ROW: usize = 3 + 2 * MAX_DIM;
+/// The last states kept for the final estimate-error comparison.
+const TAIL: usize = 64;
+/// Gain-version changes listed in the report.
+const MAX_VERSION_CHANGES: usize = 64;
+
+pub struct PlantTask<const N: usize, const NU: usize> {
+    plant: Plant<N, NU>,
+    ticks: u64,
+    period_ns: u64,
+    t0_ns: Option<u64>,
+    x: SVector<f64, N>,
+    /// The newest applicable control and the tick it was computed for.
+    u: SVector<f64, NU>,
+    applied_seq: Option<u64>,
+    gain_version: u64,
+    seen_version: u64,
+    version_changes: heapless::Vec<VersionAt, MAX_VERSION_CHANGES>,
+    /// `u_{k−1}` arrived during tick `k`.
+    got: bool,
+    last_received: bool,
+    deadline_misses: u64,
+    late_controls: u64,
+    stale_controls: u64,
+    zero_input_ticks: u64,
+    /// Controller publish − plant sample, over every control received.
+    e2e: Hist,
+    tail: [(u64, [f64; MAX_DIM]); TAIL],
+    series: Series<ROW>,
+    decim: u64,
+}
+
+impl<const N: usize, const NU: usize> PlantTask<N, NU> {
+    pub fn new(plant: Plant<N, NU>, ticks: u64, period_ns: u64) -> Self {
+        let decim = decimation(ticks);
+        Self {
+            plant,
+            ticks,
+            period_ns,
+            t0_ns: None,
+            x: SVector::zeros(),
+            u: SVector::zeros(),
+            applied_seq: None,
+            gain_version: 0,
+            seen_version: 0,
+            version_changes: heapless::Vec::new(),
+            got: false,
+            last_received: false,
+            deadline_misses: 0,
+            late_controls: 0,
+            stale_controls: 0,
+            zero_input_ticks: 0,
+            e2e: Hist::new("e2e"),
+            tail: [(u64::MAX, [0.0; MAX_DIM]); TAIL],
+            series: Series::with_capacity((ticks / decim + 2) as usize),
+            decim,
+        }
+    }
+
+    fn record(&mut self, k: u64, t_tick_ns: u64, u_applied: &SVector<f64, NU>) {
+        let t0 = *self.t0_ns.get_or_insert(t_tick_ns - k * self.period_ns);
+        let mut msg_x = [0.0; MAX_DIM];
+        msg_x[..N].copy_from_slice(self.x.as_slice());
+        self.tail[(k as usize) % TAIL] = (k, msg_x);
+        if k.is_multiple_of(self.decim) || k + 1 == self.ticks {
+            let mut row = [0.0; ROW];
+            row[0] = k as f64;
+            row[1] = (t_tick_ns - t0) as f64 * 1e-9;
+            row[2..2 + N].copy_from_slice(self.x.as_slice());
+            row[2 + N..2 + N + NU].copy_from_slice(u_applied.as_slice());
+            row[2 + N + NU] = self.gain_version as f64;
+            self.series.push(row);
+        }
+    }
+}
+
+impl<const N: usize, const NU: usize> Task for PlantTask<N, NU> {
+    type Input = ControlMsg;
+    type Output = StateMsg;
+    const PROCESS: Process = Process::Plant;
+    const SOURCE: bool = true;
+
+    /// A control is applied if it is the newest for a past tick and not stale itself.
+    #[inline]
+    fn process(&mut self, c: &ControlMsg, at: &At, _out: &mut StateMsg) -> Emit {
+        let (seq, k) = (c.h.seq, at.k);
+        self.e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
+        if seq < k && self.applied_seq.is_none_or(|a| seq > a) {
+            if at.stale {
+                self.stale_controls += 1;
+            } else {
+                if let Some(v) = c.u.get::<NU>() {
+                    self.u = v;
+                }
+                self.applied_seq = Some(seq);
+                self.gain_version = c.gain_version;
+            }
+        }
+        // Version changes as received, in control order, applied or not.
+        if c.gain_version != self.seen_version {
+            self.seen_version = c.gain_version;
+            let _ = self.version_changes.push(VersionAt {
+                version: c.gain_version,
+                tick: seq,
+            });
+        }
+        if seq + 1 == k {
+            self.got = true;
+        } else if seq + 1 < k {
+            self.late_controls += 1;
+        }
+        self.last_received |= seq + 1 == self.ticks;
+        Emit::Nothing
+    }
+
+    /// Tick `k`: the held control (zero while the input is stale) over `[t_{k−1}, t_k]`, `x_k`.
+    #[inline]
+    fn produce(&mut self, at: &At, out: &mut StateMsg) -> Emit {
+        if at.k > 0 && !self.got {
+            self.deadline_misses += 1;
+        }
+        self.got = false;
+        let u_applied = if at.stale {
+            self.zero_input_ticks += 1;
+            SVector::zeros()
+        } else {
+            self.u
+        };
+        self.plant.step(&u_applied, &mut self.x);
+        *out = StateMsg::for_tick(
+            at.k,
+            self.ticks,
+            (at.t_tick_ns, now_ns(), self.period_ns),
+            &self.x,
+            &u_applied,
+        );
+        self.record(at.k, at.t_tick_ns, &u_applied);
+        Emit::Publish
+    }
+
+    fn histograms(&self) -> Vec<&Hist> {
+        vec![&self.e2e]
+    }
+
+    /// Writes `plant.csv`: seq, t, x, u, gain version.
+    fn write_files(&self, dir: &Path) -> std::io::Result<()> {
+        let mut header = vec!["seq".to_string(), "t_s".to_string()];
+        header.extend((0..N).map(|i| format!("x{i}")));
+        header.extend((0..NU).map(|i| format!("u{i}")));
+        header.push("gain_version".into());
+        self.series
+            .write_csv(&dir.join("plant.csv"), &header, 3 + N + NU)
+    }
+
+    fn report(&self) -> Detail {
+        let ticks_done = self
+            .tail
+            .iter()
+            .filter(|(k, _)| *k != u64::MAX)
+            .map(|(k, _)| k + 1);
+        Detail::Plant(PlantReport {
+            ticks: ticks_done.max().unwrap_or(0),
+            ticks_planned: self.ticks,
+            rate_hz: 1e9 / self.period_ns as f64,
+            deadline_misses: self.deadline_misses,
+            late_controls: self.late_controls,
+            stale_controls: self.stale_controls,
+            zero_input_ticks: self.zero_input_ticks,
+            last_control_received: self.last_received,
+            gain_version_final: self.gain_version,
+            gain_version_changes: self.version_changes.to_vec(),
+            state_final: self.x.as_slice().to_vec(),
+            state_tail: self
+                .tail
+                .iter()
+                .filter(|(k, _)| *k != u64::MAX)
+                .map(|(k, v)| StateAt {
+                    seq: *k,
+                    x: v[..N].to_vec(),
+                })
+                .collect(),
+            interrupted: super::super::signal::stop_requested(),
+        })
+    }
+}

@@ -1,0 +1,63 @@
+//! Unit tests of the message types, names and shared-memory listing.
+
+use super::msg::*;
+use super::shm::*;
+use super::topics::*;
+
+#[test]
+fn runs_are_found_by_their_prefix_and_fresh_ones_spared() {
+    let dir = std::env::temp_dir().join(format!("obsloop-runs-in-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for f in [
+        "iox2_obsloop.run-a.abc.data",
+        "iox2_obsloop.run-a.def.global_mgmt",
+        "iox2_obsloop.run_b.x",
+        "iox2_other.run-c.x",
+        "unrelated",
+    ] {
+        std::fs::write(dir.join(f), b"").unwrap();
+    }
+    assert_eq!(runs_in(&dir), ["run-a", "run_b"]);
+    let hour = std::time::Duration::from_secs(3600);
+    assert!(touched_within(&dir, "run-a", hour));
+    assert!(!touched_within(&dir, "run-a", std::time::Duration::ZERO));
+    assert!(!touched_within(&dir, "run-c", hour));
+    remove_run_segments(&dir, "run-a");
+    assert!(!dir.join("iox2_obsloop.run-a.def.global_mgmt").exists());
+    assert!(dir.join("iox2_obsloop.run-a.abc.data").exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn run_ids_are_checked() {
+    assert!(validate_run_id("t-123_a").is_ok());
+    for bad in ["", "a/b", "a b", &"x".repeat(MAX_RUN_ID_LEN + 1)] {
+        assert!(validate_run_id(bad).is_err(), "{bad:?}");
+    }
+}
+
+#[test]
+fn names_carry_the_run_id() {
+    assert_eq!(Topic::Control.service_name("r1"), "obsloop/r1/control");
+    assert_eq!(Topic::State.event_name("r1"), "obsloop/r1/state/event");
+}
+
+#[test]
+fn values_round_trip_and_length_check() {
+    let x = nalgebra::SVector::<f64, 3>::new(1.0, 2.0, 3.0);
+    let mut v = Values::default();
+    v.set(&x);
+    assert_eq!(v.get::<3>(), Some(x));
+    assert_eq!(v.get::<2>(), None);
+    assert!(Values::from_slice(&[0.0; MAX_DIM + 1]).is_err());
+}
+
+#[test]
+fn gains_message_slices_and_reason_truncation() {
+    let m = GainsMsg::from_lists(3, [&[1.0, 2.0], &[3.0, 4.0], &[5.0, 6.0], &[7.0, 8.0]]).unwrap();
+    assert_eq!(m.slices().unwrap()[2], &[5.0, 6.0]);
+    assert!(GainsMsg::from_lists(1, [&[1.0], &[1.0, 2.0], &[1.0], &[1.0]]).is_err());
+    let mut s = GainStatusMsg::default();
+    s.set_reason(&"é".repeat(REASON_LEN));
+    assert!(s.reason().len() <= REASON_LEN && s.reason().chars().all(|c| c == 'é'));
+}
