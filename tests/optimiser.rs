@@ -8,9 +8,11 @@ use nalgebra::SVector;
 
 use obsloop::cost::scenario_evaluator;
 use obsloop::gains::Gains;
+use obsloop::optimiser::solver::{
+    Bounds, Iterate, Options, Problem, ProjectedBfgs, ProjectedGradient, Solver,
+};
 use obsloop::optimiser::{
-    Bounds, Curvature, Iterate, Options, Problem, ProjectedBfgs, ProjectedGradient, Solver,
-    SynthesisError, SynthesisOptions, optimise_scenario,
+    Curvature, SolverKind, SynthesisError, SynthesisOptions, optimise_scenario,
 };
 use obsloop::scenario::{Scenario, SizedScenario};
 
@@ -199,7 +201,7 @@ fn projected_gradient_synthesis_also_beats_lqr() {
     let mut s = single_start(fixed::<3, 1, 2>("consensus"));
     s.optimiser.max_iterations = 300;
     let opts = SynthesisOptions {
-        method: obsloop::optimiser::Method::ProjectedGradient,
+        method: SolverKind::ProjectedGradient,
         ..SynthesisOptions::default()
     };
     let pg = optimise_scenario(&s, &opts, &mut |_| {}).unwrap();

@@ -11,7 +11,7 @@ use serde_json::{Value, json};
 use obsloop::cost::Gramian;
 use obsloop::gains::{GAIN_NAMES, GainsTable};
 use obsloop::optimiser::{
-    Method, Progress, Synthesis, SynthesisError, SynthesisOptions, optimise_scenario,
+    Progress, SolverKind, Synthesis, SynthesisError, SynthesisOptions, optimise_scenario,
 };
 use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 
@@ -30,8 +30,8 @@ pub struct Args {
     #[arg(long, value_name = "GAINS.toml")]
     pub out: Option<PathBuf>,
     /// Solver: `bfgs` (projected quasi-Newton) or `pg` (projected gradient).
-    #[arg(long, default_value = "bfgs")]
-    pub method: String,
+    #[arg(long, value_enum, default_value_t = SolverKind::ProjectedBfgs)]
+    pub method: SolverKind,
     /// Perturbed starts beyond `[optimiser] start` (default: the scenario's `restarts`).
     #[arg(long)]
     pub restarts: Option<usize>,
@@ -45,7 +45,6 @@ pub struct Args {
 
 struct Optimise<'a> {
     args: &'a Args,
-    method: Method,
 }
 
 fn gramian_json<const N: usize>(g: &Gramian<N>) -> Value {
@@ -114,7 +113,7 @@ impl WithDims for Optimise<'_> {
             s.optimiser.max_iterations = m;
         }
         let opts = SynthesisOptions {
-            method: self.method,
+            method: self.args.method,
             seed: self.args.seed,
             ..SynthesisOptions::default()
         };
@@ -209,20 +208,11 @@ fn write_gains(path: &Path, gains: &GainsTable, v: &Value) -> Result<(), CliErro
 }
 
 pub fn main(args: Args) -> Result<(), CliError> {
-    let method = Method::parse(&args.method).ok_or_else(|| {
-        CliError::Input(format!(
-            "--method: unknown solver `{}`: expected bfgs or pg",
-            args.method
-        ))
-    })?;
     if let Some(p) = &args.out {
         check_out(p)?;
     }
     let sc = Scenario::load(&args.scenario)?;
-    let (out, gains) = sc.with_dims(Optimise {
-        args: &args,
-        method,
-    })??;
+    let (out, gains) = sc.with_dims(Optimise { args: &args })??;
     if let Some(p) = &args.out {
         write_gains(p, &gains, &out)?;
     }
