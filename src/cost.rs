@@ -13,7 +13,7 @@ use nalgebra::{DMatrix, SMatrix, SVector};
 use crate::controller::{closed_loop, tv_opt_ctrl};
 use crate::gains::Gains;
 use crate::measurement::Measurement;
-use crate::ode::{Integrator, Method, OdeError, OdeSystem, Stats, Tolerances};
+use crate::ode::{Integrator, OdeError, OdeSystem, Scheme, Stats, Tolerances};
 use crate::real::Real;
 use crate::system::Lqr;
 
@@ -372,7 +372,7 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
             weights,
             x0,
             tol: Tolerances::DEFAULT,
-            integrator: Integrator::new(Method::Dop853, layout(N).2),
+            integrator: Integrator::new(Scheme::Dop853, layout(N).2),
             y: vec![0.0; layout(N).2],
         }
     }

@@ -22,7 +22,7 @@ use crate::cost::{
 };
 use crate::gains::Gains;
 use crate::measurement::Measurement;
-use crate::ode::{Integrator, Method, OdeError, OdeSystem, Tolerances};
+use crate::ode::{Integrator, OdeError, OdeSystem, Scheme, Tolerances};
 use crate::real::Dual;
 use crate::scenario::SizedScenario;
 use crate::system::Lqr;
@@ -123,7 +123,7 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
             weights,
             x0,
             tol: Tolerances::DEFAULT,
-            integrator: Integrator::new(Method::Dop853, total),
+            integrator: Integrator::new(Scheme::Dop853, total),
             y: vec![0.0; total],
         }
     }

@@ -2,7 +2,7 @@
 
 use std::ops::ControlFlow;
 
-use obsloop::ode::{Integrator, Method, OdeSystem, Tolerances};
+use obsloop::ode::{Integrator, OdeSystem, Scheme, Tolerances};
 
 #[path = "common/counting_alloc.rs"]
 mod counting_alloc;
@@ -30,7 +30,7 @@ impl OdeSystem for Chain {
 #[test]
 fn integrate_does_not_allocate() {
     const DIM: usize = 15;
-    for method in [Method::Dop853, Method::Dopri5] {
+    for method in [Scheme::Dop853, Scheme::Dopri5] {
         let mut ig = Integrator::new(method, DIM);
         let mut y = [0.0; DIM];
         let mut observed = 0usize;
