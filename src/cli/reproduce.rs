@@ -1,7 +1,8 @@
 //! `obsloop reproduce`: the paper's section 5 figures and a report with the comparison table.
 //!
 //! - `traj_holonomic.png` (Fig. ObsTrajs): phase portraits from `[±4, ±4]`, LQR vs augmented,
-//!   the continuous-time closed loop `controller::closed_loop` (fixed-step RK4, 1 ms).
+//!   the continuous-time closed loop `controller::closed_loop`, integrated by the cost's DOP853
+//!   (`ode::Integrator`) and sampled every 10 ms.
 //! - `controls_holonomic.png` (Fig. ObsCtrls): `u(t)` from `[4, 4]`, LQR solid, augmented dashed.
 //! - `estimate_optimal*.png`, `estimate_LQR*.png` (Figs. estimate_optimal / estimate_LQR): EKF
 //!   errors with ±3σ, and true vs estimated states, from `sim::simulate` with the paper's EKF
@@ -11,12 +12,14 @@
 //! - `report.md`: the figures and the table (J, Gramian trace / λ_min, EKF figures).
 
 use std::fmt::Write as _;
-use std::path::PathBuf;
+use std::ops::ControlFlow;
+use std::path::{Path, PathBuf};
 
 use nalgebra::{SMatrix, SVector};
 use obsloop::controller::{closed_loop, tv_opt_ctrl};
 use obsloop::cost::{CostWeights, Evaluation, emp_obs_gram_integrand, scenario_evaluator};
 use obsloop::gains::Gains;
+use obsloop::ode::{Integrator, OdeError, OdeSystem, Scheme, Tolerances};
 use obsloop::optimiser::{SynthesisOptions, optimise_gains};
 use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sim::{HOLONOMIC_HAND_TUNED, SimOptions, SimRun, SimSummary, simulate};
@@ -44,77 +47,95 @@ pub struct Args {
 pub const CONSENSUS_HAND_TUNED: [[f64; 1]; 4] =
     [[3.0], [0.5], [1.5], [std::f64::consts::FRAC_PI_2]];
 
-const RK_DT: f64 = 1e-3;
-const RK_EVERY: usize = 10;
+/// Spacing of the samples the figures draw.
+const SAMPLE_DT: f64 = 1e-2;
 
-/// Samples `(t, x)` of `ẋ = f(x)` on `[0, tf]` by RK4 with step `RK_DT`, every `RK_EVERY` steps.
-fn rk4<const N: usize>(
-    x0: SVector<f64, N>,
-    tf: f64,
-    mut f: impl FnMut(&SVector<f64, N>) -> SVector<f64, N>,
-    mut on_step: impl FnMut(f64, &SVector<f64, N>),
-) -> Vec<(f64, SVector<f64, N>)> {
-    let steps = (tf / RK_DT).round() as usize;
-    let mut out = vec![(0.0, x0)];
-    let mut x = x0;
-    on_step(0.0, &x);
+/// Samples of `ẏ = f(t, y)` on a grid of spacing about [`SAMPLE_DT`] over `[0, tf]` (both ends
+/// included), integrated from one grid point to the next by DOP853 at the cost's
+/// [`Tolerances::DEFAULT`], as `obsloop::cost` integrates `J`.
+fn sample(y0: &[f64], tf: f64, sys: &mut impl OdeSystem) -> Result<Vec<(f64, Vec<f64>)>, OdeError> {
+    let steps = ((tf / SAMPLE_DT).round() as usize).max(1);
+    let mut ig = Integrator::new(Scheme::Dop853, y0.len());
+    let mut y = y0.to_vec();
+    let mut out = Vec::with_capacity(steps + 1);
+    out.push((0.0, y.clone()));
     for k in 1..=steps {
-        let k1 = f(&x);
-        let k2 = f(&(x + k1 * (RK_DT / 2.0)));
-        let k3 = f(&(x + k2 * (RK_DT / 2.0)));
-        let k4 = f(&(x + k3 * RK_DT));
-        x += (k1 + k2 * 2.0 + k3 * 2.0 + k4) * (RK_DT / 6.0);
-        let t = k as f64 * RK_DT;
-        on_step(t, &x);
-        if k % RK_EVERY == 0 {
-            out.push((t, x));
-        }
+        let (t0, t1) = (
+            (k - 1) as f64 * tf / steps as f64,
+            k as f64 * tf / steps as f64,
+        );
+        ig.integrate(sys, t0, t1, &mut y, Tolerances::DEFAULT, |_, _| {
+            ControlFlow::Continue(())
+        })?;
+        out.push((t1, y.clone()));
     }
-    out
+    Ok(out)
 }
 
-/// The empirical Gramian accumulated over `[0, t]` (trapezoid on the RK4 steps): `(t, trace,
-/// λ_min)` samples. Each perturbed trajectory runs under its own closed loop, as in eq. `ModCost`.
+/// Samples `(t, x)` of the closed loop `ẋ = closed_loop(x)` from `x0` (see [`sample`]).
+fn trajectory<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    gains: &Gains<NU>,
+    x0: SVector<f64, N>,
+) -> Result<Vec<(f64, SVector<f64, N>)>, CliError> {
+    let k = gains.as_array();
+    let mut sys = |_t: f64, y: &[f64], dy: &mut [f64]| {
+        let x = SVector::<f64, N>::from_column_slice(y);
+        dy.copy_from_slice(closed_loop(&s.lqr, k, &x).as_slice());
+    };
+    let path = sample(x0.as_slice(), s.cost.tf, &mut sys)
+        .map_err(|e| CliError::Failed(format!("{}: trajectory from {x0:?}: {e}", s.name)))?;
+    Ok(path
+        .into_iter()
+        .map(|(t, y)| (t, SVector::from_column_slice(&y)))
+        .collect())
+}
+
+/// The empirical Gramian accumulated over `[0, t]`: `(t, trace, λ_min)` samples. The `2n`
+/// perturbed trajectories (each under its own closed loop, as in eq. `ModCost`) and the
+/// Gramian's integral are one ODE, so the quadrature is under the same error control.
 ///
 /// Three states only: nalgebra's symmetric eigensolver needs a concrete size.
 fn gramian_curve<const NU: usize, const M: usize>(
     s: &SizedScenario<3, NU, M>,
     gains: &Gains<NU>,
-) -> Vec<(f64, f64, f64)> {
+) -> Result<Vec<(f64, f64, f64)>, CliError> {
+    const N: usize = 3;
+    const TRAJ: usize = 2 * N * N;
     let eps = s.cost.eps;
     let k = gains.as_array();
-    const N: usize = 3;
-    let f = |x: &SVector<f64, N>| closed_loop(&s.lqr, k, x);
-    let pert: Vec<Vec<(f64, SVector<f64, N>)>> = (0..N)
-        .flat_map(|i| {
-            [1.0, -1.0].map(|sign| {
-                let mut x0 = s.x0;
-                x0[i] += sign * eps;
-                // Every RK step, so the quadrature below is on the fine grid.
-                let mut all = Vec::new();
-                rk4(x0, s.cost.tf, f, |t, x| all.push((t, *x)));
-                all
-            })
+    let pert = |y: &[f64]| -> [[SVector<f64, N>; 2]; N] {
+        std::array::from_fn(|i| {
+            std::array::from_fn(|sgn| SVector::from_column_slice(&y[(2 * i + sgn) * N..][..N]))
         })
-        .collect();
-    let integrand = |j: usize| {
-        let p: [[SVector<f64, N>; 2]; N] =
-            std::array::from_fn(|i| [pert[2 * i][j].1, pert[2 * i + 1][j].1]);
-        emp_obs_gram_integrand(&s.model, eps, &p)
     };
-    let mut w = SMatrix::<f64, N, N>::zeros();
-    let mut prev = integrand(0);
-    let mut out = vec![(0.0, 0.0, 0.0)];
-    for (j, &(t, _)) in pert[0].iter().enumerate().skip(1) {
-        let cur = integrand(j);
-        w += (prev + cur) * (RK_DT / 2.0);
-        prev = cur;
-        if j % RK_EVERY == 0 {
-            let sym = (w + w.transpose()) * 0.5;
-            out.push((t, sym.trace(), sym.symmetric_eigenvalues().min()));
+    let mut sys = |_t: f64, y: &[f64], dy: &mut [f64]| {
+        let p = pert(y);
+        for (i, pair) in p.iter().enumerate() {
+            for (sgn, x) in pair.iter().enumerate() {
+                dy[(2 * i + sgn) * N..][..N].copy_from_slice(closed_loop(&s.lqr, k, x).as_slice());
+            }
+        }
+        dy[TRAJ..].copy_from_slice(emp_obs_gram_integrand(&s.model, eps, &p).as_slice());
+    };
+    let mut y0 = vec![0.0; TRAJ + N * N];
+    for i in 0..N {
+        for (sgn, sign) in [1.0, -1.0].into_iter().enumerate() {
+            let mut x0 = s.x0;
+            x0[i] += sign * eps;
+            y0[(2 * i + sgn) * N..][..N].copy_from_slice(x0.as_slice());
         }
     }
-    out
+    let path = sample(&y0, s.cost.tf, &mut sys)
+        .map_err(|e| CliError::Failed(format!("{}: Gramian curve: {e}", s.name)))?;
+    Ok(path
+        .iter()
+        .map(|(t, y)| {
+            let w = SMatrix::<f64, N, N>::from_column_slice(&y[TRAJ..]);
+            let sym = (w + w.transpose()) * 0.5;
+            (*t, sym.trace(), sym.symmetric_eigenvalues().min())
+        })
+        .collect())
 }
 
 fn series_of(
@@ -427,42 +448,24 @@ fn style(i: usize) -> (plotters::style::RGBColor, bool) {
     [(PALETTE[6], false), (PALETTE[0], true), (PALETTE[1], true)][i.min(2)]
 }
 
-pub fn main(args: Args) -> Result<(), CliError> {
-    std::fs::create_dir_all(&args.out)
-        .map_err(|e| CliError::Input(format!("--out {}: {e}", args.out.display())))?;
-    let out = |name: &str| -> PathBuf { args.out.join(name) };
-    let fail = |e: String| CliError::Failed(e);
-
-    let h: SizedScenario<2, 2, 1> = SizedScenario::new(&Scenario::load("holonomic")?)?;
-    let given = match &args.gains {
-        Some(path) => Some((
-            gains_for::<2>(&read_gains_file(path)?, &format!("--gains {path}"))?,
-            format!("from `{path}`"),
-        )),
-        None => None,
-    };
-    let hand = Gains::new(HOLONOMIC_HAND_TUNED).map_err(|e| fail(e.to_string()))?;
-    let cols = columns(&h, given, hand, "obsloop::sim::HOLONOMIC_HAND_TUNED");
-    let res = results(&h, &cols, args.seed)?;
-
-    // Fig. ObsTrajs.
+/// Fig. ObsTrajs: `traj_holonomic.png`, the closed loop from `[±4, ±4]` for every column.
+fn fig_trajectories(
+    h: &SizedScenario<2, 2, 1>,
+    cols: &[Column<2>],
+    dir: &Path,
+) -> Result<(), CliError> {
     let starts = [[4.0, 4.0], [-4.0, 4.0], [-4.0, -4.0], [4.0, -4.0]];
     let mut traj = Vec::new();
     for (ci, c) in cols.iter().enumerate() {
         let (color, dashed) = style(ci);
         for (si, x0) in starts.iter().enumerate() {
-            let path = rk4(
-                SVector::<f64, 2>::from(*x0),
-                h.cost.tf,
-                |x| closed_loop(&h.lqr, c.gains.as_array(), x),
-                |_, _| {},
-            );
+            let path = trajectory(h, &c.gains, SVector::<f64, 2>::from(*x0))?;
             let s = series_of(&path, if si == 0 { &c.name } else { "" }, color);
             traj.push(if dashed { s.dashed().mark_start() } else { s });
         }
     }
     draw(
-        &out("traj_holonomic.png"),
+        &dir.join("traj_holonomic.png"),
         (900, 860),
         (1, 1),
         &[Panel {
@@ -474,19 +477,20 @@ pub fn main(args: Args) -> Result<(), CliError> {
             ..Panel::default()
         }],
     )
-    .map_err(fail)?;
+    .map_err(CliError::Failed)
+}
 
-    // Fig. ObsCtrls.
+/// Fig. ObsCtrls: `controls_holonomic.png`, `u(t)` from the scenario's `x0`.
+fn fig_controls(
+    h: &SizedScenario<2, 2, 1>,
+    cols: &[Column<2>],
+    dir: &Path,
+) -> Result<(), CliError> {
     let x0 = h.x0;
     let mut ctrl: [Vec<Series>; 2] = [Vec::new(), Vec::new()];
     for (ci, c) in cols.iter().enumerate() {
         let (color, dashed) = style(ci);
-        let path = rk4(
-            x0,
-            h.cost.tf,
-            |x| closed_loop(&h.lqr, c.gains.as_array(), x),
-            |_, _| {},
-        );
+        let path = trajectory(h, &c.gains, x0)?;
         for (i, panel) in ctrl.iter_mut().enumerate() {
             let pts = path
                 .iter()
@@ -508,81 +512,80 @@ pub fn main(args: Args) -> Result<(), CliError> {
         ..Panel::default()
     };
     draw(
-        &out("controls_holonomic.png"),
+        &dir.join("controls_holonomic.png"),
         (1000, 900),
         (2, 1),
         &[ctrl_panel(1, c1), ctrl_panel(2, c2)],
     )
-    .map_err(fail)?;
+    .map_err(CliError::Failed)
+}
 
-    // Figs. estimate_optimal / estimate_LQR (and the hand-tuned set), both feedback modes.
-    let mut ekf_md = String::new();
-    for (c, (_, on_est, on_truth)) in cols.iter().zip(&res) {
+/// Figs. estimate_optimal / estimate_LQR (and the hand-tuned set), both feedback modes:
+/// `estimate_<tag>[_true_state].png`. Returns the report's markdown for them.
+fn fig_ekf<const N: usize>(
+    cols: &[Column<2>],
+    res: &[(Results<N>, SimRun, SimRun)],
+    dir: &Path,
+) -> Result<String, CliError> {
+    let mut md = String::new();
+    for (c, (_, on_est, on_truth)) in cols.iter().zip(res) {
         for (run, suffix, mode) in [
             (on_est, "", "control on estimate"),
             (on_truth, "_true_state", "control on true state"),
         ] {
             let file = format!("estimate_{}{suffix}.png", c.tag);
             draw(
-                &out(&file),
+                &dir.join(&file),
                 (1950, 1000),
                 (2, 3),
                 &ekf_panels(run, &format!("{}, {mode}", c.name)),
             )
-            .map_err(fail)?;
+            .map_err(CliError::Failed)?;
             let _ = write!(
-                ekf_md,
+                md,
                 "**{}, {mode}:**\n\n![{} {mode}]({file})\n\n",
                 c.name, c.name
             );
         }
     }
+    Ok(md)
+}
 
-    // Consensus.
-    let cs: SizedScenario<3, 1, 2> = SizedScenario::new(&Scenario::load("consensus")?)?;
-    let c_hand = Gains::new(CONSENSUS_HAND_TUNED).map_err(|e| fail(e.to_string()))?;
-    let c_cols = columns(
-        &cs,
-        None,
-        c_hand,
-        "CONSENSUS_HAND_TUNED in src/cli/reproduce.rs",
-    );
-    let c_res = results(&cs, &c_cols, args.seed)?;
-    let mut c_traj = Vec::new();
-    let mut c_gram = Vec::new();
-    let mut c_check = String::new();
-    for (ci, c) in c_cols.iter().enumerate() {
-        let (_, dashed) = style(ci);
-        let path = rk4(
-            cs.x0,
-            cs.cost.tf,
-            |x| closed_loop(&cs.lqr, c.gains.as_array(), x),
-            |_, _| {},
-        );
+/// `consensus.png`: the agents' states and `λ_min` of the Gramian accumulated up to `t`.
+/// Returns the report's check of the curve's end against the cost module's Gramian.
+fn fig_consensus<const NU: usize, const M: usize>(
+    cs: &SizedScenario<3, NU, M>,
+    cols: &[Column<NU>],
+    res: &[Results<3>],
+    dir: &Path,
+) -> Result<String, CliError> {
+    let mut traj = Vec::new();
+    let mut gram = Vec::new();
+    let mut check = String::new();
+    for (ci, c) in cols.iter().enumerate() {
+        let (color, dashed) = style(ci);
+        let path = trajectory(cs, &c.gains, cs.x0)?;
         for i in 0..3 {
             let s = Series::line(
                 format!("x{} {}", i + 1, c.name),
                 path.iter().map(|(t, x)| (*t, x[i])).collect(),
                 PALETTE[i],
             );
-            c_traj.push(if ci == 0 {
-                s
-            } else if ci == 1 {
-                s.dashed()
-            } else {
-                s.dashed().width(1)
+            traj.push(match ci {
+                0 => s,
+                1 => s.dashed(),
+                _ => s.dashed().width(1),
             });
         }
-        let curve = gramian_curve(&cs, &c.gains);
+        let curve = gramian_curve(cs, &c.gains)?;
         let last = *curve.last().expect("non-empty");
         let _ = write!(
-            c_check,
-            "{}: {} (DOP853: {}); ",
+            check,
+            "{}: {} (cost module: {}); ",
             c.name,
             e3(last.2),
-            e3(c_res[ci].0.eval.gramian.min_eig)
+            e3(res[ci].eval.gramian.min_eig)
         );
-        let (color, _) = style(ci);
         let s = Series::line(
             c.name.clone(),
             curve
@@ -592,10 +595,10 @@ pub fn main(args: Args) -> Result<(), CliError> {
                 .collect(),
             color,
         );
-        c_gram.push(if dashed { s.dashed() } else { s });
+        gram.push(if dashed { s.dashed() } else { s });
     }
     draw(
-        &out("consensus.png"),
+        &dir.join("consensus.png"),
         (1400, 600),
         (1, 2),
         &[
@@ -603,48 +606,49 @@ pub fn main(args: Args) -> Result<(), CliError> {
                 title: "Consensus, 3 agents: states (LQR solid, augmented dashed)".into(),
                 x_label: "time t [s]".into(),
                 y_label: "agent state x_i [-]".into(),
-                series: c_traj,
+                series: traj,
                 ..Panel::default()
             },
             Panel {
                 title: "Smallest eigenvalue of the empirical Gramian W(0, t)".into(),
                 x_label: "time t [s]".into(),
                 y_label: "log10 λ_min(W)".into(),
-                series: c_gram,
+                series: gram,
                 ..Panel::default()
             },
         ],
     )
-    .map_err(fail)?;
+    .map_err(CliError::Failed)?;
+    Ok(check)
+}
 
-    let sources = |cols: &[Column<2>]| {
-        let mut t = String::new();
-        for c in cols {
-            let _ = writeln!(
-                t,
-                "- **{}**: {} — {}",
-                c.name,
-                gains_text(&c.gains),
-                c.source
-            );
-        }
-        t
-    };
-    let c_sources = {
-        let mut t = String::new();
-        for c in &c_cols {
-            let _ = writeln!(
-                t,
-                "- **{}**: {} — {}",
-                c.name,
-                gains_text(&c.gains),
-                c.source
-            );
-        }
-        t
-    };
-    let hres: Vec<Results<2>> = res.into_iter().map(|r| r.0).collect();
-    let cres: Vec<Results<3>> = c_res.into_iter().map(|r| r.0).collect();
+/// The report's list of gain sets.
+fn sources<const NU: usize>(cols: &[Column<NU>]) -> String {
+    let mut t = String::new();
+    for c in cols {
+        let _ = writeln!(
+            t,
+            "- **{}**: {} — {}",
+            c.name,
+            gains_text(&c.gains),
+            c.source
+        );
+    }
+    t
+}
+
+/// Everything `report.md` shows beyond the scenarios' settings.
+struct Report<'a> {
+    cols: &'a [Column<2>],
+    res: &'a [Results<2>],
+    ekf_md: String,
+    c_cols: &'a [Column<1>],
+    c_res: &'a [Results<3>],
+    c_check: String,
+}
+
+/// `report.md`: both scenarios' gain sets, tables and figures.
+fn report_md(args: &Args, h: &SizedScenario<2, 2, 1>, r: &Report<'_>) -> String {
     let mut md = String::new();
     let _ = write!(
         md,
@@ -672,7 +676,8 @@ pub fn main(args: Args) -> Result<(), CliError> {
          ## Consensus, 3 agents, y = [x2/x1, x3/x1]\n\n\
          Gain sets:\n\n{csrc}\n\
          {ctab}\n![consensus](consensus.png)\n\n\
-         λ_min of the figure's RK4 curve at t_f against the cost module's DOP853 value: {ccheck}\n\n\
+         λ_min at t_f of the figure's curve (integrated from sample to sample) against the cost module's value \
+         (one integration over [0, t_f]), both DOP853: {ccheck}\n\n\
          Under LQR the closed-loop Gramian is singular (λ_min at rounding level): any linear feedback maps x0 → c·x0 \
          to c·x(t), which leaves the ratios unchanged. The EKF nevertheless converges under LQR here, unlike for \
          the holonomic vehicle: it treats u as a known input, so its error evolves by the open-loop A (A ≠ 0), not by \
@@ -685,25 +690,72 @@ pub fn main(args: Args) -> Result<(), CliError> {
             .map(|g| format!(" --gains {g}"))
             .unwrap_or_default(),
         seed = args.seed,
-        src = sources(&cols),
+        src = sources(r.cols),
         scale = h.ekf.x_hat0_scale,
         dt = h.ekf.sample_period,
         sigma = h.noise_std[0],
         tf = h.cost.tf,
         w = h.cost.w,
         alpha = h.cost.alpha,
-        tab = table(&cols, &hres),
-        ekf = ekf_md,
-        csrc = c_sources,
-        ctab = table(&c_cols, &cres),
-        ccheck = c_check,
+        tab = table(r.cols, r.res),
+        ekf = r.ekf_md,
+        csrc = sources(r.c_cols),
+        ctab = table(r.c_cols, r.c_res),
+        ccheck = r.c_check,
     );
-    let report = out("report.md");
+    md
+}
+
+pub fn main(args: Args) -> Result<(), CliError> {
+    std::fs::create_dir_all(&args.out)
+        .map_err(|e| CliError::Input(format!("--out {}: {e}", args.out.display())))?;
+    let dir = args.out.as_path();
+    let fail = |e: String| CliError::Failed(e);
+
+    let h: SizedScenario<2, 2, 1> = SizedScenario::new(&Scenario::load("holonomic")?)?;
+    let given = match &args.gains {
+        Some(path) => Some((
+            gains_for::<2>(&read_gains_file(path)?, &format!("--gains {path}"))?,
+            format!("from `{path}`"),
+        )),
+        None => None,
+    };
+    let hand = Gains::new(HOLONOMIC_HAND_TUNED).map_err(|e| fail(e.to_string()))?;
+    let cols = columns(&h, given, hand, "obsloop::sim::HOLONOMIC_HAND_TUNED");
+    let res = results(&h, &cols, args.seed)?;
+    fig_trajectories(&h, &cols, dir)?;
+    fig_controls(&h, &cols, dir)?;
+    let ekf_md = fig_ekf(&cols, &res, dir)?;
+
+    let cs: SizedScenario<3, 1, 2> = SizedScenario::new(&Scenario::load("consensus")?)?;
+    let c_hand = Gains::new(CONSENSUS_HAND_TUNED).map_err(|e| fail(e.to_string()))?;
+    let c_cols = columns(
+        &cs,
+        None,
+        c_hand,
+        "CONSENSUS_HAND_TUNED in src/cli/reproduce.rs",
+    );
+    let c_res: Vec<Results<3>> = results(&cs, &c_cols, args.seed)?
+        .into_iter()
+        .map(|r| r.0)
+        .collect();
+    let c_check = fig_consensus(&cs, &c_cols, &c_res, dir)?;
+
+    let res: Vec<Results<2>> = res.into_iter().map(|r| r.0).collect();
+    let md = report_md(
+        &args,
+        &h,
+        &Report {
+            cols: &cols,
+            res: &res,
+            ekf_md,
+            c_cols: &c_cols,
+            c_res: &c_res,
+            c_check,
+        },
+    );
+    let report = dir.join("report.md");
     std::fs::write(&report, md).map_err(|e| fail(format!("{}: {e}", report.display())))?;
-    println!(
-        "wrote {} (figures in {})",
-        report.display(),
-        args.out.display()
-    );
+    println!("wrote {} (figures in {})", report.display(), dir.display());
     Ok(())
 }
