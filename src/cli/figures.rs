@@ -1,9 +1,29 @@
 //! Line charts as PNG (plotters, bitmap backend): a figure is a grid of panels, a panel a set of
 //! labelled series. Knows nothing about the paper; `reproduce` decides what to draw.
+//!
+//! Text is rendered with plotters' `ab_glyph` backend from the bundled DejaVu Sans
+//! (`assets/fonts/`), so drawing needs no system font libraries (fontconfig, freetype).
 
 use std::path::Path;
+use std::sync::OnceLock;
 
 use plotters::prelude::*;
+
+/// DejaVu Sans (license in `assets/fonts/LICENSE-DejaVu`).
+const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
+
+/// Registers [`FONT`] as plotters' `sans-serif` family, once per process.
+fn register_font() -> Result<(), String> {
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    let ok = *REGISTERED.get_or_init(|| {
+        plotters::style::register_font("sans-serif", FontStyle::Normal, FONT).is_ok()
+    });
+    if ok {
+        Ok(())
+    } else {
+        Err("the bundled font assets/fonts/DejaVuSans.ttf could not be loaded".into())
+    }
+}
 
 /// Colour-blind-safe palette (Okabe–Ito), in the order series usually need.
 pub const PALETTE: [RGBColor; 7] = [
@@ -123,6 +143,7 @@ pub fn draw(
     grid: (usize, usize),
     panels: &[Panel],
 ) -> Result<(), String> {
+    register_font()?;
     let err = |e: &dyn std::fmt::Display| format!("{}: {e}", path.display());
     let root = BitMapBackend::new(path, size).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
