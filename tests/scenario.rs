@@ -3,7 +3,7 @@
 
 use proptest::prelude::*;
 
-use obsloop::scenario::{BUILTIN, Scenario, ScenarioError};
+use obsloop::scenario::{BUILTIN, Scenario, ScenarioError, WaitStrategy};
 
 const HOLONOMIC: &str = BUILTIN[0].1;
 
@@ -200,4 +200,42 @@ proptest! {
             Err(e) => prop_assert!(!e.to_string().is_empty()),
         }
     }
+}
+
+#[test]
+fn each_measurement_kind_takes_only_its_fields() {
+    let cases = [
+        (
+            HOLONOMIC.replace("den = [0]", "den = [0]\nc = [[1.0, 0.0]]"),
+            "unknown field `c`",
+        ),
+        (
+            HOLONOMIC.replace("kind = \"ratio\"", "kind = \"linear\"\nc = [[1.0, 0.0]]"),
+            "expected `c` or `noise_std`",
+        ),
+        (HOLONOMIC.replace("den = [0]\n", ""), "missing field `den`"),
+        (
+            HOLONOMIC.replace("kind = \"ratio\"\n", ""),
+            "missing field `kind`",
+        ),
+        (
+            HOLONOMIC.replace("kind = \"ratio\"", "kind = \"sonar\""),
+            "ratio, bearing, range or linear",
+        ),
+    ];
+    for (text, part) in cases {
+        let e = err(&text);
+        assert!(e.contains(part), "expected `{part}` in: {e}");
+    }
+}
+
+#[test]
+fn wait_strategy_reads_by_name() {
+    let spin = format!("{HOLONOMIC}\n[runtime]\nwait = \"spin\"\n");
+    let sc = Scenario::from_toml(&spin, "w").unwrap();
+    assert_eq!(sc.runtime.wait, WaitStrategy::Spin);
+    let h = Scenario::load("holonomic").unwrap();
+    assert_eq!(h.runtime.wait, WaitStrategy::Hybrid);
+    let e = err(&format!("{HOLONOMIC}\n[runtime]\nwait = \"nap\"\n"));
+    assert!(e.contains("`event`, `spin`, `hybrid`"), "{e}");
 }

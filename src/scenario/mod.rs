@@ -1,0 +1,441 @@
+//! Scenario files (TOML): the system, the measurement, the gains and the cost settings of one
+//! experiment, plus optional `[optimiser]`, `[ekf]` and `[runtime]` tables.
+//!
+//! Parsing has two layers: serde reads the file strictly into the `raw` types (unknown fields are
+//! errors), then `validate` checks every shape and value, table by table, and names the field at
+//! fault. The result is dynamically sized; [`Scenario::with_dims`] hands it to generic code at
+//! compile-time sizes, one of [`SUPPORTED_DIMS`].
+
+use std::fmt;
+use std::path::Path;
+
+use nalgebra::{DMatrix, SMatrix, SVector};
+use serde::{Deserialize, Serialize};
+
+use crate::gains::{GainError, Gains, GainsTable};
+use crate::lqr::CareError;
+use crate::measurement::{Beacons, Bearing, Linear, Model, Range, Ratio};
+use crate::system::{LinearSystem, Lqr};
+
+mod raw;
+mod validate;
+
+/// The built-in scenarios, by name.
+pub const BUILTIN: [(&str, &str); 2] = [
+    ("holonomic", include_str!("../../scenarios/holonomic.toml")),
+    ("consensus", include_str!("../../scenarios/consensus.toml")),
+];
+
+/// The one list of the `(n, p, m)` = (states, inputs, outputs) sizes compiled into obsloop: it
+/// generates [`SUPPORTED_DIMS`], the dispatch behind [`Scenario::with_dims`] and the gain check at
+/// each input count, so adding a size is one edit of the invocation below.
+macro_rules! supported_dims {
+    ($(($n:literal, $nu:literal, $m:literal)),+ $(,)?) => {
+        /// The `(n, p, m)` = (states, inputs, outputs) combinations compiled into obsloop. Hot
+        /// paths use fixed-size matrices, so each supported size is a separate instantiation.
+        pub const SUPPORTED_DIMS: [(usize, usize, usize); [$(($n, $nu, $m)),+].len()] =
+            [$(($n, $nu, $m)),+];
+
+        /// Runs `v` on `sc` at `sc`'s sizes, if they are compiled in.
+        fn dispatch<V: WithDims>(sc: &Scenario, v: V) -> Result<V::Output, ScenarioError> {
+            match (sc.n(), sc.p(), sc.m()) {
+                $(($n, $nu, $m) => Ok(v.run(&SizedScenario::<$n, $nu, $m>::new(sc)?)),)+
+                (n, p, m) => Err(ScenarioError::field(
+                    "system",
+                    format!("(n, p, m) = ({n}, {p}, {m}) is not compiled in"),
+                )),
+            }
+        }
+
+        /// Validates `t` through [`Gains::from_table`] at `p` inputs, for every compiled-in `p`
+        /// (others are refused by the size check before this runs). `t`'s lengths must be `p`.
+        fn check_gains_at(t: &GainsTable, p: usize) -> Result<(), GainError> {
+            // Several sizes share an input count: later arms for it are unreachable.
+            #[allow(unreachable_patterns)]
+            match p {
+                $($nu => Gains::<$nu>::from_table(t).map(drop),)+
+                _ => Ok(()),
+            }
+        }
+    };
+}
+
+supported_dims!(
+    (1, 1, 1),
+    (2, 1, 1),
+    (2, 2, 1),
+    (2, 2, 2),
+    (2, 2, 3),
+    (3, 1, 2),
+    (3, 3, 2),
+    (3, 3, 3),
+    (4, 2, 1),
+    (4, 2, 2),
+    (4, 2, 3),
+    (6, 3, 3),
+);
+
+/// A scenario that could not be read: the field at fault and what was expected.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum ScenarioError {
+    #[error("{source_name}: {message}")]
+    Parse {
+        source_name: String,
+        message: String,
+    },
+    #[error("{field}: {message}")]
+    Field { field: String, message: String },
+    #[error(
+        "unknown scenario `{0}`: give a built-in name (holonomic, consensus) or a path to a .toml file"
+    )]
+    Unknown(String),
+    #[error("cannot read {path}: {message}")]
+    Io { path: String, message: String },
+}
+
+impl ScenarioError {
+    fn field(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::Field {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+}
+
+impl From<GainError> for ScenarioError {
+    fn from(e: GainError) -> Self {
+        let field = match &e {
+            GainError::Length { name, .. } => format!("gains.{name}"),
+            GainError::NonFinite { name, index, .. }
+            | GainError::OutOfRange { name, index, .. } => {
+                format!("gains.{name}[{index}]")
+            }
+        };
+        Self::field(field, e.to_string())
+    }
+}
+
+impl From<CareError> for ScenarioError {
+    fn from(e: CareError) -> Self {
+        Self::field("system", e.to_string())
+    }
+}
+
+// ---------------------------------------------------------------------------------------------
+// The validated scenario.
+
+/// Which measurement model, with its parameters as read.
+#[derive(Debug, Clone, PartialEq)]
+pub enum MeasurementSpec {
+    Ratio { num: Vec<usize>, den: Vec<usize> },
+    Bearing { beacons: Vec<[f64; 3]>, dim: usize },
+    Range { beacons: Vec<[f64; 3]>, dim: usize },
+    Linear { c: DMatrix<f64> },
+}
+
+/// `[cost]`: the settings of eqs. `EmpObsGram`, `l1_l2_costs` and `ModCost`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CostSettings {
+    pub x0: Vec<f64>,
+    /// Perturbation size ε of the empirical Gramian.
+    pub eps: f64,
+    /// Horizon `t_f`.
+    pub tf: f64,
+    /// Discount rate α of `l2`.
+    pub alpha: f64,
+    /// Weight `w` of the observability term.
+    pub w: f64,
+}
+
+/// `[optimiser]`: the box the gains are searched in, and where the search starts.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OptimiserSettings {
+    /// `bounds[j] = [lo, hi]` for gain `k_{j+1}`, every input alike.
+    pub bounds: [[f64; 2]; 4],
+    pub start: GainsTable,
+    /// Additional starts beyond `start`, derived from it with broken symmetry.
+    pub restarts: usize,
+    pub max_iterations: usize,
+}
+
+/// `[ekf]`: the paper's EKF study settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EkfSettings {
+    pub sample_period: f64,
+    pub p0: DMatrix<f64>,
+    /// `x̂0 = x_hat0_scale · x0` (paper: 1.25).
+    pub x_hat0_scale: f64,
+    /// Spectral density `q` of white process noise, `Qc = q·I` (0: none).
+    pub process_noise: f64,
+}
+
+/// How downstream processes wait for their input: `runtime.wait` in a scenario file, `--wait` on
+/// the command lines (one spelling for both: `event`, `spin`, `hybrid`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum WaitStrategy {
+    /// Block on an event listener; the publisher notifies after each sample.
+    Event,
+    /// Busy polling.
+    Spin,
+    /// Time-triggered (the default): sleep until just before the input is due, then poll.
+    Hybrid,
+}
+
+impl WaitStrategy {
+    pub fn parse(s: &str) -> Option<Self> {
+        s.parse().ok()
+    }
+    /// The name as written in files and on command lines.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Event => "event",
+            Self::Spin => "spin",
+            Self::Hybrid => "hybrid",
+        }
+    }
+}
+
+/// The same names as files and command lines take (through [`clap::ValueEnum`]).
+impl std::str::FromStr for WaitStrategy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        <Self as clap::ValueEnum>::from_str(s, false)
+    }
+}
+
+impl fmt::Display for WaitStrategy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// `[runtime]`: the real-time loop.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RuntimeSettings {
+    pub rate_hz: f64,
+    pub duration_s: f64,
+    /// An input older than this many periods is stale.
+    pub stale_after: u32,
+    pub wait: WaitStrategy,
+}
+
+/// Highest loop rate accepted: beyond it a tick is shorter than one cross-process hop here.
+pub const MAX_RATE_HZ: f64 = 100_000.0;
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scenario {
+    pub name: String,
+    pub system: LinearSystem,
+    pub measurement: MeasurementSpec,
+    pub noise_std: Vec<f64>,
+    pub gains: GainsTable,
+    pub cost: CostSettings,
+    pub optimiser: OptimiserSettings,
+    pub ekf: EkfSettings,
+    pub runtime: RuntimeSettings,
+}
+
+impl Scenario {
+    /// Parses and validates a scenario. `source_name` (a path or a built-in name) prefixes
+    /// syntax errors.
+    pub fn from_toml(text: &str, source_name: &str) -> Result<Self, ScenarioError> {
+        let raw: raw::RawScenario = toml::from_str(text).map_err(|e| ScenarioError::Parse {
+            source_name: source_name.to_string(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        validate::scenario(raw)
+    }
+
+    /// A built-in name or a path to a TOML file.
+    pub fn load(name_or_path: &str) -> Result<Self, ScenarioError> {
+        if let Some((name, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
+            return Self::from_toml(text, name);
+        }
+        let path = Path::new(name_or_path);
+        if !path.exists() {
+            return Err(ScenarioError::Unknown(name_or_path.to_string()));
+        }
+        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
+            path: name_or_path.to_string(),
+            message: e.to_string(),
+        })?;
+        Self::from_toml(&text, name_or_path)
+    }
+
+    pub fn n(&self) -> usize {
+        self.system.n()
+    }
+    pub fn p(&self) -> usize {
+        self.system.p()
+    }
+    pub fn m(&self) -> usize {
+        self.noise_std.len()
+    }
+
+    /// Runs `v` with this scenario's sizes fixed at compile time.
+    pub fn with_dims<V: WithDims>(&self, v: V) -> Result<V::Output, ScenarioError> {
+        dispatch(self, v)
+    }
+}
+
+/// Checks a loop rate (`field` names it in the error): finite, > 0 and at most [`MAX_RATE_HZ`].
+pub fn validate_rate(field: &str, rate_hz: f64) -> Result<(), ScenarioError> {
+    if rate_hz.is_finite() && rate_hz > 0.0 && rate_hz <= MAX_RATE_HZ {
+        Ok(())
+    } else {
+        Err(ScenarioError::field(
+            field,
+            format!("must be in (0, {MAX_RATE_HZ}] Hz, got {rate_hz}"),
+        ))
+    }
+}
+
+/// The scenario at compile-time sizes: what every generic algorithm receives.
+#[derive(Debug, Clone)]
+pub struct SizedScenario<const N: usize, const NU: usize, const M: usize> {
+    pub name: String,
+    pub lqr: Lqr<N, NU>,
+    pub model: Model<N, M>,
+    pub noise_std: SVector<f64, M>,
+    pub gains: Gains<NU>,
+    pub x0: SVector<f64, N>,
+    pub cost: CostSettings,
+    pub optimiser: OptimiserSettings,
+    pub ekf: EkfSettings,
+    pub p0: SMatrix<f64, N, N>,
+    pub runtime: RuntimeSettings,
+}
+
+impl<const N: usize, const NU: usize, const M: usize> SizedScenario<N, NU, M> {
+    /// # Panics
+    /// If the scenario's sizes are not `(N, NU, M)` (a dispatch bug).
+    pub fn new(sc: &Scenario) -> Result<Self, ScenarioError> {
+        assert_eq!(
+            (sc.n(), sc.p(), sc.m()),
+            (N, NU, M),
+            "SizedScenario::new: dimension dispatch mismatch"
+        );
+        let model = match &sc.measurement {
+            MeasurementSpec::Ratio { num, den } => Model::Ratio(Ratio {
+                num: std::array::from_fn(|j| num[j]),
+                den: std::array::from_fn(|j| den[j]),
+            }),
+            MeasurementSpec::Bearing { beacons, dim } => Model::Bearing(Bearing(Beacons {
+                at: std::array::from_fn(|j| beacons[j]),
+                dim: *dim,
+            })),
+            MeasurementSpec::Range { beacons, dim } => Model::Range(Range(Beacons {
+                at: std::array::from_fn(|j| beacons[j]),
+                dim: *dim,
+            })),
+            MeasurementSpec::Linear { c } => Model::Linear(Linear {
+                c: c.fixed_view::<M, N>(0, 0).into_owned(),
+            }),
+        };
+        Ok(Self {
+            name: sc.name.clone(),
+            lqr: Lqr::new(&sc.system)?,
+            model,
+            noise_std: SVector::from_column_slice(&sc.noise_std),
+            gains: Gains::from_table(&sc.gains)?,
+            x0: SVector::from_column_slice(&sc.cost.x0),
+            cost: sc.cost.clone(),
+            optimiser: sc.optimiser.clone(),
+            ekf: sc.ekf.clone(),
+            p0: sc.ekf.p0.fixed_view::<N, N>(0, 0).into_owned(),
+            runtime: sc.runtime.clone(),
+        })
+    }
+
+    /// The optimiser's start as a validated gain set.
+    pub fn start_gains(&self) -> Gains<NU> {
+        Gains::from_table(&self.optimiser.start).expect("validated at load")
+    }
+}
+
+/// Generic code run at a scenario's compile-time sizes (see [`Scenario::with_dims`]).
+pub trait WithDims {
+    type Output;
+    fn run<const N: usize, const NU: usize, const M: usize>(
+        self,
+        s: &SizedScenario<N, NU, M>,
+    ) -> Self::Output;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wait_strategy_names_round_trip() {
+        for w in [
+            WaitStrategy::Event,
+            WaitStrategy::Spin,
+            WaitStrategy::Hybrid,
+        ] {
+            assert_eq!(w.as_str().parse::<WaitStrategy>(), Ok(w));
+            assert_eq!(w.to_string(), w.as_str());
+            let v = <WaitStrategy as clap::ValueEnum>::to_possible_value(&w).unwrap();
+            assert_eq!(v.get_name(), w.as_str());
+            let toml = format!("w = \"{w}\"");
+            #[derive(Deserialize)]
+            struct T {
+                w: WaitStrategy,
+            }
+            assert_eq!(toml::from_str::<T>(&toml).unwrap().w, w);
+        }
+        assert!("nap".parse::<WaitStrategy>().is_err());
+    }
+
+    /// A loadable scenario of `n` states, `p` inputs and `m` linear outputs.
+    fn toml_of_size(n: usize, p: usize, m: usize) -> String {
+        let mat = |r: usize, c: usize, d: f64| {
+            let rows: Vec<String> = (0..r)
+                .map(|i| {
+                    let row: Vec<String> = (0..c)
+                        .map(|j| format!("{:?}", if i == j { d } else { 0.0 }))
+                        .collect();
+                    format!("[{}]", row.join(", "))
+                })
+                .collect();
+            format!("[{}]", rows.join(", "))
+        };
+        let ones = |k: usize, v: &str| vec![v; k].join(", ");
+        format!(
+            "name = \"size\"\n[system]\na = {}\nb = {}\nq = {}\nr = {}\n\
+             [measurement]\nkind = \"linear\"\nc = {}\nnoise_std = [{}]\n\
+             [gains]\nk1 = [{z}]\nk2 = [{z}]\nk3 = [{z}]\nk4 = [{z}]\n\
+             [cost]\nx0 = [{}]\neps = 0.01\ntf = 1.0\nalpha = 1.0\nw = 1.0\n",
+            mat(n, n, -1.0),
+            mat(n, p, 1.0),
+            mat(n, n, 1.0),
+            mat(p, p, 1.0),
+            mat(m, n, 1.0),
+            ones(m, "0.1"),
+            ones(n, "1.0"),
+            z = ones(p, "0.0"),
+        )
+    }
+
+    struct Sizes;
+    impl WithDims for Sizes {
+        type Output = (usize, usize, usize);
+        fn run<const N: usize, const NU: usize, const M: usize>(
+            self,
+            _: &SizedScenario<N, NU, M>,
+        ) -> Self::Output {
+            (N, NU, M)
+        }
+    }
+
+    #[test]
+    fn every_supported_size_loads_and_dispatches_at_its_size() {
+        for (n, p, m) in SUPPORTED_DIMS {
+            let sc = Scenario::from_toml(&toml_of_size(n, p, m), "size").unwrap();
+            assert_eq!(sc.with_dims(Sizes).unwrap(), (n, p, m));
+        }
+        let e = Scenario::from_toml(&toml_of_size(5, 1, 1), "size").unwrap_err();
+        assert!(e.to_string().starts_with("system: "), "{e}");
+    }
+}

@@ -1,0 +1,123 @@
+//! The file as written: serde reads it strictly (unknown fields are errors, per table and per
+//! measurement kind). Shapes and values are checked afterwards, in [`super::validate`].
+
+use serde::{Deserialize, Deserializer};
+
+use super::WaitStrategy;
+use crate::gains::GainsTable;
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawScenario {
+    pub name: String,
+    pub system: RawSystem,
+    pub measurement: RawMeasurement,
+    pub gains: GainsTable,
+    pub cost: RawCost,
+    #[serde(default)]
+    pub optimiser: RawOptimiser,
+    #[serde(default)]
+    pub ekf: RawEkf,
+    #[serde(default)]
+    pub runtime: RawRuntime,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawSystem {
+    pub a: Vec<Vec<f64>>,
+    pub b: Vec<Vec<f64>>,
+    pub q: Vec<Vec<f64>>,
+    pub r: Vec<Vec<f64>>,
+}
+
+/// `[measurement]`, tagged by `kind`: each kind takes its own parameters and no others.
+#[derive(Debug, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase", deny_unknown_fields)]
+pub(super) enum RawMeasurement {
+    Ratio {
+        num: Vec<usize>,
+        den: Vec<usize>,
+        noise_std: Vec<f64>,
+    },
+    Bearing {
+        beacons: Vec<Vec<f64>>,
+        noise_std: Vec<f64>,
+    },
+    Range {
+        beacons: Vec<Vec<f64>>,
+        noise_std: Vec<f64>,
+    },
+    Linear {
+        c: Vec<Vec<f64>>,
+        noise_std: Vec<f64>,
+    },
+    /// Any other `kind`: refused in validation, where the message can name `measurement.kind`
+    /// (serde's own "unknown variant" error would point at the line but not name the key).
+    #[serde(other)]
+    Unknown,
+}
+
+impl RawMeasurement {
+    /// `noise_std` of a known kind (empty for [`Self::Unknown`], which validation refuses).
+    pub fn into_noise_std(self) -> Vec<f64> {
+        match self {
+            Self::Ratio { noise_std, .. }
+            | Self::Bearing { noise_std, .. }
+            | Self::Range { noise_std, .. }
+            | Self::Linear { noise_std, .. } => noise_std,
+            Self::Unknown => Vec::new(),
+        }
+    }
+}
+
+/// The kinds [`RawMeasurement`] accepts, for messages.
+pub(super) const MEASUREMENT_KINDS: &str = "ratio, bearing, range or linear";
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawCost {
+    pub x0: Vec<f64>,
+    pub eps: f64,
+    pub tf: f64,
+    pub alpha: f64,
+    pub w: f64,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawOptimiser {
+    pub k1_bounds: Option<[f64; 2]>,
+    pub k2_bounds: Option<[f64; 2]>,
+    pub k3_bounds: Option<[f64; 2]>,
+    pub k4_bounds: Option<[f64; 2]>,
+    pub start: Option<GainsTable>,
+    pub restarts: Option<usize>,
+    pub max_iterations: Option<usize>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawEkf {
+    pub sample_period: Option<f64>,
+    pub p0: Option<Vec<Vec<f64>>>,
+    pub x_hat0_scale: Option<f64>,
+    pub process_noise: Option<f64>,
+}
+
+#[derive(Debug, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawRuntime {
+    pub rate_hz: Option<f64>,
+    pub duration_s: Option<f64>,
+    pub stale_after: Option<u32>,
+    #[serde(default, deserialize_with = "runtime_wait")]
+    pub wait: Option<WaitStrategy>,
+}
+
+/// `runtime.wait` with its key in the message: toml points at the bad value but prints no key.
+fn runtime_wait<'de, D: Deserializer<'de>>(d: D) -> Result<Option<WaitStrategy>, D::Error> {
+    Option::<WaitStrategy>::deserialize(d).map_err(|e| {
+        serde::de::Error::custom(format_args!("runtime.wait: {}", e.to_string().trim_end()))
+    })
+}

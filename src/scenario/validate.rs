@@ -1,0 +1,435 @@
+//! Checks of every shape and value of a scenario as read, one function per table, each naming
+//! the field at fault. The checks run in file order, so the first error reported is the first
+//! fault in the file.
+
+use std::f64::consts::FRAC_PI_2;
+
+use nalgebra::DMatrix;
+
+use super::raw::{
+    MEASUREMENT_KINDS, RawCost, RawEkf, RawMeasurement, RawOptimiser, RawRuntime, RawScenario,
+    RawSystem,
+};
+use super::{
+    CostSettings, EkfSettings, MeasurementSpec, OptimiserSettings, RuntimeSettings, SUPPORTED_DIMS,
+    Scenario, ScenarioError, WaitStrategy, check_gains_at, validate_rate,
+};
+use crate::gains::{GAIN_NAMES, GainError, GainsTable};
+use crate::system::LinearSystem;
+
+pub(super) fn scenario(raw: RawScenario) -> Result<Scenario, ScenarioError> {
+    let system = system(&raw.system)?;
+    let (n, p) = (system.n(), system.p());
+    let (measurement, noise_std) = measurement(raw.measurement, n)?;
+    supported(n, p, noise_std.len())?;
+    gains(&raw.gains, p)?;
+    let sc = Scenario {
+        name: raw.name,
+        measurement,
+        noise_std,
+        gains: raw.gains,
+        cost: cost(&raw.cost, n)?,
+        optimiser: optimiser(&raw.optimiser, p)?,
+        ekf: ekf(&raw.ekf, n)?,
+        runtime: runtime(&raw.runtime)?,
+        system,
+    };
+    // Solving eq. `CARE` here makes a non-stabilisable system or an indefinite Q/R a load error.
+    sc.system.solve_care()?;
+    Ok(sc)
+}
+
+/// `[system]`: `a` is n×n with n ≥ 1, `b` n×p with p ≥ 1, `q` n×n, `r` p×p.
+fn system(s: &RawSystem) -> Result<LinearSystem, ScenarioError> {
+    let n = s.a.len();
+    if n == 0 {
+        return Err(ScenarioError::field(
+            "system.a",
+            "must have at least one row",
+        ));
+    }
+    let a = matrix("system.a", &s.a, (n, n))?;
+    let p = s.b.first().map_or(0, Vec::len);
+    if p == 0 {
+        return Err(ScenarioError::field(
+            "system.b",
+            format!("expected an {n}xp matrix with p >= 1 inputs"),
+        ));
+    }
+    let b = matrix("system.b", &s.b, (n, p))?;
+    let q = matrix("system.q", &s.q, (n, n))?;
+    let r = matrix("system.r", &s.r, (p, p))?;
+    Ok(LinearSystem { a, b, q, r })
+}
+
+/// `[measurement]` for `n` states: the model and `noise_std`, whose length is the output count.
+fn measurement(
+    raw: RawMeasurement,
+    n: usize,
+) -> Result<(MeasurementSpec, Vec<f64>), ScenarioError> {
+    use RawMeasurement as R;
+    let spec = match &raw {
+        R::Ratio {
+            num,
+            den,
+            noise_std,
+        } => ratio(num, den, outputs(noise_std)?, n)?,
+        R::Bearing {
+            beacons: b,
+            noise_std,
+        } => {
+            let (beacons, dim) = beacons(b, outputs(noise_std)?, n)?;
+            if n < 2 {
+                return Err(ScenarioError::field(
+                    "measurement.kind",
+                    "bearing needs a planar position x[0..2]: at least 2 states",
+                ));
+            }
+            MeasurementSpec::Bearing { beacons, dim }
+        }
+        R::Range {
+            beacons: b,
+            noise_std,
+        } => {
+            let (beacons, dim) = beacons(b, outputs(noise_std)?, n)?;
+            MeasurementSpec::Range { beacons, dim }
+        }
+        R::Linear { c, noise_std } => MeasurementSpec::Linear {
+            c: matrix("measurement.c", c, (outputs(noise_std)?, n))?,
+        },
+        R::Unknown => {
+            return Err(ScenarioError::field(
+                "measurement.kind",
+                format!("unknown kind: expected {MEASUREMENT_KINDS}"),
+            ));
+        }
+    };
+    Ok((spec, raw.into_noise_std()))
+}
+
+/// `measurement.noise_std`: one finite standard deviation > 0 per output; the output count.
+fn outputs(noise_std: &[f64]) -> Result<usize, ScenarioError> {
+    if noise_std.is_empty() {
+        return Err(ScenarioError::field(
+            "measurement.noise_std",
+            "needs one value per output (at least one)",
+        ));
+    }
+    for (j, v) in noise_std.iter().enumerate() {
+        finite_positive(&format!("measurement.noise_std[{j}]"), *v)?;
+    }
+    Ok(noise_std.len())
+}
+
+/// `kind = "ratio"`: `y_j = x[num_j] / x[den_j]`, `m` outputs of `n` states.
+fn ratio(
+    num: &[usize],
+    den: &[usize],
+    m: usize,
+    n: usize,
+) -> Result<MeasurementSpec, ScenarioError> {
+    for (field, idx) in [("measurement.num", num), ("measurement.den", den)] {
+        if idx.len() != m {
+            return Err(ScenarioError::field(
+                field,
+                format!(
+                    "expected {m} indices (one per output, as measurement.noise_std), got {}",
+                    idx.len()
+                ),
+            ));
+        }
+        if let Some((j, i)) = idx.iter().enumerate().find(|(_, i)| **i >= n) {
+            return Err(ScenarioError::field(
+                format!("{field}[{j}]"),
+                format!("state index {i} out of range: the system has {n} states (0-based)"),
+            ));
+        }
+    }
+    if let Some(j) = (0..m).find(|&j| num[j] == den[j]) {
+        return Err(ScenarioError::field(
+            format!("measurement.num[{j}]"),
+            "equals measurement.den: x/x is constant",
+        ));
+    }
+    Ok(MeasurementSpec::Ratio {
+        num: num.to_vec(),
+        den: den.to_vec(),
+    })
+}
+
+/// `measurement.beacons` of kinds bearing and range: one 2-D or 3-D position per output.
+fn beacons(rows: &[Vec<f64>], m: usize, n: usize) -> Result<(Vec<[f64; 3]>, usize), ScenarioError> {
+    let field = "measurement.beacons";
+    if rows.is_empty() {
+        return Err(ScenarioError::field(field, "needs at least one beacon"));
+    }
+    let dim = rows[0].len();
+    if !(dim == 2 || dim == 3) || rows.iter().any(|r| r.len() != dim) {
+        return Err(ScenarioError::field(
+            field,
+            "every beacon must be [x, y] or every beacon [x, y, z]",
+        ));
+    }
+    if dim > n {
+        return Err(ScenarioError::field(
+            field,
+            format!("{dim}-D beacons need at least {dim} states, the system has {n}"),
+        ));
+    }
+    if rows.len() != m {
+        return Err(ScenarioError::field(
+            field,
+            format!(
+                "{} beacons but measurement.noise_std has {m} outputs: one output per beacon",
+                rows.len()
+            ),
+        ));
+    }
+    let mut out = Vec::with_capacity(m);
+    for (j, r) in rows.iter().enumerate() {
+        let mut b = [0.0; 3];
+        for (d, v) in r.iter().enumerate() {
+            if !v.is_finite() {
+                return Err(ScenarioError::field(
+                    format!("{field}[{j}][{d}]"),
+                    format!("{v} is not finite"),
+                ));
+            }
+            b[d] = *v;
+        }
+        out.push(b);
+    }
+    Ok((out, dim))
+}
+
+/// `(n, p, m)` must be one of [`SUPPORTED_DIMS`].
+fn supported(n: usize, p: usize, m: usize) -> Result<(), ScenarioError> {
+    if SUPPORTED_DIMS.contains(&(n, p, m)) {
+        return Ok(());
+    }
+    Err(ScenarioError::field(
+        "system",
+        format!(
+            "n = {n} states, p = {p} inputs, m = {m} outputs is not a size obsloop is built for; supported (n, p, m): {SUPPORTED_DIMS:?}"
+        ),
+    ))
+}
+
+/// `[gains]` (and `optimiser.start`): one value of each gain per input, each in its range.
+fn gains(t: &GainsTable, p: usize) -> Result<(), ScenarioError> {
+    let lists = [&t.k1, &t.k2, &t.k3, &t.k4];
+    for (j, l) in lists.iter().enumerate() {
+        if l.len() != p {
+            return Err(GainError::Length {
+                name: GAIN_NAMES[j],
+                expected: p,
+                got: l.len(),
+            }
+            .into());
+        }
+    }
+    // Validate through the one real validator, at whatever size `p` is.
+    check_gains_at(t, p)?;
+    Ok(())
+}
+
+/// `[cost]`: `x0` has `n` values, not all zero; `eps`, `tf` > 0; `alpha`, `w` ≥ 0.
+fn cost(c: &RawCost, n: usize) -> Result<CostSettings, ScenarioError> {
+    list("cost.x0", &c.x0, n)?;
+    let cost = CostSettings {
+        x0: c.x0.clone(),
+        eps: finite_positive("cost.eps", c.eps)?,
+        tf: finite_positive("cost.tf", c.tf)?,
+        alpha: finite_nonneg("cost.alpha", c.alpha)?,
+        w: finite_nonneg("cost.w", c.w)?,
+    };
+    if c.x0.iter().all(|v| *v == 0.0) {
+        return Err(ScenarioError::field(
+            "cost.x0",
+            "must not be the origin: the Gramian and the cost are trivial there",
+        ));
+    }
+    Ok(cost)
+}
+
+/// `[optimiser]` for `p` inputs: bounds inside each gain's valid range, a valid start.
+fn optimiser(o: &RawOptimiser, p: usize) -> Result<OptimiserSettings, ScenarioError> {
+    let mut bounds = [[0.0, 1.0], [0.5, 20.0], [-5.0, 5.0], [0.0, FRAC_PI_2]];
+    let given = [o.k1_bounds, o.k2_bounds, o.k3_bounds, o.k4_bounds];
+    let legal = [
+        [0.0, f64::INFINITY],
+        [0.0, f64::INFINITY],
+        [f64::NEG_INFINITY, f64::INFINITY],
+        [0.0, FRAC_PI_2],
+    ];
+    for j in 0..4 {
+        let Some([lo, hi]) = given[j] else { continue };
+        let field = format!("optimiser.{}_bounds", GAIN_NAMES[j]);
+        if !(lo.is_finite() && hi.is_finite() && lo <= hi) {
+            return Err(ScenarioError::field(
+                field,
+                format!("expected [lo, hi] with finite lo <= hi, got [{lo}, {hi}]"),
+            ));
+        }
+        let [min, max] = legal[j];
+        if lo < min || hi > max {
+            return Err(ScenarioError::field(
+                field,
+                format!(
+                    "[{lo}, {hi}] leaves the valid range [{min}, {max}] of {}",
+                    GAIN_NAMES[j]
+                ),
+            ));
+        }
+        bounds[j] = [lo, hi];
+    }
+    let start = match &o.start {
+        Some(t) => {
+            gains(t, p).map_err(|e| match e {
+                ScenarioError::Field { field, message } => ScenarioError::field(
+                    field.replacen("gains", "optimiser.start", 1),
+                    message.replacen("gains", "optimiser.start", 1),
+                ),
+                other => other,
+            })?;
+            t.clone()
+        }
+        None => default_start(p),
+    };
+    Ok(OptimiserSettings {
+        bounds,
+        start,
+        restarts: o.restarts.unwrap_or(3),
+        max_iterations: o.max_iterations.unwrap_or(100),
+    })
+}
+
+/// A start for the optimiser that breaks the symmetry between inputs (identical gains on every
+/// input keep `holonomic` on the unobservable ray through `x0`).
+fn default_start(p: usize) -> GainsTable {
+    GainsTable {
+        k1: (0..p).map(|i| 0.5 / (1.0 + 4.0 * i as f64)).collect(),
+        k2: vec![1.0; p],
+        k3: vec![1.0; p],
+        k4: vec![0.5; p],
+    }
+}
+
+/// `[ekf]` for `n` states: `p0` symmetric positive definite, the rest finite (and signed right).
+fn ekf(e: &RawEkf, n: usize) -> Result<EkfSettings, ScenarioError> {
+    let p0 = match &e.p0 {
+        Some(rows) => matrix("ekf.p0", rows, (n, n))?,
+        None => DMatrix::identity(n, n),
+    };
+    if p0.clone().cholesky().is_none()
+        || (&p0 - p0.transpose()).abs().max() > 1e-12 * p0.abs().max()
+    {
+        return Err(ScenarioError::field(
+            "ekf.p0",
+            "must be symmetric positive definite",
+        ));
+    }
+    let sample_period = finite_positive("ekf.sample_period", e.sample_period.unwrap_or(0.05))?;
+    let x_hat0_scale = e.x_hat0_scale.unwrap_or(1.25);
+    if !x_hat0_scale.is_finite() {
+        return Err(ScenarioError::field(
+            "ekf.x_hat0_scale",
+            format!("{x_hat0_scale} is not finite"),
+        ));
+    }
+    Ok(EkfSettings {
+        sample_period,
+        p0,
+        x_hat0_scale,
+        process_noise: finite_nonneg("ekf.process_noise", e.process_noise.unwrap_or(0.0))?,
+    })
+}
+
+/// `[runtime]`: a rate the loop can keep, a positive duration, `stale_after` ≥ 1.
+fn runtime(rt: &RawRuntime) -> Result<RuntimeSettings, ScenarioError> {
+    let rate_hz = rt.rate_hz.unwrap_or(1000.0);
+    validate_rate("runtime.rate_hz", rate_hz)?;
+    let stale_after = rt.stale_after.unwrap_or(3);
+    if stale_after == 0 {
+        return Err(ScenarioError::field(
+            "runtime.stale_after",
+            "must be at least 1 period",
+        ));
+    }
+    Ok(RuntimeSettings {
+        rate_hz,
+        duration_s: finite_positive("runtime.duration_s", rt.duration_s.unwrap_or(10.0))?,
+        stale_after,
+        wait: rt.wait.unwrap_or(WaitStrategy::Hybrid),
+    })
+}
+
+// ---------------------------------------------------------------------------------------------
+// Field checks shared by the tables.
+
+fn matrix(
+    field: &str,
+    rows: &[Vec<f64>],
+    shape: (usize, usize),
+) -> Result<DMatrix<f64>, ScenarioError> {
+    let (nr, nc) = shape;
+    let got: Vec<usize> = rows.iter().map(Vec::len).collect();
+    if rows.len() != nr || got.iter().any(|&c| c != nc) {
+        return Err(ScenarioError::field(
+            field,
+            format!(
+                "expected a {nr}x{nc} matrix (a list of {nr} rows of {nc} numbers), got {} rows of lengths {got:?}",
+                rows.len()
+            ),
+        ));
+    }
+    for (i, row) in rows.iter().enumerate() {
+        for (j, v) in row.iter().enumerate() {
+            if !v.is_finite() {
+                return Err(ScenarioError::field(
+                    format!("{field}[{i}][{j}]"),
+                    format!("{v} is not finite"),
+                ));
+            }
+        }
+    }
+    Ok(DMatrix::from_fn(nr, nc, |i, j| rows[i][j]))
+}
+
+fn finite_positive(field: &str, v: f64) -> Result<f64, ScenarioError> {
+    if v.is_finite() && v > 0.0 {
+        Ok(v)
+    } else {
+        Err(ScenarioError::field(
+            field,
+            format!("must be a finite number > 0, got {v}"),
+        ))
+    }
+}
+
+fn finite_nonneg(field: &str, v: f64) -> Result<f64, ScenarioError> {
+    if v.is_finite() && v >= 0.0 {
+        Ok(v)
+    } else {
+        Err(ScenarioError::field(
+            field,
+            format!("must be a finite number >= 0, got {v}"),
+        ))
+    }
+}
+
+fn list(field: &str, v: &[f64], len: usize) -> Result<(), ScenarioError> {
+    if v.len() != len {
+        return Err(ScenarioError::field(
+            field,
+            format!("expected {len} values, got {}", v.len()),
+        ));
+    }
+    if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+        return Err(ScenarioError::field(
+            format!("{field}[{i}]"),
+            format!("{x} is not finite"),
+        ));
+    }
+    Ok(())
+}
