@@ -386,7 +386,7 @@ fn check(which: Which, wait: &str) {
         run_id,
         rate_hz: Some(1000.0),
         duration: Some(2.0),
-        wait: Some(wait.into()),
+        wait: Some(wait.parse().unwrap()),
         out: Some(out),
         pin: false,
         rt: false,

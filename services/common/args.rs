@@ -52,8 +52,8 @@ pub struct ServiceArgs {
     #[arg(long)]
     pub duration: Option<f64>,
     /// event, spin or hybrid (default `runtime.wait`).
-    #[arg(long)]
-    pub wait: Option<String>,
+    #[arg(long, value_enum)]
+    pub wait: Option<WaitStrategy>,
     /// Where telemetry goes (default `runs/<run-id>`).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -97,14 +97,7 @@ impl Settings {
                 "--duration: must be a finite number of seconds > 0, got {duration_s}"
             )));
         }
-        let wait = match &args.wait {
-            None => scenario.runtime.wait,
-            Some(w) => WaitStrategy::parse(w).ok_or_else(|| {
-                ServiceError::Input(format!(
-                    "--wait: unknown strategy `{w}`: expected event, spin or hybrid"
-                ))
-            })?,
-        };
+        let wait = args.wait.unwrap_or(scenario.runtime.wait);
         let period_ns = (1e9 / rate_hz).round() as u64;
         let ticks = (duration_s * rate_hz).round().max(1.0) as u64;
         let out = args

@@ -183,9 +183,6 @@ pub enum WaitStrategy {
 }
 
 impl WaitStrategy {
-    pub fn parse(s: &str) -> Option<Self> {
-        s.parse().ok()
-    }
     /// The name as written in files and on command lines.
     pub fn as_str(self) -> &'static str {
         match self {

@@ -31,8 +31,8 @@ pub struct Args {
     #[arg(long)]
     pub rate_hz: Option<f64>,
     /// How downstream stages wait: hybrid (time-triggered, default), event or spin.
-    #[arg(long)]
-    pub wait: Option<String>,
+    #[arg(long, value_enum)]
+    pub wait: Option<WaitStrategy>,
     /// Names every iceoryx2 service and shared-memory file of the run (default: pid + time).
     #[arg(long)]
     pub run_id: Option<String>,
@@ -123,14 +123,7 @@ impl Plan {
                 "--gain-delay: must be a finite number of seconds >= 0, got {d}"
             )));
         }
-        let wait = match &a.wait {
-            None => sc.runtime.wait,
-            Some(w) => WaitStrategy::parse(w).ok_or_else(|| {
-                CliError::Input(format!(
-                    "--wait: unknown strategy `{w}`: expected event, spin or hybrid"
-                ))
-            })?,
-        };
+        let wait = a.wait.unwrap_or(sc.runtime.wait);
         let run_id = a.run_id.clone().unwrap_or_else(|| {
             let ms = SystemTime::now()
                 .duration_since(SystemTime::UNIX_EPOCH)
