@@ -194,6 +194,8 @@ pub struct SimSummary {
     /// `uᵀRu` summed exactly (`u` is held over each period).
     pub j: f64,
     pub skipped_updates: u64,
+    /// Predict-only EKF steps through dropped measurements (`SimOptions::dropped`).
+    pub gap_predictions: u64,
     pub invalid_readings: u64,
     /// Mean NIS over the updates that were applied (≈ m for a consistent filter).
     pub mean_nis: f64,
@@ -322,6 +324,7 @@ pub fn simulate<const N: usize, const NU: usize, const M: usize>(
             state_final: Vec::new(),
             j: 0.0,
             skipped_updates: 0,
+            gap_predictions: 0,
             invalid_readings: 0,
             mean_nis: 0.0,
         },
@@ -380,6 +383,7 @@ pub fn simulate<const N: usize, const NU: usize, const M: usize>(
     sm.state_final = run.x[samples - 1].clone();
     sm.j = j;
     sm.skipped_updates = lp.stages.ekf.skipped_count();
+    sm.gap_predictions = lp.stages.ekf.gap_predictions();
     sm.invalid_readings = lp.stages.sensor.invalid_count();
     sm.mean_nis = if applied.is_empty() {
         0.0

@@ -180,3 +180,51 @@ fn csv_has_one_row_per_sample() {
     assert_eq!(lines.count(), r.t.len());
     assert_eq!(r.t.len(), 201);
 }
+
+/// A measurement lost before the EKF (as a lost sample in the runtime): the filter and the
+/// controller skip that tick, the plant holds the previous control, and at the next sample the
+/// EKF predicts twice (through the gap, then to the sample) before its update. Checked against
+/// a filter stepped by hand with `predict` and `update`, bit for bit.
+#[test]
+fn a_dropped_measurement_is_predicted_through() {
+    let f = holonomic();
+    let g = Gains::new(HOLONOMIC_HAND_TUNED).unwrap();
+    let k = 40;
+    let opts = SimOptions {
+        seed: 5,
+        use_estimate: true,
+        dropped: vec![k],
+        ..SimOptions::default()
+    };
+    let run = simulate(&f, g, &opts).unwrap();
+    assert_eq!(run.summary.gap_predictions, 1);
+    assert_eq!(
+        run.x_hat[k as usize],
+        run.x_hat[k as usize - 1],
+        "no estimate at the lost tick"
+    );
+    assert_eq!(
+        run.u[k as usize],
+        run.u[k as usize - 1],
+        "the control is held"
+    );
+
+    // By hand: the same stages, the EKF stepped directly.
+    let mut lp = Loop::new(Stages::new(&f, g, f.x0, opts.seed), true);
+    for _ in 0..k {
+        lp.tick();
+    }
+    let mut ekf = lp.stages.ekf.clone();
+    let u = lp.u;
+    lp.tick_dropping();
+    lp.tick();
+    ekf.predict(&u);
+    ekf.predict(&u);
+    ekf.update(&lp.reading.y, lp.reading.valid);
+    assert_eq!(ekf.x_hat(), &lp.estimate.x_hat);
+    assert_eq!(
+        lp.estimate.x_hat.as_slice(),
+        run.x_hat[k as usize + 1].as_slice()
+    );
+    assert_eq!(lp.stages.ekf.gap_predictions(), 1);
+}

@@ -4,7 +4,7 @@
 //! `Publisher::loan_uninit` wraps the loaned chunk's bookkeeping in a fresh one
 //! (`SampleMutUninit::new` → `ChunkMutSharedState::new`): one `malloc` and one `free` per
 //! message, on every hop of the control loop. Upstream tracks this as eclipse-iceoryx/iceoryx2
-//! issue #101 ("Introduce Rc with custom allocator"). Until that lands, [`ObsIpc`] is
+//! issue #101 ("Introduce Rc with custom allocator"). Until that lands, [`Ipc`] is
 //! `ipc::Service` with the `Rc` swapped for [`PoolRc`], whose blocks come from a per-thread free
 //! list: after the first few loans have filled it, a loan pops a block and the sample's last
 //! drop pushes it back.
@@ -283,9 +283,9 @@ impl<T: Send + Debug + Abandonable> ArcSyncPolicy<T> for PoolRc<T> {
 /// `iceoryx2::service::ipc::Service` (0.10.0, `src/service/ipc.rs`) with [`PoolRc`] as the
 /// thread-safety policy; every other building block is copied verbatim so the two interoperate.
 #[derive(Debug, Clone)]
-pub struct ObsIpc {}
+pub struct Ipc {}
 
-impl iceoryx2::service::Service for ObsIpc {
+impl iceoryx2::service::Service for Ipc {
     type StaticStorage = static_storage::recommended::Ipc;
     type ConfigSerializer = serialize::recommended::Recommended;
     type PersistentDynamicStorage<T: Debug + Send + Sync + ZeroCopySend + 'static> =
@@ -307,10 +307,7 @@ impl iceoryx2::service::Service for ObsIpc {
     type UniqueId = iceoryx2::unique_id_generator::unique_system_id::UniqueSystemId;
 }
 
-impl ServiceInternal<ObsIpc> for ObsIpc {}
-
-/// The service type the loop's processes use.
-pub type Ipc = ObsIpc;
+impl ServiceInternal<Ipc> for Ipc {}
 
 #[cfg(test)]
 mod tests {
