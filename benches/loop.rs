@@ -7,6 +7,11 @@
 //!   processes chained over Unix datagram sockets with blocking reads, the plant paced the same
 //!   way.
 //!
+//! Before them, when `cyclictest` (Debian `rt-tests`) is installed, it runs at each rate with the
+//! plant's period, priority and core for the same duration: the host's own wake-up floor, printed
+//! beside each pipeline's plant wake-up lateness and deadline-miss rate, so what the host costs
+//! can be told from what obsloop adds.
+//!
 //! `cargo bench --bench loop -- [--duration S] [--rates 1000,10000] [--waits hybrid,event,spin]`
 //! (default 10 s per run; the deadline-miss target is stated over 60 s). Prints a table and
 //! writes `runs/bench-loop-<time>.json`. The same executable is re-run as the baselines' peer
@@ -67,6 +72,14 @@ fn main() {
         .collect();
     let tag = format!("{}-{}", std::process::id(), now_ns() % 1_000_000_000);
 
+    // The host's own floor first, at each rate: what any timer-woken process gets here.
+    let floors: Vec<(f64, Option<Floor>)> = rates
+        .iter()
+        .map(|&rate| {
+            eprintln!("loop bench: cyclictest at {rate} Hz for {duration} s (host floor)");
+            (rate, cyclictest(rate, duration))
+        })
+        .collect();
     eprintln!("loop bench: raw iceoryx2 hop ({HOP_ROUND_TRIPS} round trips)");
     let hop = raw_hop(&format!("bench-hop-{tag}"));
     let mut uds = Vec::new();
@@ -128,6 +141,7 @@ fn main() {
             p["lost_samples"].as_u64().unwrap_or(0),
         );
     }
+    print_floors(&floors, &pipe);
     println!("\nratios of e2e latency (pipeline ÷ baseline)");
     println!(
         "{:<28} {:>12} {:>12} {:>12} {:>12}",
@@ -163,6 +177,7 @@ fn main() {
         "uds": uds.iter().map(|(r, u)| json!({"rate_hz": r, "result": u})).collect::<Vec<_>>(),
         "pipeline": pipe,
         "ratios": ratios,
+        "cyclictest": floors.iter().map(|(r, f)| json!({"rate_hz": r, "floor": f.as_ref().map(Floor::json)})).collect::<Vec<_>>(),
     });
     let _ = std::fs::create_dir_all("runs");
     let path = PathBuf::from("runs").join(format!("bench-loop-{tag}.json"));
@@ -173,6 +188,113 @@ fn main() {
     .is_ok()
     {
         println!("\nwritten to {}", path.display());
+    }
+}
+
+/// The host's timer wake-up latency, from `cyclictest` (Debian `rt-tests`), µs.
+struct Floor {
+    p50: f64,
+    p99: f64,
+    max: f64,
+    /// Wake-ups later than half a period: a loop that needs its wake-up on time misses those.
+    late_half_period: f64,
+}
+
+impl Floor {
+    fn json(&self) -> Value {
+        json!({"p50": self.p50, "p99": self.p99, "max": self.max, "late_half_period": self.late_half_period})
+    }
+}
+
+/// Runs `cyclictest` with the plant's period, priority (FIFO 80) and core (0), for the same
+/// duration; `None` when it is not installed (the bench says so).
+fn cyclictest(rate: f64, duration: f64) -> Option<Floor> {
+    let period_us = (1e6 / rate).round() as u64;
+    let bins = 20_000;
+    let out = Command::new("cyclictest")
+        .args(["-m", "-p80", "-a0", "-q"])
+        .arg(format!("-i{period_us}"))
+        .arg(format!("-D{}", duration.ceil() as u64))
+        .arg(format!("-h{bins}"))
+        .output()
+        .ok()?;
+    let text = String::from_utf8_lossy(&out.stdout);
+    let mut counts = vec![0u64; bins];
+    let (mut overflows, mut max) = (0u64, 0.0);
+    for line in text.lines() {
+        let mut w = line.split_whitespace();
+        match (w.next(), w.next(), w.next(), w.next()) {
+            (Some(b), Some(c), None, _) if !b.starts_with('#') => {
+                if let (Ok(b), Ok(c)) = (b.parse::<usize>(), c.parse::<u64>())
+                    && b < bins
+                {
+                    counts[b] = c;
+                }
+            }
+            (Some("#"), Some("Max"), Some("Latencies:"), Some(v)) => max = v.parse().unwrap_or(0.0),
+            (Some("#"), Some("Histogram"), Some("Overflows:"), Some(v)) => {
+                overflows = v.parse().unwrap_or(0)
+            }
+            _ => {}
+        }
+    }
+    let total = counts.iter().sum::<u64>() + overflows;
+    if total == 0 {
+        return None;
+    }
+    let quantile = |q: f64| {
+        let want = (q * total as f64).ceil() as u64;
+        let mut seen = 0;
+        for (b, c) in counts.iter().enumerate() {
+            seen += c;
+            if seen >= want {
+                return b as f64;
+            }
+        }
+        max
+    };
+    let half = (period_us / 2) as usize;
+    let late = counts[half.min(bins)..].iter().sum::<u64>() + overflows;
+    Some(Floor {
+        p50: quantile(0.5),
+        p99: quantile(0.99),
+        max,
+        late_half_period: late as f64 / total as f64,
+    })
+}
+
+/// The host's floor beside each pipeline's deadline misses and plant wake-up lateness.
+fn print_floors(floors: &[(f64, Option<Floor>)], pipe: &[Value]) {
+    println!("\nhost floor (cyclictest, FIFO 80, core 0) beside the pipelines, µs");
+    println!(
+        "{:<28} {:>8} {:>8} {:>9} {:>14} {:>10}",
+        "setup", "wake p50", "wake p99", "wake max", "late > T/2 %", "miss %"
+    );
+    for (rate, f) in floors {
+        match f {
+            Some(f) => println!(
+                "{:<28} {:>8.1} {:>8.1} {:>9.1} {:>14.3} {:>10}",
+                format!("cyclictest {rate} Hz"),
+                f.p50,
+                f.p99,
+                f.max,
+                100.0 * f.late_half_period,
+                "-"
+            ),
+            None => println!("cyclictest {rate} Hz: not installed (apt-get install rt-tests)"),
+        }
+        for p in pipe.iter().filter(|p| p["rate_hz"].as_f64() == Some(*rate)) {
+            let w = &p["latency_us"]["wake"];
+            println!(
+                "{:<28} {:>8.1} {:>8.1} {:>9.1} {:>14} {:>10.3}",
+                format!("plant, {}", p["wait"].as_str().unwrap_or("?")),
+                w["p50"].as_f64().unwrap_or(f64::NAN),
+                w["p99"].as_f64().unwrap_or(f64::NAN),
+                w["max"].as_f64().unwrap_or(f64::NAN),
+                "-",
+                100.0 * p["deadline_miss_rate"].as_f64().unwrap_or(f64::NAN)
+            );
+        }
     }
 }
 

@@ -357,10 +357,14 @@ pub fn print_table(s: &RunSummary) {
             v.count, v.p50, v.p90, v.p99, v.p999, v.max
         );
     }
+    let wake = s.latency_us.get("wake").copied().unwrap_or_default();
     println!(
-        "deadline misses {} ({:.3} %), lost samples {}, out of order {}",
+        "deadline misses {} ({:.3} %) beside the plant's own wake-up lateness p99 {:.1} µs, \
+         max {:.1} µs; lost samples {}, out of order {}",
         s.deadline_misses,
         100.0 * s.deadline_miss_rate,
+        wake.p99,
+        wake.max,
         s.lost_samples,
         s.out_of_order_samples
     );
