@@ -185,6 +185,87 @@ const SAFETY: f64 = 0.9;
 /// the work when the right-hand side itself returns NaN.
 const MAX_NONFINITE_RETRIES: usize = 8;
 
+/// The adaptive step loop's state between attempts: where it is, the next step, and what the
+/// step-size controller remembers.
+#[derive(Debug, Clone, Copy)]
+struct StepState {
+    t: f64,
+    /// The next step to attempt (signed).
+    h: f64,
+    tf: f64,
+    /// `±1`, the direction of integration.
+    dir: f64,
+    /// Bound on `|h|`: the integrator's `max_step` and `|tf − t0|`.
+    h_max: f64,
+    /// The last accepted error (at least 1e-4), for Lund stabilisation.
+    err_old: f64,
+    after_reject: bool,
+    nonfinite_streak: usize,
+}
+
+impl StepState {
+    /// The step-attempt limit, and a step fallen to the round-off level of `t`.
+    fn check_attempt(&self, stats: &Stats, max_steps: usize) -> Result<(), OdeError> {
+        let t = self.t;
+        if stats.steps + stats.rejected >= max_steps {
+            return Err(OdeError::TooManySteps { t, max_steps });
+        }
+        if 0.1 * self.h.abs() <= t.abs() * f64::EPSILON {
+            return Err(if self.nonfinite_streak > 0 {
+                OdeError::NonFinite { t }
+            } else {
+                OdeError::StepTooSmall { t, h: self.h }
+            });
+        }
+        Ok(())
+    }
+
+    /// Whether the next step is the last; if so it is set to end exactly at `tf`. Stretching
+    /// a step that would end just short of `tf` avoids a sliver step.
+    fn stretch_to_end(&mut self) -> bool {
+        let last = (self.t + 1.01 * self.h - self.tf) * self.dir > 0.0;
+        if last {
+            self.h = self.tf - self.t;
+        }
+        last
+    }
+
+    /// A step with non-finite values: retry tenfold shorter, a bounded number of times.
+    fn reject_nonfinite(&mut self) -> Result<(), OdeError> {
+        self.nonfinite_streak += 1;
+        if self.nonfinite_streak > MAX_NONFINITE_RETRIES {
+            return Err(OdeError::NonFinite { t: self.t });
+        }
+        self.h *= 0.1;
+        self.after_reject = true;
+        Ok(())
+    }
+
+    /// A step whose error is too large: shrink by the controller's factor.
+    fn reject(&mut self, err_fac: f64, ctl: &Control) {
+        self.after_reject = true;
+        self.h *= (SAFETY / err_fac).max(ctl.fac_min);
+    }
+
+    /// The step after an accepted one (Lund-stabilised factor, bounded by `h_max`, not
+    /// growing right after a rejection); updates the controller's memory.
+    fn accepted_next_step(&mut self, err: f64, err_fac: f64, ctl: &Control) -> f64 {
+        let h = self.h;
+        let fac = (SAFETY * self.err_old.powf(ctl.beta) / err_fac).clamp(ctl.fac_min, ctl.fac_max);
+        let mut h_new = h * fac;
+        self.err_old = err.max(1e-4);
+        if h_new.abs() > self.h_max {
+            h_new = self.dir * self.h_max;
+        }
+        // Growing right after a rejection tends to be rejected again.
+        if self.after_reject {
+            h_new = self.dir * h_new.abs().min(h.abs());
+        }
+        self.after_reject = false;
+        h_new
+    }
+}
+
 impl Scheme {
     fn control(self) -> Control {
         match self {
@@ -295,6 +376,49 @@ impl Integrator {
         S: OdeSystem + ?Sized,
         F: FnMut(f64, &[f64]) -> ControlFlow<()>,
     {
+        self.check_arguments(t0, tf, y, tol);
+        let ctl = self.scheme.control();
+        let mut stats = Stats::default();
+        if !all_finite(y) {
+            return Err(OdeError::NonFinite { t: t0 });
+        }
+        if observe(t0, y).is_break() || t0 == tf {
+            return Ok(stats);
+        }
+        let mut st = self.start(sys, t0, tf, y, tol, ctl.order, &mut stats)?;
+        loop {
+            st.check_attempt(&stats, self.max_steps)?;
+            let last = st.stretch_to_end();
+            let err = self.attempt(sys, y, st.t, st.h, last, tol, &ctl, &mut stats);
+            if !err.is_finite() {
+                stats.rejected += 1;
+                st.reject_nonfinite()?;
+                continue;
+            }
+            st.nonfinite_streak = 0;
+            // err = 0 gives an infinite factor, which the clamp turns into fac_max.
+            let err_fac = err.powf(ctl.expo);
+            if err > 1.0 {
+                stats.rejected += 1;
+                st.reject(err_fac, &ctl);
+                continue;
+            }
+            let h_new = st.accepted_next_step(err, err_fac, &ctl);
+            stats.steps += 1;
+            st.t = if last { tf } else { st.t + st.h };
+            y.copy_from_slice(&self.ynew);
+            if observe(st.t, y).is_break() || last {
+                return Ok(stats);
+            }
+            let n = self.dim;
+            self.k
+                .copy_within(ctl.fsal_slot * n..(ctl.fsal_slot + 1) * n, 0);
+            st.h = h_new;
+        }
+    }
+
+    /// The documented panics of [`Integrator::integrate`].
+    fn check_arguments(&self, t0: f64, tf: f64, y: &[f64], tol: Tolerances) {
         assert_eq!(
             y.len(),
             self.dim,
@@ -305,136 +429,81 @@ impl Integrator {
             "integration bounds must be finite"
         );
         assert!(tol.is_valid(), "invalid tolerances {tol:?}");
+    }
 
-        let ctl = self.scheme.control();
+    /// `k1 = f(t0, y)` into slot 0 and the initial step: the step loop's starting state.
+    #[allow(clippy::too_many_arguments)]
+    fn start<S: OdeSystem + ?Sized>(
+        &mut self,
+        sys: &mut S,
+        t0: f64,
+        tf: f64,
+        y: &[f64],
+        tol: Tolerances,
+        order: i32,
+        stats: &mut Stats,
+    ) -> Result<StepState, OdeError> {
         let n = self.dim;
-        let mut stats = Stats::default();
-
-        if !all_finite(y) {
-            return Err(OdeError::NonFinite { t: t0 });
-        }
-        if observe(t0, y).is_break() || t0 == tf {
-            return Ok(stats);
-        }
-
         let dir = if tf > t0 { 1.0 } else { -1.0 };
         let h_max = self.max_step.min((tf - t0).abs());
-
         sys.rhs(t0, y, &mut self.k[..n]);
         stats.rhs_evals += 1;
         if !all_finite(&self.k[..n]) {
             return Err(OdeError::NonFinite { t: t0 });
         }
-        let mut h = self.initial_step(sys, t0, y, dir, h_max, tol, ctl.order);
+        let h = self.initial_step(sys, t0, y, dir, h_max, tol, order);
         stats.rhs_evals += 1;
+        Ok(StepState {
+            t: t0,
+            h,
+            tf,
+            dir,
+            h_max,
+            err_old: 1e-4,
+            after_reject: false,
+            nonfinite_streak: 0,
+        })
+    }
 
-        let mut t = t0;
-        let mut err_old: f64 = 1e-4;
-        let mut after_reject = false;
-        let mut nonfinite_streak = 0;
-        loop {
-            if stats.steps + stats.rejected >= self.max_steps {
-                return Err(OdeError::TooManySteps {
-                    t,
-                    max_steps: self.max_steps,
-                });
+    /// One step attempt of size `h` from `(t, y)`, the new state in `ynew`. Returns the
+    /// scaled error (≤ 1 accepts), NaN if anything was not finite.
+    ///
+    /// DOP853's FSAL derivative is not part of its error estimate, so it is evaluated only for
+    /// steps that pass, and a non-finite value there rejects the step like a non-finite stage
+    /// would. The last step needs none.
+    #[allow(clippy::too_many_arguments)]
+    fn attempt<S: OdeSystem + ?Sized>(
+        &mut self,
+        sys: &mut S,
+        y: &[f64],
+        t: f64,
+        h: f64,
+        last: bool,
+        tol: Tolerances,
+        ctl: &Control,
+        stats: &mut Stats,
+    ) -> f64 {
+        let (k, ytmp, ynew) = (&mut self.k, &mut self.ytmp, &mut self.ynew);
+        let mut err = match self.scheme {
+            Scheme::Dop853 => {
+                stats.rhs_evals += 11;
+                dop853_step(sys, k, ytmp, ynew, y, t, h, tol)
             }
-            if 0.1 * h.abs() <= t.abs() * f64::EPSILON {
-                return Err(if nonfinite_streak > 0 {
-                    OdeError::NonFinite { t }
-                } else {
-                    OdeError::StepTooSmall { t, h }
-                });
+            Scheme::Dopri5 => {
+                stats.rhs_evals += 6;
+                dopri5_step(sys, k, ytmp, ynew, y, t, h, tol)
             }
-            // Stretching a step that would end just short of tf avoids a sliver step.
-            let last = (t + 1.01 * h - tf) * dir > 0.0;
-            if last {
-                h = tf - t;
-            }
-
-            let mut err = match self.scheme {
-                Scheme::Dop853 => {
-                    stats.rhs_evals += 11;
-                    dop853_step(
-                        sys,
-                        &mut self.k,
-                        &mut self.ytmp,
-                        &mut self.ynew,
-                        y,
-                        t,
-                        h,
-                        tol,
-                    )
-                }
-                Scheme::Dopri5 => {
-                    stats.rhs_evals += 6;
-                    dopri5_step(
-                        sys,
-                        &mut self.k,
-                        &mut self.ytmp,
-                        &mut self.ynew,
-                        y,
-                        t,
-                        h,
-                        tol,
-                    )
-                }
-            };
-            // DOP853's FSAL derivative is not part of its error estimate, so it is evaluated
-            // only for steps that pass, and a non-finite value there rejects the step like a
-            // non-finite stage would. The last step needs none.
-            if self.scheme == Scheme::Dop853 && err <= 1.0 && !last {
-                let slot = &mut self.k[ctl.fsal_slot * n..][..n];
-                sys.rhs(t + h, &self.ynew, slot);
-                stats.rhs_evals += 1;
-                if !all_finite(slot) {
-                    err = f64::NAN;
-                }
-            }
-
-            if !err.is_finite() {
-                stats.rejected += 1;
-                nonfinite_streak += 1;
-                if nonfinite_streak > MAX_NONFINITE_RETRIES {
-                    return Err(OdeError::NonFinite { t });
-                }
-                h *= 0.1;
-                after_reject = true;
-                continue;
-            }
-            nonfinite_streak = 0;
-
-            // err = 0 gives an infinite factor, which the clamp turns into fac_max.
-            let err_fac = err.powf(ctl.expo);
-            if err <= 1.0 {
-                let fac =
-                    (SAFETY * err_old.powf(ctl.beta) / err_fac).clamp(ctl.fac_min, ctl.fac_max);
-                let mut h_new = h * fac;
-                err_old = err.max(1e-4);
-                if h_new.abs() > h_max {
-                    h_new = dir * h_max;
-                }
-                // Growing right after a rejection tends to be rejected again.
-                if after_reject {
-                    h_new = dir * h_new.abs().min(h.abs());
-                }
-                after_reject = false;
-
-                stats.steps += 1;
-                t = if last { tf } else { t + h };
-                y.copy_from_slice(&self.ynew);
-                if observe(t, y).is_break() || last {
-                    return Ok(stats);
-                }
-                self.k
-                    .copy_within(ctl.fsal_slot * n..(ctl.fsal_slot + 1) * n, 0);
-                h = h_new;
-            } else {
-                stats.rejected += 1;
-                after_reject = true;
-                h *= (SAFETY / err_fac).max(ctl.fac_min);
+        };
+        if self.scheme == Scheme::Dop853 && err <= 1.0 && !last {
+            let n = self.dim;
+            let slot = &mut self.k[ctl.fsal_slot * n..][..n];
+            sys.rhs(t + h, &self.ynew, slot);
+            stats.rhs_evals += 1;
+            if !all_finite(slot) {
+                err = f64::NAN;
             }
         }
+        err
     }
 
     /// Hairer's `hinit`: a step whose Euler increment is small against `y`, bounded by
