@@ -276,106 +276,133 @@ pub fn simulate<const N: usize, const NU: usize, const M: usize>(
     gains: Gains<NU>,
     opts: &SimOptions,
 ) -> Result<SimRun, SimError> {
-    let x0 = match &opts.x0 {
-        None => s.x0,
-        Some(v) => {
-            if v.len() != N {
-                return Err(SimError::X0Length {
-                    expected: N,
-                    got: v.len(),
-                });
-            }
-            if let Some((index, &value)) = v.iter().enumerate().find(|(_, v)| !v.is_finite()) {
-                return Err(SimError::X0NonFinite { index, value });
-            }
-            SVector::from_column_slice(v)
-        }
-    };
-    let tf = opts.tf.unwrap_or(s.cost.tf);
-    if !(tf.is_finite() && tf > 0.0) {
-        return Err(SimError::Horizon(tf));
-    }
+    let x0 = initial_state(s, opts)?;
+    let tf = horizon(s, opts)?;
     let period = s.ekf.sample_period;
     let steps = (tf / period).round().max(1.0) as usize;
     let samples = steps + 1;
 
     let mut lp = Loop::new(Stages::new(s, gains, x0, opts.seed), opts.use_estimate);
     let prior_error = (lp.stages.ekf.x_hat() - x0).norm();
-    let mut run = SimRun {
-        t: Vec::with_capacity(samples),
-        x: Vec::with_capacity(samples),
-        x_hat: Vec::with_capacity(samples),
-        sigma: Vec::with_capacity(samples),
-        u: Vec::with_capacity(samples),
-        y: Vec::with_capacity(samples),
-        y_valid: Vec::with_capacity(samples),
-        nis: Vec::with_capacity(samples),
-        skipped: Vec::with_capacity(samples),
-        summary: SimSummary {
-            scenario: s.name.clone(),
-            seed: opts.seed,
-            use_estimate: opts.use_estimate,
-            sample_period: period,
-            samples,
-            estimate_error_initial: prior_error,
-            estimate_error_final: 0.0,
-            estimate_error_rms_last20: 0.0,
-            inside_3sigma_fraction: 0.0,
-            state_final: Vec::new(),
-            j: 0.0,
-            skipped_updates: 0,
-            gap_predictions: 0,
-            invalid_readings: 0,
-            mean_nis: 0.0,
-        },
-    };
+    let mut run = SimRun::empty(samples, summary_head(s, opts, samples, prior_error));
     for k in 0..samples {
         if opts.dropped.contains(&(k as u64)) {
             lp.tick_dropping();
         } else {
             lp.tick();
         }
-        run.t.push(k as f64 * period);
-        run.x.push(lp.x.as_slice().to_vec());
-        run.x_hat.push(lp.estimate.x_hat.as_slice().to_vec());
-        run.sigma.push(lp.estimate.sigma.as_slice().to_vec());
-        run.u.push(lp.u.as_slice().to_vec());
-        run.y.push(lp.reading.y.as_slice().to_vec());
-        run.y_valid.push(lp.reading.valid);
-        run.nis.push(lp.estimate.nis);
-        run.skipped.push(lp.estimate.skipped);
+        run.record(k as f64 * period, &lp);
+    }
+    summarise(&mut run, s, &lp);
+    Ok(run)
+}
+
+/// `opts.x0` checked (length `N`, finite), or the scenario's `cost.x0`.
+fn initial_state<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    opts: &SimOptions,
+) -> Result<SVector<f64, N>, SimError> {
+    let Some(v) = &opts.x0 else {
+        return Ok(s.x0);
+    };
+    if v.len() != N {
+        return Err(SimError::X0Length {
+            expected: N,
+            got: v.len(),
+        });
+    }
+    if let Some((index, &value)) = v.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+        return Err(SimError::X0NonFinite { index, value });
+    }
+    Ok(SVector::from_column_slice(v))
+}
+
+/// `opts.tf`, or the scenario's `cost.tf`; finite and positive.
+fn horizon<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    opts: &SimOptions,
+) -> Result<f64, SimError> {
+    let tf = opts.tf.unwrap_or(s.cost.tf);
+    if !(tf.is_finite() && tf > 0.0) {
+        return Err(SimError::Horizon(tf));
+    }
+    Ok(tf)
+}
+
+/// The summary's settings, its statistics still zero (see [`summarise`]).
+fn summary_head<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    opts: &SimOptions,
+    samples: usize,
+    prior_error: f64,
+) -> SimSummary {
+    SimSummary {
+        scenario: s.name.clone(),
+        seed: opts.seed,
+        use_estimate: opts.use_estimate,
+        sample_period: s.ekf.sample_period,
+        samples,
+        estimate_error_initial: prior_error,
+        estimate_error_final: 0.0,
+        estimate_error_rms_last20: 0.0,
+        inside_3sigma_fraction: 0.0,
+        state_final: Vec::new(),
+        j: 0.0,
+        skipped_updates: 0,
+        gap_predictions: 0,
+        invalid_readings: 0,
+        mean_nis: 0.0,
+    }
+}
+
+impl SimRun {
+    /// No samples yet, room for `samples`.
+    fn empty(samples: usize, summary: SimSummary) -> Self {
+        Self {
+            t: Vec::with_capacity(samples),
+            x: Vec::with_capacity(samples),
+            x_hat: Vec::with_capacity(samples),
+            sigma: Vec::with_capacity(samples),
+            u: Vec::with_capacity(samples),
+            y: Vec::with_capacity(samples),
+            y_valid: Vec::with_capacity(samples),
+            nis: Vec::with_capacity(samples),
+            skipped: Vec::with_capacity(samples),
+            summary,
+        }
     }
 
+    /// Appends the loop's messages after a tick as the sample at `t`.
+    fn record<const N: usize, const NU: usize, const M: usize>(
+        &mut self,
+        t: f64,
+        lp: &Loop<N, NU, M>,
+    ) {
+        self.t.push(t);
+        self.x.push(lp.x.as_slice().to_vec());
+        self.x_hat.push(lp.estimate.x_hat.as_slice().to_vec());
+        self.sigma.push(lp.estimate.sigma.as_slice().to_vec());
+        self.u.push(lp.u.as_slice().to_vec());
+        self.y.push(lp.reading.y.as_slice().to_vec());
+        self.y_valid.push(lp.reading.valid);
+        self.nis.push(lp.estimate.nis);
+        self.skipped.push(lp.estimate.skipped);
+    }
+}
+
+/// Fills the summary's statistics from the recorded samples and the stages' counters.
+fn summarise<const N: usize, const NU: usize, const M: usize>(
+    run: &mut SimRun,
+    s: &SizedScenario<N, NU, M>,
+    lp: &Loop<N, NU, M>,
+) {
+    let samples = run.t.len();
     let err = run.estimate_error();
     let tail = (samples as f64 * 0.2).ceil().max(1.0) as usize;
     let tail_sq: f64 = err[samples - tail..].iter().map(|e| e * e).sum();
-    let mut inside = 0usize;
-    for k in 0..samples {
-        for i in 0..N {
-            if (run.x_hat[k][i] - run.x[k][i]).abs() <= 3.0 * run.sigma[k][i] {
-                inside += 1;
-            }
-        }
-    }
-    let q = &s.lqr.q;
-    let r = &s.lqr.r;
-    let xqx = |v: &[f64]| {
-        let x = SVector::<f64, N>::from_column_slice(v);
-        (x.transpose() * q * x)[0]
-    };
-    let mut j = 0.0;
-    for k in 0..steps {
-        let u = SVector::<f64, NU>::from_column_slice(&run.u[k]);
-        j += 0.5 * period * (xqx(&run.x[k]) + xqx(&run.x[k + 1]))
-            + period * (u.transpose() * r * u)[0];
-    }
-    let applied: Vec<f64> = run
-        .nis
-        .iter()
-        .zip(&run.skipped)
-        .filter(|(_, s)| !**s)
-        .map(|(v, _)| *v)
-        .collect();
+    let inside = inside_3sigma::<N>(run);
+    let j = trapezoid_cost::<N, NU, M>(run, s);
+    let mean_nis = mean_applied_nis(run);
     let sm = &mut run.summary;
     sm.estimate_error_final = err[samples - 1];
     sm.estimate_error_rms_last20 = (tail_sq / tail as f64).sqrt();
@@ -385,10 +412,56 @@ pub fn simulate<const N: usize, const NU: usize, const M: usize>(
     sm.skipped_updates = lp.stages.ekf.skipped_count();
     sm.gap_predictions = lp.stages.ekf.gap_predictions();
     sm.invalid_readings = lp.stages.sensor.invalid_count();
-    sm.mean_nis = if applied.is_empty() {
+    sm.mean_nis = mean_nis;
+}
+
+/// The number of (sample, state) pairs with `|x̂_i − x_i| ≤ 3σ_i`.
+fn inside_3sigma<const N: usize>(run: &SimRun) -> usize {
+    let mut inside = 0usize;
+    for k in 0..run.t.len() {
+        for i in 0..N {
+            if (run.x_hat[k][i] - run.x[k][i]).abs() <= 3.0 * run.sigma[k][i] {
+                inside += 1;
+            }
+        }
+    }
+    inside
+}
+
+/// `∫ (xᵀQx + uᵀRu) dt`: `xᵀQx` by the trapezoid rule on the samples, `uᵀRu` exactly (`u_k` is
+/// held over `[t_k, t_{k+1}]`).
+fn trapezoid_cost<const N: usize, const NU: usize, const M: usize>(
+    run: &SimRun,
+    s: &SizedScenario<N, NU, M>,
+) -> f64 {
+    let period = s.ekf.sample_period;
+    let q = &s.lqr.q;
+    let r = &s.lqr.r;
+    let xqx = |v: &[f64]| {
+        let x = SVector::<f64, N>::from_column_slice(v);
+        (x.transpose() * q * x)[0]
+    };
+    let mut j = 0.0;
+    for k in 0..run.t.len() - 1 {
+        let u = SVector::<f64, NU>::from_column_slice(&run.u[k]);
+        j += 0.5 * period * (xqx(&run.x[k]) + xqx(&run.x[k + 1]))
+            + period * (u.transpose() * r * u)[0];
+    }
+    j
+}
+
+/// Mean NIS over the samples whose update was applied (0 if none was).
+fn mean_applied_nis(run: &SimRun) -> f64 {
+    let applied: Vec<f64> = run
+        .nis
+        .iter()
+        .zip(&run.skipped)
+        .filter(|(_, s)| !**s)
+        .map(|(v, _)| *v)
+        .collect();
+    if applied.is_empty() {
         0.0
     } else {
         applied.iter().sum::<f64>() / applied.len() as f64
-    };
-    Ok(run)
+    }
 }
