@@ -1,14 +1,15 @@
 //! `obsloop gains push --run-id ID FILE.toml`: hands a gain set to a running loop's controller
 //! and reports whether (and at which tick) it took effect.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+use iceoryx2::prelude::Node;
 use obsloop::gains::GainsTable;
 use obsloop::runtime::gain_status::read_gain_status;
 use obsloop::runtime::msg::{GainOutcome, GainsMsg};
 use obsloop::runtime::topics::{self, Topic, open_topic};
-use obsloop::runtime::{clock, node, shm};
+use obsloop::runtime::{Ipc, clock, node, shm};
 use serde::Deserialize;
 
 use super::CliError;
@@ -60,35 +61,8 @@ fn push(a: PushArgs) -> Result<(), CliError> {
             a.timeout
         )));
     }
-    let name = a.file.display().to_string();
-    let text = std::fs::read_to_string(&a.file)
-        .map_err(|e| CliError::Input(format!("cannot read {name}: {e}")))?;
-    let file: GainFile = toml::from_str(&text)
-        .map_err(|e| CliError::Input(format!("{name}: {}", e.to_string().trim_end())))?;
-    let g = &file.gains;
-    let lists = [&g.k1[..], &g.k2[..], &g.k3[..], &g.k4[..]];
-    if let Some(j) = (1..4).find(|&j| lists[j].len() != lists[0].len()) {
-        return Err(CliError::Input(format!(
-            "{name}: gains.k{} has {} values but gains.k1 has {}: one value per input in each",
-            j + 1,
-            lists[j].len(),
-            lists[0].len()
-        )));
-    }
-    let mut msg =
-        GainsMsg::from_lists(0, lists).map_err(|e| CliError::Input(format!("{name}: {e}")))?;
-
-    // A live run has shared memory under its prefix; without it, creating a node would only
-    // leave iceoryx2's management segment behind.
-    let shm_dir = std::path::Path::new("/dev/shm");
-    let live =
-        std::fs::read_dir(shm_dir).is_err() || shm::run_files(shm_dir, &a.run_id).next().is_some();
-    if !live {
-        return Err(CliError::Failed(format!(
-            "no run `{}` is live on this machine",
-            a.run_id
-        )));
-    }
+    let mut msg = read_gains(&a.file)?;
+    require_live(&a.run_id)?;
     let node = node::create(&a.run_id, "gains-push")?;
     let gains = open_topic::<_, GainsMsg>(&node, &a.run_id, Topic::Gains)?;
     let no_controller =
@@ -103,14 +77,61 @@ fn push(a: PushArgs) -> Result<(), CliError> {
     msg.t_pub_ns = clock::now_ns();
     publ.send_copy(msg)
         .map_err(CliError::failed("send gains"))?;
+    await_verdict(&node, &a.run_id, msg.version, a.timeout)
+}
 
-    let until = Instant::now() + Duration::from_secs_f64(a.timeout);
+/// The `[gains]` table of `path` as a message (version and time still 0), one value per input
+/// in each list.
+fn read_gains(path: &Path) -> Result<GainsMsg, CliError> {
+    let name = path.display().to_string();
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| CliError::Input(format!("cannot read {name}: {e}")))?;
+    let file: GainFile = toml::from_str(&text)
+        .map_err(|e| CliError::Input(format!("{name}: {}", e.to_string().trim_end())))?;
+    let g = &file.gains;
+    let lists = [&g.k1[..], &g.k2[..], &g.k3[..], &g.k4[..]];
+    if let Some(j) = (1..4).find(|&j| lists[j].len() != lists[0].len()) {
+        return Err(CliError::Input(format!(
+            "{name}: gains.k{} has {} values but gains.k1 has {}: one value per input in each",
+            j + 1,
+            lists[j].len(),
+            lists[0].len()
+        )));
+    }
+    GainsMsg::from_lists(0, lists).map_err(|e| CliError::Input(format!("{name}: {e}")))
+}
+
+/// A live run has shared memory under its prefix; without it, creating a node would only
+/// leave iceoryx2's management segment behind. (Where `/dev/shm` cannot be read, the node
+/// decides.)
+fn require_live(run_id: &str) -> Result<(), CliError> {
+    let shm_dir = Path::new("/dev/shm");
+    let live =
+        std::fs::read_dir(shm_dir).is_err() || shm::run_files(shm_dir, run_id).next().is_some();
+    if live {
+        Ok(())
+    } else {
+        Err(CliError::Failed(format!(
+            "no run `{run_id}` is live on this machine"
+        )))
+    }
+}
+
+/// Polls the gain status board until the controller has judged `version` or `timeout` seconds
+/// have passed; prints the tick it took effect at.
+fn await_verdict(
+    node: &Node<Ipc>,
+    run_id: &str,
+    version: u64,
+    timeout: f64,
+) -> Result<(), CliError> {
+    let until = Instant::now() + Duration::from_secs_f64(timeout);
     while Instant::now() < until {
-        let Ok(s) = read_gain_status(&node, &a.run_id) else {
+        let Ok(s) = read_gain_status(node, run_id) else {
             std::thread::sleep(Duration::from_millis(5));
             continue;
         };
-        if s.version == msg.version && s.outcome() != Some(GainOutcome::Pending) {
+        if s.version == version && s.outcome() != Some(GainOutcome::Pending) {
             if s.outcome() == Some(GainOutcome::InEffect) {
                 println!(
                     "gain set v{} took effect at tick {} ({:.1} µs after publication)",
@@ -129,7 +150,6 @@ fn push(a: PushArgs) -> Result<(), CliError> {
         std::thread::sleep(Duration::from_millis(5));
     }
     Err(CliError::Failed(format!(
-        "gain set v{} published, but the controller gave no verdict within {} s",
-        msg.version, a.timeout
+        "gain set v{version} published, but the controller gave no verdict within {timeout} s"
     )))
 }
