@@ -306,6 +306,58 @@ pub fn optimise_gains<const N: usize, const NU: usize, const M: usize, H: Measur
     opts: &SynthesisOptions,
     progress: &mut dyn FnMut(&Progress),
 ) -> Result<Synthesis<N, NU>, SynthesisError> {
+    let start = checked_start::<NU>(settings)?;
+    let mut sens = SensitivityEvaluator::new(lqr, model, weights, x0);
+    sens.tol = opts.tol;
+    let mut problem = GainProblem {
+        sens,
+        bounds: settings.bounds,
+        last: None,
+    };
+    let mut search = MultiStart::new(problem.unit_bounds(), settings, opts);
+    let candidates = starts(
+        &problem.to_unit(start.as_array()),
+        settings.restarts,
+        NU,
+        opts.seed,
+    );
+    let round = theorem1_rounds(
+        &mut problem,
+        &mut search,
+        candidates,
+        opts.max_weight_halvings,
+        progress,
+    )?;
+    let gains = Gains::new(round.k)?;
+    let hessian = hessian(
+        &mut problem.sens,
+        &round.k,
+        &round.at.dj_dk,
+        &settings.bounds,
+        &round.best,
+        opts.hessian_step,
+    )
+    .map_err(integration("Hessian"))?;
+    let weights = problem.sens.weights;
+    let mut lqr_eval = CostEvaluator::new(lqr, model, weights, x0);
+    lqr_eval.tol = opts.tol;
+    let lqr_result = lqr_eval
+        .evaluate(&Gains::LQR)
+        .map_err(integration("LQR gains"))?;
+    Ok(synthesis(
+        gains, round, &search, weights, lqr_result, hessian,
+    ))
+}
+
+/// Maps an integration failure at `what` to [`SynthesisError::Integration`].
+fn integration(what: &'static str) -> impl Fn(OdeError) -> SynthesisError {
+    move |source| SynthesisError::Integration { what, source }
+}
+
+/// The `[optimiser]` start as gains, each inside its box.
+fn checked_start<const NU: usize>(
+    settings: &OptimiserSettings,
+) -> Result<Gains<NU>, SynthesisError> {
     let start = Gains::<NU>::from_table(&settings.start)?;
     for ((name, [lo, hi]), row) in GAIN_NAMES.iter().zip(settings.bounds).zip(start.as_array()) {
         for &v in row {
@@ -319,59 +371,109 @@ pub fn optimise_gains<const N: usize, const NU: usize, const M: usize, H: Measur
             }
         }
     }
-    let mut sens = SensitivityEvaluator::new(lqr, model, weights, x0);
-    sens.tol = opts.tol;
-    let mut problem = GainProblem {
-        sens,
-        bounds: settings.bounds,
-        last: None,
-    };
-    let bounds = problem.unit_bounds();
-    let solver_opts = Options {
-        max_iterations: settings.max_iterations,
-        ..opts.solver
-    };
-    let mut candidates = starts(
-        &problem.to_unit(start.as_array()),
-        settings.restarts,
-        NU,
-        opts.seed,
-    );
-    let mut iterations = 0;
-    let mut evaluations = 0;
-    let mut halvings = 0;
-    let integration = |what| move |source| SynthesisError::Integration { what, source };
+    Ok(start)
+}
+
+/// The solver settings of every search, and the work and weight rounds so far.
+struct MultiStart {
+    bounds: Bounds,
+    solver: Options,
+    method: SolverKind,
+    /// Solver iterations and gradient evaluations, summed over starts and rounds.
+    iterations: usize,
+    evaluations: usize,
+    /// Times `w` has been halved (the current round).
+    halvings: usize,
+}
+
+/// The best result of the last weight round, evaluated with its gradient.
+struct Round<const N: usize, const NU: usize> {
+    best: Minimum,
+    outcomes: Vec<StartOutcome>,
+    k: [[f64; NU]; 4],
+    at: crate::sensitivity::Gradient<N, NU>,
+    violated: bool,
+}
+
+/// The paper's rule after Theorem 1: search from `candidates`; while the margin is negative at
+/// the best result (and halvings remain), halve `w` and search again from that result.
+fn theorem1_rounds<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+    problem: &mut GainProblem<'_, N, NU, M, H>,
+    search: &mut MultiStart,
+    mut candidates: Vec<Vec<f64>>,
+    max_halvings: usize,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<Round<N, NU>, SynthesisError> {
     loop {
+        let (best, outcomes) = search.round(problem, &candidates, progress)?;
+        let k = problem.to_gains(&best.x);
+        let at = problem
+            .sens
+            .evaluate_raw(&k)
+            .map_err(integration("result"))?;
+        let violated = at.evaluation.theorem1_violated();
+        if violated && search.halvings < max_halvings {
+            problem.sens.weights.w *= 0.5;
+            search.halvings += 1;
+            candidates = vec![best.x.clone()];
+            continue;
+        }
+        return Ok(Round {
+            best,
+            outcomes,
+            k,
+            at,
+            violated,
+        });
+    }
+}
+
+impl MultiStart {
+    /// No work done yet, at the scenario's weights.
+    fn new(bounds: Bounds, settings: &OptimiserSettings, opts: &SynthesisOptions) -> Self {
+        Self {
+            bounds,
+            solver: Options {
+                max_iterations: settings.max_iterations,
+                ..opts.solver
+            },
+            method: opts.method,
+            iterations: 0,
+            evaluations: 0,
+            halvings: 0,
+        }
+    }
+
+    /// One weight round: a search from each candidate, the best result and every start's
+    /// outcome. A start whose own trajectory cannot be integrated is skipped, not fatal.
+    fn round<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+        &mut self,
+        problem: &mut GainProblem<'_, N, NU, M, H>,
+        candidates: &[Vec<f64>],
+        progress: &mut dyn FnMut(&Progress),
+    ) -> Result<(Minimum, Vec<StartOutcome>), SynthesisError> {
         let w = problem.sens.weights.w;
         let mut best: Option<Minimum> = None;
         let mut outcomes = Vec::with_capacity(candidates.len());
-        let n_starts = candidates.len();
         for (si, z0) in candidates.iter().enumerate() {
             let best_f = best.as_ref().map_or(f64::INFINITY, |b| b.f);
             let mut report = |it: &Iterate| {
                 progress(&Progress {
-                    round: halvings,
+                    round: self.halvings,
                     w,
                     start: si,
-                    starts: n_starts,
+                    starts: candidates.len(),
                     iteration: it.iteration,
-                    max_iterations: solver_opts.max_iterations,
+                    max_iterations: self.solver.max_iterations,
                     f: it.f,
                     best: best_f.min(it.f),
                 })
             };
-            let m = match opts.method {
-                SolverKind::ProjectedGradient => {
-                    ProjectedGradient.minimise(&mut problem, &bounds, z0, &solver_opts, &mut report)
-                }
-                SolverKind::ProjectedBfgs => {
-                    ProjectedBfgs.minimise(&mut problem, &bounds, z0, &solver_opts, &mut report)
-                }
+            let Ok(m) = self.search(problem, z0, &mut report) else {
+                continue;
             };
-            // A start whose own trajectory cannot be integrated is skipped, not fatal.
-            let Ok(m) = m else { continue };
-            iterations += m.iterations;
-            evaluations += m.evaluations;
+            self.iterations += m.iterations;
+            self.evaluations += m.evaluations;
             outcomes.push(StartOutcome {
                 start: problem.to_gains(z0).iter().flatten().copied().collect(),
                 j: m.f,
@@ -382,63 +484,66 @@ pub fn optimise_gains<const N: usize, const NU: usize, const M: usize, H: Measur
                 best = Some(m);
             }
         }
-        let best = match best {
-            Some(b) => b,
-            None => {
-                let source = problem
-                    .cost_gradient(&candidates[0], &mut vec![0.0; 4 * NU])
-                    .err()
-                    .unwrap_or(OdeError::NonFinite { t: 0.0 });
-                return Err(SynthesisError::Integration {
-                    what: "every start",
-                    source,
-                });
-            }
-        };
-        let k = problem.to_gains(&best.x);
-        let at = problem
-            .sens
-            .evaluate_raw(&k)
-            .map_err(integration("result"))?;
-        let violated = at.evaluation.theorem1_violated();
-        if violated && halvings < opts.max_weight_halvings {
-            problem.sens.weights.w *= 0.5;
-            halvings += 1;
-            candidates = vec![best.x.clone()];
-            continue;
+        match best {
+            Some(b) => Ok((b, outcomes)),
+            None => Err(every_start_failed(problem, &candidates[0])),
         }
-        let gains = Gains::new(k)?;
-        let weights = problem.sens.weights;
-        let hessian = hessian(
-            &mut problem.sens,
-            &k,
-            &at.dj_dk,
-            &settings.bounds,
-            &best,
-            opts.hessian_step,
-        )
-        .map_err(integration("Hessian"))?;
-        let mut lqr_eval = CostEvaluator::new(lqr, model, weights, x0);
-        lqr_eval.tol = opts.tol;
-        let lqr_result = lqr_eval
-            .evaluate(&Gains::LQR)
-            .map_err(integration("LQR gains"))?;
-        return Ok(Synthesis {
-            gains,
-            optimum: at.evaluation,
-            gradient: at.dj_dk,
-            lqr: lqr_result,
-            weights,
-            weight_halvings: halvings,
-            theorem1_ok: !violated,
-            method: opts.method,
-            iterations,
-            evaluations,
-            starts: outcomes,
-            projected_gradient: best.projected_gradient,
-            termination: best.termination,
-            hessian,
-        });
+    }
+
+    /// One search from `z0` with the chosen solver.
+    fn search<Pb: Problem>(
+        &self,
+        problem: &mut Pb,
+        z0: &[f64],
+        report: &mut dyn FnMut(&Iterate),
+    ) -> Result<Minimum, Pb::Error> {
+        let (b, o) = (&self.bounds, &self.solver);
+        match self.method {
+            SolverKind::ProjectedGradient => ProjectedGradient.minimise(problem, b, z0, o, report),
+            SolverKind::ProjectedBfgs => ProjectedBfgs.minimise(problem, b, z0, o, report),
+        }
+    }
+}
+
+/// The error when no start could be integrated: the first start's own failure.
+fn every_start_failed<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+    problem: &mut GainProblem<'_, N, NU, M, H>,
+    z0: &[f64],
+) -> SynthesisError {
+    let source = problem
+        .cost_gradient(z0, &mut vec![0.0; 4 * NU])
+        .err()
+        .unwrap_or(OdeError::NonFinite { t: 0.0 });
+    SynthesisError::Integration {
+        what: "every start",
+        source,
+    }
+}
+
+/// Assembles the report of a finished synthesis.
+fn synthesis<const N: usize, const NU: usize>(
+    gains: Gains<NU>,
+    round: Round<N, NU>,
+    search: &MultiStart,
+    weights: CostWeights,
+    lqr: Evaluation<N>,
+    hessian: Hessian,
+) -> Synthesis<N, NU> {
+    Synthesis {
+        gains,
+        optimum: round.at.evaluation,
+        gradient: round.at.dj_dk,
+        lqr,
+        weights,
+        weight_halvings: search.halvings,
+        theorem1_ok: !round.violated,
+        method: search.method,
+        iterations: search.iterations,
+        evaluations: search.evaluations,
+        starts: round.outcomes,
+        projected_gradient: round.best.projected_gradient,
+        termination: round.best.termination,
+        hessian,
     }
 }
 
@@ -469,6 +574,28 @@ fn hessian<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>
     m: &Minimum,
     rel_step: f64,
 ) -> Result<Hessian, OdeError> {
+    let (free, inert) = free_gains(k, grad, bounds, m);
+    let h = difference_matrix(sens, k, bounds, &free, rel_step)?;
+    let (min_eig, max_eig, curvature) = curvature(&h);
+    Ok(Hessian {
+        free,
+        inert,
+        matrix: h,
+        min_eig,
+        max_eig,
+        curvature,
+    })
+}
+
+/// `(free, inert)` gains `(j, i)` (see [`Hessian`]); the rest are held at a bound by an outward
+/// gradient larger than the solver's final projected gradient.
+#[allow(clippy::type_complexity)]
+fn free_gains<const NU: usize>(
+    k: &[[f64; NU]; 4],
+    grad: &[[f64; NU]; 4],
+    bounds: &[[f64; 2]; 4],
+    m: &Minimum,
+) -> (Vec<(usize, usize)>, Vec<(usize, usize)>) {
     let mut free = Vec::new();
     let mut inert = Vec::new();
     for j in 0..4 {
@@ -488,6 +615,17 @@ fn hessian<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>
             }
         }
     }
+    (free, inert)
+}
+
+/// The symmetrised central-difference matrix of the exact gradient on `free`, in gain units.
+fn difference_matrix<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+    sens: &mut SensitivityEvaluator<'_, N, NU, M, H>,
+    k: &[[f64; NU]; 4],
+    bounds: &[[f64; 2]; 4],
+    free: &[(usize, usize)],
+    rel_step: f64,
+) -> Result<DMatrix<f64>, OdeError> {
     let nf = free.len();
     let mut h = DMatrix::zeros(nf, nf);
     for (c, &(j, i)) in free.iter().enumerate() {
@@ -502,28 +640,23 @@ fn hessian<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>
             h[(r, c)] = (gp[jr][ir] - gm[jr][ir]) / (2.0 * step);
         }
     }
-    let h = (&h + h.transpose()) * 0.5;
-    let (min_eig, max_eig, curvature) = if nf == 0 {
-        (f64::NAN, f64::NAN, Curvature::Vertex)
+    Ok((&h + h.transpose()) * 0.5)
+}
+
+/// `(min_eig, max_eig, curvature)` of the Hessian on the free gains.
+fn curvature(h: &DMatrix<f64>) -> (f64, f64, Curvature) {
+    if h.nrows() == 0 {
+        return (f64::NAN, f64::NAN, Curvature::Vertex);
+    }
+    let eig = h.clone().symmetric_eigenvalues();
+    let (lo, hi) = (eig.min(), eig.max());
+    let tol = 1e-6 * lo.abs().max(hi.abs());
+    let c = if lo > tol {
+        Curvature::Minimum
+    } else if lo < -tol {
+        Curvature::Saddle
     } else {
-        let eig = h.clone().symmetric_eigenvalues();
-        let (lo, hi) = (eig.min(), eig.max());
-        let tol = 1e-6 * lo.abs().max(hi.abs());
-        let c = if lo > tol {
-            Curvature::Minimum
-        } else if lo < -tol {
-            Curvature::Saddle
-        } else {
-            Curvature::Flat
-        };
-        (lo, hi, c)
+        Curvature::Flat
     };
-    Ok(Hessian {
-        free,
-        inert,
-        matrix: h,
-        min_eig,
-        max_eig,
-        curvature,
-    })
+    (lo, hi, c)
 }
