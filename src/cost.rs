@@ -27,6 +27,8 @@ pub struct CostWeights {
     pub alpha: f64,
     /// Weight `w` of `l2`.
     pub w: f64,
+    /// Which measure of the Gramian `J` rewards (`[cost] objective`).
+    pub objective: Objective,
 }
 
 impl From<&crate::scenario::CostSettings> for CostWeights {
@@ -36,6 +38,7 @@ impl From<&crate::scenario::CostSettings> for CostWeights {
             tf: c.tf,
             alpha: c.alpha,
             w: c.w,
+            objective: c.objective,
         }
     }
 }
@@ -244,9 +247,15 @@ pub fn emp_obs_gram_integrand<const N: usize, const M: usize>(
 /// Everything one closed-loop cost evaluation yields.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Evaluation<const N: usize> {
-    /// `J = x_{n+1}(t_f)` (eq. `ModCost`).
+    /// `J` under [`Evaluation::objective`]: `x_{n+1}(t_f)` (eq. `ModCost`) for `trace`, else
+    /// `∫ l1 dt − w·φ(W_α(t_f))` (see [`Objective`]).
     pub j: f64,
+    /// The (undiscounted) Gramian of eq. `EmpObsGram`, `∫₀^{t_f} G dt`.
     pub gramian: Gramian<N>,
+    pub objective: Objective,
+    /// The discounted Gramian `W_α(t_f) = ∫ e^{−αt} G dt` that `φ` measures; integrated only
+    /// for objectives other than `trace` (whose `J` needs only its trace, `∫ l2 dt`).
+    pub discounted: Option<Gramian<N>>,
     /// Theorem 1 monitor: `min_t (l1 − w·l2)` over the accepted integration steps.
     pub theorem1_margin: f64,
     /// Time of that minimum.
@@ -263,16 +272,32 @@ impl<const N: usize> Evaluation<N> {
 
     /// Reads the result off the integrated state `y`: the trajectories first, `J` at `j_at`,
     /// the Gramian in `y[gramian]`.
+    /// `discounted` is where `W_α` is stored (`None` for `trace`).
+    #[allow(clippy::too_many_arguments)]
     pub(crate) fn from_state(
         y: &[f64],
         j_at: usize,
         gramian: core::ops::Range<usize>,
+        discounted: Option<core::ops::Range<usize>>,
+        weights: &CostWeights,
         margin: MarginMonitor,
         stats: Stats,
     ) -> Self {
+        let (j, discounted) = match discounted {
+            Some(r) if weights.objective != Objective::Trace => {
+                let wa = SMatrix::<f64, N, N>::from_column_slice(&y[r]);
+                let (phi, _) = objective_phi(weights.objective, &wa);
+                // x_{n+1} = ∫ l1 − w·tr W_α, so ∫ l1 = x_{n+1} + w·tr W_α.
+                let j = y[j_at] + weights.w * (wa.trace() - phi);
+                (j, Some(Gramian::from_matrix(wa)))
+            }
+            _ => (y[j_at], None),
+        };
         Self {
-            j: y[j_at],
+            j,
             gramian: Gramian::from_matrix(SMatrix::from_column_slice(&y[gramian])),
+            objective: weights.objective,
+            discounted,
             theorem1_margin: margin.min,
             theorem1_margin_t: margin.at,
             x_final: SVector::from_column_slice(&y[..N]),
@@ -329,10 +354,19 @@ pub struct CostEvaluator<'a, const N: usize, const NU: usize, const M: usize, H>
     y: Vec<f64>,
 }
 
-/// Layout of the f64 state: trajectories, then `x_{n+1}`, then the `n×n` Gramian integral.
+/// Layout of the f64 state: trajectories, then `x_{n+1}`, then the `n×n` Gramian integral,
+/// then (objectives other than `trace` only) the `n×n` discounted Gramian `W_α`.
 const fn layout(n: usize) -> (usize, usize, usize) {
     let traj = n + 2 * n * n;
     (traj, traj + 1, traj + 1 + n * n)
+}
+
+/// Length of the f64 state for `objective`.
+const fn state_len(n: usize, objective: Objective) -> usize {
+    match objective {
+        Objective::Trace => layout(n).2,
+        _ => layout(n).2 + n * n,
+    }
 }
 
 struct AugOde<'a, const N: usize, const NU: usize, const M: usize, H> {
@@ -353,7 +387,12 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> OdeS
         ds.write(|i, v| dy[i] = v);
         dy[traj] = g;
         let gram = emp_obs_gram_integrand(self.model, self.w.eps, &s.pert);
-        dy[cost..].copy_from_slice(gram.as_slice());
+        let end = layout(N).2;
+        dy[cost..end].copy_from_slice(gram.as_slice());
+        if dy.len() > end {
+            let wa = discounted_gram_integrand(self.model, &self.w, t, &s.pert);
+            dy[end..].copy_from_slice(wa.as_flattened());
+        }
     }
 }
 
@@ -372,14 +411,19 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
             weights,
             x0,
             tol: Tolerances::DEFAULT,
-            integrator: Integrator::new(Scheme::Dop853, layout(N).2),
-            y: vec![0.0; layout(N).2],
+            integrator: Integrator::new(Scheme::Dop853, state_len(N, weights.objective)),
+            y: vec![0.0; state_len(N, weights.objective)],
         }
     }
 
     /// `J`, the Gramian and the Theorem 1 margin for gain set `gains`.
     pub fn evaluate(&mut self, gains: &Gains<NU>) -> Result<Evaluation<N>, OdeError> {
         let (traj, cost, total) = layout(N);
+        let len = state_len(N, self.weights.objective);
+        if self.y.len() != len {
+            self.integrator = Integrator::new(Scheme::Dop853, len);
+            self.y = vec![0.0; len];
+        }
         let y = &mut self.y[..];
         y.fill(0.0);
         Trajectories::initial(&self.x0, self.weights.eps).write(|i, v| y[i] = v);
@@ -398,7 +442,16 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
                 margin.observe(lqr, model, &k, &weights, t, y);
                 ControlFlow::Continue(())
             })?;
-        Ok(Evaluation::from_state(y, traj, cost..total, margin, stats))
+        let discounted = (len > total).then_some(total..len);
+        Ok(Evaluation::from_state(
+            y,
+            traj,
+            cost..total,
+            discounted,
+            &weights,
+            margin,
+            stats,
+        ))
     }
 }
 
@@ -407,4 +460,244 @@ pub fn scenario_evaluator<const N: usize, const NU: usize, const M: usize>(
     s: &crate::scenario::SizedScenario<N, NU, M>,
 ) -> CostEvaluator<'_, N, NU, M, crate::measurement::Model<N, M>> {
     CostEvaluator::new(&s.lqr, &s.model, CostWeights::from(&s.cost), s.x0)
+}
+
+// ---------------------------------------------------------------------------------------------
+// Observability objectives other than the paper's trace.
+
+/// Which measure `φ` of the discounted Gramian `W_α(t_f) = ∫₀^{t_f} e^{−αt} G(t) dt` the cost
+/// rewards, `G` the integrand of eq. `EmpObsGram`. Every `φ` is `n` times a mean of the
+/// eigenvalues of `W_α`, so `φ(cI) = n·c = tr(cI)` for all four and the same `w` means the same
+/// thing at an isotropic Gramian:
+///
+/// | objective | `φ(W)` | mean |
+/// |---|---|---|
+/// | `trace` (the paper's) | `tr W` | arithmetic |
+/// | `log_det` | `n·exp(log det(W + δI)/n)` | geometric (D-optimal) |
+/// | `inv_trace` | `n² / tr((W + δI)⁻¹)` | harmonic (A-optimal) |
+/// | `min_eig` | `n·softmin_τ(λ(W))` | minimum (E-optimal) |
+///
+/// `J = ∫₀^{t_f} l1 dt − w·φ(W_α(t_f))`. For `trace` that is the paper's `J = ∫ (l1 − w·l2) dt`
+/// exactly, because `l2 = e^{−αt} tr G(t)`; it is computed as before (the running cost `x_{n+1}`).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
+pub enum Objective {
+    /// `tr W`: the paper's `l2` (default).
+    #[default]
+    Trace,
+    /// `n·λ_min(W)`, smoothed by a soft-min.
+    MinEig,
+    /// `n·det(W + δI)^{1/n}` (a monotone function of `log det`).
+    LogDet,
+    /// `n²/tr((W + δI)⁻¹)` (a monotone function of `−tr W⁻¹`).
+    InvTrace,
+}
+
+impl Objective {
+    pub const ALL: [Objective; 4] = [Self::Trace, Self::MinEig, Self::LogDet, Self::InvTrace];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Trace => "trace",
+            Self::MinEig => "min_eig",
+            Self::LogDet => "log_det",
+            Self::InvTrace => "inv_trace",
+        }
+    }
+}
+
+impl std::fmt::Display for Objective {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// Regularisation `δ = 1e-12·max(1, tr W)` of `log_det` and `inv_trace`: a singular `W` gives
+/// a finite `φ` (and gradient) instead of `−∞`/NaN.
+pub const REGULARISATION: f64 = 1e-12;
+
+/// Soft-min temperature `τ = κ·tr W / n` of `min_eig`, `κ = 1e-2`: eigenvalues further than a few
+/// `τ` above `λ_min` do not count, a (near-)repeated smallest pair is averaged smoothly.
+pub const SOFTMIN_KAPPA: f64 = 1e-2;
+
+/// `φ(W)` and its matrix gradient `Φ = ∂φ/∂W` (so `dφ = Σ_ij Φ_ij dW_ij`), for a symmetric `W`.
+pub fn objective_phi<const N: usize>(
+    objective: Objective,
+    w: &SMatrix<f64, N, N>,
+) -> (f64, SMatrix<f64, N, N>) {
+    let sym = (w + w.transpose()) * 0.5;
+    let n = N as f64;
+    let tr = sym.trace();
+    if objective == Objective::Trace {
+        return (tr, SMatrix::identity());
+    }
+    let eig = DMatrix::from_column_slice(N, N, sym.as_slice()).symmetric_eigen();
+    let lam: [f64; N] = std::array::from_fn(|i| eig.eigenvalues[i]);
+    let v = |i: usize| SVector::<f64, N>::from_fn(|r, _| eig.eigenvectors[(r, i)]);
+    // Spectral function F(λ): φ = F, Φ = Σ_i ∂F/∂λ_i v_i v_iᵀ + c·I for a trace-dependent
+    // parameter (δ or τ) with c = ∂F/∂(tr W).
+    let mut dfdl = [0.0; N];
+    let (phi, c) = match objective {
+        Objective::Trace => unreachable!(),
+        Objective::LogDet | Objective::InvTrace => {
+            let delta = REGULARISATION * tr.max(1.0);
+            let ddelta = if tr > 1.0 { REGULARISATION } else { 0.0 };
+            let mu: [f64; N] = std::array::from_fn(|i| (lam[i] + delta).max(delta));
+            let phi = if objective == Objective::LogDet {
+                let mean_log = mu.iter().map(|m| m.ln()).sum::<f64>() / n;
+                let phi = n * mean_log.exp();
+                for i in 0..N {
+                    dfdl[i] = phi / (n * mu[i]);
+                }
+                phi
+            } else {
+                let s: f64 = mu.iter().map(|m| 1.0 / m).sum();
+                let phi = n * n / s;
+                for i in 0..N {
+                    dfdl[i] = phi * phi / (n * n * mu[i] * mu[i]);
+                }
+                phi
+            };
+            (phi, ddelta * dfdl.iter().sum::<f64>())
+        }
+        Objective::MinEig => {
+            let tau = SOFTMIN_KAPPA * tr / n;
+            let lmin = lam.iter().copied().fold(f64::INFINITY, f64::min);
+            if !(tau > 0.0) {
+                // W = 0 (or round-off): φ = n·λ_min, shared over all directions.
+                return (n * lmin, SMatrix::identity());
+            }
+            let e: [f64; N] = std::array::from_fn(|i| (-(lam[i] - lmin) / tau).exp());
+            let s: f64 = e.iter().sum();
+            let soft = lmin - tau * s.ln();
+            let mut mean = 0.0;
+            for i in 0..N {
+                let p = e[i] / s;
+                dfdl[i] = n * p;
+                mean += p * lam[i];
+            }
+            // ∂soft/∂τ = (soft − Σ p_i λ_i)/τ, ∂τ/∂tr W = κ/n.
+            (n * soft, n * (soft - mean) / tau * (SOFTMIN_KAPPA / n))
+        }
+    };
+    let mut g = SMatrix::<f64, N, N>::identity() * c;
+    for (i, d) in dfdl.iter().enumerate() {
+        let vi = v(i);
+        g += vi * vi.transpose() * *d;
+    }
+    (phi, g)
+}
+
+/// Every measure of a Gramian side by side: what each objective rewards, and the raw ones.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Measures {
+    pub trace: f64,
+    pub min_eig: f64,
+    /// `log det(W + δI)`, δ as in [`REGULARISATION`] (finite for a singular `W`).
+    pub log_det: f64,
+    /// `tr((W + δI)⁻¹)`.
+    pub inv_trace: f64,
+    /// `λ_max/λ_min`; infinite when singular.
+    pub cond: f64,
+}
+
+impl Measures {
+    pub fn of<const N: usize>(g: &Gramian<N>) -> Self {
+        let eig = DMatrix::from_column_slice(N, N, g.matrix.as_slice()).symmetric_eigenvalues();
+        let delta = REGULARISATION * g.trace.max(1.0);
+        let mu = eig.iter().map(|l| (l + delta).max(delta));
+        Self {
+            trace: g.trace,
+            min_eig: g.min_eig,
+            log_det: mu.clone().map(f64::ln).sum(),
+            inv_trace: mu.map(|m| 1.0 / m).sum(),
+            cond: g.cond,
+        }
+    }
+}
+
+/// `e^{−αt}·G(t)`, the integrand of the discounted Gramian `W_α` (generic, so the sensitivity
+/// evaluator differentiates it).
+#[inline]
+pub fn discounted_gram_integrand<T: Real, const N: usize, const M: usize>(
+    model: &impl Measurement<N, M>,
+    w: &CostWeights,
+    t: f64,
+    pert: &[[SVector<T, N>; 2]; N],
+) -> [[T; N]; N] {
+    let d = output_differences(model, pert);
+    let scale = (-w.alpha * t).exp() / (4.0 * w.eps * w.eps);
+    std::array::from_fn(|j| {
+        std::array::from_fn(|i| {
+            let mut s = T::zero();
+            for r in 0..M {
+                s += d[i][r] * d[j][r];
+            }
+            s * scale
+        })
+    })
+}
+
+/// Every measure of one gain set, for comparing objectives side by side: `J` under each
+/// objective, and [`Measures`] of the Gramian `W` and of the discounted `W_α`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObjectiveReport {
+    /// `J` under [`Objective::ALL`], in that order.
+    pub j: [f64; 4],
+    pub gramian: Measures,
+    pub discounted: Measures,
+}
+
+impl ObjectiveReport {
+    pub fn j_of(&self, o: Objective) -> f64 {
+        self.j[Objective::ALL.iter().position(|&p| p == o).unwrap_or(0)]
+    }
+}
+
+/// [`ObjectiveReport`] of `gains` (four evaluations, one per objective, at `tol`).
+pub fn objective_report<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+    lqr: &Lqr<N, NU>,
+    model: &H,
+    weights: CostWeights,
+    x0: SVector<f64, N>,
+    gains: &Gains<NU>,
+    tol: Tolerances,
+) -> Result<ObjectiveReport, OdeError> {
+    let mut j = [0.0; 4];
+    let mut gramian = None;
+    let mut discounted = None;
+    for (slot, o) in j.iter_mut().zip(Objective::ALL) {
+        let mut ev = CostEvaluator::new(
+            lqr,
+            model,
+            CostWeights {
+                objective: o,
+                ..weights
+            },
+            x0,
+        );
+        ev.tol = tol;
+        let e = ev.evaluate(gains)?;
+        *slot = e.j;
+        gramian.get_or_insert(Measures::of(&e.gramian));
+        if let Some(d) = &e.discounted {
+            discounted.get_or_insert(Measures::of(d));
+        }
+    }
+    Ok(ObjectiveReport {
+        j,
+        gramian: gramian.expect("four evaluations"),
+        discounted: discounted.expect("three non-trace evaluations"),
+    })
 }

@@ -18,7 +18,8 @@ use std::ops::ControlFlow;
 use nalgebra::SVector;
 
 use crate::cost::{
-    CostWeights, Evaluation, MarginMonitor, Trajectories, aug_state_eq, emp_obs_gram_integrand,
+    CostWeights, Evaluation, MarginMonitor, Objective, Trajectories, aug_state_eq,
+    discounted_gram_integrand, emp_obs_gram_integrand, objective_phi,
 };
 use crate::gains::Gains;
 use crate::measurement::Measurement;
@@ -49,6 +50,16 @@ const fn layout(n: usize, p: usize) -> (usize, usize, usize) {
     let traj = n + 2 * n * n;
     let sens = traj + 1 + n * n;
     (traj, sens, sens + (traj + 1) * 4 * p)
+}
+
+/// Length of the state for `objective`: for objectives other than `trace`, the discounted
+/// Gramian `W_α` (`n·n` reals from `layout(n, p).2`) and its sensitivities (`4P` reals per
+/// entry) follow.
+const fn state_len(n: usize, p: usize, objective: Objective) -> usize {
+    match objective {
+        Objective::Trace => layout(n, p).2,
+        _ => layout(n, p).2 + n * n * (1 + 4 * p),
+    }
 }
 
 #[inline]
@@ -92,6 +103,16 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> OdeS
         let pert = Trajectories::<f64, N>::read(y, |_, v| v).pert;
         let gram = emp_obs_gram_integrand(self.model, self.w.eps, &pert);
         dy[traj + 1..sens].copy_from_slice(gram.as_slice());
+        let wa = layout(N, NU).2;
+        if dy.len() > wa {
+            // ∂W_α/∂k from the same dual trajectories: the integrand in dual numbers.
+            let w_sens = wa + N * N;
+            let g = discounted_gram_integrand(self.model, &self.w, t, &s.pert);
+            for (idx, d) in g.as_flattened().iter().enumerate() {
+                dy[wa + idx] = d.re;
+                put_eps(dy, w_sens + idx * width, &d.eps);
+            }
+        }
     }
 }
 
@@ -116,7 +137,7 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
         weights: CostWeights,
         x0: SVector<f64, N>,
     ) -> Self {
-        let total = layout(N, NU).2;
+        let total = state_len(N, NU, weights.objective);
         Self {
             lqr,
             model,
@@ -137,7 +158,12 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
     /// validity bounds, and a finite-difference Hessian at `k1 = 0` or `k4 = π/2` needs points
     /// just beyond them. Never hand such gains to the loop.
     pub fn evaluate_raw(&mut self, k: &[[f64; NU]; 4]) -> Result<Gradient<N, NU>, OdeError> {
-        let (traj, sens, _) = layout(N, NU);
+        let (traj, sens, base) = layout(N, NU);
+        let len = state_len(N, NU, self.weights.objective);
+        if self.y.len() != len {
+            self.integrator = Integrator::new(Scheme::Dop853, len);
+            self.y = vec![0.0; len];
+        }
         let y = &mut self.y[..];
         y.fill(0.0);
         Trajectories::initial(&self.x0, self.weights.eps).write(|i, v| y[i] = v);
@@ -155,9 +181,35 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
                 margin.observe(lqr, model, k, &weights, t, y);
                 ControlFlow::Continue(())
             })?;
+        let discounted = (len > base).then_some(base..base + N * N);
+        let mut dj_dk: [[f64; NU]; 4] = eps_at(y, sens + traj * 4 * NU);
+        if let Some(r) = &discounted {
+            // J = x_{n+1} + w·(tr W_α − φ(W_α)): dJ = dx_{n+1} + w·Σ_ij (δ_ij − Φ_ij) dW_ij.
+            let wa = nalgebra::SMatrix::<f64, N, N>::from_column_slice(&y[r.clone()]);
+            let (_, phi_grad) = objective_phi(weights.objective, &wa);
+            let w_sens = base + N * N;
+            for idx in 0..N * N {
+                let (i, j) = (idx % N, idx / N);
+                let c = weights.w * (f64::from(u8::from(i == j)) - phi_grad[(i, j)]);
+                let d: [[f64; NU]; 4] = eps_at(y, w_sens + idx * 4 * NU);
+                for (row, drow) in dj_dk.iter_mut().zip(d) {
+                    for (v, dv) in row.iter_mut().zip(drow) {
+                        *v += c * dv;
+                    }
+                }
+            }
+        }
         Ok(Gradient {
-            evaluation: Evaluation::from_state(y, traj, traj + 1..sens, margin, stats),
-            dj_dk: eps_at(y, sens + traj * 4 * NU),
+            evaluation: Evaluation::from_state(
+                y,
+                traj,
+                traj + 1..sens,
+                discounted,
+                &weights,
+                margin,
+                stats,
+            ),
+            dj_dk,
         })
     }
 }

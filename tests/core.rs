@@ -177,6 +177,7 @@ fn empirical_gramian_of_linear_output_is_the_linear_gramian() {
             tf: 10.0,
             alpha: 3.0,
             w: 1.0,
+            objective: Default::default(),
         };
         let mut ev = CostEvaluator::new(&lqr, &model, w, h.x0);
         ev.tol = Tolerances::TIGHT;

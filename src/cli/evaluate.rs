@@ -5,7 +5,10 @@ use nalgebra::{Dim, Matrix, RawStorage};
 use serde_json::{Value, json};
 
 use obsloop::controller::tv_opt_ctrl;
-use obsloop::cost::{Evaluation, scenario_evaluator};
+use obsloop::cost::{
+    CostWeights, Evaluation, Measures, Objective, ObjectiveReport, objective_report,
+    scenario_evaluator,
+};
 use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 use obsloop::sensitivity::gradient;
 
@@ -19,6 +22,34 @@ pub struct Args {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     pub json: bool,
+    /// Observability objective of `J` (default: the scenario's `cost.objective`, else `trace`).
+    #[arg(long, value_enum)]
+    pub objective: Option<Objective>,
+}
+
+fn finite_or_null(v: f64) -> Value {
+    if v.is_finite() { json!(v) } else { json!(null) }
+}
+
+/// [`Measures`] as JSON (`cond` null when infinite).
+pub fn measures_json(m: &Measures) -> Value {
+    json!({
+        "trace": m.trace, "min_eig": m.min_eig, "log_det": m.log_det,
+        "inv_trace": finite_or_null(m.inv_trace), "cond": finite_or_null(m.cond),
+    })
+}
+
+/// `J` under every objective and every measure of both Gramians.
+pub fn objective_report_json(r: &ObjectiveReport) -> Value {
+    let j: serde_json::Map<String, Value> = Objective::ALL
+        .iter()
+        .map(|o| (o.as_str().to_string(), json!(r.j_of(*o))))
+        .collect();
+    json!({
+        "j_by_objective": j,
+        "gramian": measures_json(&r.gramian),
+        "discounted_gramian": measures_json(&r.discounted),
+    })
 }
 
 /// A matrix as a list of rows, the scenario files' layout.
@@ -30,14 +61,28 @@ pub fn rows<R: Dim, C: Dim, S: RawStorage<f64, R, C>>(m: &Matrix<f64, R, C, S>) 
     )
 }
 
-struct Evaluate;
+struct Evaluate(Option<Objective>);
 
 impl WithDims for Evaluate {
     type Output = Result<Value, CliError>;
     fn run<const N: usize, const NU: usize, const M: usize>(
         self,
-        s: &SizedScenario<N, NU, M>,
+        f: &SizedScenario<N, NU, M>,
     ) -> Self::Output {
+        let mut s = f.clone();
+        if let Some(o) = self.0 {
+            s.cost.objective = o;
+        }
+        let s = &s;
+        let all = objective_report(
+            &s.lqr,
+            &s.model,
+            CostWeights::from(&s.cost),
+            s.x0,
+            &s.gains,
+            obsloop::ode::Tolerances::DEFAULT,
+        )
+        .map_err(|e| CliError::Failed(format!("integration failed: {e}")))?;
         let ev: Evaluation<N> = scenario_evaluator(s)
             .evaluate(&s.gains)
             .map_err(|e| CliError::Failed(format!("integration failed: {e}")))?;
@@ -56,6 +101,8 @@ impl WithDims for Evaluate {
             "gains": s.gains.to_table(),
             "u_x0": u0.as_slice(),
             "j": ev.j,
+            "objective": s.cost.objective.as_str(),
+            "measures": objective_report_json(&all),
             "gramian": {
                 "trace": g.trace, "min_eig": g.min_eig, "max_eig": g.max_eig,
                 "det": g.det, "cond": if g.cond.is_finite() { json!(g.cond) } else { json!(null) },
@@ -73,7 +120,7 @@ impl WithDims for Evaluate {
 
 pub fn main(args: Args) -> Result<(), CliError> {
     let sc = Scenario::load(&args.scenario)?;
-    let out = sc.with_dims(Evaluate)??;
+    let out = sc.with_dims(Evaluate(args.objective))??;
     if args.json {
         print_json(&out);
     } else {
@@ -88,6 +135,7 @@ fn print_table(v: &Value) {
     for k in ["p", "k_lqr", "care_residual", "x0", "u_x0", "j"] {
         line(k, &v[k]);
     }
+    print_measures(&v["measures"], v["objective"].as_str().unwrap_or(""));
     for k in ["k1", "k2", "k3", "k4"] {
         line(&format!("dJ/d{k}"), &v["gradient"][k]);
     }
@@ -101,6 +149,34 @@ fn print_table(v: &Value) {
         );
     }
     line("x_final", &v["x_final"]);
+}
+
+/// The `measures` block of [`objective_report_json`] as text.
+pub fn print_measures(m: &Value, objective: &str) {
+    let num = |x: &Value| {
+        x.as_f64()
+            .map_or_else(|| "inf".to_string(), |f| format!("{f:.6e}"))
+    };
+    println!("objective              {objective}");
+    let j = &m["j_by_objective"];
+    println!(
+        "J by objective         trace {}  min_eig {}  log_det {}  inv_trace {}",
+        num(&j["trace"]),
+        num(&j["min_eig"]),
+        num(&j["log_det"]),
+        num(&j["inv_trace"])
+    );
+    for (label, key) in [("W", "gramian"), ("W_alpha", "discounted_gramian")] {
+        let g = &m[key];
+        println!(
+            "{label:<22} trace {}  min_eig {}  log_det {}  tr_inv {}  cond {}",
+            num(&g["trace"]),
+            num(&g["min_eig"]),
+            num(&g["log_det"]),
+            num(&g["inv_trace"]),
+            num(&g["cond"])
+        );
+    }
 }
 
 fn compact(v: &Value) -> String {

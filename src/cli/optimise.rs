@@ -8,14 +8,16 @@ use std::time::Instant;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 
-use obsloop::cost::Gramian;
+use obsloop::cost::{Gramian, Objective, ObjectiveReport};
 use obsloop::gains::{GAIN_NAMES, GainsTable};
 use obsloop::optimiser::{
     Progress, SolverKind, Synthesis, SynthesisError, SynthesisOptions, optimise_scenario,
 };
 use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 
+use super::evaluate::{objective_report_json, print_measures};
 use super::{CliError, print_json};
+use obsloop::cost::objective_report;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -41,6 +43,10 @@ pub struct Args {
     /// Seed of the perturbed starts.
     #[arg(long, default_value_t = SynthesisOptions::default().seed)]
     pub seed: u64,
+    /// Observability objective to optimise (default: the scenario's `cost.objective`, else
+    /// `trace`, the paper's).
+    #[arg(long, value_enum)]
+    pub objective: Option<Objective>,
 }
 
 struct Optimise<'a> {
@@ -58,6 +64,7 @@ fn table_json(t: &GainsTable) -> Value {
 fn report<const N: usize, const NU: usize, const M: usize>(
     s: &SizedScenario<N, NU, M>,
     r: &Synthesis<N, NU>,
+    measures: [&ObjectiveReport; 2],
     elapsed: f64,
 ) -> Value {
     let name = |&(j, i): &(usize, usize)| format!("{}[{i}]", GAIN_NAMES[j]);
@@ -68,6 +75,9 @@ fn report<const N: usize, const NU: usize, const M: usize>(
         "k": table_json(&r.gains.to_table()),
         "j": r.optimum.j,
         "j_lqr": r.lqr.j,
+        "objective": r.weights.objective.as_str(),
+        "measures_opt": objective_report_json(measures[0]),
+        "measures_lqr": objective_report_json(measures[1]),
         "gramian_opt": gramian_json(&r.optimum.gramian),
         "gramian_lqr": gramian_json(&r.lqr.gramian),
         "gradient": r.gradient.iter().map(|row| row.to_vec()).collect::<Vec<_>>(),
@@ -101,6 +111,9 @@ impl WithDims for Optimise<'_> {
         f: &SizedScenario<N, NU, M>,
     ) -> Self::Output {
         let mut s = f.clone();
+        if let Some(o) = self.args.objective {
+            s.cost.objective = o;
+        }
         if let Some(r) = self.args.restarts {
             s.optimiser.restarts = r;
         }
@@ -152,8 +165,14 @@ impl WithDims for Optimise<'_> {
             }
             SynthesisError::Integration { .. } => CliError::Failed(e.to_string()),
         })?;
+        let elapsed = t0.elapsed().as_secs_f64();
+        let all = |g| {
+            objective_report(&s.lqr, &s.model, r.weights, s.x0, g, opts.tol)
+                .map_err(|e| CliError::Failed(format!("integration failed: {e}")))
+        };
+        let (m_opt, m_lqr) = (all(&r.gains)?, all(&obsloop::gains::Gains::LQR)?);
         Ok((
-            report(&s, &r, t0.elapsed().as_secs_f64()),
+            report(&s, &r, [&m_opt, &m_lqr], elapsed),
             r.gains.to_table(),
         ))
     }
@@ -283,6 +302,9 @@ fn print_table(v: &Value, out: Option<&Path>) {
         "{:<22} {}  ({} evaluations)",
         "iterations", v["iterations"], v["evaluations"]
     );
+    print_measures(&v["measures_opt"], v["objective"].as_str().unwrap_or(""));
+    println!("LQR:");
+    print_measures(&v["measures_lqr"], v["objective"].as_str().unwrap_or(""));
     println!("{:<22} {}", "x_final", list(&v["x_final"]));
     println!(
         "{:<22} {:.3} s",

@@ -145,6 +145,8 @@ pub struct CostSettings {
     pub alpha: f64,
     /// Weight `w` of the observability term.
     pub w: f64,
+    /// Which measure of the Gramian the cost rewards (default: the paper's trace).
+    pub objective: crate::cost::Objective,
 }
 
 /// `[optimiser]`: the box the gains are searched in, and where the search starts.

@@ -82,6 +82,17 @@ pub(super) struct RawCost {
     pub tf: f64,
     pub alpha: f64,
     pub w: f64,
+    #[serde(default, deserialize_with = "cost_objective")]
+    pub objective: Option<crate::cost::Objective>,
+}
+
+/// `cost.objective` with its key in the message (toml prints no key).
+fn cost_objective<'de, D: Deserializer<'de>>(
+    d: D,
+) -> Result<Option<crate::cost::Objective>, D::Error> {
+    Option::<crate::cost::Objective>::deserialize(d).map_err(|e| {
+        serde::de::Error::custom(format_args!("cost.objective: {}", e.to_string().trim_end()))
+    })
 }
 
 #[derive(Debug, Default, Deserialize)]

@@ -242,6 +242,7 @@ fn cost(c: &RawCost, n: usize) -> Result<CostSettings, ScenarioError> {
         tf: finite_positive("cost.tf", c.tf)?,
         alpha: finite_nonneg("cost.alpha", c.alpha)?,
         w: finite_nonneg("cost.w", c.w)?,
+        objective: c.objective.unwrap_or_default(),
     };
     if c.x0.iter().all(|v| *v == 0.0) {
         return Err(ScenarioError::field(
