@@ -574,7 +574,7 @@ pub fn objective_phi<const N: usize>(
         Objective::MinEig => {
             let tau = SOFTMIN_KAPPA * tr / n;
             let lmin = lam.iter().copied().fold(f64::INFINITY, f64::min);
-            if !(tau > 0.0) {
+            if tau.is_nan() || tau <= 0.0 {
                 // W = 0 (or round-off): φ = n·λ_min, shared over all directions.
                 return (n * lmin, SMatrix::identity());
             }
@@ -641,8 +641,8 @@ pub fn discounted_gram_integrand<T: Real, const N: usize, const M: usize>(
     std::array::from_fn(|j| {
         std::array::from_fn(|i| {
             let mut s = T::zero();
-            for r in 0..M {
-                s += d[i][r] * d[j][r];
+            for (a, b) in d[i].iter().zip(d[j].iter()) {
+                s += *a * *b;
             }
             s * scale
         })

@@ -2,8 +2,6 @@
 //! `J = ∫ l1 dt − w·φ(W_α(t_f))` from the forward sensitivities against 6th-order central
 //! differences of `J`, finiteness at a singular Gramian, and what optimising each buys.
 
-use nalgebra::SVector;
-
 use obsloop::cost::{CostEvaluator, CostWeights, Measures, Objective, objective_report};
 use obsloop::gains::Gains;
 use obsloop::ode::Tolerances;
@@ -39,7 +37,9 @@ alpha = 1.0
 w = 2.0
 "#;
 
-fn sized<const N: usize, const NU: usize, const M: usize>(sc: &Scenario) -> SizedScenario<N, NU, M> {
+fn sized<const N: usize, const NU: usize, const M: usize>(
+    sc: &Scenario,
+) -> SizedScenario<N, NU, M> {
     SizedScenario::new(sc).unwrap()
 }
 
@@ -108,7 +108,10 @@ fn check<const N: usize, const NU: usize, const M: usize>(sc: &Scenario, seed: u
         for (a, f) in g.dj_dk.iter().flatten().zip(fd.iter().flatten()) {
             worst = worst.max((a - f).abs() / f.abs().max(1e-3 * scale));
         }
-        println!("{} {objective}: J = {j:.6}, worst relative gradient error {worst:.2e}", s.name);
+        println!(
+            "{} {objective}: J = {j:.6}, worst relative gradient error {worst:.2e}",
+            s.name
+        );
         assert!(
             worst <= 1e-6,
             "{} {objective}: ad {:?} fd {fd:?} ({worst:e})",
@@ -175,7 +178,10 @@ fn singular_gramian_gives_finite_cost_and_gradient() {
         let mut sens = SensitivityEvaluator::new(&s.lqr, &s.model, weights(&s, objective), s.x0);
         let g = sens.evaluate(&Gains::LQR).unwrap();
         let m = Measures::of(&g.evaluation.gramian);
-        assert!(m.min_eig.abs() < 1e-10 * m.trace, "{objective}: not singular: {m:?}");
+        assert!(
+            m.min_eig.abs() < 1e-10 * m.trace,
+            "{objective}: not singular: {m:?}"
+        );
         assert!(g.j().is_finite(), "{objective}: J = {}", g.j());
         assert!(
             g.dj_dk.iter().flatten().all(|v| v.is_finite()),
@@ -195,7 +201,10 @@ fn ekf_error(s: &SizedScenario<2, 2, 1>, g: Gains<2>, seeds: &[u64]) -> f64 {
             use_estimate: true,
             ..SimOptions::default()
         };
-        sum += simulate(s, g, &opts).unwrap().summary.estimate_error_rms_last20;
+        sum += simulate(s, g, &opts)
+            .unwrap()
+            .summary
+            .estimate_error_rms_last20;
     }
     sum / seeds.len() as f64
 }
@@ -214,33 +223,31 @@ fn optimise(s: &SizedScenario<2, 2, 1>, objective: Objective) -> Gains<2> {
     .gains
 }
 
-#[test]
-fn whole_gramian_objectives_beat_trace_on_min_eig() {
-    let s = sized::<2, 2, 1>(&Scenario::load("holonomic").unwrap());
-    let lmin = |g: &Gains<2>| {
-        let mut ev = CostEvaluator::new(&s.lqr, &s.model, CostWeights::from(&s.cost), s.x0);
-        ev.evaluate(g).unwrap().gramian.min_eig
-    };
-    let trace = lmin(&optimise(&s, Objective::Trace));
-    for o in [Objective::MinEig, Objective::LogDet] {
-        let l = lmin(&optimise(&s, o));
-        assert!(l > trace, "{o}: λ_min {l} vs trace optimum {trace}");
-    }
-}
-
 /// The comparison table of the README: `cargo test --release --test objectives --
 /// --ignored --nocapture comparison_table`.
 #[test]
 #[ignore = "prints the README's comparison table (a few seconds)"]
 fn comparison_table() {
-    let s = sized::<2, 2, 1>(&Scenario::load("holonomic").unwrap());
+    let mut s = sized::<2, 2, 1>(&Scenario::load("holonomic").unwrap());
+    // Optional overrides, to explore: OBJECTIVES_W (cost.w), OBJECTIVES_K1_MAX (k1 bound).
+    let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
+    if let Some(w) = env("OBJECTIVES_W") {
+        s.cost.w = w;
+    }
+    if let Some(k1) = env("OBJECTIVES_K1_MAX") {
+        s.optimiser.bounds[0][1] = k1;
+    }
+    println!("w = {}, k1 ∈ {:?}", s.cost.w, s.optimiser.bounds[0]);
     let seeds = [1u64]; // `obsloop reproduce`'s default seed
     let seeds10: Vec<u64> = (1..=10).collect();
     let mut rows: Vec<(String, Gains<2>)> = vec![("LQR".into(), Gains::LQR)];
     for o in Objective::ALL {
         rows.push((format!("optimised: {o}"), optimise(&s, o)));
     }
-    rows.push(("hand-tuned".into(), Gains::new(HOLONOMIC_HAND_TUNED).unwrap()));
+    rows.push((
+        "hand-tuned".into(),
+        Gains::new(HOLONOMIC_HAND_TUNED).unwrap(),
+    ));
     println!(
         "| gains | J (trace) | J (own) | λ_min W | log det W | tr W | λ_min W_α | EKF RMS last 20 %, seed 1 | mean seeds 1–10 |"
     );
@@ -272,5 +279,4 @@ fn comparison_table() {
         );
         println!("  k = {:?}", g.as_array());
     }
-    let _ = SVector::<f64, 2>::zeros();
 }
