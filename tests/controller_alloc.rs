@@ -51,7 +51,7 @@ impl WithDims for Body {
     type Output = ();
     fn run<const N: usize, const NU: usize, const M: usize>(self, f: &SizedScenario<N, NU, M>) {
         let id = self.0;
-        // Event: the runner also notifies the plant's listener after each control.
+        // Event: the runner also bumps the control topic's wake counter after each control.
         let args = LoopArgs {
             wait: Some(WaitStrategy::Event),
             duration: Some(1e6),

@@ -29,7 +29,8 @@ use obsloop::runtime::runner::{At, Emit, Runner, Stamped, Task};
 use obsloop::runtime::service::stages;
 use obsloop::runtime::settings::{LoopArgs, Settings};
 use obsloop::runtime::tasks::{EkfTask, SensorTask};
-use obsloop::runtime::topics::{open_event, open_topic};
+use obsloop::runtime::topics::open_topic;
+use obsloop::runtime::wake::Wake;
 use obsloop::runtime::{Process, node, shm};
 use obsloop::scenario::{SizedScenario, WaitStrategy, WithDims};
 use obsloop::sim::Loop;
@@ -198,11 +199,7 @@ fn feed<In: Stamped, Out: Stamped>(
         .publisher_builder()
         .create()
         .unwrap();
-    let notifier = open_event(&node, id, input)
-        .unwrap()
-        .notifier_builder()
-        .create()
-        .unwrap();
+    let wake = Wake::open(id, input).unwrap();
     let sub = open_topic::<_, Out>(&node, id, output)
         .unwrap()
         .subscriber_builder()
@@ -234,7 +231,7 @@ fn feed<In: Stamped, Out: Stamped>(
         };
         let h = *msg.header();
         publ.send_copy(msg).unwrap();
-        let _ = notifier.notify();
+        wake.notify();
         let oh = out.header_mut();
         *oh = Header {
             t_prev_pub_ns: h.t_pub_ns,

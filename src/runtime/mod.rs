@@ -5,7 +5,8 @@
 //! - [`runner`]: the one stage runner (waiting, sequence checks, staleness, transport, telemetry,
 //!   shutdown) and the [`runner::Task`] trait every stage implements;
 //! - [`tasks`]: the plant, sensor, EKF and controller as tasks of the runner;
-//! - [`waiter`]: how a downstream stage waits for its input (hybrid, event, spin);
+//! - [`waiter`]: how a downstream stage waits for its input (hybrid, event, spin); [`wake`]:
+//!   the futex counter the `event` strategy sleeps on;
 //! - [`placement`]: which core and priority each process gets, pinning, SCHED_FIFO;
 //! - [`msg`]: every payload (the message contract); [`topics`]: service names and QoS;
 //!   [`gain_status`]: the gain-outcome blackboard; [`shm`]: shared-memory clean-up;
@@ -33,6 +34,7 @@ pub mod tasks;
 pub mod telemetry;
 pub mod topics;
 pub mod waiter;
+pub mod wake;
 
 #[cfg(test)]
 mod tests;

@@ -9,7 +9,7 @@
 //!   `j` is stale at tick `k` when `k − j > stale_after`), with the stage's safe action;
 //! - **side input**: the controller's gain sets, taken at the tick boundary, and their outcome
 //!   on the `gain_status` board;
-//! - **publishing**: the header forwarded, loan/write/send, the event notified;
+//! - **publishing**: the header forwarded, loan/write/send, the wake counter bumped (`event`);
 //! - **telemetry**: the input→output delay histogram, resident memory, the report at exit;
 //! - **shutdown**: on the plant's last tick, SIGINT/SIGTERM, an upstream that never started, or
 //!   the run's end passing with upstream gone.
@@ -18,7 +18,6 @@
 //! before the first input (`tests/relay_alloc.rs`, `tests/controller_alloc.rs`).
 
 use iceoryx2::node::Node;
-use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::{PortFactory, ZeroCopySend};
@@ -37,8 +36,9 @@ use super::schedule::Schedule;
 use super::settings::Settings;
 use super::signal::stop_requested;
 use super::telemetry::{Hist, LoopRss, announce_ready, faults_of, write_report};
-use super::topics::{Topic, open_event, open_topic};
+use super::topics::{Topic, open_topic};
 use super::waiter::{Outcome, Waiter};
+use super::wake::Wake;
 use super::{Ipc, Process};
 
 /// A loop payload: it starts with a [`Header`].
@@ -167,7 +167,8 @@ pub struct Runner<'s, T: Task> {
     input: Topic,
     sub: Subscriber<Ipc, T::Input, ()>,
     publ: Publisher<Ipc, T::Output, ()>,
-    notifier: Option<Notifier<Ipc>>,
+    /// The output topic's wake counter (`event` strategy).
+    wake: Option<Wake>,
     gains: Option<GainsSide>,
     trigger: Trigger,
     pub seq: SeqCheck,
@@ -203,13 +204,8 @@ impl<'s, T: Task> Runner<'s, T> {
             .publisher_builder()
             .create()
             .map_err(Error::failed("publisher"))?;
-        let notifier = match s.wait {
-            WaitStrategy::Event => Some(
-                open_event(node, run_id, output)?
-                    .notifier_builder()
-                    .create()
-                    .map_err(Error::failed("notifier"))?,
-            ),
+        let wake = match s.wait {
+            WaitStrategy::Event => Some(Wake::open(run_id, output)?),
             _ => None,
         };
         let gains = if T::TAKES_GAINS {
@@ -228,7 +224,7 @@ impl<'s, T: Task> Runner<'s, T> {
                 lead_ns: leads_ns(s.period_ns).0,
             }
         } else {
-            Trigger::Input(Waiter::for_stage(node, s, role, input)?)
+            Trigger::Input(Waiter::for_stage(s, role, input)?)
         };
         let stale_after = s.scenario.runtime.stale_after;
         Ok(Self {
@@ -237,7 +233,7 @@ impl<'s, T: Task> Runner<'s, T> {
             input,
             sub,
             publ,
-            notifier,
+            wake,
             gains,
             trigger,
             seq: SeqCheck::default(),
@@ -394,8 +390,8 @@ impl<'s, T: Task> Runner<'s, T> {
             .write_payload(out)
             .send()
             .map_err(Error::failed("send"))?;
-        if let Some(n) = &self.notifier {
-            let _ = n.notify();
+        if let Some(w) = &self.wake {
+            w.notify();
         }
         self.published += 1;
         self.last = *out.header();

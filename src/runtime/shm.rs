@@ -101,11 +101,12 @@ pub fn clear_crashed_runs() -> Vec<String> {
     cleared
 }
 
-/// Removes the iceoryx2 management segment of a run whose processes have all exited (iceoryx2
-/// keeps one per resource prefix for good; ours names the run).
+/// Removes what a run whose processes have all exited leaves for good: iceoryx2's management
+/// segment (one per resource prefix; ours names the run) and the wake counters.
 pub fn remove_run_segments(shm_dir: &std::path::Path, run_id: &str) {
     for e in run_files(shm_dir, run_id) {
-        if e.file_name().to_string_lossy().ends_with(".global_mgmt") {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.ends_with(".global_mgmt") || name.ends_with(super::wake::SUFFIX) {
             let _ = std::fs::remove_file(e.path());
         }
     }

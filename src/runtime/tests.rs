@@ -39,7 +39,6 @@ fn run_ids_are_checked() {
 #[test]
 fn names_carry_the_run_id() {
     assert_eq!(Topic::Control.service_name("r1"), "obsloop/r1/control");
-    assert_eq!(Topic::State.event_name("r1"), "obsloop/r1/state/event");
 }
 
 #[test]

@@ -3,9 +3,9 @@
 //! those settings live here only.
 //!
 //! Data path per plant tick `k`: `state` (plant) → `measurement` (sensor) → `estimate` (EKF) →
-//! `control` (controller) → plant, applied over `[t_k, t_{k+1}]`. Each topic has a companion
-//! event service for the `event` wait strategy. Gain sets travel on `gains`; their outcomes on
-//! the `gain_status` blackboard (`super::gain_status`).
+//! `control` (controller) → plant, applied over `[t_k, t_{k+1}]`. Under the `event` wait strategy
+//! each loop topic also has a wake counter (`super::wake`). Gain sets travel on `gains`; their
+//! outcomes on the `gain_status` blackboard (`super::gain_status`).
 
 use core::fmt::Debug;
 
@@ -14,7 +14,6 @@ use iceoryx2::node::Node;
 use iceoryx2::prelude::{FileName, SemanticString};
 use iceoryx2::prelude::{ServiceName, ZeroCopySend};
 use iceoryx2::service::Service;
-use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as TopicFactory;
 
 use super::msg::MAX_DIM;
@@ -103,11 +102,6 @@ impl Topic {
         format!("obsloop/{run_id}/{}", self.as_str())
     }
 
-    /// The companion event service that wakes the topic's subscriber (`event` strategy).
-    pub fn event_name(self, run_id: &str) -> String {
-        format!("obsloop/{run_id}/{}/event", self.as_str())
-    }
-
     /// Gain sets keep the latest one for late joiners; loop topics keep none.
     fn history(self) -> usize {
         match self {
@@ -141,22 +135,6 @@ pub fn open_topic<S: Service, T: Debug + ZeroCopySend>(
         .subscriber_max_borrowed_samples(4)
         .max_publishers(4)
         .max_subscribers(4)
-        .max_nodes(16)
-        .open_or_create()
-        .map_err(ipc(format!("open {name}")))
-}
-
-/// Opens (or creates) a topic's companion event service.
-pub fn open_event<S: Service>(
-    node: &Node<S>,
-    run_id: &str,
-    topic: Topic,
-) -> Result<EventFactory<S>, TransportError> {
-    let name = topic.event_name(run_id);
-    node.service_builder(&service_name(&name)?)
-        .event()
-        .max_notifiers(4)
-        .max_listeners(4)
         .max_nodes(16)
         .open_or_create()
         .map_err(ipc(format!("open {name}")))

@@ -1,7 +1,8 @@
 //! The three ways a downstream stage waits for its input.
 //!
-//! - `event`: block on the topic's iceoryx2 event listener; on every wake the caller drains all
-//!   queued samples (events may coalesce or be lost, samples are not).
+//! - `event`: sleep on the topic's futex wake counter (`super::wake`) until the publisher bumps
+//!   it; on every wake the caller drains all queued samples (wake-ups may coalesce, samples are
+//!   not lost).
 //! - `spin`: poll the subscriber in a busy loop.
 //! - `hybrid`: time-triggered. From the last input's tick time and period the next input's tick
 //!   is known; sleep until `lead` before it (plus the layout's offset), then poll until the input
@@ -11,25 +12,23 @@
 //! its input for staleness and the run's end: an upstream that goes quiet mid-run (killed,
 //! restarting) never blocks a stage.
 
-use iceoryx2::node::Node;
-use iceoryx2::port::listener::Listener;
-
 use crate::error::Error;
 use crate::scenario::WaitStrategy;
 
+use super::Process;
 use super::clock::{now_ns, sleep_until_ns};
 use super::msg::Header;
 use super::placement::{GUARD_NS, leads_ns, num_cores, placement, realtime};
 use super::settings::Settings;
 use super::signal::stop_requested;
-use super::topics::{Topic, open_event};
-use super::{Ipc, Process};
+use super::topics::Topic;
+use super::wake::Wake;
 
 /// Give up on an upstream that never starts after this long.
 pub const SILENT_BEFORE_FIRST_NS: u64 = 30_000_000_000;
 
 pub enum Mode {
-    Event(Box<Listener<Ipc>>),
+    Event(Wake),
     Spin,
     Hybrid { lead_ns: u64, offset_ns: u64 },
 }
@@ -68,21 +67,11 @@ fn done(started_ns: u64, seen_any: bool, slot_over: bool) -> Option<Outcome> {
 
 impl Waiter {
     /// The waiter of `role` for its `input` under the run's strategy and layout.
-    pub fn for_stage(
-        node: &Node<Ipc>,
-        s: &Settings,
-        role: Process,
-        input: Topic,
-    ) -> Result<Self, Error> {
+    pub fn for_stage(s: &Settings, role: Process, input: Topic) -> Result<Self, Error> {
         let p = placement(role, s.wait, num_cores());
         let mode = match s.wait {
             WaitStrategy::Spin => Mode::Spin,
-            WaitStrategy::Event => Mode::Event(Box::new(
-                open_event(node, s.run_id(), input)?
-                    .listener_builder()
-                    .create()
-                    .map_err(Error::failed("listener"))?,
-            )),
+            WaitStrategy::Event => Mode::Event(Wake::open(s.run_id(), input)?),
             WaitStrategy::Hybrid => {
                 let (_, lead_ns) = leads_ns(s.period_ns);
                 // Without SCHED_FIFO the core-mate must not wake while the first stage spins.
@@ -139,10 +128,16 @@ impl Waiter {
                     return o;
                 }
             },
-            Mode::Event(listener) => {
-                let timeout = core::time::Duration::from_nanos(self.period_ns.min(10_000_000));
+            Mode::Event(wake) => {
+                let timeout_ns = self.period_ns.min(10_000_000);
                 loop {
-                    let _ = listener.timed_wait(|_| {}, timeout);
+                    // The counter is read before the last check, so a sample published after
+                    // the check moves it on and the futex refuses to sleep: no lost wake-up.
+                    let seen_count = wake.seen();
+                    if ready() {
+                        return Outcome::Ready;
+                    }
+                    wake.wait(seen_count, timeout_ns);
                     if ready() {
                         return Outcome::Ready;
                     }

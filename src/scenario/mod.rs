@@ -176,7 +176,7 @@ pub struct EkfSettings {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum WaitStrategy {
-    /// Block on an event listener; the publisher notifies after each sample.
+    /// Sleep on the topic's futex wake counter; the publisher bumps it after each sample.
     Event,
     /// Busy polling.
     Spin,

@@ -36,7 +36,8 @@ pub struct Args {
     pub pin: bool,
     #[arg(long)]
     pub no_pin: bool,
-    /// SCHED_FIFO + mlockall for the stages (default for hybrid); falls back with a warning.
+    /// SCHED_FIFO + mlockall for the stages and cores kept out of deep idle (default for hybrid
+    /// and event); falls back with a warning.
     #[arg(long, conflicts_with = "no_rt")]
     pub rt: bool,
     #[arg(long)]
@@ -85,7 +86,9 @@ impl Plan {
             }
         };
         let pin = !a.no_pin && (a.pin || wait != WaitStrategy::Event);
-        let rt = !a.no_rt && (a.rt || wait == WaitStrategy::Hybrid);
+        // A FIFO spinner would starve its core-mate, so spin never defaults to it; event's
+        // futex wake-ups are several times faster with cores kept out of deep idle.
+        let rt = !a.no_rt && (a.rt || wait != WaitStrategy::Spin);
         Ok(Self {
             s: Settings::resolve(a.run.clone(), run_id, pin, rt)?,
             restart: a.restart,
