@@ -46,6 +46,10 @@ pub struct Args {
     /// `MAX_RESTARTS` times each).
     #[arg(long)]
     pub restart: bool,
+    /// Keep every core awake for the run with a SCHED_IDLE busy loop per core: an idle core
+    /// that halts is slow to wake. Costs all the idle CPU time (yielded to any other task).
+    #[arg(long)]
+    pub keep_awake: bool,
 }
 
 impl Args {
@@ -65,6 +69,7 @@ impl Args {
 pub struct Plan {
     pub s: Settings,
     pub restart: bool,
+    pub keep_awake: bool,
 }
 
 impl Plan {
@@ -92,6 +97,7 @@ impl Plan {
         Ok(Self {
             s: Settings::resolve(a.run.clone(), run_id, pin, rt)?,
             restart: a.restart,
+            keep_awake: a.keep_awake,
         })
     }
 }

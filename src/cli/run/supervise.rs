@@ -139,6 +139,44 @@ fn prepare_host(plan: &mut Plan) -> Option<std::fs::File> {
         .ok()
 }
 
+/// One SCHED_IDLE busy loop pinned to each core while it lives: a core never halts, so waking
+/// a stage on it costs no exit from an idle state. Any other task preempts these at once.
+struct KeepAwake {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+}
+
+impl KeepAwake {
+    fn start() -> Self {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let threads = (0..obsloop::runtime::placement::num_cores())
+            .map(|core| {
+                let stop = stop.clone();
+                std::thread::spawn(move || {
+                    let param = libc::sched_param { sched_priority: 0 };
+                    // SAFETY: this thread's own policy; `param` outlives the call.
+                    unsafe { libc::sched_setscheduler(0, libc::SCHED_IDLE, &param) };
+                    obsloop::runtime::placement::pin(core);
+                    while !stop.load(Ordering::Relaxed) {
+                        std::hint::spin_loop();
+                    }
+                })
+            })
+            .collect();
+        Self { stop, threads }
+    }
+}
+
+impl Drop for KeepAwake {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        for t in self.threads.drain(..) {
+            let _ = t.join();
+        }
+    }
+}
+
 /// The launcher's view of a run in progress.
 struct Supervisor {
     plan: Plan,
@@ -346,6 +384,7 @@ pub fn launch(plan: &Plan) -> Result<RunSummary, CliError> {
     }
     super::summary::clear_previous(&plan.s.out);
     widen_affinity();
+    let _awake = plan.keep_awake.then(KeepAwake::start);
     signal::install();
     let mut sup = Supervisor::new(plan)?;
     sup.start_all()?;
