@@ -416,6 +416,31 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
         }
     }
 
+    /// Sixth-order central differences of `J` in every gain, step `h`: the independent check of
+    /// the forward-sensitivity gradient (`src/sensitivity.rs`). Panics if a stepped gain leaves
+    /// the valid range: keep every gain at least `3h` inside it.
+    pub fn central_difference_gradient(
+        &mut self,
+        k: &[[f64; NU]; 4],
+        h: f64,
+    ) -> Result<[[f64; NU]; 4], OdeError> {
+        let mut out = [[0.0; NU]; 4];
+        for j in 0..4 {
+            for i in 0..NU {
+                let mut f = |m: f64| -> Result<f64, OdeError> {
+                    let mut kk = *k;
+                    kk[j][i] += m * h;
+                    let g = Gains::new(kk).expect("central differences stay inside the gain box");
+                    Ok(self.evaluate(&g)?.j)
+                };
+                let d =
+                    45.0 * (f(1.0)? - f(-1.0)?) - 9.0 * (f(2.0)? - f(-2.0)?) + (f(3.0)? - f(-3.0)?);
+                out[j][i] = d / (60.0 * h);
+            }
+        }
+        Ok(out)
+    }
+
     /// `J`, the Gramian and the Theorem 1 margin for gain set `gains`.
     pub fn evaluate(&mut self, gains: &Gains<NU>) -> Result<Evaluation<N>, OdeError> {
         let (traj, cost, total) = layout(N);

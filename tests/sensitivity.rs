@@ -31,20 +31,7 @@ fn fd_gradient<const N: usize, const NU: usize, const M: usize>(
     let mut ev = scenario_evaluator(s);
     ev.x0 = x0;
     ev.tol = Tolerances::TIGHT;
-    let h = 2e-3;
-    let mut out = [[0.0; NU]; 4];
-    for j in 0..4 {
-        for i in 0..NU {
-            let mut f = |m: f64| {
-                let mut kk = *k;
-                kk[j][i] += m * h;
-                ev.evaluate(&Gains::new(kk).unwrap()).unwrap().j
-            };
-            let d = 45.0 * (f(1.0) - f(-1.0)) - 9.0 * (f(2.0) - f(-2.0)) + (f(3.0) - f(-3.0));
-            out[j][i] = d / (60.0 * h);
-        }
-    }
-    out
+    ev.central_difference_gradient(k, 2e-3).unwrap()
 }
 
 /// Largest component-wise relative error, each component relative to `max(|fd|, 1e-3‖fd‖∞)` so
