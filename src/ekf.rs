@@ -196,6 +196,18 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
         }
     }
 
+    /// Predicts through `missed` ticks that never arrived (at most `MAX_GAP_PREDICTIONS`). Out of
+    /// line: the common tick has no gap, and its path stays as short as before.
+    #[cold]
+    #[inline(never)]
+    fn predict_gap(&mut self, u: &SVector<f64, NU>, missed: u64) {
+        let missed = missed.min(MAX_GAP_PREDICTIONS);
+        for _ in 0..missed {
+            self.predict(u);
+        }
+        self.gap_predictions += missed;
+    }
+
     /// Measurement update with `y` (`valid` as flagged by the sensor). Returns why it was
     /// skipped, if it was.
     #[inline]
@@ -258,14 +270,15 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Stag
     #[inline]
     fn step(&mut self, input: &EkfInput<NU, M>, out: &mut Estimate<N, M>) {
         if let Some(p) = self.previous_seq {
-            let missed = input.seq.saturating_sub(p + 1).min(MAX_GAP_PREDICTIONS);
-            for _ in 0..missed {
-                self.predict(&input.u);
+            let missed = input.seq.saturating_sub(p + 1);
+            if missed > 0 {
+                self.predict_gap(&input.u, missed);
             }
-            self.gap_predictions += missed;
             self.predict(&input.u);
+            self.previous_seq = Some(p.max(input.seq));
+        } else {
+            self.previous_seq = Some(input.seq);
         }
-        self.previous_seq = Some(self.previous_seq.map_or(input.seq, |p| p.max(input.seq)));
         let skip = self.update(&input.y, input.valid);
         out.x_hat = self.x;
         out.sigma = self.sigma();
