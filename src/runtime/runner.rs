@@ -343,10 +343,11 @@ impl<'s, T: Task> Runner<'s, T> {
         }
         self.schedule.see(&h);
         self.finished |= h.is_last();
-        let now = now_ns();
-        let k = tick
-            .or_else(|| self.schedule.now().map(|(k, _)| k))
-            .unwrap_or(h.seq);
+        // One clock reading per input: the schedule's own, or now for a source's given tick.
+        let (k, now) = match tick {
+            Some(k) => (k, now_ns()),
+            None => self.schedule.now().unwrap_or((h.seq, now_ns())),
+        };
         let stale = self.watch.is_stale(h.seq, k);
         if stale {
             self.stale_inputs += 1;
