@@ -19,6 +19,7 @@ pub mod measurement;
 pub mod ode;
 pub mod optimiser;
 pub mod plant;
+pub mod process;
 pub mod real;
 pub mod rng;
 #[cfg(feature = "runtime")]

@@ -34,6 +34,10 @@ enum Command {
     /// Gain sets for a running loop.
     #[cfg(feature = "runtime")]
     Gains(cli::gains::Args),
+    /// The message contract of a run (JSON, a Python module or a C header), for your own plant
+    /// or sensor.
+    #[cfg(feature = "runtime")]
+    Schema(cli::schema::Args),
 }
 
 fn main() -> ExitCode {
@@ -47,6 +51,8 @@ fn main() -> ExitCode {
         Some(Command::Run(a)) => cli::run::main(a),
         #[cfg(feature = "runtime")]
         Some(Command::Gains(a)) => cli::gains::main(a),
+        #[cfg(feature = "runtime")]
+        Some(Command::Schema(a)) => cli::schema::main(a),
         #[cfg(feature = "runtime")]
         None => cli::run::main(cli::run::Args::defaults()),
         #[cfg(not(feature = "runtime"))]

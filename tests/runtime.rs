@@ -124,11 +124,10 @@ fn loop_runs_swaps_gains_and_converges() {
     ] {
         assert!(dir.join(f).is_file(), "{f} missing");
     }
-    let hlog = std::fs::read_to_string(dir.join("plant.hlog")).unwrap();
-    assert!(
-        hlog.contains("Tag=e2e") && hlog.contains("Tag=wake"),
-        "{hlog}"
-    );
+    let plant = std::fs::read_to_string(dir.join("plant.hlog")).unwrap();
+    assert!(plant.contains("Tag=wake"), "{plant}");
+    let controller = std::fs::read_to_string(dir.join("controller.hlog")).unwrap();
+    assert!(controller.contains("Tag=e2e"), "{controller}");
 }
 
 #[test]

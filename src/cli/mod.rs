@@ -8,6 +8,8 @@ pub mod optimise;
 pub mod reproduce;
 #[cfg(feature = "runtime")]
 pub mod run;
+#[cfg(feature = "runtime")]
+pub mod schema;
 pub mod simulate;
 
 /// A failed command: bad input exits 2, anything else 1 (the library's one error type).

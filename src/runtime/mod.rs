@@ -8,7 +8,8 @@
 //! - [`waiter`]: how a downstream stage waits for its input (hybrid, event, spin); [`wake`]:
 //!   the futex counter the `event` strategy sleeps on;
 //! - [`placement`]: which core and priority each process gets, pinning, SCHED_FIFO;
-//! - [`msg`]: every payload (the message contract); [`topics`]: service names and QoS;
+//! - [`msg`]: every payload (the message contract); [`contract`]: the contract as data, for
+//!   outside processes (`obsloop schema`); [`topics`]: service names and QoS;
 //!   [`gain_status`]: the gain-outcome blackboard; [`shm`]: shared-memory clean-up;
 //! - [`settings`]: the arguments every process shares and their one validation;
 //! - [`report`]: what each process reports and the run summary; [`telemetry`]: histograms,
@@ -16,6 +17,8 @@
 //! - [`service`]: the whole `main` of a service binary; [`optimiser`]: the optimiser process.
 
 pub mod clock;
+pub mod contract;
+mod contract_gen;
 pub mod gain_status;
 pub mod msg;
 pub mod node;

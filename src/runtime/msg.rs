@@ -21,7 +21,7 @@ pub const FLAG_INVALID: u32 = 2;
 /// A fixed-capacity vector of `f64` (the used length plus `MAX_DIM` slots).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::Values")]
+#[type_name("obsloop::v1::Values")]
 pub struct Values {
     pub len: u32,
     pub _pad: u32,
@@ -74,7 +74,7 @@ impl Values {
 /// What every loop message starts with.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::Header")]
+#[type_name("obsloop::v1::Header")]
 pub struct Header {
     /// The plant tick this message belongs to.
     pub seq: u64,
@@ -129,7 +129,7 @@ impl StateMsg {
 /// Plant → sensor: the true state `x_k` and the control applied over `[t_{k−1}, t_k]`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::StateMsg")]
+#[type_name("obsloop::v1::StateMsg")]
 pub struct StateMsg {
     pub h: Header,
     pub x: Values,
@@ -139,7 +139,7 @@ pub struct StateMsg {
 /// Sensor → EKF: `y_k = h(x_k) + v_k` (`FLAG_INVALID` if unmeasurable) and the forwarded control.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::MeasurementMsg")]
+#[type_name("obsloop::v1::MeasurementMsg")]
 pub struct MeasurementMsg {
     pub h: Header,
     pub y: Values,
@@ -149,7 +149,7 @@ pub struct MeasurementMsg {
 /// EKF → controller: `x̂_k`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::EstimateMsg")]
+#[type_name("obsloop::v1::EstimateMsg")]
 pub struct EstimateMsg {
     pub h: Header,
     pub x_hat: Values,
@@ -159,7 +159,7 @@ pub struct EstimateMsg {
 /// Controller → plant: `u_k`, and which gain set computed it.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::ControlMsg")]
+#[type_name("obsloop::v1::ControlMsg")]
 pub struct ControlMsg {
     pub h: Header,
     pub u: Values,
@@ -169,7 +169,7 @@ pub struct ControlMsg {
 /// A versioned gain set, not yet validated: `k[j][i]` is `k_{j+1}` of input `i < inputs`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::GainsMsg")]
+#[type_name("obsloop::v1::GainsMsg")]
 pub struct GainsMsg {
     /// Must exceed every version the controller has seen, or the set is refused.
     pub version: u64,
@@ -216,7 +216,7 @@ impl GainsMsg {
 /// [`super::gain_status::STATUS_KEY`] of `gain_status`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::GainStatusMsg")]
+#[type_name("obsloop::v1::GainStatusMsg")]
 pub struct GainStatusMsg {
     /// The version in use.
     pub active_version: u64,

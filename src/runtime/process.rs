@@ -1,56 +1,10 @@
-//! The processes of a run, by one name each: binaries, telemetry files, nodes and messages all
-//! spell them through [`Process`].
+//! What each process of a run consumes and publishes.
 
-use serde::{Deserialize, Serialize};
+pub use crate::process::Process;
 
 use super::topics::Topic;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Process {
-    Plant,
-    Sensor,
-    Ekf,
-    Controller,
-    Optimiser,
-}
-
 impl Process {
-    /// Every process, in start order: the plant last, since it paces the loop once all are up.
-    pub const ALL: [Process; 5] = [
-        Self::Sensor,
-        Self::Ekf,
-        Self::Controller,
-        Self::Optimiser,
-        Self::Plant,
-    ];
-    /// The loop's stages, in data-path order.
-    pub const LOOP: [Process; 4] = [Self::Plant, Self::Sensor, Self::Ekf, Self::Controller];
-
-    /// `obsloop-<name>`, `<name>.json`, `<name>.ready`, the node name.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Plant => "plant",
-            Self::Sensor => "sensor",
-            Self::Ekf => "ekf",
-            Self::Controller => "controller",
-            Self::Optimiser => "optimiser",
-        }
-    }
-
-    pub fn from_name(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|p| p.name() == name)
-    }
-
-    /// The executable: `obsloop-<name>`.
-    pub fn binary(self) -> String {
-        format!("obsloop-{}{}", self.name(), std::env::consts::EXE_SUFFIX)
-    }
-
-    pub fn is_loop_stage(self) -> bool {
-        self != Self::Optimiser
-    }
-
     /// The topic a loop stage publishes.
     pub fn output(self) -> Option<Topic> {
         match self {
@@ -73,20 +27,4 @@ impl Process {
         }
     }
 
-    /// The loop stages that share a core with an earlier one on small hosts (`placement`).
-    pub(crate) fn index(self) -> usize {
-        match self {
-            Self::Plant => 0,
-            Self::Sensor => 1,
-            Self::Ekf => 2,
-            Self::Controller => 3,
-            Self::Optimiser => 4,
-        }
-    }
-}
-
-impl std::fmt::Display for Process {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
 }

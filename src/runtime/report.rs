@@ -228,6 +228,10 @@ pub struct RunSummary {
     pub wait: WaitStrategy,
     pub pinned: bool,
     pub realtime: bool,
+    /// Loop stages run by outside processes: the plant-side counters (deadline misses, late
+    /// controls, zero-input ticks) are measured by obsloop's plant only.
+    #[serde(default)]
+    pub external: Vec<Process>,
     pub deadline_misses: u64,
     pub deadline_miss_rate: f64,
     pub late_controls: u64,
@@ -255,4 +259,60 @@ pub struct RunSummary {
     pub processes: Vec<ProcessEnd>,
     pub interrupted: bool,
     pub run_dir: String,
+}
+
+/// `<run dir>/run.json`: what an outside process needs to take a stage's place (with the
+/// contract of `obsloop schema`): the tick grid, the system and the measurement.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    pub contract_version: u32,
+    pub run_id: String,
+    pub rate_hz: f64,
+    pub period_ns: u64,
+    pub ticks: u64,
+    pub wait: WaitStrategy,
+    pub seed: u64,
+    pub external: Vec<Process>,
+    /// `A` and `B` by rows; the plant starts at `x0`.
+    pub a: Vec<Vec<f64>>,
+    pub b: Vec<Vec<f64>>,
+    pub x0: Vec<f64>,
+    /// `[measurement]` as in the scenario file: `kind` and its parameters.
+    pub measurement: serde_json::Value,
+    pub noise_std: Vec<f64>,
+}
+
+impl RunInfo {
+    pub fn of(s: &super::settings::Settings, external: &[Process]) -> Self {
+        use crate::scenario::MeasurementSpec as M;
+        let rows = |m: &nalgebra::DMatrix<f64>| -> Vec<Vec<f64>> {
+            m.row_iter().map(|r| r.iter().copied().collect()).collect()
+        };
+        let sc = &s.scenario;
+        let measurement = match &sc.measurement {
+            M::Ratio { num, den } => serde_json::json!({"kind": "ratio", "num": num, "den": den}),
+            M::Bearing { beacons, dim } => {
+                serde_json::json!({"kind": "bearing", "beacons": beacons, "dim": dim})
+            }
+            M::Range { beacons, dim } => {
+                serde_json::json!({"kind": "range", "beacons": beacons, "dim": dim})
+            }
+            M::Linear { c } => serde_json::json!({"kind": "linear", "c": rows(c)}),
+        };
+        Self {
+            contract_version: super::contract::CONTRACT_VERSION,
+            run_id: s.run_id.clone(),
+            rate_hz: s.rate_hz,
+            period_ns: s.period_ns,
+            ticks: s.ticks,
+            wait: s.wait,
+            seed: s.args.seed,
+            external: external.to_vec(),
+            a: rows(&sc.system.a),
+            b: rows(&sc.system.b),
+            x0: sc.cost.x0.clone(),
+            measurement,
+            noise_std: sc.noise_std.clone(),
+        }
+    }
 }

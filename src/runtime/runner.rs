@@ -36,7 +36,7 @@ use super::schedule::Schedule;
 use super::settings::Settings;
 use super::signal::stop_requested;
 use super::telemetry::{Hist, LoopRss, announce_ready, faults_of, write_report};
-use super::topics::{Topic, open_topic};
+use super::topics::{Topic, open_topic, publisher};
 use super::waiter::{Outcome, Waiter};
 use super::wake::Wake;
 use super::{Ipc, Process};
@@ -200,10 +200,7 @@ impl<'s, T: Task> Runner<'s, T> {
             .subscriber_builder()
             .create()
             .map_err(Error::failed("subscriber"))?;
-        let publ = open_topic::<_, T::Output>(node, run_id, output)?
-            .publisher_builder()
-            .create()
-            .map_err(Error::failed("publisher"))?;
+        let publ = publisher(&open_topic::<_, T::Output>(node, run_id, output)?, run_id, output)?;
         let wake = match s.wait {
             WaitStrategy::Event => Some(Wake::open(run_id, output)?),
             _ => None,
@@ -507,9 +504,6 @@ impl<'s, T: Task> Runner<'s, T> {
     }
 }
 
-/// How long a source waits for every downstream process to connect.
-pub const CONNECT_TIMEOUT_NS: u64 = 30_000_000_000;
-
 /// Waits until the whole chain is connected, so nothing published before is lost. Returns
 /// `false` on a stop request.
 fn wait_for_chain(node: &Node<Ipc>, s: &Settings) -> Result<bool, Error> {
@@ -532,10 +526,11 @@ fn wait_for_chain(node: &Node<Ipc>, s: &Settings) -> Result<bool, Error> {
         if stop_requested() {
             return Ok(false);
         }
-        if now_ns() - t0 > CONNECT_TIMEOUT_NS {
-            return Err(Error::Failed(
-                "sensor, ekf and controller did not all connect within 30 s".into(),
-            ));
+        if now_ns() - t0 > s.connect_timeout_ns() {
+            return Err(Error::Failed(format!(
+                "sensor, ekf and controller did not all connect within {} s (--connect-timeout)",
+                s.args.connect_timeout
+            )));
         }
         sleep_until_ns(now_ns() + 1_000_000);
     }

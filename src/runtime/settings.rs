@@ -41,6 +41,10 @@ pub struct LoopArgs {
     /// Seconds until the optimiser publishes its gains (default: 30 % of the run, at most 0.5 s).
     #[arg(long)]
     pub gain_delay: Option<f64>,
+    /// Seconds a stage waits for the processes it needs (its upstream, or for the plant the
+    /// whole chain, an external process included) before giving up.
+    #[arg(long, default_value_t = 30.0)]
+    pub connect_timeout: f64,
 }
 
 impl LoopArgs {
@@ -54,6 +58,7 @@ impl LoopArgs {
             out: None,
             seed: 1,
             gain_delay: None,
+            connect_timeout: 30.0,
         }
     }
 }
@@ -112,6 +117,7 @@ impl Settings {
         validate_rate("--rate-hz", rate_hz).map_err(|e| Error::Input(e.to_string()))?;
         positive_seconds("--duration", args.duration, false)?;
         positive_seconds("--gain-delay", args.gain_delay, true)?;
+        positive_seconds("--connect-timeout", Some(args.connect_timeout), false)?;
         let duration_s = args.duration.unwrap_or(scenario.runtime.duration_s);
         let wait = args.wait.unwrap_or(scenario.runtime.wait);
         let out = args
@@ -140,6 +146,11 @@ impl Settings {
         &self.run_id
     }
 
+    /// How long a stage waits for what it needs before giving up (`--connect-timeout`).
+    pub fn connect_timeout_ns(&self) -> u64 {
+        (self.args.connect_timeout * 1e9) as u64
+    }
+
     /// When the optimiser publishes: `--gain-delay`, else 30 % of the run, at most 0.5 s.
     pub fn gain_delay_s(&self) -> f64 {
         self.args
@@ -165,6 +176,8 @@ impl Settings {
             &self.out.display().to_string(),
             "--seed",
             &self.args.seed.wrapping_add(seed_offset).to_string(),
+            "--connect-timeout",
+            &self.args.connect_timeout.to_string(),
         ]
         .map(String::from)
         .into();

@@ -14,6 +14,8 @@ use iceoryx2::node::Node;
 use iceoryx2::prelude::{FileName, SemanticString};
 use iceoryx2::prelude::{ServiceName, ZeroCopySend};
 use iceoryx2::service::Service;
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as TopicFactory;
 
 use super::msg::MAX_DIM;
@@ -86,6 +88,16 @@ impl Topic {
         Self::Control,
     ];
 
+    /// Every topic of a run.
+    pub const ALL: [Topic; 6] = [
+        Self::State,
+        Self::Measurement,
+        Self::Estimate,
+        Self::Control,
+        Self::Gains,
+        Self::GainStatus,
+    ];
+
     pub fn as_str(self) -> &'static str {
         match self {
             Self::State => "state",
@@ -102,13 +114,74 @@ impl Topic {
         format!("obsloop/{run_id}/{}", self.as_str())
     }
 
-    /// Gain sets keep the latest one for late joiners; loop topics keep none.
-    fn history(self) -> usize {
+    /// The payload's struct name (`super::msg`).
+    pub fn payload_name(self) -> &'static str {
         match self {
-            Self::Gains => 1,
-            _ => 0,
+            Self::State => "StateMsg",
+            Self::Measurement => "MeasurementMsg",
+            Self::Estimate => "EstimateMsg",
+            Self::Control => "ControlMsg",
+            Self::Gains => "GainsMsg",
+            Self::GainStatus => "GainStatusMsg",
         }
     }
+
+    /// The payload's iceoryx2 type name (the contract's, `super::contract`).
+    pub fn payload_type(self) -> &'static str {
+        use super::msg::*;
+        // SAFETY (of each call): `type_name` is an associated fn returning a static string.
+        unsafe {
+            match self {
+                Self::State => <StateMsg as ZeroCopySend>::type_name(),
+                Self::Measurement => <MeasurementMsg as ZeroCopySend>::type_name(),
+                Self::Estimate => <EstimateMsg as ZeroCopySend>::type_name(),
+                Self::Control => <ControlMsg as ZeroCopySend>::type_name(),
+                Self::Gains => <GainsMsg as ZeroCopySend>::type_name(),
+                Self::GainStatus => <GainStatusMsg as ZeroCopySend>::type_name(),
+            }
+        }
+    }
+
+    /// The quality of service every opener of this topic asks for.
+    pub fn qos(self) -> Qos {
+        match self {
+            // The latest set stays for late joiners; the optimiser, `gains push` and a
+            // restarted optimiser may publish.
+            Self::Gains => Qos {
+                history: 1,
+                max_publishers: 4,
+                ..Qos::LOOP
+            },
+            _ => Qos::LOOP,
+        }
+    }
+}
+
+/// A publish-subscribe topic's iceoryx2 settings: one value per topic, asked for by every
+/// opener, obsloop's or an external process's (`obsloop schema`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+pub struct Qos {
+    pub history: usize,
+    pub subscriber_max_buffer_size: usize,
+    pub subscriber_max_borrowed_samples: usize,
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+    pub max_nodes: usize,
+    pub safe_overflow: bool,
+}
+
+impl Qos {
+    /// A loop hop: one publisher (its stage, or the external process standing in for it), no
+    /// history, a deep queue; spare subscribers for observers (a recorder, a second EKF).
+    pub const LOOP: Qos = Qos {
+        history: 0,
+        subscriber_max_buffer_size: BUFFER,
+        subscriber_max_borrowed_samples: 4,
+        max_publishers: 1,
+        max_subscribers: 4,
+        max_nodes: 16,
+        safe_overflow: true,
+    };
 }
 
 /// How many samples a subscriber queues before the oldest is overwritten: 0.4 s at 10 kHz,
@@ -127,15 +200,63 @@ pub fn open_topic<S: Service, T: Debug + ZeroCopySend>(
     topic: Topic,
 ) -> Result<TopicFactory<S, T, ()>, TransportError> {
     let name = topic.service_name(run_id);
+    let q = topic.qos();
     node.service_builder(&service_name(&name)?)
         .publish_subscribe::<T>()
-        .enable_safe_overflow(true)
-        .history_size(topic.history())
-        .subscriber_max_buffer_size(BUFFER)
-        .subscriber_max_borrowed_samples(4)
-        .max_publishers(4)
-        .max_subscribers(4)
-        .max_nodes(16)
+        .enable_safe_overflow(q.safe_overflow)
+        .history_size(q.history)
+        .subscriber_max_buffer_size(q.subscriber_max_buffer_size)
+        .subscriber_max_borrowed_samples(q.subscriber_max_borrowed_samples)
+        .max_publishers(q.max_publishers)
+        .max_subscribers(q.max_subscribers)
+        .max_nodes(q.max_nodes)
         .open_or_create()
-        .map_err(ipc(format!("open {name}")))
+        .map_err(|e| open_error::<T>(&name, e))
+}
+
+/// An open failure, in one line; a payload that differs from the contract's names both sides.
+fn open_error<T: ZeroCopySend>(name: &str, e: PublishSubscribeOpenOrCreateError) -> TransportError {
+    use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as Open;
+    let message = match e {
+        PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(Open::IncompatibleTypes) => {
+            format!(
+                "its payload type differs from this side's `{}` ({} bytes, alignment {}, contract v{}): \
+                 regenerate the other side's types with `obsloop schema`",
+                // SAFETY: an associated fn returning a static string.
+                unsafe { <T as ZeroCopySend>::type_name() },
+                size_of::<T>(),
+                align_of::<T>(),
+                super::contract::CONTRACT_VERSION
+            )
+        }
+        other => format!("{other:?}"),
+    };
+    TransportError::Ipc {
+        what: format!("open {name}"),
+        message,
+    }
+}
+
+/// A publisher on `topic`; a topic that already has its one publisher is refused by name.
+pub fn publisher<S: Service, T: Debug + ZeroCopySend>(
+    factory: &TopicFactory<S, T, ()>,
+    run_id: &str,
+    topic: Topic,
+) -> Result<Publisher<S, T, ()>, TransportError> {
+    factory.publisher_builder().create().map_err(|e| {
+        let name = topic.service_name(run_id);
+        let message = match e {
+            PublisherCreateError::ExceedsMaxSupportedPublishers => format!(
+                "{name} already has its {} publisher(s): is another process (an external {} \
+                 without `--external`, or a second run with this run id) publishing on it?",
+                topic.qos().max_publishers,
+                topic.as_str()
+            ),
+            other => format!("{other:?}"),
+        };
+        TransportError::Ipc {
+            what: format!("publisher on {name}"),
+            message,
+        }
+    })
 }

@@ -24,7 +24,8 @@ use super::signal::stop_requested;
 use super::topics::Topic;
 use super::wake::Wake;
 
-/// Give up on an upstream that never starts after this long.
+/// Give up on an upstream that never starts after this long, unless told otherwise
+/// (`--connect-timeout`, [`Waiter::silent_after`]).
 pub const SILENT_BEFORE_FIRST_NS: u64 = 30_000_000_000;
 
 pub enum Mode {
@@ -39,7 +40,7 @@ pub enum Outcome {
     Stop,
     /// A tick slot passed without input.
     Idle,
-    /// No input at all within `SILENT_BEFORE_FIRST_NS` of the start.
+    /// No input at all within the connect timeout of the start.
     Silent,
 }
 
@@ -47,16 +48,17 @@ pub struct Waiter {
     mode: Mode,
     next_tick_ns: Option<u64>,
     period_ns: u64,
-    started_ns: u64,
+    /// With no input by then, upstream never started.
+    silent_at_ns: u64,
     seen_any: bool,
 }
 
 /// What a wait with no input yet ends with, if anything: a stop request, silence before the
 /// first input, or (`slot_over`) an idle tick slot.
-fn done(started_ns: u64, seen_any: bool, slot_over: bool) -> Option<Outcome> {
+fn done(silent_at_ns: u64, seen_any: bool, slot_over: bool) -> Option<Outcome> {
     if stop_requested() {
         Some(Outcome::Stop)
-    } else if !seen_any && now_ns().saturating_sub(started_ns) > SILENT_BEFORE_FIRST_NS {
+    } else if !seen_any && now_ns() > silent_at_ns {
         Some(Outcome::Silent)
     } else if slot_over {
         Some(Outcome::Idle)
@@ -83,7 +85,13 @@ impl Waiter {
                 Mode::Hybrid { lead_ns, offset_ns }
             }
         };
-        Ok(Self::new(mode, s.period_ns))
+        Ok(Self::new(mode, s.period_ns).silent_after(s.connect_timeout_ns()))
+    }
+
+    /// Gives up on a silent upstream `ns` after now.
+    pub fn silent_after(mut self, ns: u64) -> Self {
+        self.silent_at_ns = now_ns().saturating_add(ns);
+        self
     }
 
     pub fn new(mode: Mode, period_ns: u64) -> Self {
@@ -91,7 +99,7 @@ impl Waiter {
             mode,
             next_tick_ns: None,
             period_ns,
-            started_ns: now_ns(),
+            silent_at_ns: now_ns().saturating_add(SILENT_BEFORE_FIRST_NS),
             seen_any: false,
         }
     }
@@ -114,7 +122,7 @@ impl Waiter {
             return Outcome::Ready;
         }
         let seen = self.seen_any;
-        let started = self.started_ns;
+        let silent_at = self.silent_at_ns;
         let slot_end = now_ns() + self.period_ns;
         match &self.mode {
             Mode::Spin => loop {
@@ -124,7 +132,7 @@ impl Waiter {
                     }
                     std::hint::spin_loop();
                 }
-                if let Some(o) = done(started, seen, now_ns() >= slot_end) {
+                if let Some(o) = done(silent_at, seen, now_ns() >= slot_end) {
                     return o;
                 }
             },
@@ -141,7 +149,7 @@ impl Waiter {
                     if ready() {
                         return Outcome::Ready;
                     }
-                    if let Some(o) = done(started, seen, true) {
+                    if let Some(o) = done(silent_at, seen, true) {
                         return o;
                     }
                 }
@@ -154,7 +162,7 @@ impl Waiter {
                         if ready() {
                             return Outcome::Ready;
                         }
-                        if let Some(o) = done(started, seen, false) {
+                        if let Some(o) = done(silent_at, seen, false) {
                             return o;
                         }
                     }
@@ -177,7 +185,7 @@ impl Waiter {
                 // skip the slots already gone rather than return Idle for each).
                 let behind = now_ns().saturating_sub(t) / self.period_ns;
                 self.next_tick_ns = Some(t + (behind.max(1)) * self.period_ns);
-                done(started, seen, true).unwrap_or(Outcome::Idle)
+                done(silent_at, seen, true).unwrap_or(Outcome::Idle)
             }
         }
     }

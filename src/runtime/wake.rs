@@ -21,6 +21,15 @@ use super::topics::{Topic, resource_prefix};
 /// The file suffix of a wake counter.
 pub const SUFFIX: &str = ".wake";
 
+/// Where the wake counter of `topic` in run `run_id` lives.
+pub fn path(run_id: &str, topic: Topic) -> std::path::PathBuf {
+    std::path::Path::new("/dev/shm").join(format!(
+        "{}{}{SUFFIX}",
+        resource_prefix(run_id),
+        topic.as_str()
+    ))
+}
+
 /// A topic's wake counter, mapped into this process.
 pub struct Wake {
     word: *const AtomicU32,
@@ -32,11 +41,7 @@ unsafe impl Send for Wake {}
 impl Wake {
     /// Opens (or creates) the counter of `topic` in run `run_id`.
     pub fn open(run_id: &str, topic: Topic) -> Result<Self, Error> {
-        let path = std::path::Path::new("/dev/shm").join(format!(
-            "{}{}{SUFFIX}",
-            resource_prefix(run_id),
-            topic.as_str()
-        ));
+        let path = path(run_id, topic);
         let failed = |what: &str, e: std::io::Error| {
             Error::Failed(format!("wake counter {}: {what}: {e}", path.display()))
         };

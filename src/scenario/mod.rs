@@ -20,6 +20,8 @@ use crate::system::{LinearSystem, Lqr};
 mod raw;
 mod validate;
 
+pub use validate::external_roles;
+
 /// The built-in scenarios, by name.
 pub const BUILTIN: [(&str, &str); 2] = [
     ("holonomic", include_str!("../../scenarios/holonomic.toml")),
@@ -217,6 +219,9 @@ pub struct RuntimeSettings {
     /// An input older than this many periods is stale.
     pub stale_after: u32,
     pub wait: WaitStrategy,
+    /// Loop stages run by outside processes (`obsloop run --external`): the launcher starts the
+    /// others and waits for these to connect.
+    pub external: Vec<crate::process::Process>,
 }
 
 /// Highest loop rate accepted: beyond it a tick is shorter than one cross-process hop here.

@@ -124,6 +124,7 @@ pub(super) struct RawRuntime {
     pub stale_after: Option<u32>,
     #[serde(default, deserialize_with = "runtime_wait")]
     pub wait: Option<WaitStrategy>,
+    pub external: Option<Vec<String>>,
 }
 
 /// `runtime.wait` with its key in the message: toml points at the bad value but prints no key.

@@ -10,6 +10,8 @@ use super::raw::{
     MEASUREMENT_KINDS, RawCost, RawEkf, RawMeasurement, RawOptimiser, RawRuntime, RawScenario,
     RawSystem,
 };
+use crate::process::Process;
+
 use super::{
     CostSettings, EkfSettings, MeasurementSpec, OptimiserSettings, RuntimeSettings, SUPPORTED_DIMS,
     Scenario, ScenarioError, WaitStrategy, check_gains_at, validate_rate,
@@ -362,7 +364,28 @@ fn runtime(rt: &RawRuntime) -> Result<RuntimeSettings, ScenarioError> {
         duration_s: finite_positive("runtime.duration_s", rt.duration_s.unwrap_or(10.0))?,
         stale_after,
         wait: rt.wait.unwrap_or(WaitStrategy::Hybrid),
+        external: external_roles(rt.external.as_deref().unwrap_or_default())?,
     })
+}
+
+/// `runtime.external`: distinct loop stages, by name.
+pub fn external_roles(names: &[String]) -> Result<Vec<Process>, ScenarioError> {
+    let mut roles = Vec::new();
+    for (i, name) in names.iter().enumerate() {
+        let field = format!("runtime.external[{i}]");
+        let p: Process = name.parse().map_err(|e| ScenarioError::field(&field, e))?;
+        if !p.is_loop_stage() {
+            return Err(ScenarioError::field(
+                field,
+                format!("`{p}` is not a loop stage: one of plant, sensor, ekf, controller"),
+            ));
+        }
+        if roles.contains(&p) {
+            return Err(ScenarioError::field(field, format!("`{p}` is listed twice")));
+        }
+        roles.push(p);
+    }
+    Ok(roles)
 }
 
 // ---------------------------------------------------------------------------------------------

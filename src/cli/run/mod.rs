@@ -5,6 +5,7 @@
 //! stops the optimiser, then reads each process's report from the run directory and prints
 //! the latency table (or `--json`) and writes `summary.json` and `timeseries.csv` there.
 
+mod external;
 mod summary;
 mod supervise;
 
@@ -50,6 +51,11 @@ pub struct Args {
     /// that halts is slow to wake. Costs all the idle CPU time (yielded to any other task).
     #[arg(long)]
     pub keep_awake: bool,
+    /// Loop stages run by your own processes (plant, sensor, ekf, controller; comma-separated;
+    /// default: the scenario's `runtime.external`). The launcher starts the others, prints the
+    /// services and the contract command, and waits `--connect-timeout` for these to publish.
+    #[arg(long, value_delimiter = ',')]
+    pub external: Option<Vec<String>>,
 }
 
 impl Args {
@@ -70,9 +76,19 @@ pub struct Plan {
     pub s: Settings,
     pub restart: bool,
     pub keep_awake: bool,
+    /// Loop stages run by outside processes.
+    pub external: Vec<Process>,
 }
 
 impl Plan {
+    /// The processes obsloop starts itself.
+    pub fn started(&self) -> Vec<Process> {
+        Process::ALL
+            .into_iter()
+            .filter(|p| !self.external.contains(p))
+            .collect()
+    }
+
     pub fn from_args(a: &Args) -> Result<Self, CliError> {
         let run_id = a.run_id.clone().unwrap_or_else(|| {
             let ms = SystemTime::now()
@@ -81,23 +97,32 @@ impl Plan {
                 .as_millis();
             format!("{}-{ms}", std::process::id())
         });
-        // The wait strategy decides the defaults of --pin and --rt, so resolve it first.
+        let scenario = obsloop::scenario::Scenario::load(&a.run.scenario)?;
+        let external = match &a.external {
+            Some(names) => obsloop::scenario::external_roles(names)
+                .map_err(|e| CliError::Input(format!("--external: {e}")))?,
+            None => scenario.runtime.external.clone(),
+        };
+        // The wait strategy decides the defaults of --pin and --rt, so resolve it first. With
+        // external stages it is `event`: a stage spinning at real-time priority would starve
+        // an outside process that is not real-time on the same core.
         let wait = match a.run.wait {
             Some(w) => w,
-            None => {
-                obsloop::scenario::Scenario::load(&a.run.scenario)?
-                    .runtime
-                    .wait
-            }
+            None if !external.is_empty() => WaitStrategy::Event,
+            None => scenario.runtime.wait,
         };
+        let mut run = a.run.clone();
+        run.wait = Some(wait);
         let pin = !a.no_pin && (a.pin || wait != WaitStrategy::Event);
         // A FIFO spinner would starve its core-mate, so spin never defaults to it; event's
         // futex wake-ups are several times faster with cores kept out of deep idle.
         let rt = !a.no_rt && (a.rt || wait != WaitStrategy::Spin);
+        let s = Settings::resolve(run, run_id, pin, rt)?;
         Ok(Self {
-            s: Settings::resolve(a.run.clone(), run_id, pin, rt)?,
+            s,
             restart: a.restart,
             keep_awake: a.keep_awake,
+            external,
         })
     }
 }
@@ -128,7 +153,7 @@ pub fn main(args: Args) -> Result<(), CliError> {
     } else {
         print_table(&summary);
     }
-    let failed: Vec<String> = summary
+    let mut failed: Vec<String> = summary
         .processes
         .iter()
         .filter(|p| p.exit_code != Some(0))
@@ -137,6 +162,13 @@ pub fn main(args: Args) -> Result<(), CliError> {
             format!("{} ({code})", p.name)
         })
         .collect();
+    failed.extend(
+        summary
+            .faults
+            .iter()
+            .filter(|f| f.kind == obsloop::fault::FaultKind::Death && plan.external.contains(&f.process))
+            .map(|f| format!("external {} (gone)", f.process)),
+    );
     if !failed.is_empty() {
         return Err(CliError::Failed(format!(
             "processes failed: {}",
@@ -144,4 +176,12 @@ pub fn main(args: Args) -> Result<(), CliError> {
         )));
     }
     Ok(())
+}
+
+/// Writes `<run dir>/run.json` ([`obsloop::runtime::report::RunInfo`]) for external processes.
+pub fn write_run_info(plan: &Plan) -> Result<(), CliError> {
+    let info = obsloop::runtime::report::RunInfo::of(&plan.s, &plan.external);
+    let text = serde_json::to_string_pretty(&info).unwrap_or_default();
+    std::fs::write(plan.s.out.join("run.json"), text)
+        .map_err(|e| CliError::Failed(format!("write run.json: {e}")))
 }

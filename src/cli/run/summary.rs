@@ -32,7 +32,7 @@ const HISTOGRAMS: [(&str, Process); 6] = [
     ("sensor", Process::Sensor),
     ("ekf", Process::Ekf),
     ("controller", Process::Controller),
-    ("e2e", Process::Plant),
+    ("e2e", Process::Controller),
     ("swap", Process::Controller),
 ];
 
@@ -124,8 +124,9 @@ impl Reports {
             .iter()
             .zip(Process::LOOP.iter().cycle().skip(1));
         hops.map(|(&from, &to)| {
-            let known =
-                !died(from) && !died(to) && self.0.contains_key(&from) && self.0.contains_key(&to);
+            // An external stage's report (if the launcher wrote one) has no counters.
+            let counted = |p: Process| self.0.get(&p).is_some_and(|r| r.counters.is_some());
+            let known = !died(from) && !died(to) && counted(from) && counted(to);
             let lost = known.then(|| {
                 self.counter(from, |c| c.published)
                     .saturating_sub(self.counter(to, |c| c.received))
@@ -249,6 +250,7 @@ pub fn summarise(
         wait: s.wait,
         pinned: s.pin,
         realtime: s.rt && reports.0.get(&Process::Plant).is_some_and(|r| r.realtime),
+        external: plan.external.clone(),
         deadline_misses: misses,
         deadline_miss_rate: if ticks > 1 {
             misses as f64 / (ticks - 1) as f64

@@ -16,7 +16,7 @@ use obsloop::runtime::report::{ProcessEnd, RunSummary};
 use obsloop::runtime::{Process, clock, shm, signal, topics};
 
 use super::summary::{LauncherFault, plant_clock, summarise};
-use super::{CliError, Plan, service_binary};
+use super::{CliError, Plan, external, service_binary, write_run_info};
 
 /// A process that keeps dying is given up on after this many restarts.
 pub const MAX_RESTARTS: u32 = 5;
@@ -188,6 +188,7 @@ struct Supervisor {
     terminated_at: Option<Instant>,
     optimiser_stopped: bool,
     killed: bool,
+    external: Option<external::ExternalWatch>,
 }
 
 impl Supervisor {
@@ -204,6 +205,7 @@ impl Supervisor {
             terminated_at: None,
             optimiser_stopped: false,
             killed: false,
+            external: None,
         })
     }
 
@@ -215,11 +217,12 @@ impl Supervisor {
 
     /// Starts every process; on failure stops those already started.
     fn start_all(&mut self) -> Result<(), CliError> {
-        let bins: Vec<PathBuf> = Process::ALL
+        let started = self.plan.started();
+        let bins: Vec<PathBuf> = started
             .iter()
             .map(|&p| service_binary(p))
             .collect::<Result<_, _>>()?;
-        for (i, (name, bin)) in Process::ALL.into_iter().zip(bins).enumerate() {
+        for (i, (name, bin)) in started.into_iter().zip(bins).enumerate() {
             match spawn(&self.plan, &bin, 0, i, &self.tx) {
                 Ok(pid) => self.procs.push(Proc {
                     name,
@@ -229,13 +232,7 @@ impl Supervisor {
                     exit: None,
                 }),
                 Err(e) => {
-                    self.signal_running(libc::SIGTERM);
-                    while self.procs.iter().any(|p| p.exit.is_none()) {
-                        let Ok((i, _, st, _)) = self.rx.recv() else {
-                            break;
-                        };
-                        self.procs[i].exit = st.ok();
-                    }
+                    self.stop_started();
                     return Err(e);
                 }
             }
@@ -243,9 +240,63 @@ impl Supervisor {
         Ok(())
     }
 
+    /// Stops every process started so far and waits for them.
+    fn stop_started(&mut self) {
+        self.signal_running(libc::SIGTERM);
+        while self.procs.iter().any(|p| p.exit.is_none()) {
+            let Ok((i, _, st, _)) = self.rx.recv() else {
+                break;
+            };
+            self.procs[i].exit = st.ok();
+        }
+    }
+
+    /// Waits for the external roles to publish; on a timeout stops the others and fails.
+    fn connect_external(&mut self) -> Result<(), CliError> {
+        let Some(ext) = self.external.as_mut() else {
+            return Ok(());
+        };
+        external::announce(&self.plan);
+        match ext.wait_connected(&self.plan) {
+            Ok(_) => Ok(()),
+            Err(e) => {
+                self.stop_started();
+                shm::cleanup_dead_nodes(&self.config);
+                Err(e)
+            }
+        }
+    }
+
+    /// An external role stopped publishing: recorded as its death; the plant's ends the run.
+    fn watch_external(&mut self) {
+        let Some(ext) = self.external.as_mut() else {
+            return;
+        };
+        for role in ext.poll() {
+            let t_ns = clock::now_ns();
+            eprintln!(
+                "obsloop run: the external {role} is gone (no publisher on {}); obsloop cannot restart it",
+                role.output().map(|t| t.service_name(&self.plan.s.run_id)).unwrap_or_default()
+            );
+            self.faults.push(LauncherFault {
+                process: role,
+                kind: FaultKind::Death,
+                t_ns,
+                detail: "external process gone".into(),
+            });
+            if role == Process::Plant && self.terminated_at.is_none() {
+                eprintln!("obsloop run: the plant is the loop; stopping the run");
+                self.terminated_at = Some(Instant::now());
+                self.signal_running(libc::SIGTERM);
+            }
+        }
+    }
+
     /// Watches until every process has exited.
     fn watch(&mut self) {
-        let hard_deadline = Instant::now() + Duration::from_secs_f64(self.plan.s.duration_s + 45.0);
+        let hard_deadline = Instant::now()
+            + Duration::from_secs_f64(self.plan.s.duration_s + 45.0 + self.plan.s.args.connect_timeout);
+        let mut last_external = Instant::now();
         while self.procs.iter().any(|p| p.exit.is_none()) {
             if let Ok((i, pid, st, t_ns)) = self.rx.recv_timeout(Duration::from_millis(10))
                 && pid == self.procs[i].pid
@@ -253,10 +304,25 @@ impl Supervisor {
                 let st = st.unwrap_or_else(|_| ExitStatus::from_raw(1 << 8));
                 self.on_exit(i, pid, st, t_ns);
             }
+            // A killed external process's ports go only with its node: clean up, then look
+            // (a few times a second: a clean-up scans every node of the run).
+            if self.external.is_some() && last_external.elapsed() > Duration::from_millis(100) {
+                last_external = Instant::now();
+                shm::cleanup_dead_nodes(&self.config);
+                self.watch_external();
+            }
             self.stop_optimiser_after_loop();
             self.enforce_stop(hard_deadline);
         }
         shm::cleanup_dead_nodes(&self.config);
+        if let Some(ext) = &mut self.external {
+            ext.poll();
+        }
+        if let Some(ext) = &self.external
+            && let Err(e) = ext.write_plant_files(&self.plan.s.out)
+        {
+            eprintln!("obsloop run: warning: cannot write the external plant's record: {e}");
+        }
     }
 
     fn on_exit(&mut self, i: usize, pid: u32, st: ExitStatus, t_ns: u64) {
@@ -322,6 +388,7 @@ impl Supervisor {
     fn stop_optimiser_after_loop(&mut self) {
         let loop_done = Process::LOOP
             .iter()
+            .filter(|n| !self.plan.external.contains(n))
             .all(|n| self.procs.iter().any(|p| p.name == *n && p.exit.is_some()));
         if loop_done && !self.optimiser_stopped {
             self.optimiser_stopped = true;
@@ -387,7 +454,12 @@ pub fn launch(plan: &Plan) -> Result<RunSummary, CliError> {
     let _awake = plan.keep_awake.then(KeepAwake::start);
     signal::install();
     let mut sup = Supervisor::new(plan)?;
+    if !sup.plan.external.is_empty() {
+        write_run_info(&sup.plan)?;
+        sup.external = Some(external::ExternalWatch::open(&sup.plan)?);
+    }
     sup.start_all()?;
+    sup.connect_external()?;
     sup.watch();
     let plan = &sup.plan;
     let summary = summarise(plan, sup.ends(), &sup.faults, signal::stop_requested())?;
@@ -395,7 +467,10 @@ pub fn launch(plan: &Plan) -> Result<RunSummary, CliError> {
     std::fs::write(plan.s.out.join("summary.json"), text)
         .map_err(|e| CliError::Failed(format!("write summary.json: {e}")))?;
     shm::remove_run_segments(std::path::Path::new("/dev/shm"), &plan.s.run_id);
-    if let Err(e) = super::summary::merge_time_series(&plan.s.out) {
+    // The time series is the built-in plant's, joined with the EKF's.
+    if !plan.external.contains(&Process::Plant)
+        && let Err(e) = super::summary::merge_time_series(&plan.s.out)
+    {
         eprintln!("obsloop run: warning: could not write timeseries.csv: {e}");
     }
     Ok(summary)

@@ -33,6 +33,9 @@ pub struct ControllerTask<const N: usize, const NU: usize> {
     /// An accepted set not yet used: (version, its publish time).
     pending: Option<(u64, u64)>,
     u: SVector<f64, NU>,
+    /// Plant sample → control published (end to end through the chain), every control. Kept
+    /// here rather than at the plant so it is measured whoever runs the plant.
+    pub e2e: Hist,
     /// Gain publish → first control computed with it.
     pub swap: Hist,
     pub swaps: heapless::Vec<Swap, MAX_SWAPS>,
@@ -48,6 +51,7 @@ impl<const N: usize, const NU: usize> ControllerTask<N, NU> {
             max_seen: 0,
             pending: None,
             u: SVector::zeros(),
+            e2e: Hist::new("e2e"),
             swap: Hist::new("swap"),
             swaps: heapless::Vec::new(),
             rejected: 0,
@@ -152,6 +156,7 @@ impl<const N: usize, const NU: usize> Task for ControllerTask<N, NU> {
     /// The first control computed with a new set: the swap is in effect.
     #[inline]
     fn published(&mut self, out: &ControlMsg) -> Option<GainStatusMsg> {
+        self.e2e.record_between(out.h.t_sample_ns, out.h.t_pub_ns);
         let (version, t_pub) = self.pending.take()?;
         let latency_ns = out.h.t_pub_ns.saturating_sub(t_pub);
         self.swap.record_ns(latency_ns);
@@ -167,7 +172,7 @@ impl<const N: usize, const NU: usize> Task for ControllerTask<N, NU> {
     }
 
     fn histograms(&self) -> Vec<&Hist> {
-        vec![&self.swap]
+        vec![&self.e2e, &self.swap]
     }
 
     fn report(&self) -> Detail {

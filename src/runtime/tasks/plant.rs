@@ -18,7 +18,7 @@ use super::super::clock::now_ns;
 use super::super::msg::{ControlMsg, MAX_DIM, StateMsg};
 use super::super::report::{Detail, PlantReport, StateAt, VersionAt};
 use super::super::runner::{At, Emit, Task};
-use super::super::telemetry::{Hist, Series, decimation};
+use super::super::telemetry::{Series, decimation};
 
 /// Time-series row: seq, t (s), x (MAX_DIM), u (MAX_DIM), gain version.
 const ROW: usize = 3 + 2 * MAX_DIM;
@@ -46,8 +46,6 @@ pub struct PlantTask<const N: usize, const NU: usize> {
     late_controls: u64,
     stale_controls: u64,
     zero_input_ticks: u64,
-    /// Controller publish − plant sample, over every control received.
-    e2e: Hist,
     tail: [(u64, [f64; MAX_DIM]); TAIL],
     series: Series<ROW>,
     decim: u64,
@@ -73,7 +71,6 @@ impl<const N: usize, const NU: usize> PlantTask<N, NU> {
             late_controls: 0,
             stale_controls: 0,
             zero_input_ticks: 0,
-            e2e: Hist::new("e2e"),
             tail: [(u64::MAX, [0.0; MAX_DIM]); TAIL],
             series: Series::with_capacity((ticks / decim + 2) as usize),
             decim,
@@ -107,7 +104,6 @@ impl<const N: usize, const NU: usize> Task for PlantTask<N, NU> {
     #[inline]
     fn process(&mut self, c: &ControlMsg, at: &At, _out: &mut StateMsg) -> Emit {
         let (seq, k) = (c.h.seq, at.k);
-        self.e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
         if seq < k && self.applied_seq.is_none_or(|a| seq > a) {
             if at.stale {
                 self.stale_controls += 1;
@@ -159,10 +155,6 @@ impl<const N: usize, const NU: usize> Task for PlantTask<N, NU> {
         );
         self.record(at.k, at.t_tick_ns, &u_applied);
         Emit::Publish
-    }
-
-    fn histograms(&self) -> Vec<&Hist> {
-        vec![&self.e2e]
     }
 
     /// Writes `plant.csv`: seq, t, x, u, gain version.

@@ -1,0 +1,216 @@
+//! Loop stages run by outside processes (`--external`): what the launcher tells their authors,
+//! how it waits for them to connect, and how it watches them while the loop runs.
+//!
+//! A stage is *present* once a publisher is on its output topic. The launcher also subscribes to
+//! an external plant's `state` topic: the plant's tick grid and its last states (for the final
+//! estimate error) come from what it publishes, and a plant whose publisher vanishes (dead-node
+//! clean-up removes a killed process's ports) ends the run, as the built-in plant's death does.
+
+use std::path::Path;
+
+use iceoryx2::node::Node;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::{PortFactory, ZeroCopySend};
+use obsloop::runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
+use obsloop::runtime::report::{Detail, PlantReport, ProcessReport, Ready, StateAt};
+use obsloop::runtime::topics::{Topic, open_topic};
+use obsloop::runtime::{Ipc, Process, clock, contract::CONTRACT_VERSION, node, signal};
+
+use super::{CliError, Plan};
+
+/// States kept for the final estimate-error comparison (as the built-in plant keeps).
+const TAIL: usize = 64;
+
+/// Publisher count of one topic.
+type Count = Box<dyn Fn() -> usize>;
+
+fn publishers<T: core::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<Ipc>,
+    run_id: &str,
+    topic: Topic,
+) -> Result<Count, CliError> {
+    let f = open_topic::<_, T>(node, run_id, topic)?;
+    Ok(Box::new(move || f.dynamic_config().number_of_publishers()))
+}
+
+/// The publisher count of `role`'s output topic.
+fn output_publishers(node: &Node<Ipc>, run_id: &str, role: Process) -> Result<Count, CliError> {
+    match role {
+        Process::Plant => publishers::<StateMsg>(node, run_id, Topic::State),
+        Process::Sensor => publishers::<MeasurementMsg>(node, run_id, Topic::Measurement),
+        Process::Ekf => publishers::<EstimateMsg>(node, run_id, Topic::Estimate),
+        Process::Controller => publishers::<ControlMsg>(node, run_id, Topic::Control),
+        Process::Optimiser => Err(CliError::Input(
+            "--external: the optimiser is not a loop stage".into(),
+        )),
+    }
+}
+
+/// Tells the user what each external role must do (on stderr: stdout carries the summary).
+pub fn announce(plan: &Plan) {
+    let run_id = &plan.s.run_id;
+    for role in &plan.external {
+        eprintln!(
+            "obsloop run: waiting up to {} s for the external {role} (run id {run_id}, contract v{CONTRACT_VERSION}, wait {})",
+            plan.s.args.connect_timeout,
+            plan.s.wait.as_str()
+        );
+        for (what, topic) in [("publish", role.output()), ("subscribe", role.input())] {
+            if let Some(t) = topic {
+                eprintln!(
+                    "  {what:<9} {}  ({})",
+                    t.service_name(run_id),
+                    t.payload_type()
+                );
+            }
+        }
+    }
+    eprintln!(
+        "  contract: obsloop schema --run-id {run_id} --python   (or --c, --json); run: {}",
+        plan.s.out.join("run.json").display()
+    );
+}
+
+/// The launcher's view of the external roles.
+pub struct ExternalWatch {
+    _node: Node<Ipc>,
+    roles: Vec<(Process, Count, bool)>,
+    state: Option<Subscriber<Ipc, StateMsg, ()>>,
+    first: Option<StateMsg>,
+    tail: Vec<StateAt>,
+    last: Option<StateMsg>,
+}
+
+impl ExternalWatch {
+    pub fn open(plan: &Plan) -> Result<Self, CliError> {
+        let run_id = &plan.s.run_id;
+        let node = node::create(run_id, "launcher")?;
+        let roles = plan
+            .external
+            .iter()
+            .map(|&r| Ok((r, output_publishers(&node, run_id, r)?, false)))
+            .collect::<Result<_, CliError>>()?;
+        let state = if plan.external.contains(&Process::Plant) {
+            Some(
+                open_topic::<_, StateMsg>(&node, run_id, Topic::State)?
+                    .subscriber_builder()
+                    .create()
+                    .map_err(CliError::failed("launcher state subscriber"))?,
+            )
+        } else {
+            None
+        };
+        Ok(Self {
+            _node: node,
+            roles,
+            state,
+            first: None,
+            tail: Vec::with_capacity(TAIL),
+            last: None,
+        })
+    }
+
+    /// Waits until every external role publishes. `Ok(false)` on a stop request.
+    pub fn wait_connected(&mut self, plan: &Plan) -> Result<bool, CliError> {
+        let deadline = clock::now_ns() + plan.s.connect_timeout_ns();
+        loop {
+            self.poll();
+            if self.roles.iter().all(|(_, _, seen)| *seen) {
+                return Ok(true);
+            }
+            if signal::stop_requested() {
+                return Ok(false);
+            }
+            if clock::now_ns() > deadline {
+                let missing: Vec<String> = self
+                    .roles
+                    .iter()
+                    .filter(|(_, _, seen)| !seen)
+                    .map(|(r, _, _)| {
+                        let t = r.output().map(|t| t.service_name(&plan.s.run_id));
+                        format!("{r} (nothing publishes on {})", t.unwrap_or_default())
+                    })
+                    .collect();
+                return Err(CliError::Failed(format!(
+                    "external {} did not connect within {} s (--connect-timeout)",
+                    missing.join(", "),
+                    plan.s.args.connect_timeout
+                )));
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+    }
+
+    /// Takes what the external plant published since the last call and notes every role seen.
+    /// Returns the roles that were present and are gone.
+    pub fn poll(&mut self) -> Vec<Process> {
+        let mut gone = Vec::new();
+        for (role, count, seen) in &mut self.roles {
+            let n = count();
+            if n > 0 {
+                *seen = true;
+            } else if *seen {
+                *seen = false;
+                gone.push(*role);
+            }
+        }
+        while let Some(Ok(Some(sample))) = self.state.as_ref().map(|s| s.receive()) {
+            let m = *sample.payload();
+            self.first.get_or_insert(m);
+            if self.tail.len() == TAIL {
+                self.tail.remove(0);
+            }
+            self.tail.push(StateAt {
+                seq: m.h.seq,
+                x: m.x.as_slice().to_vec(),
+            });
+            self.last = Some(m);
+        }
+        gone
+    }
+
+    /// What the launcher saw of an external plant, as the plant's report and ready line, so
+    /// the summary reads it like the built-in plant's (its tick grid, last states). The
+    /// plant-side counters (deadline misses, late controls) only a plant can measure.
+    pub fn write_plant_files(&self, dir: &Path) -> std::io::Result<()> {
+        let Some(first) = self.first else {
+            return Ok(());
+        };
+        let h = first.h;
+        let ready = Ready {
+            pid: 0,
+            t_ns: h.t_pub_ns,
+            t0_ns: Some(h.t_tick_ns.saturating_sub(h.seq * h.period_ns)),
+            period_ns: Some(h.period_ns),
+            ticks: None,
+        };
+        let line = serde_json::to_string(&ready).map_err(std::io::Error::other)?;
+        std::fs::write(dir.join("plant.ready"), format!("{line}\n"))?;
+        let last = self.last.unwrap_or(first);
+        let report = ProcessReport {
+            name: Process::Plant,
+            pid: 0,
+            histograms: Default::default(),
+            counters: None,
+            faults: Vec::new(),
+            end: None,
+            rss_start_kib: None,
+            rss_end_kib: None,
+            core: None,
+            realtime: false,
+            detail: Detail::Plant(PlantReport {
+                ticks: last.h.seq + 1,
+                rate_hz: if h.period_ns > 0 {
+                    1e9 / h.period_ns as f64
+                } else {
+                    0.0
+                },
+                state_final: last.x.as_slice().to_vec(),
+                state_tail: self.tail.clone(),
+                ..PlantReport::default()
+            }),
+        };
+        let text = serde_json::to_string_pretty(&report).map_err(std::io::Error::other)?;
+        std::fs::write(dir.join("plant.json"), text)
+    }
+}

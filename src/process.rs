@@ -1,0 +1,80 @@
+//! The processes of a run, by one name each: binaries, telemetry files, nodes, messages and
+//! scenario files all spell them through [`Process`]. (Only names here: what each process does
+//! is the runtime's, `crate::runtime`.)
+
+use serde::{Deserialize, Serialize};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Process {
+    Plant,
+    Sensor,
+    Ekf,
+    Controller,
+    Optimiser,
+}
+
+impl Process {
+    /// Every process, in start order: the plant last, since it paces the loop once all are up.
+    pub const ALL: [Process; 5] = [
+        Self::Sensor,
+        Self::Ekf,
+        Self::Controller,
+        Self::Optimiser,
+        Self::Plant,
+    ];
+    /// The loop's stages, in data-path order.
+    pub const LOOP: [Process; 4] = [Self::Plant, Self::Sensor, Self::Ekf, Self::Controller];
+
+    /// `obsloop-<name>`, `<name>.json`, `<name>.ready`, the node name.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Plant => "plant",
+            Self::Sensor => "sensor",
+            Self::Ekf => "ekf",
+            Self::Controller => "controller",
+            Self::Optimiser => "optimiser",
+        }
+    }
+
+    pub fn from_name(name: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == name)
+    }
+
+    /// The executable: `obsloop-<name>`.
+    pub fn binary(self) -> String {
+        format!("obsloop-{}{}", self.name(), std::env::consts::EXE_SUFFIX)
+    }
+
+    pub fn is_loop_stage(self) -> bool {
+        self != Self::Optimiser
+    }
+
+    /// The loop stages that share a core with an earlier one on small hosts (`placement`).
+    pub(crate) fn index(self) -> usize {
+        match self {
+            Self::Plant => 0,
+            Self::Sensor => 1,
+            Self::Ekf => 2,
+            Self::Controller => 3,
+            Self::Optimiser => 4,
+        }
+    }
+}
+
+impl std::fmt::Display for Process {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Process {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::from_name(s).ok_or_else(|| {
+            let names: Vec<&str> = Self::ALL.iter().map(|p| p.name()).collect();
+            format!("unknown process `{s}`: one of {}", names.join(", "))
+        })
+    }
+}
