@@ -121,13 +121,18 @@ impl<const N: usize, const NU: usize> Stage for Controller<N, NU> {
     type Input = SVector<f64, N>;
     type Output = SVector<f64, NU>;
 
-    /// A non-finite estimate yields zero control: the loop never actuates a NaN.
+    /// A non-finite estimate yields zero control, and a valid gain set whose `S(x)` overflows
+    /// (`k3·‖x‖` beyond `f64`, so `sin²` of infinity) the LQR law `u = −Kx̂` (`S = 0`, stable
+    /// by eq. `CARE`): the loop never actuates a NaN.
     #[inline]
     fn step(&mut self, x_hat: &SVector<f64, N>, u: &mut SVector<f64, NU>) {
-        if x_hat.iter().all(|v| v.is_finite()) {
-            *u = self.control(x_hat);
-        } else {
+        if !x_hat.iter().all(|v| v.is_finite()) {
             u.fill(0.0);
+            return;
+        }
+        *u = self.control(x_hat);
+        if !u.iter().all(|v| v.is_finite()) {
+            *u = -(self.lqr.k * x_hat);
         }
     }
 }

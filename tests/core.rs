@@ -58,6 +58,21 @@ fn control_is_finite_arbitrarily_close_to_origin() {
     }
 }
 
+#[test]
+fn a_valid_gain_set_that_overflows_falls_back_to_lqr_not_nan() {
+    use obsloop::controller::Controller;
+    use obsloop::stage::Stage;
+    let s = holonomic();
+    // Valid (finite, k1 >= 0), but k3·‖x‖ overflows f64: sin²(∞) is NaN.
+    let g = Gains::new([[1.0, 1.0], [0.0, 0.0], [1.3e308, 1.3e308], [0.0, 0.0]]).unwrap();
+    let x = SVector::<f64, 2>::new(4.0, 4.0);
+    assert!(tv_opt_ctrl(&s.lqr, g.as_array(), &x).iter().any(|v| !v.is_finite()));
+    let mut c = Controller::new(s.lqr, g);
+    let mut u = SVector::<f64, 2>::zeros();
+    c.step(&x, &mut u);
+    assert_eq!(u, -(s.lqr.k * x), "not the LQR law: {u}");
+}
+
 /// Eq. `Gamma`'s first term written as the paper writes it.
 fn gamma_literal(s: &SizedScenario<2, 2, 1>, g: &Gains<2>, x: &SVector<f64, 2>) -> f64 {
     let sd = s_diag(g.as_array(), x.norm());

@@ -1,3 +1,4 @@
+#![allow(dead_code)] // each test crate uses its own part of these helpers
 //! What the whole-loop tests share: unique run ids and directories, the `obsloop` binary, the
 //! run's shared-memory files and its time series.
 

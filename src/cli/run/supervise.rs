@@ -257,14 +257,14 @@ impl Supervisor {
             return Ok(());
         };
         external::announce(&self.plan);
-        match ext.wait_connected(&self.plan) {
-            Ok(_) => Ok(()),
-            Err(e) => {
-                self.stop_started();
-                shm::cleanup_dead_nodes(&self.config);
-                Err(e)
-            }
-        }
+        let Err(e) = ext.wait_connected(&self.plan) else {
+            return Ok(());
+        };
+        self.external = None;
+        self.stop_started();
+        shm::cleanup_dead_nodes(&self.config);
+        shm::remove_run_segments(std::path::Path::new("/dev/shm"), &self.plan.s.run_id);
+        Err(e)
     }
 
     /// An external role stopped publishing: recorded as its death; the plant's ends the run.

@@ -1,0 +1,343 @@
+//! Outside processes on the published contract: `obsloop schema` against the Rust layouts (the
+//! generated C header compiled, the Python module imported), and `obsloop run --external` with
+//! the example Python plant and sensor (`examples/python/`, the `iceoryx2==0.10.0` wheel, which
+//! `.ci/run` installs: these tests fail, not skip, without it).
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::sync::Mutex;
+
+use obsloop::runtime::contract::{CONTRACT_VERSION, Contract};
+use obsloop::runtime::msg::StateMsg;
+use obsloop::runtime::topics::{Topic, open_topic, publisher};
+use serde_json::Value;
+
+use common::{obsloop, out_dir, run_id, shm_entries};
+
+/// Loops run one at a time (they share the two cores).
+static SERIAL: Mutex<()> = Mutex::new(());
+
+fn schema(id: &str, format: &str) -> String {
+    let out = obsloop()
+        .args(["schema", "--run-id", id, format])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout).unwrap()
+}
+
+#[test]
+fn every_payload_is_described_field_by_field() {
+    let c = Contract::of("layout");
+    for t in &c.types {
+        // repr(C) with explicit padding: the fields tile the struct with no hole.
+        let mut end = 0;
+        for f in &t.fields {
+            assert_eq!(f.offset, end, "{}.{} is not where the last field ended", t.name, f.name);
+            end = f.offset + f.size;
+        }
+        assert_eq!(end, t.size, "{}: fields end at {end} of {} bytes", t.name, t.size);
+        assert!(
+            t.type_name.contains(&format!("::v{CONTRACT_VERSION}::")),
+            "{}: type name {} does not carry contract v{CONTRACT_VERSION}",
+            t.name,
+            t.type_name
+        );
+    }
+    for topic in Topic::ALL {
+        assert!(
+            c.types.iter().any(|t| t.type_name == topic.payload_type() && t.name == topic.payload_name()),
+            "{topic:?}: payload {} not in the contract",
+            topic.payload_type()
+        );
+    }
+    let json: Value = serde_json::from_str(&schema("layout", "--json")).unwrap();
+    assert_eq!(json["contract_version"], CONTRACT_VERSION);
+    assert_eq!(json["topics"][0]["service_name"], "obsloop/layout/state");
+    assert_eq!(json["config"]["prefix"], "iox2_obsloop.layout.");
+}
+
+#[test]
+fn the_c_header_compiles_and_its_asserts_hold() {
+    let dir = std::env::temp_dir().join(format!("obsloop-c-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("obsloop.h"), schema("c-check", "--c")).unwrap();
+    // The asserts are checked at compile time; the program checks the header against itself.
+    std::fs::write(
+        dir.join("check.c"),
+        "#include \"obsloop.h\"\n#include <stdio.h>\nint main(void) {\n  \
+         printf(\"%zu %zu %zu\\n\", sizeof(obsloop_StateMsg), offsetof(obsloop_GainsMsg, k), \
+         sizeof(obsloop_GainStatusMsg));\n  return 0;\n}\n",
+    )
+    .unwrap();
+    let exe = dir.join("check");
+    let cc = Command::new("cc")
+        .args(["-std=c11", "-Wall", "-Werror", "-o"])
+        .arg(&exe)
+        .arg(dir.join("check.c"))
+        .output()
+        .expect("cc (the C compiler) is needed");
+    assert!(cc.status.success(), "{}", String::from_utf8_lossy(&cc.stderr));
+    let out = Command::new(&exe).output().unwrap();
+    let expect = format!(
+        "{} {} {}\n",
+        size_of::<StateMsg>(),
+        core::mem::offset_of!(obsloop::runtime::msg::GainsMsg, k),
+        size_of::<obsloop::runtime::msg::GainStatusMsg>()
+    );
+    assert_eq!(String::from_utf8_lossy(&out.stdout), expect);
+    // A wrong layout fails to compile: the asserts are live.
+    let broken = std::fs::read_to_string(dir.join("obsloop.h"))
+        .unwrap()
+        .replacen("uint32_t flags;", "uint64_t flags;", 1);
+    std::fs::write(dir.join("obsloop.h"), broken).unwrap();
+    let cc = Command::new("cc")
+        .args(["-std=c11", "-fsyntax-only"])
+        .arg(dir.join("check.c"))
+        .output()
+        .unwrap();
+    assert!(!cc.status.success(), "a broken header compiled");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn python() -> Command {
+    Command::new("python3")
+}
+
+#[test]
+fn the_python_module_matches_the_rust_layouts() {
+    let dir = std::env::temp_dir().join(format!("obsloop-py-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let module = dir.join("obsloop_contract.py");
+    std::fs::write(&module, schema("py-check", "--python")).unwrap();
+    // ctypes' own view of every struct, printed as JSON, against the Rust contract.
+    let script = "import ctypes, json, importlib.util, sys\n\
+        spec = importlib.util.spec_from_file_location('c', sys.argv[1])\n\
+        c = importlib.util.module_from_spec(spec); spec.loader.exec_module(c)\n\
+        out = {}\n\
+        for name in sys.argv[2:]:\n\
+        \x20   t = getattr(c, name)\n\
+        \x20   out[name] = {'type_name': t.type_name(), 'size': ctypes.sizeof(t), \
+        'align': ctypes.alignment(t), 'offsets': [getattr(t, f[0]).offset for f in t._fields_]}\n\
+        print(json.dumps(out))\n";
+    let contract = Contract::of("py-check");
+    let out = python()
+        .arg("-c")
+        .arg(script)
+        .arg(&module)
+        .args(contract.types.iter().map(|t| t.name))
+        .output()
+        .expect("python3 is needed");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let py: Value = serde_json::from_slice(&out.stdout).unwrap();
+    for t in &contract.types {
+        let p = &py[t.name];
+        assert_eq!(p["type_name"], t.type_name, "{}", t.name);
+        assert_eq!(p["size"], t.size, "{}", t.name);
+        assert_eq!(p["align"], t.align, "{}", t.name);
+        let offsets: Vec<usize> = t.fields.iter().map(|f| f.offset).collect();
+        assert_eq!(p["offsets"], serde_json::json!(offsets), "{}", t.name);
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_foreign_payload_type_and_a_second_publisher_are_refused_by_name() {
+    let id = run_id("refuse");
+    let node = obsloop::runtime::node::create(&id, "test").unwrap();
+    // Someone created `state` with another payload.
+    let name = Topic::State.service_name(&id);
+    let _foreign = node
+        .service_builder(&name.as_str().try_into().unwrap())
+        .publish_subscribe::<u64>()
+        .create()
+        .unwrap();
+    let e = open_topic::<_, StateMsg>(&node, &id, Topic::State).unwrap_err().to_string();
+    for part in [name.as_str(), "obsloop::v1::StateMsg", "200 bytes", "contract v1"] {
+        assert!(e.contains(part), "`{part}` missing from: {e}");
+    }
+    drop(_foreign);
+    let f = open_topic::<_, obsloop::runtime::msg::ControlMsg>(&node, &id, Topic::Control).unwrap();
+    let _first = publisher(&f, &id, Topic::Control).unwrap();
+    let e = publisher(&f, &id, Topic::Control).unwrap_err().to_string();
+    assert!(e.contains("already has its 1 publisher"), "{e}");
+    assert!(e.contains(&Topic::Control.service_name(&id)), "{e}");
+}
+
+/// The example processes, with the contract module generated for run `id`.
+struct Examples {
+    dir: PathBuf,
+}
+
+impl Examples {
+    fn new(id: &str) -> Self {
+        let dir = std::env::temp_dir().join(format!("obsloop-ex-{id}"));
+        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::write(dir.join("obsloop_contract.py"), schema(id, "--python")).unwrap();
+        let check = python()
+            .args(["-c", "import iceoryx2"])
+            .output()
+            .expect("python3 is needed");
+        assert!(
+            check.status.success(),
+            "the iceoryx2==0.10.0 wheel is needed (pip install iceoryx2==0.10.0): {}",
+            String::from_utf8_lossy(&check.stderr)
+        );
+        Self { dir }
+    }
+
+    fn start(&self, script: &str, run_dir: &Path) -> Child {
+        let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/python");
+        python()
+            .arg(examples.join(script))
+            .arg("--contract")
+            .arg(self.dir.join("obsloop_contract.py"))
+            .arg("--run-dir")
+            .arg(run_dir)
+            .current_dir(&examples)
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap()
+    }
+}
+
+impl Drop for Examples {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
+}
+
+fn run_external(id: &str, dir: &Path, roles: &str, extra: &[&str]) -> Child {
+    obsloop()
+        .args(["run", "--rate-hz", "200", "--json", "--run-id", id, "--external", roles])
+        .args(extra)
+        .arg("--out")
+        .arg(dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+fn finish(child: Child, what: &str) -> Output {
+    let out = child.wait_with_output().unwrap();
+    eprintln!("{what} stderr:\n{}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn summary(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+/// Every obsloop process exited 0, the estimate converged, the e2e histogram is full, and no
+/// shared memory is left.
+fn check_loop(s: &Value, id: &str, started: usize) {
+    let procs = s["processes"].as_array().unwrap();
+    assert_eq!(procs.len(), started, "{procs:?}");
+    for p in procs {
+        assert_eq!(p["exit_code"], 0, "{p}");
+    }
+    let ticks = s["ticks"].as_u64().unwrap();
+    assert_eq!(ticks, 400, "the external plant's ticks: {s}");
+    // Every control is in the e2e histogram; an estimate that a host stall made stale is
+    // dropped by the controller (its safe action) and counted instead.
+    let e2e = s["latency_us"]["e2e"]["count"].as_u64().unwrap();
+    let stale = s["stale_estimates"].as_u64().unwrap();
+    assert_eq!(e2e + stale, ticks, "{}", s["latency_us"]);
+    assert!(e2e > ticks / 2, "{e2e} controls of {ticks} ticks");
+    let err = s["estimate_error_final"].as_f64().expect("estimate error");
+    let x0 = 32f64.sqrt();
+    assert!(err < 0.05 * x0, "estimate did not converge: ‖x̂ − x‖ = {err}");
+    let left = shm_entries(id);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
+
+#[test]
+fn a_python_plant_runs_the_loop() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("pyplant");
+    let dir = out_dir(&id);
+    let ex = Examples::new(&id);
+    let run = run_external(&id, &dir, "plant", &["--duration", "2"]);
+    let plant = ex.start("plant.py", &dir);
+    let p = finish(plant, "plant.py");
+    let out = finish(run, "obsloop run");
+    assert!(p.status.success(), "plant.py failed");
+    assert!(out.status.success(), "obsloop run failed");
+    let s = summary(&dir);
+    assert_eq!(s["external"], serde_json::json!(["plant"]));
+    check_loop(&s, &id, 4);
+    assert_eq!(s["lost_by_hop"]["controller->plant"], Value::Null);
+    assert_eq!(s["lost_by_hop"]["sensor->ekf"], 0);
+}
+
+#[test]
+fn a_python_plant_and_sensor_run_the_loop() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("pyboth");
+    let dir = out_dir(&id);
+    let ex = Examples::new(&id);
+    let run = run_external(&id, &dir, "plant,sensor", &["--duration", "2"]);
+    let sensor = ex.start("sensor.py", &dir);
+    let plant = ex.start("plant.py", &dir);
+    assert!(finish(plant, "plant.py").status.success());
+    assert!(finish(sensor, "sensor.py").status.success());
+    assert!(finish(run, "obsloop run").status.success());
+    let s = summary(&dir);
+    check_loop(&s, &id, 3);
+    assert_eq!(s["lost_by_hop"]["ekf->controller"], 0);
+}
+
+#[test]
+fn a_killed_external_plant_is_reported_and_the_run_ends_cleanly() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("pykill");
+    let dir = out_dir(&id);
+    let ex = Examples::new(&id);
+    let run = run_external(&id, &dir, "plant", &["--duration", "20"]);
+    let mut plant = ex.start("plant.py", &dir);
+    // Kill it once the loop is under way (the EKF has reported being ready and states flow).
+    let t0 = std::time::Instant::now();
+    while !dir.join("ekf.ready").exists() && t0.elapsed().as_secs() < 30 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    plant.kill().unwrap();
+    let _ = plant.wait();
+    let out = finish(run, "obsloop run");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "a run whose plant died exited 0");
+    assert!(stderr.contains("external plant is gone"), "{stderr}");
+    assert!(stderr.contains("cannot restart it"), "{stderr}");
+    let s = summary(&dir);
+    for p in s["processes"].as_array().unwrap() {
+        assert_eq!(p["exit_code"], 0, "{p}");
+    }
+    let faults = s["faults"].as_array().unwrap();
+    assert!(
+        faults.iter().any(|f| f["process"] == "plant" && f["kind"] == "death"),
+        "{faults:?}"
+    );
+    let ticks = s["ticks"].as_u64().unwrap();
+    assert!(ticks > 0 && ticks < 4000, "ticks {ticks}");
+    let left = shm_entries(&id);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
+
+#[test]
+fn an_external_plant_that_never_connects_times_out_cleanly() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("pynone");
+    let dir = out_dir(&id);
+    let run = run_external(&id, &dir, "plant", &["--duration", "2", "--connect-timeout", "1"]);
+    let out = finish(run, "obsloop run");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains("did not connect within 1 s"), "{stderr}");
+    assert!(stderr.contains(&Topic::State.service_name(&id)), "{stderr}");
+    let left = shm_entries(&id);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
