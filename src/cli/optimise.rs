@@ -163,7 +163,9 @@ impl WithDims for Optimise<'_> {
             SynthesisError::StartOutside { .. } | SynthesisError::Gains(_) => {
                 CliError::Input(format!("scenario: {e}"))
             }
-            SynthesisError::Integration { .. } => CliError::Failed(e.to_string()),
+            SynthesisError::Integration { .. } | SynthesisError::NonFiniteEstimate => {
+                CliError::Failed(e.to_string())
+            }
         })?;
         let elapsed = t0.elapsed().as_secs_f64();
         let all = |g| {

@@ -10,6 +10,7 @@
 //! at the result) and computes a finite-difference Hessian of the exact gradient to tell a
 //! minimum from a saddle (the paper's closing remark of §4).
 
+pub mod receding;
 pub mod solver;
 
 use nalgebra::DMatrix;
@@ -262,6 +263,8 @@ pub enum SynthesisError {
     },
     #[error("{0}")]
     Gains(#[from] crate::gains::GainError),
+    #[error("the estimate is not finite")]
+    NonFiniteEstimate,
     #[error("optimiser.{name}_bounds = [{lo}, {hi}]: the start {value} lies outside")]
     StartOutside {
         name: &'static str,

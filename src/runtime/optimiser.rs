@@ -1,22 +1,39 @@
 //! The optimiser process: computes a gain set offline and publishes it, versioned, on the run's
 //! `gains` topic; the controller hot-swaps it. Runs until terminated, so a late-joining
 //! controller still receives the set (the topic keeps the latest one).
+//!
+//! In receding mode (`optimiser.mode = "receding"`) it then re-plans every
+//! `optimiser.replan_period` from the EKF's latest estimate ([`Replanner`]; the maths is
+//! [`crate::optimiser::receding::replan`]) and publishes the result through the same path when
+//! it is better by `optimiser.margin`. It is its own process and only ever reads the estimate
+//! topic, whose queue overwrites its oldest sample when full, so a slow replan never holds up
+//! the loop.
 
+use std::collections::VecDeque;
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
+use nalgebra::SVector;
 
 use crate::error::Error;
 use crate::gains::Gains;
-use crate::scenario::SizedScenario;
+use crate::optimiser::SynthesisOptions;
+use crate::optimiser::receding::replan;
+use crate::scenario::{OptimiserMode, Receding, SizedScenario};
 
-use super::Process;
 use super::clock::{now_ns, sleep_until_ns};
 use super::gain_status::read_gain_status;
-use super::msg::{GainOutcome, GainsMsg};
-use super::report::{Detail, GainOutcomeReport, OptimiserReport, ProcessReport};
+use super::msg::{EstimateMsg, GainOutcome, GainsMsg};
+use super::report::{
+    Detail, GainOutcomeReport, MAX_REPLAN_RECORDS, OptimiserReport, ProcessReport, RecedingReport,
+    ReplanCounts, ReplanOutcome, ReplanRecord, SkipReason,
+};
 use super::settings::Settings;
 use super::signal::stop_requested;
 use super::telemetry::{announce_ready, rss_kib, write_report};
 use super::topics::{Topic, open_topic};
+use super::{Ipc, Process};
 
 /// The gain set to publish: eq. `ModCost` minimised from the scenario's `[optimiser]` start and
 /// box. If the optimisation fails, the `[optimiser] start` gains are published instead and the
@@ -60,6 +77,19 @@ fn next_version(
     }
 }
 
+/// Sends gain set `gains` as `version`, stamped with its publication time.
+fn send_gains<const NU: usize>(
+    publ: &Publisher<Ipc, GainsMsg, ()>,
+    version: u64,
+    gains: &Gains<NU>,
+) -> Result<(), Error> {
+    let k = gains.as_array();
+    let mut msg = GainsMsg::from_lists(version, [&k[0], &k[1], &k[2], &k[3]])?;
+    msg.t_pub_ns = now_ns();
+    publ.send_copy(msg).map_err(Error::failed("send gains"))?;
+    Ok(())
+}
+
 pub fn run<const N: usize, const NU: usize, const M: usize>(
     s: &Settings,
     f: &SizedScenario<N, NU, M>,
@@ -70,6 +100,11 @@ pub fn run<const N: usize, const NU: usize, const M: usize>(
         .publisher_builder()
         .create()
         .map_err(Error::failed("gains publisher"))?;
+    // Subscribed before the loop starts, so the first estimates are not missed.
+    let mut replanner = match f.optimiser.mode {
+        OptimiserMode::Receding(r) => Some(Replanner::<N, NU>::new(&node, s, r)?),
+        OptimiserMode::Once => None,
+    };
     announce_ready(&s.out, Process::Optimiser, Default::default())
         .map_err(|e| Error::Failed(format!("write ready file: {e}")))?;
     let t_start = now_ns();
@@ -82,12 +117,12 @@ pub fn run<const N: usize, const NU: usize, const M: usize>(
     let Some(version) = next_version(&node, s.run_id())? else {
         return Ok(());
     };
-    let k = gains.as_array();
-    let mut msg = GainsMsg::from_lists(version, [&k[0], &k[1], &k[2], &k[3]])?;
-    msg.t_pub_ns = now_ns();
-    publ.send_copy(msg).map_err(Error::failed("send gains"))?;
+    send_gains(&publ, version, &gains)?;
     eprintln!("obsloop-optimiser: published gain set v{version} ({source})");
     let rss_start_kib = rss_kib();
+    if let Some(r) = &mut replanner {
+        r.start(now_ns(), gains, version);
+    }
 
     let mut outcome = None;
     let mut last_poll = 0;
@@ -105,6 +140,9 @@ pub fn run<const N: usize, const NU: usize, const M: usize>(
                     reason: st.reason().to_string(),
                 });
             }
+        }
+        if let Some(r) = &mut replanner {
+            r.poll(&node, s, f, &publ)?;
         }
         // A restarted controller's new subscriber gets the set from the topic's history,
         // which the publisher hands over when it next looks for new subscribers.
@@ -128,8 +166,289 @@ pub fn run<const N: usize, const NU: usize, const M: usize>(
             compute_ms,
             gains: gains.to_table(),
             outcome,
+            receding: replanner.map(Replanner::report),
         }),
     };
     write_report(&s.out, started, &[], report)
         .map_err(|e| Error::Failed(format!("write telemetry: {e}")))
+}
+
+// ---------------------------------------------------------------------------------------------
+// Receding mode.
+
+/// The replan schedule: slot `i` is due at `first_ns + i·period_ns`. A slot whose due time
+/// passes while the one before it still runs is skipped (late), not queued: a replan queued
+/// behind an overrun would start from an estimate older than its period.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Slots {
+    first_ns: u64,
+    period_ns: u64,
+    next: u64,
+}
+
+impl Slots {
+    pub fn new(first_ns: u64, period_ns: u64) -> Self {
+        Self {
+            first_ns,
+            period_ns: period_ns.max(1),
+            next: 0,
+        }
+    }
+
+    /// When the next slot is due.
+    pub fn due_ns(&self) -> u64 {
+        self.first_ns + self.next * self.period_ns
+    }
+
+    /// The due slot ran and ended at `end_ns`: moves on to the first slot due at or after
+    /// `end_ns` and returns the due times of those passed over (late).
+    pub fn finish(&mut self, end_ns: u64) -> Vec<u64> {
+        self.next += 1;
+        let mut late = Vec::new();
+        while self.due_ns() < end_ns {
+            late.push(self.due_ns());
+            self.next += 1;
+        }
+        late
+    }
+}
+
+/// The newest estimate on the `estimate` topic.
+struct EstimateTap {
+    sub: Subscriber<Ipc, EstimateMsg, ()>,
+    latest: Option<EstimateMsg>,
+    /// The tick of the estimate the previous replan started from.
+    used_seq: Option<u64>,
+}
+
+impl EstimateTap {
+    fn open(node: &iceoryx2::node::Node<Ipc>, run_id: &str) -> Result<Self, Error> {
+        let sub = open_topic::<_, EstimateMsg>(node, run_id, Topic::Estimate)?
+            .subscriber_builder()
+            .create()
+            .map_err(Error::failed("estimate subscriber"))?;
+        Ok(Self {
+            sub,
+            latest: None,
+            used_seq: None,
+        })
+    }
+
+    /// Takes every queued sample and keeps the newest.
+    fn drain(&mut self) -> Result<(), Error> {
+        while let Some(sample) = self
+            .sub
+            .receive()
+            .map_err(Error::failed("receive estimate"))?
+        {
+            let m = *sample.payload();
+            if self.latest.is_none_or(|l| m.h.seq >= l.h.seq) {
+                self.latest = Some(m);
+            }
+        }
+        Ok(())
+    }
+
+    /// The newest estimate not used before, as a state of `N` finite values; or why there is
+    /// none. Either way the estimate counts as used.
+    fn take<const N: usize>(&mut self) -> Result<(u64, SVector<f64, N>), SkipReason> {
+        let m = self
+            .latest
+            .filter(|m| self.used_seq.is_none_or(|u| m.h.seq > u))
+            .ok_or(SkipReason::NoEstimate)?;
+        self.used_seq = Some(m.h.seq);
+        match m.x_hat.get::<N>() {
+            Some(x) if x.iter().all(|v| v.is_finite()) => Ok((m.h.seq, x)),
+            _ => Err(SkipReason::NonFiniteEstimate),
+        }
+    }
+}
+
+/// Receding mode's state: the schedule, the gains in force and the records.
+struct Replanner<const N: usize, const NU: usize> {
+    r: Receding,
+    tap: EstimateTap,
+    /// `None` until the first set is out.
+    slots: Option<Slots>,
+    /// The last set this process published: the warm start and the set to beat.
+    in_force: Option<(u64, Gains<NU>)>,
+    counts: ReplanCounts,
+    records: VecDeque<ReplanRecord>,
+    dropped: u64,
+}
+
+impl<const N: usize, const NU: usize> Replanner<N, NU> {
+    fn new(node: &iceoryx2::node::Node<Ipc>, s: &Settings, r: Receding) -> Result<Self, Error> {
+        Ok(Self {
+            r,
+            tap: EstimateTap::open(node, s.run_id())?,
+            slots: None,
+            in_force: None,
+            counts: ReplanCounts::default(),
+            records: VecDeque::with_capacity(MAX_REPLAN_RECORDS),
+            dropped: 0,
+        })
+    }
+
+    /// The first set (`version`) went out at `now_ns`: the first replan is one period later.
+    fn start(&mut self, now_ns: u64, gains: Gains<NU>, version: u64) {
+        self.in_force = Some((version, gains));
+        self.slots = Some(Slots::new(
+            now_ns + (self.r.replan_period * 1e9) as u64,
+            (self.r.replan_period * 1e9) as u64,
+        ));
+    }
+
+    /// Keeps the estimate current; runs the due slot, if any, and skips those it overran.
+    fn poll<const M: usize>(
+        &mut self,
+        node: &iceoryx2::node::Node<Ipc>,
+        s: &Settings,
+        f: &SizedScenario<N, NU, M>,
+        publ: &Publisher<Ipc, GainsMsg, ()>,
+    ) -> Result<(), Error> {
+        self.tap.drain()?;
+        let Some(due) = self.slots.map(|sl| sl.due_ns()) else {
+            return Ok(());
+        };
+        if now_ns() < due {
+            return Ok(());
+        }
+        let rec = self.run_slot(node, s, f, publ);
+        self.record(rec);
+        let late = self.slots.as_mut().map(|sl| sl.finish(now_ns()));
+        for t_ns in late.unwrap_or_default() {
+            self.record(skipped(t_ns, SkipReason::Late, None));
+        }
+        Ok(())
+    }
+
+    /// One replan from the newest estimate.
+    fn run_slot<const M: usize>(
+        &mut self,
+        node: &iceoryx2::node::Node<Ipc>,
+        s: &Settings,
+        f: &SizedScenario<N, NU, M>,
+        publ: &Publisher<Ipc, GainsMsg, ()>,
+    ) -> ReplanRecord {
+        let t0 = now_ns();
+        let (seq, x_hat) = match self.tap.take::<N>() {
+            Ok(v) => v,
+            Err(reason) => return skipped(t0, reason, self.tap.used_seq),
+        };
+        let in_force = self.in_force.map_or(f.gains, |(_, g)| g);
+        let result = replan(f, x_hat, &in_force, &self.r, &SynthesisOptions::default());
+        let (j_before, j_after, outcome) = match result {
+            Err(e) => (
+                None,
+                None,
+                ReplanOutcome::Failed {
+                    reason: e.to_string(),
+                },
+            ),
+            Ok(p) => {
+                let outcome = if p.better {
+                    self.publish(node, s, publ, p.gains)
+                } else {
+                    ReplanOutcome::NotBetter
+                };
+                (Some(p.j_before), Some(p.j_after), outcome)
+            }
+        };
+        ReplanRecord {
+            t_ns: t0,
+            start_s: None,
+            duration_ms: now_ns().saturating_sub(t0) as f64 * 1e-6,
+            estimate_seq: Some(seq),
+            j_before,
+            j_after,
+            outcome,
+        }
+    }
+
+    /// Publishes a replan's gains as the next free version (above the controller's highest
+    /// seen and above this process's last).
+    fn publish(
+        &mut self,
+        node: &iceoryx2::node::Node<Ipc>,
+        s: &Settings,
+        publ: &Publisher<Ipc, GainsMsg, ()>,
+        gains: Gains<NU>,
+    ) -> ReplanOutcome {
+        let failed = |reason: String| ReplanOutcome::Failed { reason };
+        if stop_requested() {
+            return failed("the run is stopping".into());
+        }
+        let seen = match read_gain_status(node, s.run_id()) {
+            Ok(st) => st.max_seen_version,
+            Err(e) => return failed(format!("gain status unavailable: {e}")),
+        };
+        let version = (seen + 1).max(self.in_force.map_or(0, |(v, _)| v) + 1);
+        if let Err(e) = send_gains(publ, version, &gains) {
+            return failed(e.to_string());
+        }
+        eprintln!("obsloop-optimiser: replan published gain set v{version}");
+        self.in_force = Some((version, gains));
+        ReplanOutcome::Published { version }
+    }
+
+    fn record(&mut self, rec: ReplanRecord) {
+        self.counts.count(&rec.outcome);
+        if self.records.len() == MAX_REPLAN_RECORDS {
+            self.records.pop_front();
+            self.dropped += 1;
+        }
+        self.records.push_back(rec);
+    }
+
+    fn report(self) -> RecedingReport {
+        RecedingReport {
+            replan_period_s: self.r.replan_period,
+            horizon_s: self.r.horizon,
+            margin: self.r.margin,
+            counts: self.counts,
+            replans: self.records.into(),
+            replans_dropped: self.dropped,
+        }
+    }
+}
+
+/// The record of a slot that did not run.
+fn skipped(t_ns: u64, reason: SkipReason, estimate_seq: Option<u64>) -> ReplanRecord {
+    ReplanRecord {
+        t_ns,
+        start_s: None,
+        duration_ms: 0.0,
+        estimate_seq,
+        j_before: None,
+        j_after: None,
+        outcome: ReplanOutcome::Skipped { reason },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Slots;
+
+    #[test]
+    fn slots_run_on_time_in_turn() {
+        let mut s = Slots::new(1000, 100);
+        assert_eq!(s.due_ns(), 1000);
+        assert!(s.finish(1050).is_empty());
+        assert_eq!(s.due_ns(), 1100);
+        // Ending exactly when the next is due is on time.
+        assert!(s.finish(1200).is_empty());
+        assert_eq!(s.due_ns(), 1200);
+    }
+
+    #[test]
+    fn a_replan_that_overruns_its_period_skips_the_slots_it_covered() {
+        let mut s = Slots::new(1000, 100);
+        // Slot 0 ran from 1000 to 1350: slots due at 1100, 1200 and 1300 are late, skipped and
+        // not queued; the next to run is the one due at 1400.
+        assert_eq!(s.finish(1350), [1100, 1200, 1300]);
+        assert_eq!(s.due_ns(), 1400);
+        assert!(s.finish(1401).is_empty());
+        assert_eq!(s.due_ns(), 1500);
+    }
 }

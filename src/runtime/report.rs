@@ -129,6 +129,7 @@ pub struct GainOutcomeReport {
     pub reason: String,
 }
 
+/// The optimiser's first set (from `cost.x0`) and, in receding mode, its replans.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct OptimiserReport {
     pub version: u64,
@@ -136,6 +137,110 @@ pub struct OptimiserReport {
     pub compute_ms: f64,
     pub gains: crate::gains::GainsTable,
     pub outcome: Option<GainOutcomeReport>,
+    /// `optimiser.mode = "receding"` only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub receding: Option<RecedingReport>,
+}
+
+/// Replan records kept (the newest; the counts cover them all).
+pub const MAX_REPLAN_RECORDS: usize = 256;
+
+/// Why a replan slot did not run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SkipReason {
+    /// No estimate newer than the one the previous replan used (none yet, or the loop is over).
+    NoEstimate,
+    /// The latest estimate was not finite (or not of the scenario's size).
+    NonFiniteEstimate,
+    /// The slot's start passed while the previous replan still ran: skipped, not queued.
+    Late,
+}
+
+/// What one replan slot came to.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "outcome", rename_all = "snake_case")]
+pub enum ReplanOutcome {
+    /// Better by the margin: published as this version.
+    Published {
+        version: u64,
+    },
+    /// Not better than the gains in force by the margin: nothing published.
+    NotBetter,
+    /// The replan (or its publication) failed; the gains in force stay.
+    Failed {
+        reason: String,
+    },
+    Skipped {
+        reason: SkipReason,
+    },
+}
+
+/// One replan slot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ReplanRecord {
+    /// When it started (a skipped slot: when it was due), CLOCK_MONOTONIC ns.
+    pub t_ns: u64,
+    /// Seconds after the plant's tick 0: filled in by `obsloop run` from the plant's tick grid.
+    #[serde(default)]
+    pub start_s: Option<f64>,
+    pub duration_ms: f64,
+    /// The plant tick of the estimate it started from.
+    pub estimate_seq: Option<u64>,
+    /// `J` from that estimate over the horizon: of the gains in force, and of the replan's.
+    pub j_before: Option<f64>,
+    pub j_after: Option<f64>,
+    #[serde(flatten)]
+    pub outcome: ReplanOutcome,
+}
+
+/// Replan slots by outcome, over the whole run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ReplanCounts {
+    pub published: u64,
+    pub not_better: u64,
+    pub failed: u64,
+    pub skipped_no_estimate: u64,
+    pub skipped_non_finite: u64,
+    pub skipped_late: u64,
+}
+
+impl ReplanCounts {
+    pub fn count(&mut self, o: &ReplanOutcome) {
+        let c = match o {
+            ReplanOutcome::Published { .. } => &mut self.published,
+            ReplanOutcome::NotBetter => &mut self.not_better,
+            ReplanOutcome::Failed { .. } => &mut self.failed,
+            ReplanOutcome::Skipped { reason } => match reason {
+                SkipReason::NoEstimate => &mut self.skipped_no_estimate,
+                SkipReason::NonFiniteEstimate => &mut self.skipped_non_finite,
+                SkipReason::Late => &mut self.skipped_late,
+            },
+        };
+        *c += 1;
+    }
+
+    /// Replans that ran (whatever their result).
+    pub fn ran(&self) -> u64 {
+        self.published + self.not_better + self.failed
+    }
+
+    pub fn skipped(&self) -> u64 {
+        self.skipped_no_estimate + self.skipped_non_finite + self.skipped_late
+    }
+}
+
+/// Receding mode: its settings, the counts and the newest [`MAX_REPLAN_RECORDS`] records.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RecedingReport {
+    pub replan_period_s: f64,
+    pub horizon_s: f64,
+    pub margin: f64,
+    pub counts: ReplanCounts,
+    /// Oldest first.
+    pub replans: Vec<ReplanRecord>,
+    /// Records dropped from the front of `replans` to keep it bounded.
+    pub replans_dropped: u64,
 }
 
 /// What only one kind of process reports.
@@ -254,5 +359,8 @@ pub struct RunSummary {
     pub memory: Vec<Memory>,
     pub processes: Vec<ProcessEnd>,
     pub interrupted: bool,
+    /// The optimiser's replans (`optimiser.mode = "receding"`), with `start_s` filled in.
+    #[serde(default)]
+    pub receding: Option<RecedingReport>,
     pub run_dir: String,
 }

@@ -158,6 +158,47 @@ pub struct OptimiserSettings {
     /// Additional starts beyond `start`, derived from it with broken symmetry.
     pub restarts: usize,
     pub max_iterations: usize,
+    /// Whether the optimiser process plans once or re-plans from the live estimate.
+    pub mode: OptimiserMode,
+}
+
+/// `optimiser.mode`: what the optimiser process does during a run.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum OptimiserMode {
+    /// Optimise once from `cost.x0` and publish that set (the paper's offline synthesis).
+    #[default]
+    Once,
+    /// After that, re-plan every `replan_period` from the EKF's estimate (receding horizon).
+    Receding(Receding),
+}
+
+impl OptimiserMode {
+    /// The name as written in files.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Self::Once => "once",
+            Self::Receding(_) => "receding",
+        }
+    }
+}
+
+/// The settings of `optimiser.mode = "receding"`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Receding {
+    /// Seconds between replan starts (`optimiser.replan_period`).
+    pub replan_period: f64,
+    /// The cost horizon `t_f` of each replan, in seconds (`optimiser.horizon`; default `cost.tf`).
+    pub horizon: f64,
+    /// A replan's gains are published only if they lower `J` by this fraction of `|J|` of the
+    /// gains in force (`optimiser.margin`), so noise in the estimate does not churn versions.
+    pub margin: f64,
+}
+
+impl Receding {
+    /// `optimiser.replan_period` when not given (s).
+    pub const DEFAULT_REPLAN_PERIOD: f64 = 1.0;
+    /// `optimiser.margin` when not given.
+    pub const DEFAULT_MARGIN: f64 = 0.01;
 }
 
 /// `[ekf]`: the paper's EKF study settings.

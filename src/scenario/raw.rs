@@ -105,6 +105,27 @@ pub(super) struct RawOptimiser {
     pub start: Option<GainsTable>,
     pub restarts: Option<usize>,
     pub max_iterations: Option<usize>,
+    #[serde(default, deserialize_with = "optimiser_mode")]
+    pub mode: Option<ModeName>,
+    pub replan_period: Option<f64>,
+    pub horizon: Option<f64>,
+    pub margin: Option<f64>,
+}
+
+/// `optimiser.mode` as written.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub(super) enum ModeName {
+    #[default]
+    Once,
+    Receding,
+}
+
+/// `optimiser.mode` with its key in the message (toml prints no key).
+fn optimiser_mode<'de, D: Deserializer<'de>>(d: D) -> Result<Option<ModeName>, D::Error> {
+    Option::<ModeName>::deserialize(d).map_err(|e| {
+        serde::de::Error::custom(format_args!("optimiser.mode: {}", e.to_string().trim_end()))
+    })
 }
 
 #[derive(Debug, Default, Deserialize)]

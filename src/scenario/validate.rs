@@ -7,12 +7,13 @@ use std::f64::consts::FRAC_PI_2;
 use nalgebra::DMatrix;
 
 use super::raw::{
-    MEASUREMENT_KINDS, RawCost, RawEkf, RawMeasurement, RawOptimiser, RawRuntime, RawScenario,
-    RawSystem,
+    MEASUREMENT_KINDS, ModeName, RawCost, RawEkf, RawMeasurement, RawOptimiser, RawRuntime,
+    RawScenario, RawSystem,
 };
 use super::{
-    CostSettings, EkfSettings, MeasurementSpec, OptimiserSettings, RuntimeSettings, SUPPORTED_DIMS,
-    Scenario, ScenarioError, WaitStrategy, check_gains_at, validate_rate,
+    CostSettings, EkfSettings, MeasurementSpec, OptimiserMode, OptimiserSettings, Receding,
+    RuntimeSettings, SUPPORTED_DIMS, Scenario, ScenarioError, WaitStrategy, check_gains_at,
+    validate_rate,
 };
 use crate::gains::{GAIN_NAMES, GainError, GainsTable};
 use crate::system::LinearSystem;
@@ -23,13 +24,14 @@ pub(super) fn scenario(raw: RawScenario) -> Result<Scenario, ScenarioError> {
     let (measurement, noise_std) = measurement(raw.measurement, n)?;
     supported(n, p, noise_std.len())?;
     gains(&raw.gains, p)?;
+    let cost = cost(&raw.cost, n)?;
     let sc = Scenario {
         name: raw.name,
         measurement,
         noise_std,
         gains: raw.gains,
-        cost: cost(&raw.cost, n)?,
-        optimiser: optimiser(&raw.optimiser, p)?,
+        optimiser: optimiser(&raw.optimiser, p, cost.tf)?,
+        cost,
         ekf: ekf(&raw.ekf, n)?,
         runtime: runtime(&raw.runtime)?,
         system,
@@ -253,8 +255,9 @@ fn cost(c: &RawCost, n: usize) -> Result<CostSettings, ScenarioError> {
     Ok(cost)
 }
 
-/// `[optimiser]` for `p` inputs: bounds inside each gain's valid range, a valid start.
-fn optimiser(o: &RawOptimiser, p: usize) -> Result<OptimiserSettings, ScenarioError> {
+/// `[optimiser]` for `p` inputs: bounds inside each gain's valid range, a valid start, and the
+/// mode (`tf`: `cost.tf`, the default horizon).
+fn optimiser(o: &RawOptimiser, p: usize, tf: f64) -> Result<OptimiserSettings, ScenarioError> {
     let mut bounds = [[0.0, 1.0], [0.5, 20.0], [-5.0, 5.0], [0.0, FRAC_PI_2]];
     let given = [o.k1_bounds, o.k2_bounds, o.k3_bounds, o.k4_bounds];
     let legal = [
@@ -302,7 +305,40 @@ fn optimiser(o: &RawOptimiser, p: usize) -> Result<OptimiserSettings, ScenarioEr
         start,
         restarts: o.restarts.unwrap_or(3),
         max_iterations: o.max_iterations.unwrap_or(100),
+        mode: mode(o, tf)?,
     })
+}
+
+/// `optimiser.mode` and its settings: `replan_period` and `horizon` finite and > 0, `margin` in
+/// `[0, 1)`; given with `mode = "once"`, they would be silently unused, so they are refused.
+fn mode(o: &RawOptimiser, tf: f64) -> Result<OptimiserMode, ScenarioError> {
+    let given = [
+        ("optimiser.replan_period", o.replan_period),
+        ("optimiser.horizon", o.horizon),
+        ("optimiser.margin", o.margin),
+    ];
+    if o.mode.unwrap_or_default() == ModeName::Once {
+        return match given.iter().find(|(_, v)| v.is_some()) {
+            Some((field, _)) => Err(ScenarioError::field(
+                *field,
+                "only used with optimiser.mode = \"receding\"",
+            )),
+            None => Ok(OptimiserMode::Once),
+        };
+    }
+    let replan_period = o.replan_period.unwrap_or(Receding::DEFAULT_REPLAN_PERIOD);
+    let margin = o.margin.unwrap_or(Receding::DEFAULT_MARGIN);
+    if !(0.0..1.0).contains(&margin) {
+        return Err(ScenarioError::field(
+            "optimiser.margin",
+            format!("must be a relative improvement in [0, 1), got {margin}"),
+        ));
+    }
+    Ok(OptimiserMode::Receding(Receding {
+        replan_period: finite_positive("optimiser.replan_period", replan_period)?,
+        horizon: finite_positive("optimiser.horizon", o.horizon.unwrap_or(tf))?,
+        margin,
+    }))
 }
 
 /// A start for the optimiser that breaks the symmetry between inputs (identical gains on every

@@ -9,7 +9,7 @@ use obsloop::fault::{FaultKind, TickClock};
 use obsloop::runtime::Process;
 use obsloop::runtime::report::{
     ControllerReport, Detail, EkfReport, LatencySummary, Memory, PlantReport, ProcessEnd,
-    ProcessReport, Ready, Recovery, RunFault, RunSummary,
+    ProcessReport, Ready, RecedingReport, Recovery, RunFault, RunSummary,
 };
 
 use super::{CliError, Plan};
@@ -105,6 +105,20 @@ impl Reports {
             Some(Detail::Controller(c)) => c.clone(),
             _ => ControllerReport::default(),
         }
+    }
+
+    /// The optimiser's replans, each start dated on the plant's tick grid.
+    fn receding(&self, clock: Option<TickClock>) -> Option<RecedingReport> {
+        let Some(Detail::Optimiser(o)) = self.0.get(&Process::Optimiser).map(|r| &r.detail) else {
+            return None;
+        };
+        let mut r = o.receding.clone()?;
+        if let Some(c) = clock {
+            for rec in &mut r.replans {
+                rec.start_s = Some((rec.t_ns as f64 - c.t0_ns as f64) * 1e-9);
+            }
+        }
+        Some(r)
     }
 
     fn latency(&self) -> BTreeMap<String, LatencySummary> {
@@ -288,6 +302,7 @@ pub fn summarise(
             .collect(),
         processes,
         interrupted,
+        receding: reports.receding(clock),
         run_dir: s.out.display().to_string(),
     })
 }
@@ -381,6 +396,23 @@ fn print_gains_and_faults(s: &RunSummary) {
         println!(
             "gain swap: v{} took effect at tick {} ({:.1} µs after publication)",
             w.version, w.tick, w.latency_us
+        );
+    }
+    if let Some(r) = &s.receding {
+        let c = &r.counts;
+        println!(
+            "replans every {} s over {} s: {} ran (published {}, not better {}, failed {}), \
+             {} skipped (no estimate {}, non-finite {}, late {})",
+            r.replan_period_s,
+            r.horizon_s,
+            c.ran(),
+            c.published,
+            c.not_better,
+            c.failed,
+            c.skipped(),
+            c.skipped_no_estimate,
+            c.skipped_non_finite,
+            c.skipped_late
         );
     }
     if s.invalid_gains_rejected > 0 {

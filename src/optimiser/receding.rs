@@ -1,0 +1,101 @@
+//! One receding-horizon replan: the gain synthesis of [`super::optimise_gains`] restarted from
+//! where the loop is (an estimate `x̂` instead of `cost.x0`, the horizon `optimiser.horizon`
+//! instead of `cost.tf`), warm-started from the gains in force, and a verdict on whether the
+//! result is worth publishing. Knows nothing about processes: `src/runtime/optimiser.rs` calls
+//! it on a schedule.
+//!
+//! Unlike [`super::optimise_gains`] there is no Theorem 1 rule (halving `w` would change the
+//! cost the two gain sets are compared under), no Hessian and no LQR comparison: a replan has
+//! to fit in its period.
+
+use nalgebra::SVector;
+
+use super::{GainProblem, MultiStart, StartOutcome, SynthesisError, SynthesisOptions, integration};
+use crate::cost::{CostEvaluator, CostWeights};
+use crate::gains::Gains;
+use crate::scenario::{Receding, SizedScenario};
+use crate::sensitivity::SensitivityEvaluator;
+
+/// The result of one replan from one estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Replan<const NU: usize> {
+    /// The best gains found.
+    pub gains: Gains<NU>,
+    /// `J` of the gains in force and of [`Replan::gains`], from the same `x̂` over the same
+    /// horizon, both by [`CostEvaluator`] (so the comparison does not depend on the solver).
+    pub j_before: f64,
+    pub j_after: f64,
+    /// `j_after` improves on `j_before` by the margin: worth publishing.
+    pub better: bool,
+    /// The searches: the warm start first, then `optimiser.start`.
+    pub starts: Vec<StartOutcome>,
+    pub iterations: usize,
+    pub evaluations: usize,
+}
+
+/// Whether `j_after` improves on `j_before` by more than `margin · |j_before|` (relative, so the
+/// test means the same as the state, and with it `J`, shrinks towards the origin).
+pub fn improves(j_before: f64, j_after: f64, margin: f64) -> bool {
+    j_after.is_finite() && j_before.is_finite() && j_after < j_before - margin * j_before.abs()
+}
+
+/// The scenario's cost weights with the replan's horizon as `t_f`.
+pub fn replan_weights<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    r: &Receding,
+) -> CostWeights {
+    CostWeights {
+        tf: r.horizon,
+        ..CostWeights::from(&s.cost)
+    }
+}
+
+/// Re-optimises the gains from the estimate `x_hat` over `r.horizon`, warm-started from
+/// `in_force` (projected into the `[optimiser]` box), with `[optimiser] start` as a second
+/// candidate: a loop still on LQR gains has `k1 = 0`, where `k2…k4` are inert, and on holonomic
+/// identical gains on both inputs keep the state on its unobservable ray, so the warm start alone
+/// could never leave them. The verdict compares `J` of the result with `J` of `in_force` (not of
+/// its projection: those are the gains the loop would keep).
+pub fn replan<const N: usize, const NU: usize, const M: usize>(
+    s: &SizedScenario<N, NU, M>,
+    x_hat: SVector<f64, N>,
+    in_force: &Gains<NU>,
+    r: &Receding,
+    opts: &SynthesisOptions,
+) -> Result<Replan<NU>, SynthesisError> {
+    if !x_hat.iter().all(|v| v.is_finite()) {
+        return Err(SynthesisError::NonFiniteEstimate);
+    }
+    let weights = replan_weights(s, r);
+    let mut evaluator = CostEvaluator::new(&s.lqr, &s.model, weights, x_hat);
+    evaluator.tol = opts.tol;
+    let j_before = evaluator
+        .evaluate(in_force)
+        .map_err(integration("gains in force"))?
+        .j;
+    let mut sens = SensitivityEvaluator::new(&s.lqr, &s.model, weights, x_hat);
+    sens.tol = opts.tol;
+    let mut problem = GainProblem {
+        sens,
+        bounds: s.optimiser.bounds,
+        last: None,
+    };
+    let mut candidates = vec![problem.to_unit(in_force.as_array())];
+    let cold = problem.to_unit(s.start_gains().as_array());
+    if cold != candidates[0] {
+        candidates.push(cold);
+    }
+    let mut search = MultiStart::new(problem.unit_bounds(), &s.optimiser, opts);
+    let (best, starts) = search.round(&mut problem, &candidates, &mut |_| {})?;
+    let gains = Gains::new(problem.to_gains(&best.x))?;
+    let j_after = evaluator.evaluate(&gains).map_err(integration("result"))?.j;
+    Ok(Replan {
+        gains,
+        j_before,
+        j_after,
+        better: improves(j_before, j_after, r.margin),
+        starts,
+        iterations: search.iterations,
+        evaluations: search.evaluations,
+    })
+}
