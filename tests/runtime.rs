@@ -216,3 +216,90 @@ fn pushed_gains_are_swapped_or_rejected_with_a_reason() {
     assert_eq!(s["gains_rejected"], 2);
     assert_eq!(s["gain_version_final"], 2);
 }
+
+/// Holonomic with the optimiser in receding mode: replans every 0.3 s over a 3 s horizon.
+fn receding_scenario(dir: &Path) -> std::path::PathBuf {
+    let text = obsloop::scenario::BUILTIN[0].1.replace(
+        "start = { k1",
+        "mode = \"receding\"\nreplan_period = 0.3\nhorizon = 3.0\nstart = { k1",
+    );
+    let path = dir.join("receding.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+#[test]
+fn receding_mode_replans_and_every_published_set_is_swapped_in() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("receding");
+    let dir = out_dir(&id);
+    std::fs::create_dir_all(&dir).unwrap();
+    let scenario = receding_scenario(&dir);
+    let out = obsloop()
+        .args(["run", "--duration", "3", "--gain-delay", "0.3", "--json"])
+        .arg("--scenario")
+        .arg(&scenario)
+        .args(["--run-id", &id, "--out"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "obsloop run failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = parse(&out);
+    check_common(&s, &id);
+
+    // Replans ran, each with a recorded outcome; counts and records agree.
+    let r = &s["receding"];
+    assert_eq!(r["replan_period_s"], 0.3);
+    assert_eq!(r["horizon_s"], 3.0);
+    let records = r["replans"].as_array().unwrap();
+    let c = &r["counts"];
+    let n = |k: &str| c[k].as_u64().unwrap();
+    let ran = n("published") + n("not_better") + n("failed");
+    assert!(ran >= 1, "no replan ran: {r}");
+    let total = ran + n("skipped_no_estimate") + n("skipped_non_finite") + n("skipped_late");
+    assert_eq!(records.len() as u64, total, "{r}");
+    let mut published = Vec::new();
+    for rec in records {
+        assert!(rec["start_s"].as_f64().is_some(), "{rec}");
+        match rec["outcome"].as_str().unwrap() {
+            "published" => {
+                let (b, a) = (rec["j_before"].as_f64(), rec["j_after"].as_f64());
+                assert!(a.unwrap() < b.unwrap(), "{rec}");
+                published.push(rec["version"].as_u64().unwrap());
+            }
+            "not_better" => assert!(rec["j_after"].as_f64().is_some(), "{rec}"),
+            "failed" => assert!(!rec["reason"].as_str().unwrap().is_empty(), "{rec}"),
+            "skipped" => assert!(rec["reason"].is_string(), "{rec}"),
+            other => panic!("unknown outcome {other}: {rec}"),
+        }
+    }
+
+    // The controller swapped in the first set and every replan's, in order, refusing none.
+    let swapped: Vec<u64> = s["gain_swaps"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|w| w["version"].as_u64().unwrap())
+        .collect();
+    let expected: Vec<u64> = std::iter::once(1)
+        .chain(published.iter().copied())
+        .collect();
+    assert_eq!(swapped, expected, "published {published:?}");
+    assert_eq!(s["invalid_gains_rejected"], 0);
+    assert_eq!(s["gain_version_final"], *expected.last().unwrap());
+
+    // Every control the plant applied is finite and computed by a version the controller took.
+    let (h, rows) = csv(&dir);
+    let (u0, u1, gv) = (col(&h, "u0"), col(&h, "u1"), col(&h, "gain_version"));
+    for row in &rows {
+        assert!(row[u0].is_finite() && row[u1].is_finite(), "{row:?}");
+        let v = row[gv] as u64;
+        assert!(v == 0 || swapped.contains(&v), "gain version {v}");
+    }
+    let last = s["estimate_error_final"].as_f64().unwrap();
+    assert!(last < 0.1, "estimate did not converge: {last}");
+}

@@ -239,3 +239,69 @@ fn wait_strategy_reads_by_name() {
     let e = err(&format!("{HOLONOMIC}\n[runtime]\nwait = \"nap\"\n"));
     assert!(e.contains("`event`, `spin`, `hybrid`"), "{e}");
 }
+
+/// `[optimiser]` of holonomic with `extra` lines added.
+fn with_optimiser(extra: &str) -> String {
+    HOLONOMIC.replace("start = { k1", &format!("{extra}\nstart = {{ k1"))
+}
+
+#[test]
+fn optimiser_mode_defaults_to_once_and_receding_takes_its_defaults() {
+    use obsloop::scenario::{OptimiserMode, Receding};
+    let load = |t: &str| Scenario::from_toml(t, "test.toml").unwrap().optimiser.mode;
+    assert_eq!(load(HOLONOMIC), OptimiserMode::Once);
+    assert_eq!(
+        load(&with_optimiser("mode = \"once\"")),
+        OptimiserMode::Once
+    );
+    assert_eq!(
+        load(&with_optimiser("mode = \"receding\"")),
+        OptimiserMode::Receding(Receding {
+            replan_period: Receding::DEFAULT_REPLAN_PERIOD,
+            horizon: 10.0, // cost.tf
+            margin: Receding::DEFAULT_MARGIN,
+        })
+    );
+    assert_eq!(
+        load(&with_optimiser(
+            "mode = \"receding\"\nreplan_period = 0.25\nhorizon = 2.0\nmargin = 0.0"
+        )),
+        OptimiserMode::Receding(Receding {
+            replan_period: 0.25,
+            horizon: 2.0,
+            margin: 0.0,
+        })
+    );
+}
+
+#[test]
+fn bad_optimiser_mode_settings_name_their_field() {
+    let rec = |line: &str| with_optimiser(&format!("mode = \"receding\"\n{line}"));
+    let cases = [
+        (with_optimiser("mode = \"sometimes\""), "optimiser.mode"),
+        (with_optimiser("mode = 3"), "optimiser.mode"),
+        (rec("replan_period = 0.0"), "optimiser.replan_period"),
+        (rec("replan_period = -1.0"), "optimiser.replan_period"),
+        (rec("replan_period = nan"), "optimiser.replan_period"),
+        (rec("replan_period = \"1 s\""), "replan_period"),
+        (rec("horizon = 0.0"), "optimiser.horizon"),
+        (rec("horizon = inf"), "optimiser.horizon"),
+        (rec("margin = -0.1"), "optimiser.margin"),
+        (rec("margin = 1.0"), "optimiser.margin"),
+        (rec("horizons = 2.0"), "horizons"),
+        // Receding settings under mode = "once" would be silently unused.
+        (
+            with_optimiser("replan_period = 0.5"),
+            "optimiser.replan_period",
+        ),
+        (
+            with_optimiser("mode = \"once\"\nhorizon = 2.0"),
+            "optimiser.horizon",
+        ),
+        (with_optimiser("margin = 0.1"), "optimiser.margin"),
+    ];
+    for (text, field) in &cases {
+        let e = err(text);
+        assert!(e.contains(field), "expected `{field}` in: {e}");
+    }
+}
