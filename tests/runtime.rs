@@ -302,4 +302,22 @@ fn receding_mode_replans_and_every_published_set_is_swapped_in() {
     }
     let last = s["estimate_error_final"].as_f64().unwrap();
     assert!(last < 0.1, "estimate did not converge: {last}");
+
+    // The controller ends on exactly the gains last published (the first set's, if no replan's).
+    let report = |name: &str| -> Value {
+        let text = std::fs::read_to_string(dir.join(format!("{name}.json"))).unwrap();
+        serde_json::from_str(&text).unwrap()
+    };
+    let last_published = records
+        .iter()
+        .rev()
+        .find(|r| r["outcome"] == "published")
+        .map(|r| r["gains"].clone())
+        .unwrap_or_else(|| report("optimiser")["detail"]["optimiser"]["gains"].clone());
+    let expected: Vec<Value> = ["k1", "k2", "k3", "k4"]
+        .iter()
+        .map(|k| last_published[k].clone())
+        .collect();
+    let final_gains = &report("controller")["detail"]["controller"]["gains_final"];
+    assert_eq!(final_gains.as_array().unwrap(), &expected);
 }

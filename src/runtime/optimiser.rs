@@ -338,21 +338,26 @@ impl<const N: usize, const NU: usize> Replanner<N, NU> {
         };
         let in_force = self.in_force.map_or(f.gains, |(_, g)| g);
         let result = replan(f, x_hat, &in_force, &self.r, &SynthesisOptions::default());
-        let (j_before, j_after, outcome) = match result {
+        let (j_before, j_after, gains, outcome) = match result {
             Err(e) => (
+                None,
                 None,
                 None,
                 ReplanOutcome::Failed {
                     reason: e.to_string(),
                 },
             ),
+            Ok(p) if !p.better => (
+                Some(p.j_before),
+                Some(p.j_after),
+                None,
+                ReplanOutcome::NotBetter,
+            ),
             Ok(p) => {
-                let outcome = if p.better {
-                    self.publish(node, s, publ, p.gains)
-                } else {
-                    ReplanOutcome::NotBetter
-                };
-                (Some(p.j_before), Some(p.j_after), outcome)
+                let outcome = self.publish(node, s, publ, p.gains);
+                let sent = matches!(outcome, ReplanOutcome::Published { .. });
+                let gains = sent.then(|| p.gains.to_table());
+                (Some(p.j_before), Some(p.j_after), gains, outcome)
             }
         };
         ReplanRecord {
@@ -362,6 +367,7 @@ impl<const N: usize, const NU: usize> Replanner<N, NU> {
             estimate_seq: Some(seq),
             j_before,
             j_after,
+            gains,
             outcome,
         }
     }
@@ -422,6 +428,7 @@ fn skipped(t_ns: u64, reason: SkipReason, estimate_seq: Option<u64>) -> ReplanRe
         estimate_seq,
         j_before: None,
         j_after: None,
+        gains: None,
         outcome: ReplanOutcome::Skipped { reason },
     }
 }

@@ -190,6 +190,9 @@ pub struct ReplanRecord {
     /// `J` from that estimate over the horizon: of the gains in force, and of the replan's.
     pub j_before: Option<f64>,
     pub j_after: Option<f64>,
+    /// The replan's gains, when they were published.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gains: Option<crate::gains::GainsTable>,
     #[serde(flatten)]
     pub outcome: ReplanOutcome,
 }
