@@ -217,30 +217,33 @@ fn pushed_gains_are_swapped_or_rejected_with_a_reason() {
     assert_eq!(s["gain_version_final"], 2);
 }
 
-/// Holonomic with the optimiser in receding mode: replans every 0.3 s over a 3 s horizon.
-fn receding_scenario(dir: &Path) -> std::path::PathBuf {
+/// Holonomic with the optimiser in receding mode: replans every `period` s over a 3 s horizon.
+fn receding_scenario(dir: &Path, period: f64) -> std::path::PathBuf {
     let text = obsloop::scenario::BUILTIN[0].1.replace(
         "start = { k1",
-        "mode = \"receding\"\nreplan_period = 0.3\nhorizon = 3.0\nstart = { k1",
+        &format!("mode = \"receding\"\nreplan_period = {period}\nhorizon = 3.0\nstart = {{ k1"),
     );
     let path = dir.join("receding.toml");
     std::fs::write(&path, text).unwrap();
     path
 }
 
-#[test]
-fn receding_mode_replans_and_every_published_set_is_swapped_in() {
-    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let id = run_id("receding");
-    let dir = out_dir(&id);
-    std::fs::create_dir_all(&dir).unwrap();
-    let scenario = receding_scenario(&dir);
+/// `obsloop run` of [`receding_scenario`] for `duration` s: its summary, checked as every run.
+fn run_receding(id: &str, dir: &Path, period: f64, duration: &str) -> Value {
+    let scenario = receding_scenario(dir, period);
     let out = obsloop()
-        .args(["run", "--duration", "3", "--gain-delay", "0.3", "--json"])
+        .args([
+            "run",
+            "--duration",
+            duration,
+            "--gain-delay",
+            "0.3",
+            "--json",
+        ])
         .arg("--scenario")
         .arg(&scenario)
-        .args(["--run-id", &id, "--out"])
-        .arg(&dir)
+        .args(["--run-id", id, "--out"])
+        .arg(dir)
         .output()
         .unwrap();
     assert!(
@@ -249,7 +252,17 @@ fn receding_mode_replans_and_every_published_set_is_swapped_in() {
         String::from_utf8_lossy(&out.stderr)
     );
     let s = parse(&out);
-    check_common(&s, &id);
+    check_common(&s, id);
+    s
+}
+
+#[test]
+fn receding_mode_replans_and_every_published_set_is_swapped_in() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("receding");
+    let dir = out_dir(&id);
+    std::fs::create_dir_all(&dir).unwrap();
+    let s = run_receding(&id, &dir, 0.3, "3");
 
     // Replans ran, each with a recorded outcome; counts and records agree.
     let r = &s["receding"];
@@ -320,4 +333,53 @@ fn receding_mode_replans_and_every_published_set_is_swapped_in() {
         .collect();
     let final_gains = &report("controller")["detail"]["controller"]["gains_final"];
     assert_eq!(final_gains.as_array().unwrap(), &expected);
+}
+
+#[test]
+fn replans_longer_than_their_period_are_skipped_as_late_not_queued() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("late");
+    let dir = out_dir(&id);
+    std::fs::create_dir_all(&dir).unwrap();
+    // A 1 ms period: every replan (two searches of J and its gradient) outlasts it.
+    let s = run_receding(&id, &dir, 0.001, "2");
+    let r = &s["receding"];
+    let c = &r["counts"];
+    let n = |k: &str| c[k].as_u64().unwrap();
+    let ran = n("published") + n("not_better") + n("failed");
+    assert!(ran >= 2, "{c}");
+    assert!(n("skipped_late") >= 1, "{c}");
+
+    // Kept bounded: the newest 256 records, the rest counted as dropped.
+    let records = r["replans"].as_array().unwrap();
+    let total = ran + n("skipped_no_estimate") + n("skipped_non_finite") + n("skipped_late");
+    let kept = total.min(256);
+    assert_eq!(records.len() as u64, kept);
+    assert_eq!(r["replans_dropped"].as_u64().unwrap(), total - kept);
+
+    // Not queued: each replan that ran started after the one before it had ended (to the ns
+    // rounding of `duration_ms`), and every slot skipped as late fell due before the next
+    // replan started: it was dropped, not run afterwards.
+    let t = |rec: &Value| rec["t_ns"].as_u64().unwrap();
+    let end = |rec: &Value| t(rec) + (rec["duration_ms"].as_f64().unwrap() * 1e6) as u64;
+    let mut previous: Option<&Value> = None;
+    let mut late_since: Vec<u64> = Vec::new();
+    for rec in records {
+        if rec["outcome"] == "skipped" {
+            if rec["reason"] == "late" {
+                late_since.push(t(rec));
+            }
+            continue;
+        }
+        if let Some(prev) = previous {
+            assert!(t(rec) + 1 >= end(prev), "{rec} started before {prev} ended");
+        }
+        assert!(
+            late_since.iter().all(|&due| due < t(rec)),
+            "{late_since:?} vs {rec}"
+        );
+        late_since.clear();
+        previous = Some(rec);
+    }
+    assert_eq!(s["invalid_gains_rejected"], 0);
 }
