@@ -66,7 +66,11 @@ fn a_valid_gain_set_that_overflows_falls_back_to_lqr_not_nan() {
     // Valid (finite, k1 >= 0), but k3·‖x‖ overflows f64: sin²(∞) is NaN.
     let g = Gains::new([[1.0, 1.0], [0.0, 0.0], [1.3e308, 1.3e308], [0.0, 0.0]]).unwrap();
     let x = SVector::<f64, 2>::new(4.0, 4.0);
-    assert!(tv_opt_ctrl(&s.lqr, g.as_array(), &x).iter().any(|v| !v.is_finite()));
+    assert!(
+        tv_opt_ctrl(&s.lqr, g.as_array(), &x)
+            .iter()
+            .any(|v| !v.is_finite())
+    );
     let mut c = Controller::new(s.lqr, g);
     let mut u = SVector::<f64, 2>::zeros();
     c.step(&x, &mut u);

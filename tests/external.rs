@@ -24,7 +24,11 @@ fn schema(id: &str, format: &str) -> String {
         .args(["schema", "--run-id", id, format])
         .output()
         .unwrap();
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     String::from_utf8(out.stdout).unwrap()
 }
 
@@ -35,10 +39,18 @@ fn every_payload_is_described_field_by_field() {
         // repr(C) with explicit padding: the fields tile the struct with no hole.
         let mut end = 0;
         for f in &t.fields {
-            assert_eq!(f.offset, end, "{}.{} is not where the last field ended", t.name, f.name);
+            assert_eq!(
+                f.offset, end,
+                "{}.{} is not where the last field ended",
+                t.name, f.name
+            );
             end = f.offset + f.size;
         }
-        assert_eq!(end, t.size, "{}: fields end at {end} of {} bytes", t.name, t.size);
+        assert_eq!(
+            end, t.size,
+            "{}: fields end at {end} of {} bytes",
+            t.name, t.size
+        );
         assert!(
             t.type_name.contains(&format!("::v{CONTRACT_VERSION}::")),
             "{}: type name {} does not carry contract v{CONTRACT_VERSION}",
@@ -48,7 +60,9 @@ fn every_payload_is_described_field_by_field() {
     }
     for topic in Topic::ALL {
         assert!(
-            c.types.iter().any(|t| t.type_name == topic.payload_type() && t.name == topic.payload_name()),
+            c.types
+                .iter()
+                .any(|t| t.type_name == topic.payload_type() && t.name == topic.payload_name()),
             "{topic:?}: payload {} not in the contract",
             topic.payload_type()
         );
@@ -79,7 +93,11 @@ fn the_c_header_compiles_and_its_asserts_hold() {
         .arg(dir.join("check.c"))
         .output()
         .expect("cc (the C compiler) is needed");
-    assert!(cc.status.success(), "{}", String::from_utf8_lossy(&cc.stderr));
+    assert!(
+        cc.status.success(),
+        "{}",
+        String::from_utf8_lossy(&cc.stderr)
+    );
     let out = Command::new(&exe).output().unwrap();
     let expect = format!(
         "{} {} {}\n",
@@ -130,7 +148,11 @@ fn the_python_module_matches_the_rust_layouts() {
         .args(contract.types.iter().map(|t| t.name))
         .output()
         .expect("python3 is needed");
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let py: Value = serde_json::from_slice(&out.stdout).unwrap();
     for t in &contract.types {
         let p = &py[t.name];
@@ -154,8 +176,15 @@ fn a_foreign_payload_type_and_a_second_publisher_are_refused_by_name() {
         .publish_subscribe::<u64>()
         .create()
         .unwrap();
-    let e = open_topic::<_, StateMsg>(&node, &id, Topic::State).unwrap_err().to_string();
-    for part in [name.as_str(), "obsloop::v1::StateMsg", "200 bytes", "contract v1"] {
+    let e = open_topic::<_, StateMsg>(&node, &id, Topic::State)
+        .unwrap_err()
+        .to_string();
+    for part in [
+        name.as_str(),
+        "obsloop::v1::StateMsg",
+        "200 bytes",
+        "contract v1",
+    ] {
         assert!(e.contains(part), "`{part}` missing from: {e}");
     }
     drop(_foreign);
@@ -212,7 +241,16 @@ impl Drop for Examples {
 
 fn run_external(id: &str, dir: &Path, roles: &str, extra: &[&str]) -> Child {
     obsloop()
-        .args(["run", "--rate-hz", "200", "--json", "--run-id", id, "--external", roles])
+        .args([
+            "run",
+            "--rate-hz",
+            "200",
+            "--json",
+            "--run-id",
+            id,
+            "--external",
+            roles,
+        ])
         .args(extra)
         .arg("--out")
         .arg(dir)
@@ -250,7 +288,10 @@ fn check_loop(s: &Value, id: &str, started: usize) {
     assert!(e2e > ticks / 2, "{e2e} controls of {ticks} ticks");
     let err = s["estimate_error_final"].as_f64().expect("estimate error");
     let x0 = 32f64.sqrt();
-    assert!(err < 0.05 * x0, "estimate did not converge: ‖x̂ − x‖ = {err}");
+    assert!(
+        err < 0.05 * x0,
+        "estimate did not converge: ‖x̂ − x‖ = {err}"
+    );
     let left = shm_entries(id);
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
@@ -318,7 +359,9 @@ fn a_killed_external_plant_is_reported_and_the_run_ends_cleanly() {
     }
     let faults = s["faults"].as_array().unwrap();
     assert!(
-        faults.iter().any(|f| f["process"] == "plant" && f["kind"] == "death"),
+        faults
+            .iter()
+            .any(|f| f["process"] == "plant" && f["kind"] == "death"),
         "{faults:?}"
     );
     let ticks = s["ticks"].as_u64().unwrap();
@@ -332,7 +375,12 @@ fn an_external_plant_that_never_connects_times_out_cleanly() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let id = run_id("pynone");
     let dir = out_dir(&id);
-    let run = run_external(&id, &dir, "plant", &["--duration", "2", "--connect-timeout", "1"]);
+    let run = run_external(
+        &id,
+        &dir,
+        "plant",
+        &["--duration", "2", "--connect-timeout", "1"],
+    );
     let out = finish(run, "obsloop run");
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{stderr}");

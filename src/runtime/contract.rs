@@ -33,7 +33,10 @@ pub enum Ty {
     U64,
     F64,
     /// `len` elements of `of`.
-    Array { of: Box<Ty>, len: usize },
+    Array {
+        of: Box<Ty>,
+        len: usize,
+    },
     /// Another payload struct, by its Rust name.
     Struct(&'static str),
 }

@@ -26,7 +26,10 @@ fn python_struct(out: &mut String, t: &TypeDesc) {
     for f in &t.fields {
         let _ = writeln!(out, "        (\"{}\", {}),", f.name, python_ty(&f.ty));
     }
-    let _ = writeln!(out, "    ]\n\n    @staticmethod\n    def type_name() -> str:");
+    let _ = writeln!(
+        out,
+        "    ]\n\n    @staticmethod\n    def type_name() -> str:"
+    );
     let _ = writeln!(out, "        return \"{}\"", t.type_name);
 }
 
@@ -60,7 +63,9 @@ pub fn python(c: &Contract) -> String {
     for t in &c.types {
         python_struct(&mut out, t);
     }
-    out.push_str("\n\n# topic -> service name, payload class, QoS every opener must ask for.\nTOPICS = {\n");
+    out.push_str(
+        "\n\n# topic -> service name, payload class, QoS every opener must ask for.\nTOPICS = {\n",
+    );
     for t in c.topics.iter().filter(|t| t.qos.is_some()) {
         let q = t.qos.expect("filtered");
         let _ = writeln!(

@@ -26,5 +26,4 @@ impl Process {
             Self::Optimiser => None,
         }
     }
-
 }

@@ -200,7 +200,11 @@ impl<'s, T: Task> Runner<'s, T> {
             .subscriber_builder()
             .create()
             .map_err(Error::failed("subscriber"))?;
-        let publ = publisher(&open_topic::<_, T::Output>(node, run_id, output)?, run_id, output)?;
+        let publ = publisher(
+            &open_topic::<_, T::Output>(node, run_id, output)?,
+            run_id,
+            output,
+        )?;
         let wake = match s.wait {
             WaitStrategy::Event => Some(Wake::open(run_id, output)?),
             _ => None,

@@ -11,10 +11,10 @@ use core::fmt::Debug;
 
 use iceoryx2::config::Config;
 use iceoryx2::node::Node;
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 use iceoryx2::prelude::{FileName, SemanticString};
 use iceoryx2::prelude::{ServiceName, ZeroCopySend};
 use iceoryx2::service::Service;
-use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as TopicFactory;
 

@@ -417,7 +417,10 @@ pub fn external_roles(names: &[String]) -> Result<Vec<Process>, ScenarioError> {
             ));
         }
         if roles.contains(&p) {
-            return Err(ScenarioError::field(field, format!("`{p}` is listed twice")));
+            return Err(ScenarioError::field(
+                field,
+                format!("`{p}` is listed twice"),
+            ));
         }
         roles.push(p);
     }

@@ -166,7 +166,9 @@ pub fn main(args: Args) -> Result<(), CliError> {
         summary
             .faults
             .iter()
-            .filter(|f| f.kind == obsloop::fault::FaultKind::Death && plan.external.contains(&f.process))
+            .filter(|f| {
+                f.kind == obsloop::fault::FaultKind::Death && plan.external.contains(&f.process)
+            })
             .map(|f| format!("external {} (gone)", f.process)),
     );
     if !failed.is_empty() {

@@ -276,7 +276,9 @@ impl Supervisor {
             let t_ns = clock::now_ns();
             eprintln!(
                 "obsloop run: the external {role} is gone (no publisher on {}); obsloop cannot restart it",
-                role.output().map(|t| t.service_name(&self.plan.s.run_id)).unwrap_or_default()
+                role.output()
+                    .map(|t| t.service_name(&self.plan.s.run_id))
+                    .unwrap_or_default()
             );
             self.faults.push(LauncherFault {
                 process: role,
@@ -295,7 +297,9 @@ impl Supervisor {
     /// Watches until every process has exited.
     fn watch(&mut self) {
         let hard_deadline = Instant::now()
-            + Duration::from_secs_f64(self.plan.s.duration_s + 45.0 + self.plan.s.args.connect_timeout);
+            + Duration::from_secs_f64(
+                self.plan.s.duration_s + 45.0 + self.plan.s.args.connect_timeout,
+            );
         let mut last_external = Instant::now();
         while self.procs.iter().any(|p| p.exit.is_none()) {
             if let Ok((i, pid, st, t_ns)) = self.rx.recv_timeout(Duration::from_millis(10))
