@@ -71,8 +71,12 @@ def main():
     sub = control_svc.subscriber_builder().create()
     wake = wake_for(c, run, "state")
 
-    # Start once the sensor listens and the controller publishes, so no tick is lost.
-    while state_svc.dynamic_config.number_of_subscribers < 1 or control_svc.dynamic_config.number_of_publishers < 1:
+    # Start once the whole chain is up, so no tick is lost: every stage subscribes to its input
+    # before it creates its publisher, so a publisher on each topic means all are listening.
+    chain = [c.open_topic(iox2, node, t) for t in ("measurement", "estimate")] + [control_svc]
+    while state_svc.dynamic_config.number_of_subscribers < 1 or any(
+        t.dynamic_config.number_of_publishers < 1 for t in chain
+    ):
         sleep_until_ns(now_ns() + 1_000_000)
 
     x, u, applied = list(run["x0"]), [0.0] * p, None
