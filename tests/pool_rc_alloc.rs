@@ -111,10 +111,11 @@ fn pool_rc_and_ipc_nodes_exchange_samples() {
     let run = Run::new("interop");
     let plain = run.node::<ipc::Service>();
     let pooled = run.node::<pool_rc::Ipc>();
+    // `gains` allows several publishers (a loop topic allows one).
     let plain_topic =
-        topics::open_topic::<ipc::Service, ControlMsg>(&plain, &run.id, Topic::Control).unwrap();
+        topics::open_topic::<ipc::Service, ControlMsg>(&plain, &run.id, Topic::Gains).unwrap();
     let pooled_topic =
-        topics::open_topic::<pool_rc::Ipc, ControlMsg>(&pooled, &run.id, Topic::Control).unwrap();
+        topics::open_topic::<pool_rc::Ipc, ControlMsg>(&pooled, &run.id, Topic::Gains).unwrap();
     let plain_pub = plain_topic.publisher_builder().create().unwrap();
     let plain_sub = plain_topic.subscriber_builder().create().unwrap();
     let pooled_pub = pooled_topic.publisher_builder().create().unwrap();

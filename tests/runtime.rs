@@ -331,7 +331,11 @@ fn receding_mode_replans_and_every_published_set_is_swapped_in() {
         .map(|k| last_published[k].clone())
         .collect();
     let final_gains = &report("controller")["detail"]["controller"]["gains_final"];
-    assert_eq!(final_gains.as_array().unwrap(), &expected);
+    assert_eq!(
+        final_gains.as_array().unwrap(),
+        &expected,
+        "swapped {swapped:?}, records {records:?}"
+    );
 }
 
 #[test]
