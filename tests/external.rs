@@ -74,6 +74,16 @@ fn every_payload_is_described_field_by_field() {
 }
 
 #[test]
+fn a_layout_change_comes_with_a_new_contract_version() {
+    assert_eq!(
+        obsloop::runtime::contract::fingerprint(),
+        obsloop::runtime::contract::LAYOUT_FINGERPRINT,
+        "a payload layout changed: bump CONTRACT_VERSION (and the v{CONTRACT_VERSION} in every \
+         type name) and set LAYOUT_FINGERPRINT to the new fingerprint"
+    );
+}
+
+#[test]
 fn the_c_header_compiles_and_its_asserts_hold() {
     let dir = std::env::temp_dir().join(format!("obsloop-c-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

@@ -20,6 +20,10 @@ use super::topics::{Qos, Topic, resource_prefix};
 /// Bumped whenever a payload's layout or meaning changes; part of every payload type name.
 pub const CONTRACT_VERSION: u32 = 1;
 
+/// [`fingerprint`] of the layouts of [`CONTRACT_VERSION`]: a test fails when a layout changes
+/// and the version does not.
+pub const LAYOUT_FINGERPRINT: u64 = 0x1a5b_765c_fc92_98ae;
+
 /// The iceoryx2 release both sides must run (its shared-memory layout is not stable across
 /// releases).
 pub const ICEORYX2_VERSION: &str = "0.10.0";
@@ -130,6 +134,15 @@ describe! {
     }
 }
 
+/// FNV-1a of every payload's name, size, alignment and fields (offsets and types): what a
+/// contract version stands for.
+pub fn fingerprint() -> u64 {
+    let text = serde_json::to_string(&types()).unwrap_or_default();
+    text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
 /// One topic of a run.
 #[derive(Debug, Clone, Serialize)]
 pub struct TopicDesc {
@@ -166,6 +179,8 @@ pub struct IpcConfig {
 #[derive(Debug, Clone, Serialize)]
 pub struct Contract {
     pub contract_version: u32,
+    /// [`fingerprint`]: equal on both sides if their layouts are.
+    pub layout_fingerprint: String,
     pub run_id: String,
     pub config: IpcConfig,
     pub constants: Constants,
@@ -224,6 +239,7 @@ impl Contract {
             .collect();
         Self {
             contract_version: CONTRACT_VERSION,
+            layout_fingerprint: format!("{:016x}", fingerprint()),
             run_id: run_id.to_string(),
             config: IpcConfig {
                 iceoryx2_version: ICEORYX2_VERSION,
