@@ -48,9 +48,10 @@ pub fn python(c: &Contract) -> String {
     let k = &c.constants;
     let _ = writeln!(
         out,
-        "CONTRACT_VERSION = {}\nICEORYX2_VERSION = \"{}\"\nRUN_ID = \"{}\"\nPREFIX = \"{}\"\n\
+        "CONTRACT_VERSION = {}\nLAYOUT_FINGERPRINT = \"{}\"\nICEORYX2_VERSION = \"{}\"\nRUN_ID = \"{}\"\nPREFIX = \"{}\"\n\
          ROOT_PATH = \"{}\"\nMAX_DIM = {}\nREASON_LEN = {}\nFLAG_LAST = {}\nFLAG_INVALID = {}",
         c.contract_version,
+        c.layout_fingerprint,
         c.config.iceoryx2_version,
         c.run_id,
         c.config.prefix,
@@ -197,10 +198,11 @@ pub fn c(c: &Contract) -> String {
     let k = &c.constants;
     let _ = writeln!(
         out,
-        "#define OBSLOOP_CONTRACT_VERSION {}\n#define OBSLOOP_PREFIX \"{}\"\n#define \
+        "#define OBSLOOP_CONTRACT_VERSION {}\n#define OBSLOOP_LAYOUT_FINGERPRINT \"{}\"\n#define OBSLOOP_PREFIX \"{}\"\n#define \
          OBSLOOP_ROOT_PATH \"{}\"\n#define OBSLOOP_MAX_DIM {}\n#define OBSLOOP_REASON_LEN {}\n\
          #define OBSLOOP_FLAG_LAST {}u\n#define OBSLOOP_FLAG_INVALID {}u",
         c.contract_version,
+        c.layout_fingerprint,
         c.config.prefix,
         c.config.root_path,
         k.max_dim,
