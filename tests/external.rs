@@ -381,6 +381,17 @@ fn a_killed_external_plant_is_reported_and_the_run_ends_cleanly() {
 }
 
 #[test]
+fn a_bad_external_role_is_refused_by_name() {
+    let out = obsloop()
+        .args(["run", "--external", "plant,optimiser", "--duration", "1"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("--external[1]: `optimiser` is not a loop stage"), "{stderr}");
+}
+
+#[test]
 fn an_external_plant_that_never_connects_times_out_cleanly() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let id = run_id("pynone");

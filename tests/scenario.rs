@@ -240,6 +240,24 @@ fn wait_strategy_reads_by_name() {
     assert!(e.contains("`event`, `spin`, `hybrid`"), "{e}");
 }
 
+#[test]
+fn external_roles_are_loop_stages_named_once() {
+    use obsloop::process::Process;
+    let ok = format!("{HOLONOMIC}\n[runtime]\nexternal = [\"plant\", \"sensor\"]\n");
+    let sc = Scenario::from_toml(&ok, "x").unwrap();
+    assert_eq!(sc.runtime.external, vec![Process::Plant, Process::Sensor]);
+    assert!(Scenario::load("holonomic").unwrap().runtime.external.is_empty());
+    for (list, says) in [
+        ("[\"optimiser\"]", "not a loop stage"),
+        ("[\"plant\", \"plant\"]", "listed twice"),
+        ("[\"pump\"]", "unknown process `pump`"),
+    ] {
+        let e = err(&format!("{HOLONOMIC}\n[runtime]\nexternal = {list}\n"));
+        assert!(e.contains("runtime.external["), "{e}");
+        assert!(e.contains(says), "{e}");
+    }
+}
+
 /// `[optimiser]` of holonomic with `extra` lines added.
 fn with_optimiser(extra: &str) -> String {
     HOLONOMIC.replace("start = { k1", &format!("{extra}\nstart = {{ k1"))

@@ -400,15 +400,15 @@ fn runtime(rt: &RawRuntime) -> Result<RuntimeSettings, ScenarioError> {
         duration_s: finite_positive("runtime.duration_s", rt.duration_s.unwrap_or(10.0))?,
         stale_after,
         wait: rt.wait.unwrap_or(WaitStrategy::Hybrid),
-        external: external_roles(rt.external.as_deref().unwrap_or_default())?,
+        external: external_roles("runtime.external", rt.external.as_deref().unwrap_or_default())?,
     })
 }
 
-/// `runtime.external`: distinct loop stages, by name.
-pub fn external_roles(names: &[String]) -> Result<Vec<Process>, ScenarioError> {
+/// `runtime.external` (or the option `field`): distinct loop stages, by name.
+pub fn external_roles(field: &str, names: &[String]) -> Result<Vec<Process>, ScenarioError> {
     let mut roles = Vec::new();
     for (i, name) in names.iter().enumerate() {
-        let field = format!("runtime.external[{i}]");
+        let field = format!("{field}[{i}]");
         let p: Process = name.parse().map_err(|e| ScenarioError::field(&field, e))?;
         if !p.is_loop_stage() {
             return Err(ScenarioError::field(

@@ -99,8 +99,8 @@ impl Plan {
         });
         let scenario = obsloop::scenario::Scenario::load(&a.run.scenario)?;
         let external = match &a.external {
-            Some(names) => obsloop::scenario::external_roles(names)
-                .map_err(|e| CliError::Input(format!("--external: {e}")))?,
+            Some(names) => obsloop::scenario::external_roles("--external", names)
+                .map_err(|e| CliError::Input(e.to_string()))?,
             None => scenario.runtime.external.clone(),
         };
         // The wait strategy decides the defaults of --pin and --rt, so resolve it first. With
