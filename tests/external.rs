@@ -228,6 +228,10 @@ impl Examples {
     }
 
     fn start(&self, script: &str, run_dir: &Path) -> Child {
+        self.start_with(script, run_dir, &[])
+    }
+
+    fn start_with(&self, script: &str, run_dir: &Path, extra: &[&str]) -> Child {
         let examples = Path::new(env!("CARGO_MANIFEST_DIR")).join("examples/python");
         python()
             .arg(examples.join(script))
@@ -235,6 +239,7 @@ impl Examples {
             .arg(self.dir.join("obsloop_contract.py"))
             .arg("--run-dir")
             .arg(run_dir)
+            .args(extra)
             .current_dir(&examples)
             .stdout(Stdio::null())
             .stderr(Stdio::piped())
@@ -343,6 +348,35 @@ fn a_python_plant_and_sensor_run_the_loop() {
 }
 
 #[test]
+fn non_finite_readings_from_outside_never_reach_the_actuator() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("pynan");
+    let dir = out_dir(&id);
+    let ex = Examples::new(&id);
+    let run = run_external(&id, &dir, "sensor", &["--duration", "2"]);
+    let sensor = ex.start_with("sensor.py", &dir, &["--corrupt-every", "40"]);
+    assert!(finish(sensor, "sensor.py").status.success());
+    assert!(finish(run, "obsloop run").status.success());
+    let s = summary(&dir);
+    // Every 40th reading of 400 is NaN: the EKF skips exactly those updates.
+    assert_eq!(s["ekf_skipped_updates"], 10, "{s}");
+    let (h, rows) = common::csv(&dir);
+    let (u0, u1) = (common::col(&h, "u0"), common::col(&h, "u1"));
+    assert!(rows.len() > 100);
+    for r in &rows {
+        assert!(
+            r[u0].is_finite() && r[u1].is_finite(),
+            "a control is not finite: {r:?}"
+        );
+    }
+    let err = s["estimate_error_final"].as_f64().unwrap();
+    assert!(
+        err < 0.05 * 32f64.sqrt(),
+        "estimate did not converge: {err}"
+    );
+}
+
+#[test]
 fn a_killed_external_plant_is_reported_and_the_run_ends_cleanly() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let id = run_id("pykill");
@@ -388,7 +422,10 @@ fn a_bad_external_role_is_refused_by_name() {
         .unwrap();
     let stderr = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{stderr}");
-    assert!(stderr.contains("--external[1]: `optimiser` is not a loop stage"), "{stderr}");
+    assert!(
+        stderr.contains("--external[1]: `optimiser` is not a loop stage"),
+        "{stderr}"
+    );
 }
 
 #[test]

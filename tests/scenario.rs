@@ -246,7 +246,13 @@ fn external_roles_are_loop_stages_named_once() {
     let ok = format!("{HOLONOMIC}\n[runtime]\nexternal = [\"plant\", \"sensor\"]\n");
     let sc = Scenario::from_toml(&ok, "x").unwrap();
     assert_eq!(sc.runtime.external, vec![Process::Plant, Process::Sensor]);
-    assert!(Scenario::load("holonomic").unwrap().runtime.external.is_empty());
+    assert!(
+        Scenario::load("holonomic")
+            .unwrap()
+            .runtime
+            .external
+            .is_empty()
+    );
     for (list, says) in [
         ("[\"optimiser\"]", "not a loop stage"),
         ("[\"plant\", \"plant\"]", "listed twice"),

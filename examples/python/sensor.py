@@ -42,6 +42,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--contract", required=True, help="the module `obsloop schema --python` wrote")
     ap.add_argument("--run-dir", required=True)
+    ap.add_argument("--corrupt-every", type=int, default=0, help="fault injection: a NaN reading every N-th tick")
     args = ap.parse_args()
     c = load_contract(args.contract)
     run = read_run(args.run_dir)
@@ -73,6 +74,8 @@ def main():
         out.y.len = len(y)
         for j, v in enumerate(y):
             out.y.v[j] = v + rng.gauss(0.0, noise[j])
+        if args.corrupt_every and s.h.seq % args.corrupt_every == args.corrupt_every - 1:
+            out.y.v[0] = float("nan")
         done = bool(s.h.flags & c.FLAG_LAST)
         sample.delete()
         out.h.t_pub_ns = now_ns()

@@ -350,6 +350,11 @@ pub struct RunSummary {
     pub lost_controls: Option<u64>,
     pub zero_input_ticks: u64,
     pub stale_estimates: u64,
+    /// Measurement updates the EKF skipped: flagged, wrong-length or non-finite readings (from an
+    /// outside sensor, say), or a singular innovation covariance. The estimate is then the
+    /// prediction.
+    #[serde(default)]
+    pub ekf_skipped_updates: u64,
     pub gain_swaps: Vec<Swap>,
     /// The same count as `invalid_gains_rejected`, under the name scripts read before it.
     pub gains_rejected: u64,

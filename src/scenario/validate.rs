@@ -400,7 +400,10 @@ fn runtime(rt: &RawRuntime) -> Result<RuntimeSettings, ScenarioError> {
         duration_s: finite_positive("runtime.duration_s", rt.duration_s.unwrap_or(10.0))?,
         stale_after,
         wait: rt.wait.unwrap_or(WaitStrategy::Hybrid),
-        external: external_roles("runtime.external", rt.external.as_deref().unwrap_or_default())?,
+        external: external_roles(
+            "runtime.external",
+            rt.external.as_deref().unwrap_or_default(),
+        )?,
     })
 }
 

@@ -281,6 +281,7 @@ pub fn summarise(
             .sum(),
         zero_input_ticks: plant.zero_input_ticks,
         stale_estimates: reports.counter(Process::Controller, |c| c.stale_inputs),
+        ekf_skipped_updates: reports.ekf().skipped_updates,
         gain_swaps: controller.gain_swaps.clone(),
         gains_rejected: controller.gains_rejected,
         invalid_gains_rejected: controller.gains_rejected,
