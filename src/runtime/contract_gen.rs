@@ -5,6 +5,24 @@ use std::fmt::Write;
 
 use super::contract::{Contract, Ty, TypeDesc};
 
+/// The contract's constants as (name, literal): the literals read the same in Python and C.
+fn constants(c: &Contract) -> Vec<(&'static str, String)> {
+    let q = |s: &str| format!("\"{s}\"");
+    let k = &c.constants;
+    vec![
+        ("CONTRACT_VERSION", c.contract_version.to_string()),
+        ("LAYOUT_FINGERPRINT", q(&c.layout_fingerprint)),
+        ("ICEORYX2_VERSION", q(c.config.iceoryx2_version)),
+        ("RUN_ID", q(&c.run_id)),
+        ("PREFIX", q(&c.config.prefix)),
+        ("ROOT_PATH", q(&c.config.root_path)),
+        ("MAX_DIM", k.max_dim.to_string()),
+        ("REASON_LEN", k.reason_len.to_string()),
+        ("FLAG_LAST", k.flag_last.to_string()),
+        ("FLAG_INVALID", k.flag_invalid.to_string()),
+    ]
+}
+
 fn python_ty(t: &Ty) -> String {
     match t {
         Ty::U8 => "ctypes.c_uint8".into(),
@@ -45,22 +63,9 @@ pub fn python(c: &Contract) -> String {
         run = c.run_id,
         ver = c.config.iceoryx2_version
     );
-    let k = &c.constants;
-    let _ = writeln!(
-        out,
-        "CONTRACT_VERSION = {}\nLAYOUT_FINGERPRINT = \"{}\"\nICEORYX2_VERSION = \"{}\"\nRUN_ID = \"{}\"\nPREFIX = \"{}\"\n\
-         ROOT_PATH = \"{}\"\nMAX_DIM = {}\nREASON_LEN = {}\nFLAG_LAST = {}\nFLAG_INVALID = {}",
-        c.contract_version,
-        c.layout_fingerprint,
-        c.config.iceoryx2_version,
-        c.run_id,
-        c.config.prefix,
-        c.config.root_path,
-        k.max_dim,
-        k.reason_len,
-        k.flag_last,
-        k.flag_invalid
-    );
+    for (name, value) in constants(c) {
+        let _ = writeln!(out, "{name} = {value}");
+    }
     for t in &c.types {
         python_struct(&mut out, t);
     }
@@ -195,21 +200,9 @@ pub fn c(c: &Contract) -> String {
         run = c.run_id,
         ver = c.config.iceoryx2_version
     );
-    let k = &c.constants;
-    let _ = writeln!(
-        out,
-        "#define OBSLOOP_CONTRACT_VERSION {}\n#define OBSLOOP_LAYOUT_FINGERPRINT \"{}\"\n#define OBSLOOP_PREFIX \"{}\"\n#define \
-         OBSLOOP_ROOT_PATH \"{}\"\n#define OBSLOOP_MAX_DIM {}\n#define OBSLOOP_REASON_LEN {}\n\
-         #define OBSLOOP_FLAG_LAST {}u\n#define OBSLOOP_FLAG_INVALID {}u",
-        c.contract_version,
-        c.layout_fingerprint,
-        c.config.prefix,
-        c.config.root_path,
-        k.max_dim,
-        k.reason_len,
-        k.flag_last,
-        k.flag_invalid
-    );
+    for (name, value) in constants(c) {
+        let _ = writeln!(out, "#define OBSLOOP_{name} {value}");
+    }
     for t in &c.topics {
         let _ = writeln!(
             out,
