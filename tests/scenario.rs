@@ -239,3 +239,22 @@ fn wait_strategy_reads_by_name() {
     let e = err(&format!("{HOLONOMIC}\n[runtime]\nwait = \"nap\"\n"));
     assert!(e.contains("`event`, `spin`, `hybrid`"), "{e}");
 }
+
+#[test]
+fn runtime_record_reads_and_bad_values_name_the_field() {
+    let on = format!("{HOLONOMIC}\n[runtime]\nrecord = true\n");
+    assert!(Scenario::from_toml(&on, "r").unwrap().runtime.record);
+    assert!(!Scenario::load("holonomic").unwrap().runtime.record);
+    let e = err(&format!("{HOLONOMIC}\n[runtime]\nrecord = \"yes\"\n"));
+    assert!(e.contains("runtime.record"), "{e}");
+}
+
+#[test]
+fn scenario_text_hash_is_stable_and_tells_texts_apart() {
+    use obsloop::scenario::{source_text, text_hash};
+    let text = source_text("holonomic").unwrap();
+    assert_eq!(text_hash(&text), text_hash(&text.clone()));
+    assert_ne!(text_hash(&text), text_hash(&format!("{text} ")));
+    // FNV-1a's published test vector: the hash is the same on every machine.
+    assert_eq!(text_hash("a"), 0xaf63_dc4c_8601_ec8c);
+}

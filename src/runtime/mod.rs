@@ -13,7 +13,8 @@
 //! - [`settings`]: the arguments every process shares and their one validation;
 //! - [`report`]: what each process reports and the run summary; [`telemetry`]: histograms,
 //!   time series and the report files;
-//! - [`service`]: the whole `main` of a service binary; [`optimiser`]: the optimiser process.
+//! - [`service`]: the whole `main` of a service binary; [`optimiser`]: the optimiser process;
+//!   [`recorder`]: the recorder process, writing the format of [`record`].
 
 pub mod clock;
 pub mod gain_status;
@@ -23,6 +24,8 @@ pub mod optimiser;
 pub mod placement;
 pub mod pool_rc;
 pub mod process;
+pub mod record;
+pub mod recorder;
 pub mod report;
 pub mod runner;
 pub mod schedule;

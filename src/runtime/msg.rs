@@ -8,6 +8,27 @@ use iceoryx2::prelude::ZeroCopySend;
 
 use super::topics::TransportError;
 
+/// The message contract's version: bumped whenever a payload's layout changes, and stamped on
+/// every recording (`super::record`) so old recordings are refused, not misread.
+pub const CONTRACT_VERSION: u32 = 1;
+
+/// A payload whose bytes are all it is: `#[repr(C)]`, no implicit padding (every gap is an
+/// explicit `_pad` field), only integers, floats and arrays of them. Any byte pattern of its size
+/// is then a valid value, so a recording can store it as raw bytes and read it back.
+///
+/// # Safety
+/// Implement only for types that satisfy the above.
+pub unsafe trait Plain: Copy + Default + core::fmt::Debug + ZeroCopySend + 'static {}
+
+// SAFETY: each is #[repr(C)] of u64/u32/u8/f64 fields and arrays, padded explicitly (checked by
+// `record::tests::payloads_have_no_implicit_padding`).
+unsafe impl Plain for StateMsg {}
+unsafe impl Plain for MeasurementMsg {}
+unsafe impl Plain for EstimateMsg {}
+unsafe impl Plain for ControlMsg {}
+unsafe impl Plain for GainsMsg {}
+unsafe impl Plain for GainStatusMsg {}
+
 /// Largest state, input or output dimension a message can carry.
 pub const MAX_DIM: usize = 8;
 /// Longest reason text a gain status carries (longer ones are truncated at a char boundary).
@@ -177,6 +198,18 @@ pub struct GainsMsg {
     pub inputs: u32,
     pub _pad: u32,
     pub k: [[f64; MAX_DIM]; 4],
+}
+
+impl Default for GainsMsg {
+    fn default() -> Self {
+        Self {
+            version: 0,
+            t_pub_ns: 0,
+            inputs: 0,
+            _pad: 0,
+            k: [[0.0; MAX_DIM]; 4],
+        }
+    }
 }
 
 impl GainsMsg {

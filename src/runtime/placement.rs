@@ -50,7 +50,7 @@ pub fn placement(role: Process, wait: WaitStrategy, cores: usize) -> Placement {
                 Process::Ekf => (0, true),
                 Process::Sensor => (1, false),
                 Process::Controller => (1, true),
-                Process::Optimiser => (0, false),
+                Process::Optimiser | Process::Recorder => (0, false),
             };
             Placement {
                 core: core.min(cores.saturating_sub(1)),

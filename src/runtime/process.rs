@@ -13,15 +13,17 @@ pub enum Process {
     Ekf,
     Controller,
     Optimiser,
+    Recorder,
 }
 
 impl Process {
     /// Every process, in start order: the plant last, since it paces the loop once all are up.
-    pub const ALL: [Process; 5] = [
+    pub const ALL: [Process; 6] = [
         Self::Sensor,
         Self::Ekf,
         Self::Controller,
         Self::Optimiser,
+        Self::Recorder,
         Self::Plant,
     ];
     /// The loop's stages, in data-path order.
@@ -35,6 +37,7 @@ impl Process {
             Self::Ekf => "ekf",
             Self::Controller => "controller",
             Self::Optimiser => "optimiser",
+            Self::Recorder => "recorder",
         }
     }
 
@@ -48,7 +51,15 @@ impl Process {
     }
 
     pub fn is_loop_stage(self) -> bool {
-        self != Self::Optimiser
+        matches!(
+            self,
+            Self::Plant | Self::Sensor | Self::Ekf | Self::Controller
+        )
+    }
+
+    /// Whether a run starts this process: the recorder only when recording.
+    pub fn starts_in(self, recording: bool) -> bool {
+        self != Self::Recorder || recording
     }
 
     /// The topic a loop stage publishes.
@@ -59,6 +70,7 @@ impl Process {
             Self::Ekf => Some(Topic::Estimate),
             Self::Controller => Some(Topic::Control),
             Self::Optimiser => Some(Topic::Gains),
+            Self::Recorder => None,
         }
     }
 
@@ -69,7 +81,7 @@ impl Process {
             Self::Sensor => Some(Topic::State),
             Self::Ekf => Some(Topic::Measurement),
             Self::Controller => Some(Topic::Estimate),
-            Self::Optimiser => None,
+            Self::Optimiser | Self::Recorder => None,
         }
     }
 
@@ -81,6 +93,7 @@ impl Process {
             Self::Ekf => 2,
             Self::Controller => 3,
             Self::Optimiser => 4,
+            Self::Recorder => 5,
         }
     }
 }

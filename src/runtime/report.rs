@@ -138,6 +138,17 @@ pub struct OptimiserReport {
     pub outcome: Option<GainOutcomeReport>,
 }
 
+/// What the recorder wrote: per topic (`state`, …, `gain_status`), samples recorded and ticks
+/// missing from the sequence it saw (its queue overrun, or a tick never published: the
+/// controller gives no control for a stale estimate); the first write error, which stopped it.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct RecorderReport {
+    pub dir: String,
+    pub samples: BTreeMap<String, u64>,
+    pub seq_gaps: BTreeMap<String, u64>,
+    pub error: Option<String>,
+}
+
 /// What only one kind of process reports.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -147,6 +158,7 @@ pub enum Detail {
     Ekf(EkfReport),
     Controller(ControllerReport),
     Optimiser(OptimiserReport),
+    Recorder(RecorderReport),
 }
 
 /// `<run dir>/<name>.json`, written by each process at its exit.
@@ -255,4 +267,7 @@ pub struct RunSummary {
     pub processes: Vec<ProcessEnd>,
     pub interrupted: bool,
     pub run_dir: String,
+    /// The recorder's counts (`--record` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record: Option<RecorderReport>,
 }

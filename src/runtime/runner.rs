@@ -518,14 +518,17 @@ fn wait_for_chain(node: &Node<Ipc>, s: &Settings) -> Result<bool, Error> {
     let meas = open_topic::<_, MeasurementMsg>(node, run_id, Topic::Measurement)?;
     let est = open_topic::<_, EstimateMsg>(node, run_id, Topic::Estimate)?;
     let ctl = open_topic::<_, ControlMsg>(node, run_id, Topic::Control)?;
+    // A recorder subscribes to every loop topic besides its stage (the plant to `control`).
+    let subs = 1 + usize::from(s.record);
     let t0 = now_ns();
     loop {
-        let ready = state.dynamic_config().number_of_subscribers() >= 1
+        let ready = state.dynamic_config().number_of_subscribers() >= subs
             && meas.dynamic_config().number_of_publishers() >= 1
-            && meas.dynamic_config().number_of_subscribers() >= 1
+            && meas.dynamic_config().number_of_subscribers() >= subs
             && est.dynamic_config().number_of_publishers() >= 1
-            && est.dynamic_config().number_of_subscribers() >= 1
-            && ctl.dynamic_config().number_of_publishers() >= 1;
+            && est.dynamic_config().number_of_subscribers() >= subs
+            && ctl.dynamic_config().number_of_publishers() >= 1
+            && ctl.dynamic_config().number_of_subscribers() >= subs;
         if ready {
             return Ok(true);
         }
@@ -534,7 +537,7 @@ fn wait_for_chain(node: &Node<Ipc>, s: &Settings) -> Result<bool, Error> {
         }
         if now_ns() - t0 > CONNECT_TIMEOUT_NS {
             return Err(Error::Failed(
-                "sensor, ekf and controller did not all connect within 30 s".into(),
+                "sensor, ekf, controller (and recorder) did not all connect within 30 s".into(),
             ));
         }
         sleep_until_ns(now_ns() + 1_000_000);

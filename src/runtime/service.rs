@@ -31,6 +31,9 @@ fn start(p: Process) -> Result<(), Error> {
     super::clock::set_timer_slack_1ns();
     let a = ServiceArgs::parse();
     let s = Settings::resolve(a.run, a.run_id, a.pin, a.rt)?;
+    if p == Process::Recorder {
+        return super::recorder::run(&s);
+    }
     s.scenario.with_dims(Dispatch(p, &s))?
 }
 
@@ -52,7 +55,7 @@ impl WithDims for Dispatch<'_> {
             Process::Sensor => run_stage(s, SensorTask::new(st.sensor)),
             Process::Ekf => run_stage(s, EkfTask::new(st.ekf, s.ticks)),
             Process::Controller => run_stage(s, ControllerTask::new(st.controller)),
-            Process::Optimiser => unreachable!("handled above"),
+            Process::Optimiser | Process::Recorder => unreachable!("handled above"),
         }
     }
 }
@@ -63,7 +66,17 @@ pub fn stages<const N: usize, const NU: usize, const M: usize>(
     s: &Settings,
     f: &SizedScenario<N, NU, M>,
 ) -> Stages<N, NU, M> {
-    Stages::at_period(f, f.gains, f.x0, s.args.seed, s.period_ns as f64 * 1e-9)
+    stages_at(f, s.args.seed, s.period_ns)
+}
+
+/// The run's stages from what a recording keeps (seed, period): `obsloop replay` rebuilds the
+/// EKF and controller with this, the very constructor the processes used.
+pub fn stages_at<const N: usize, const NU: usize, const M: usize>(
+    f: &SizedScenario<N, NU, M>,
+    seed: u64,
+    period_ns: u64,
+) -> Stages<N, NU, M> {
+    Stages::at_period(f, f.gains, f.x0, seed, period_ns as f64 * 1e-9)
 }
 
 /// One loop stage as a process: its node, the runner, the report.

@@ -41,6 +41,10 @@ pub struct LoopArgs {
     /// Seconds until the optimiser publishes its gains (default: 30 % of the run, at most 0.5 s).
     #[arg(long)]
     pub gain_delay: Option<f64>,
+    /// Record every topic to `<out>/record/` (also `[runtime] record = true`): a recorder
+    /// process joins the run, and the plant waits for it before its first tick.
+    #[arg(long)]
+    pub record: bool,
 }
 
 impl LoopArgs {
@@ -54,6 +58,7 @@ impl LoopArgs {
             out: None,
             seed: 1,
             gain_delay: None,
+            record: false,
         }
     }
 }
@@ -89,6 +94,8 @@ pub struct Settings {
     pub out: PathBuf,
     pub pin: bool,
     pub rt: bool,
+    /// `--record` or `[runtime] record`.
+    pub record: bool,
 }
 
 fn positive_seconds(field: &str, v: Option<f64>, allow_zero: bool) -> Result<(), Error> {
@@ -123,6 +130,7 @@ impl Settings {
         let out = out.canonicalize().unwrap_or(out);
         Ok(Self {
             period_ns: (1e9 / rate_hz).round() as u64,
+            record: args.record || scenario.runtime.record,
             ticks: (duration_s * rate_hz).round().max(1.0) as u64,
             args,
             run_id,
@@ -173,6 +181,9 @@ impl Settings {
         }
         if self.rt {
             v.push("--rt".into());
+        }
+        if self.record {
+            v.push("--record".into());
         }
         if let Some(d) = self.args.gain_delay {
             v.extend(["--gain-delay".into(), d.to_string()]);

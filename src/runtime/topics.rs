@@ -86,6 +86,16 @@ impl Topic {
         Self::Control,
     ];
 
+    /// Every topic of a run: what a recording holds (`super::record`).
+    pub const ALL: [Topic; 6] = [
+        Self::State,
+        Self::Measurement,
+        Self::Estimate,
+        Self::Control,
+        Self::Gains,
+        Self::GainStatus,
+    ];
+
     pub fn as_str(self) -> &'static str {
         match self {
             Self::State => "state",

@@ -217,6 +217,8 @@ pub struct RuntimeSettings {
     /// An input older than this many periods is stale.
     pub stale_after: u32,
     pub wait: WaitStrategy,
+    /// Record every topic of the run (`obsloop run --record`).
+    pub record: bool,
 }
 
 /// Highest loop rate accepted: beyond it a tick is shorter than one cross-process hop here.
@@ -248,18 +250,7 @@ impl Scenario {
 
     /// A built-in name or a path to a TOML file.
     pub fn load(name_or_path: &str) -> Result<Self, ScenarioError> {
-        if let Some((name, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
-            return Self::from_toml(text, name);
-        }
-        let path = Path::new(name_or_path);
-        if !path.exists() {
-            return Err(ScenarioError::Unknown(name_or_path.to_string()));
-        }
-        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
-            path: name_or_path.to_string(),
-            message: e.to_string(),
-        })?;
-        Self::from_toml(&text, name_or_path)
+        Self::from_toml(&source_text(name_or_path)?, name_or_path)
     }
 
     pub fn n(&self) -> usize {
@@ -276,6 +267,30 @@ impl Scenario {
     pub fn with_dims<V: WithDims>(&self, v: V) -> Result<V::Output, ScenarioError> {
         dispatch(self, v)
     }
+}
+
+/// The TOML text of a built-in name or a file: what [`Scenario::load`] parses, so a recording can
+/// keep a copy from which the run's stages are rebuilt exactly.
+pub fn source_text(name_or_path: &str) -> Result<String, ScenarioError> {
+    if let Some((_, text)) = BUILTIN.iter().find(|(n, _)| *n == name_or_path) {
+        return Ok(text.to_string());
+    }
+    let path = Path::new(name_or_path);
+    if !path.exists() {
+        return Err(ScenarioError::Unknown(name_or_path.to_string()));
+    }
+    std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
+        path: name_or_path.to_string(),
+        message: e.to_string(),
+    })
+}
+
+/// FNV-1a (64 bit) of a scenario's text: stamps recordings so a replay can tell that its
+/// scenario copy is the one the run loaded. Stable across machines and crate versions.
+pub fn text_hash(text: &str) -> u64 {
+    text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
+    })
 }
 
 /// Checks a loop rate (`field` names it in the error): finite, > 0 and at most [`MAX_RATE_HZ`].

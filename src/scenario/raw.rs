@@ -122,6 +122,8 @@ pub(super) struct RawRuntime {
     pub rate_hz: Option<f64>,
     pub duration_s: Option<f64>,
     pub stale_after: Option<u32>,
+    #[serde(default, deserialize_with = "runtime_record")]
+    pub record: Option<bool>,
     #[serde(default, deserialize_with = "runtime_wait")]
     pub wait: Option<WaitStrategy>,
 }
@@ -130,5 +132,12 @@ pub(super) struct RawRuntime {
 fn runtime_wait<'de, D: Deserializer<'de>>(d: D) -> Result<Option<WaitStrategy>, D::Error> {
     Option::<WaitStrategy>::deserialize(d).map_err(|e| {
         serde::de::Error::custom(format_args!("runtime.wait: {}", e.to_string().trim_end()))
+    })
+}
+
+/// `runtime.record` with its key in the message, as for `runtime.wait`.
+fn runtime_record<'de, D: Deserializer<'de>>(d: D) -> Result<Option<bool>, D::Error> {
+    Option::<bool>::deserialize(d).map_err(|e| {
+        serde::de::Error::custom(format_args!("runtime.record: {}", e.to_string().trim_end()))
     })
 }

@@ -362,6 +362,7 @@ fn runtime(rt: &RawRuntime) -> Result<RuntimeSettings, ScenarioError> {
         duration_s: finite_positive("runtime.duration_s", rt.duration_s.unwrap_or(10.0))?,
         stale_after,
         wait: rt.wait.unwrap_or(WaitStrategy::Hybrid),
+        record: rt.record.unwrap_or(false),
     })
 }
 

@@ -9,7 +9,7 @@ use obsloop::fault::{FaultKind, TickClock};
 use obsloop::runtime::Process;
 use obsloop::runtime::report::{
     ControllerReport, Detail, EkfReport, LatencySummary, Memory, PlantReport, ProcessEnd,
-    ProcessReport, Ready, Recovery, RunFault, RunSummary,
+    ProcessReport, Ready, RecorderReport, Recovery, RunFault, RunSummary,
 };
 
 use super::{CliError, Plan};
@@ -67,6 +67,7 @@ pub fn clear_previous(dir: &Path) {
             let _ = std::fs::remove_file(dir.join(format!("{}.{ext}", p.name())));
         }
     }
+    let _ = std::fs::remove_dir_all(dir.join(obsloop::runtime::record::RECORD_DIR));
 }
 
 /// Every process's report, by process (absent: it wrote none).
@@ -97,6 +98,13 @@ impl Reports {
         match self.0.get(&Process::Ekf).map(|r| &r.detail) {
             Some(Detail::Ekf(e)) => e.clone(),
             _ => EkfReport::default(),
+        }
+    }
+
+    fn recorder(&self) -> Option<RecorderReport> {
+        match self.0.get(&Process::Recorder).map(|r| &r.detail) {
+            Some(Detail::Recorder(r)) => Some(r.clone()),
+            _ => None,
         }
     }
 
@@ -289,6 +297,7 @@ pub fn summarise(
         processes,
         interrupted,
         run_dir: s.out.display().to_string(),
+        record: reports.recorder(),
     })
 }
 
@@ -370,6 +379,7 @@ pub fn print_table(s: &RunSummary) {
     );
     print_gains_and_faults(s);
     print_health(s);
+    print_record(s);
     println!("run directory: {}", s.run_dir);
 }
 
@@ -448,5 +458,15 @@ fn print_health(s: &RunSummary) {
         .collect();
     if !mem.is_empty() {
         println!("resident memory KiB (loop start→end): {}", mem.join(", "));
+    }
+}
+
+fn print_record(s: &RunSummary) {
+    let Some(r) = &s.record else { return };
+    let total: u64 = r.samples.values().sum();
+    let gaps: u64 = r.seq_gaps.values().sum();
+    println!("recorded {total} samples ({gaps} ticks missing from the recorded sequences) to {}", r.dir);
+    if let Some(e) = &r.error {
+        println!("recording stopped early: {e}");
     }
 }

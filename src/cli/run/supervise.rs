@@ -21,6 +21,10 @@ use super::{CliError, Plan, service_binary};
 /// A process that keeps dying is given up on after this many restarts.
 pub const MAX_RESTARTS: u32 = 5;
 
+/// How long the recorder may take to drain its queues after the loop's stages have exited
+/// (it exits by itself once it has recorded the last tick) before it is told to stop.
+const RECORDER_GRACE: Duration = Duration::from_secs(3);
+
 /// Whether this process may use SCHED_FIFO (tried on itself, then undone).
 fn realtime_permitted() -> Result<(), String> {
     let fifo = libc::sched_param { sched_priority: 1 };
@@ -186,7 +190,10 @@ struct Supervisor {
     rx: mpsc::Receiver<Exit>,
     faults: Vec<LauncherFault>,
     terminated_at: Option<Instant>,
+    /// When every loop stage had exited.
+    loop_done_at: Option<Instant>,
     optimiser_stopped: bool,
+    recorder_stopped: bool,
     killed: bool,
 }
 
@@ -202,7 +209,9 @@ impl Supervisor {
             rx,
             faults: Vec::new(),
             terminated_at: None,
+            loop_done_at: None,
             optimiser_stopped: false,
+            recorder_stopped: false,
             killed: false,
         })
     }
@@ -215,11 +224,15 @@ impl Supervisor {
 
     /// Starts every process; on failure stops those already started.
     fn start_all(&mut self) -> Result<(), CliError> {
-        let bins: Vec<PathBuf> = Process::ALL
+        let names: Vec<Process> = Process::ALL
+            .into_iter()
+            .filter(|p| p.starts_in(self.plan.s.record))
+            .collect();
+        let bins: Vec<PathBuf> = names
             .iter()
             .map(|&p| service_binary(p))
             .collect::<Result<_, _>>()?;
-        for (i, (name, bin)) in Process::ALL.into_iter().zip(bins).enumerate() {
+        for (i, (name, bin)) in names.into_iter().zip(bins).enumerate() {
             match spawn(&self.plan, &bin, 0, i, &self.tx) {
                 Ok(pid) => self.procs.push(Proc {
                     name,
@@ -261,8 +274,9 @@ impl Supervisor {
 
     fn on_exit(&mut self, i: usize, pid: u32, st: ExitStatus, t_ns: u64) {
         let name = self.procs[i].name;
-        let stopping =
-            self.terminated_at.is_some() || (name == Process::Optimiser && self.optimiser_stopped);
+        let stopping = self.terminated_at.is_some()
+            || (name == Process::Optimiser && self.optimiser_stopped)
+            || (name == Process::Recorder && self.recorder_stopped);
         if st.success() || stopping {
             self.procs[i].exit = Some(st);
             return;
@@ -318,20 +332,34 @@ impl Supervisor {
         }
     }
 
-    /// The optimiser runs until told: once every loop stage has exited.
+    /// The optimiser runs until told: once every loop stage has exited. The recorder stops by
+    /// itself after the last tick, or is told to `RECORDER_GRACE` after the loop.
     fn stop_optimiser_after_loop(&mut self) {
         let loop_done = Process::LOOP
             .iter()
             .all(|n| self.procs.iter().any(|p| p.name == *n && p.exit.is_some()));
-        if loop_done && !self.optimiser_stopped {
+        if !loop_done {
+            return;
+        }
+        let done_at = *self.loop_done_at.get_or_insert_with(Instant::now);
+        if !self.optimiser_stopped {
             self.optimiser_stopped = true;
-            if let Some(p) = self
-                .procs
-                .iter()
-                .find(|p| p.name == Process::Optimiser && p.exit.is_none())
-            {
-                send_signal(p.pid, libc::SIGTERM);
-            }
+            self.signal(Process::Optimiser, libc::SIGTERM);
+        }
+        if !self.recorder_stopped && done_at.elapsed() > RECORDER_GRACE {
+            self.recorder_stopped = true;
+            self.signal(Process::Recorder, libc::SIGTERM);
+        }
+    }
+
+    /// Signals `name`'s running instance, if any.
+    fn signal(&self, name: Process, sig: libc::c_int) {
+        if let Some(p) = self
+            .procs
+            .iter()
+            .find(|p| p.name == name && p.exit.is_none())
+        {
+            send_signal(p.pid, sig);
         }
     }
 

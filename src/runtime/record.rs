@@ -1,0 +1,563 @@
+//! The recording format: one file per topic, `<run dir>/record/<topic>.bin`, written by the
+//! recorder process (`super::recorder`) and read by `obsloop replay`, `export` and `plot`.
+//!
+//! A file is a [`FileHeader`] ([`HEADER_LEN`] bytes, little-endian fields) followed by
+//! fixed-size records: the receive time (CLOCK_MONOTONIC ns, `u64`) and the payload's raw bytes
+//! (the [`Plain`] message as it travelled, native byte order). Fixed sizes make a record's
+//! offset a multiplication, and a write cut short (a full disk) leaves at most one partial
+//! record at the end, which the reader drops and counts.
+//!
+//! Beside the files, `meta.json` ([`RecordMeta`]) and `scenario.toml` (the text the run
+//! loaded) say how to rebuild the run's stages exactly.
+
+use std::fs::File;
+use std::io::Write;
+use std::marker::PhantomData;
+use std::path::{Path, PathBuf};
+
+use iceoryx2::prelude::ZeroCopySend;
+use serde::{Deserialize, Serialize};
+
+use crate::error::Error;
+
+use super::msg::{
+    CONTRACT_VERSION, ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, Header, MeasurementMsg,
+    Plain, StateMsg, Values,
+};
+use super::topics::Topic;
+
+/// The start of every record file.
+pub const MAGIC: [u8; 8] = *b"OBSLREC\0";
+/// This module's layout of a file (header and records); the payloads have their own
+/// [`CONTRACT_VERSION`].
+pub const FORMAT_VERSION: u32 = 1;
+/// Bytes of the payload type name field (zero-padded).
+pub const TYPE_NAME_LEN: usize = 64;
+/// Bytes of the file header.
+pub const HEADER_LEN: usize = 8 + 4 * 4 + 8 + 8 + TYPE_NAME_LEN;
+/// The recorder's write buffer per topic: records go to the file one buffer at a time.
+pub const WRITE_BUFFER: usize = 64 * 1024;
+/// The recording's directory inside a run directory.
+pub const RECORD_DIR: &str = "record";
+/// The scenario copy inside the recording's directory.
+pub const SCENARIO_FILE: &str = "scenario.toml";
+/// The recording's settings inside its directory.
+pub const META_FILE: &str = "meta.json";
+
+/// `<dir>/<topic>.bin`.
+pub fn topic_path(dir: &Path, topic: Topic) -> PathBuf {
+    dir.join(format!("{}.bin", topic.as_str()))
+}
+
+/// The payload type's name as iceoryx2 knows it (the `#[type_name]` of `msg.rs`).
+pub fn type_name<T: Plain>() -> &'static str {
+    // SAFETY: the message types are #[repr(C)] with one layout in every obsloop process, which
+    // is all `type_name` asks of its callers.
+    unsafe { <T as ZeroCopySend>::type_name() }
+}
+
+/// What a record file says about itself.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FileHeader {
+    pub format_version: u32,
+    pub contract_version: u32,
+    pub payload_size: u32,
+    /// 8 (receive time) + `payload_size`.
+    pub record_size: u32,
+    /// [`crate::scenario::text_hash`] of the scenario the run loaded.
+    pub scenario_hash: u64,
+    pub period_ns: u64,
+    pub type_name: [u8; TYPE_NAME_LEN],
+}
+
+impl FileHeader {
+    /// The header of a file of `T` payloads.
+    pub fn of<T: Plain>(scenario_hash: u64, period_ns: u64) -> Self {
+        let mut name = [0u8; TYPE_NAME_LEN];
+        let t = type_name::<T>().as_bytes();
+        let len = t.len().min(TYPE_NAME_LEN);
+        name[..len].copy_from_slice(&t[..len]);
+        Self {
+            format_version: FORMAT_VERSION,
+            contract_version: CONTRACT_VERSION,
+            payload_size: size_of::<T>() as u32,
+            record_size: (8 + size_of::<T>()) as u32,
+            scenario_hash,
+            period_ns,
+            type_name: name,
+        }
+    }
+
+    pub fn type_name(&self) -> &str {
+        let end = self.type_name.iter().position(|&b| b == 0);
+        core::str::from_utf8(&self.type_name[..end.unwrap_or(TYPE_NAME_LEN)]).unwrap_or("?")
+    }
+
+    pub fn encode(&self) -> [u8; HEADER_LEN] {
+        let mut b = [0u8; HEADER_LEN];
+        b[..8].copy_from_slice(&MAGIC);
+        b[8..12].copy_from_slice(&self.format_version.to_le_bytes());
+        b[12..16].copy_from_slice(&self.contract_version.to_le_bytes());
+        b[16..20].copy_from_slice(&self.payload_size.to_le_bytes());
+        b[20..24].copy_from_slice(&self.record_size.to_le_bytes());
+        b[24..32].copy_from_slice(&self.scenario_hash.to_le_bytes());
+        b[32..40].copy_from_slice(&self.period_ns.to_le_bytes());
+        b[40..].copy_from_slice(&self.type_name);
+        b
+    }
+
+    /// Reads a header; `None` if the bytes are too short or do not start with [`MAGIC`].
+    pub fn decode(b: &[u8]) -> Option<Self> {
+        if b.len() < HEADER_LEN || b[..8] != MAGIC {
+            return None;
+        }
+        let u32_at = |i: usize| u32::from_le_bytes(b[i..i + 4].try_into().unwrap_or_default());
+        let u64_at = |i: usize| u64::from_le_bytes(b[i..i + 8].try_into().unwrap_or_default());
+        let mut type_name = [0u8; TYPE_NAME_LEN];
+        type_name.copy_from_slice(&b[40..HEADER_LEN]);
+        Some(Self {
+            format_version: u32_at(8),
+            contract_version: u32_at(12),
+            payload_size: u32_at(16),
+            record_size: u32_at(20),
+            scenario_hash: u64_at(24),
+            period_ns: u64_at(32),
+            type_name,
+        })
+    }
+}
+
+/// The bytes of a payload.
+#[inline]
+fn bytes_of<T: Plain>(msg: &T) -> &[u8] {
+    // SAFETY: `Plain` types have no padding, so all `size_of::<T>()` bytes are initialised.
+    unsafe { core::slice::from_raw_parts((msg as *const T).cast::<u8>(), size_of::<T>()) }
+}
+
+/// A payload from its bytes (`b.len() == size_of::<T>()`).
+fn from_bytes<T: Plain>(b: &[u8]) -> T {
+    assert_eq!(b.len(), size_of::<T>(), "record payload size");
+    // SAFETY: the length is checked, and any byte pattern is a valid `Plain` value.
+    unsafe { core::ptr::read_unaligned(b.as_ptr().cast::<T>()) }
+}
+
+/// Appends records of one topic to its file through a fixed buffer: pushing never allocates,
+/// and the file is written one full buffer at a time. The first write error stops the writer
+/// for good (it is kept in [`Writer::error`]); pushes after it only count.
+pub struct Writer<T: Plain> {
+    file: Option<File>,
+    buf: Box<[u8]>,
+    len: usize,
+    path: PathBuf,
+    /// Records handed to the writer while it was healthy.
+    pub records: u64,
+    /// Records pushed after the writer stopped.
+    pub dropped: u64,
+    pub error: Option<String>,
+    _t: PhantomData<T>,
+}
+
+impl<T: Plain> Writer<T> {
+    /// Creates `path` and writes its header; a failure leaves the writer stopped, not an error
+    /// (recording is never allowed to stop the loop).
+    pub fn create(path: &Path, header: &FileHeader) -> Self {
+        match File::create(path) {
+            Ok(f) => Self::on_file(f, path, header),
+            Err(e) => {
+                let mut w = Self::on_file_opt(None, path);
+                w.error = Some(format!("create {}: {e}", path.display()));
+                w
+            }
+        }
+    }
+
+    /// A writer on an open file (tests use `/dev/full`).
+    pub fn on_file(file: File, path: &Path, header: &FileHeader) -> Self {
+        let mut w = Self::on_file_opt(Some(file), path);
+        w.write_out(&header.encode());
+        w
+    }
+
+    fn on_file_opt(file: Option<File>, path: &Path) -> Self {
+        let record = 8 + size_of::<T>();
+        Self {
+            file,
+            buf: vec![0u8; WRITE_BUFFER.max(record) / record * record].into_boxed_slice(),
+            len: 0,
+            path: path.to_path_buf(),
+            records: 0,
+            dropped: 0,
+            error: None,
+            _t: PhantomData,
+        }
+    }
+
+    /// Appends one record (receive time, payload).
+    #[inline]
+    pub fn push(&mut self, recv_ns: u64, msg: &T) {
+        if self.error.is_some() {
+            self.dropped += 1;
+            return;
+        }
+        let record = 8 + size_of::<T>();
+        if self.len + record > self.buf.len() {
+            self.flush();
+            if self.error.is_some() {
+                self.dropped += 1;
+                return;
+            }
+        }
+        let at = self.len;
+        self.buf[at..at + 8].copy_from_slice(&recv_ns.to_ne_bytes());
+        self.buf[at + 8..at + record].copy_from_slice(bytes_of(msg));
+        self.len += record;
+        self.records += 1;
+    }
+
+    /// Writes the buffered records to the file.
+    pub fn flush(&mut self) {
+        let len = std::mem::take(&mut self.len);
+        let Some(f) = &mut self.file else { return };
+        if let Err(e) = f.write_all(&self.buf[..len]) {
+            self.stop(e);
+        }
+    }
+
+    fn write_out(&mut self, bytes: &[u8]) {
+        if let Some(f) = &mut self.file
+            && let Err(e) = f.write_all(bytes)
+        {
+            self.stop(e);
+        }
+    }
+
+    fn stop(&mut self, e: std::io::Error) {
+        self.error = Some(format!("write {}: {e}", self.path.display()));
+        self.file = None;
+    }
+}
+
+/// One topic's records as read back.
+#[derive(Debug, Clone)]
+pub struct Recording<T> {
+    pub header: FileHeader,
+    /// `(receive time ns, payload)`, in the order received.
+    pub samples: Vec<(u64, T)>,
+    /// Bytes of a partial last record (a write cut short), dropped.
+    pub truncated_bytes: usize,
+}
+
+/// Reads `path`, checking that it holds `T` payloads of this contract and format.
+pub fn read<T: Plain>(path: &Path) -> Result<Recording<T>, Error> {
+    let name = path.display();
+    let data = std::fs::read(path).map_err(|e| Error::Input(format!("cannot read {name}: {e}")))?;
+    let header = FileHeader::decode(&data)
+        .ok_or_else(|| Error::Input(format!("{name}: not an obsloop record file (bad magic)")))?;
+    let expected = FileHeader::of::<T>(header.scenario_hash, header.period_ns);
+    let bad = |what: &str, got: String, want: String| {
+        Error::Input(format!("{name}: {what} is {got}, expected {want}"))
+    };
+    if header.format_version != FORMAT_VERSION {
+        let (g, w) = (header.format_version, FORMAT_VERSION);
+        return Err(bad("format version", g.to_string(), w.to_string()));
+    }
+    if header.contract_version != CONTRACT_VERSION {
+        let (g, w) = (header.contract_version, CONTRACT_VERSION);
+        return Err(bad("message contract version", g.to_string(), w.to_string()));
+    }
+    if header.type_name != expected.type_name {
+        let (g, w) = (header.type_name(), expected.type_name());
+        return Err(bad("payload type", format!("`{g}`"), format!("`{w}`")));
+    }
+    if (header.payload_size, header.record_size) != (expected.payload_size, expected.record_size) {
+        let g = format!("{} / {}", header.payload_size, header.record_size);
+        let w = format!("{} / {}", expected.payload_size, expected.record_size);
+        return Err(bad("payload / record size", g, w));
+    }
+    let record = header.record_size as usize;
+    let body = &data[HEADER_LEN..];
+    let samples = body
+        .chunks_exact(record)
+        .map(|r| {
+            let t = u64::from_ne_bytes(r[..8].try_into().unwrap_or_default());
+            (t, from_bytes::<T>(&r[8..]))
+        })
+        .collect();
+    Ok(Recording {
+        header,
+        samples,
+        truncated_bytes: body.len() % record,
+    })
+}
+
+/// `record/meta.json`: what the recorder knew of the run when it started.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RecordMeta {
+    pub format_version: u32,
+    pub contract_version: u32,
+    pub run_id: String,
+    /// The scenario as given (`--scenario`); its text is `scenario.toml` beside this file.
+    pub scenario: String,
+    pub scenario_hash: u64,
+    pub rate_hz: f64,
+    pub period_ns: u64,
+    pub ticks: u64,
+    pub seed: u64,
+}
+
+/// The sizes a recording's columns are named by: states, inputs, outputs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Dims {
+    pub n: usize,
+    pub p: usize,
+    pub m: usize,
+}
+
+/// A payload as rows of a table: column names and cells, one row per sample (`obsloop export`).
+pub trait Payload: Plain {
+    const TOPIC: Topic;
+    /// The loop header, for the loop's four payloads.
+    fn header(&self) -> Option<&Header> {
+        None
+    }
+    fn columns(d: Dims) -> Vec<String>;
+    fn cells(&self, d: Dims, out: &mut Vec<String>);
+}
+
+const HEADER_COLUMNS: [&str; 7] = [
+    "seq",
+    "t_tick_ns",
+    "t_sample_ns",
+    "t_pub_ns",
+    "t_prev_pub_ns",
+    "period_ns",
+    "flags",
+];
+
+fn header_cells(h: &Header, out: &mut Vec<String>) {
+    let v = [
+        h.seq,
+        h.t_tick_ns,
+        h.t_sample_ns,
+        h.t_pub_ns,
+        h.t_prev_pub_ns,
+        h.period_ns,
+        u64::from(h.flags),
+    ];
+    out.extend(v.iter().map(u64::to_string));
+}
+
+/// `name0 .. name{k-1}`.
+fn named(out: &mut Vec<String>, name: &str, k: usize) {
+    out.extend((0..k).map(|i| format!("{name}{i}")));
+}
+
+/// `k` cells: the value, or empty past the vector's length. `{:?}` prints the shortest text
+/// that reads back to the same `f64`.
+fn value_cells(v: &Values, k: usize, out: &mut Vec<String>) {
+    let s = v.as_slice();
+    out.extend((0..k).map(|i| s.get(i).map_or(String::new(), |x| format!("{x:?}"))));
+}
+
+/// A loop payload: the header's columns, then its vectors, then its scalars.
+macro_rules! loop_payload {
+    ($t:ty, $topic:expr, [$(($field:ident, $name:literal, $dim:ident)),*] $(, $scalar:ident)?) => {
+        impl Payload for $t {
+            const TOPIC: Topic = $topic;
+            fn header(&self) -> Option<&Header> {
+                Some(&self.h)
+            }
+            fn columns(d: Dims) -> Vec<String> {
+                let mut c: Vec<String> = HEADER_COLUMNS.iter().map(|s| s.to_string()).collect();
+                $(named(&mut c, $name, d.$dim);)*
+                $(c.push(stringify!($scalar).into());)?
+                c
+            }
+            fn cells(&self, d: Dims, out: &mut Vec<String>) {
+                header_cells(&self.h, out);
+                $(value_cells(&self.$field, d.$dim, out);)*
+                $(out.push(self.$scalar.to_string());)?
+            }
+        }
+    };
+}
+
+loop_payload!(StateMsg, Topic::State, [(x, "x", n), (u_applied, "u_applied", p)]);
+loop_payload!(
+    MeasurementMsg,
+    Topic::Measurement,
+    [(y, "y", m), (u_applied, "u_applied", p)]
+);
+loop_payload!(EstimateMsg, Topic::Estimate, [(x_hat, "xhat", n), (sigma, "sigma", n)]);
+loop_payload!(ControlMsg, Topic::Control, [(u, "u", p)], gain_version);
+
+impl Payload for GainsMsg {
+    const TOPIC: Topic = Topic::Gains;
+    fn columns(d: Dims) -> Vec<String> {
+        let mut c: Vec<String> = ["version", "t_pub_ns", "inputs"].map(String::from).into();
+        for j in 1..=4 {
+            named(&mut c, &format!("k{j}_"), d.p);
+        }
+        c
+    }
+    fn cells(&self, d: Dims, out: &mut Vec<String>) {
+        out.extend([self.version, self.t_pub_ns, u64::from(self.inputs)].map(|v| v.to_string()));
+        for list in &self.k {
+            out.extend(list[..d.p.min(list.len())].iter().map(|x| format!("{x:?}")));
+        }
+    }
+}
+
+impl Payload for GainStatusMsg {
+    const TOPIC: Topic = Topic::GainStatus;
+    fn columns(_: Dims) -> Vec<String> {
+        [
+            "active_version",
+            "max_seen_version",
+            "version",
+            "outcome",
+            "tick",
+            "latency_ns",
+            "reason",
+        ]
+        .map(String::from)
+        .into()
+    }
+    fn cells(&self, _: Dims, out: &mut Vec<String>) {
+        let outcome = self
+            .outcome()
+            .map_or(self.outcome.to_string(), |o| format!("{o:?}"));
+        out.extend([
+            self.active_version.to_string(),
+            self.max_seen_version.to_string(),
+            self.version.to_string(),
+            outcome,
+            self.tick.to_string(),
+            self.latency_ns.to_string(),
+            csv_quoted(self.reason()),
+        ]);
+    }
+}
+
+/// A CSV cell: quoted, with inner quotes doubled, when it holds a comma, quote or newline.
+pub fn csv_quoted(s: &str) -> String {
+    if s.contains([',', '"', '\n']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn payloads_have_no_implicit_padding() {
+        // Each size is the sum of its fields' sizes: no byte is uninitialised padding.
+        let header = 6 * 8 + 2 * 4;
+        let values = 4 + 4 + 8 * super::super::msg::MAX_DIM;
+        assert_eq!(size_of::<Header>(), header);
+        assert_eq!(size_of::<Values>(), values);
+        assert_eq!(size_of::<StateMsg>(), header + 2 * values);
+        assert_eq!(size_of::<MeasurementMsg>(), header + 2 * values);
+        assert_eq!(size_of::<EstimateMsg>(), header + 2 * values);
+        assert_eq!(size_of::<ControlMsg>(), header + values + 8);
+        assert_eq!(size_of::<GainsMsg>(), 8 + 8 + 4 + 4 + 4 * 8 * 8);
+        let status = 3 * 8 + 2 * 4 + 2 * 8 + super::super::msg::REASON_LEN;
+        assert_eq!(size_of::<GainStatusMsg>(), status);
+    }
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("obsloop-record-{}-{name}", std::process::id()));
+        std::fs::create_dir_all(&d).unwrap();
+        d.join("control.bin")
+    }
+
+    #[test]
+    fn records_read_back_bit_for_bit_and_a_partial_tail_is_dropped() {
+        let path = tmp("roundtrip");
+        let header = FileHeader::of::<ControlMsg>(0xfeed, 5_000_000);
+        let mut w = Writer::<ControlMsg>::create(&path, &header);
+        let mut sent = Vec::new();
+        // More than one buffer's worth, so full-buffer writes are exercised.
+        for k in 0..1000u64 {
+            let mut c = ControlMsg::default();
+            c.h.seq = k;
+            c.u = Values::from_slice(&[k as f64 * 0.1, -1e-300]).unwrap();
+            c.gain_version = k / 300;
+            w.push(1_000 + k, &c);
+            sent.push((1_000 + k, c));
+        }
+        w.flush();
+        assert_eq!((w.records, w.error.as_deref()), (1000, None));
+        let r = read::<ControlMsg>(&path).unwrap();
+        assert_eq!(r.header, header);
+        assert_eq!(r.samples, sent);
+        assert_eq!(r.truncated_bytes, 0);
+
+        let mut f = std::fs::OpenOptions::new().append(true).open(&path).unwrap();
+        f.write_all(&[1, 2, 3]).unwrap();
+        let r = read::<ControlMsg>(&path).unwrap();
+        assert_eq!((r.samples.len(), r.truncated_bytes), (1000, 3));
+    }
+
+    #[test]
+    fn a_file_of_another_type_or_garbage_is_refused_naming_the_file() {
+        let path = tmp("types");
+        let mut w = Writer::<StateMsg>::create(&path, &FileHeader::of::<StateMsg>(1, 1));
+        w.push(0, &StateMsg::default());
+        w.flush();
+        let e = read::<ControlMsg>(&path).unwrap_err().to_string();
+        assert!(e.contains("control.bin") && e.contains("obsloop::StateMsg"), "{e}");
+        std::fs::write(&path, b"not a record").unwrap();
+        let e = read::<ControlMsg>(&path).unwrap_err();
+        assert_eq!(e.exit_code(), 2);
+        assert!(e.to_string().contains("bad magic"), "{e}");
+    }
+
+    #[test]
+    fn a_full_disk_stops_the_writer_without_panicking() {
+        let Ok(full) = File::options().write(true).open("/dev/full") else {
+            return; // no /dev/full on this host
+        };
+        let path = Path::new("/dev/full");
+        let mut w = Writer::<ControlMsg>::on_file(full, path, &FileHeader::of::<ControlMsg>(0, 1));
+        for k in 0..10_000 {
+            w.push(k, &ControlMsg::default());
+        }
+        w.flush();
+        let e = w.error.clone().expect("a write to /dev/full fails");
+        assert!(e.contains("/dev/full"), "{e}");
+        assert_eq!(w.records + w.dropped, 10_000);
+        assert!(w.dropped > 0);
+    }
+
+    #[test]
+    fn export_columns_match_cells() {
+        let d = Dims { n: 2, p: 2, m: 1 };
+        let mut e = EstimateMsg::default();
+        e.x_hat = Values::from_slice(&[1.0, 2.0]).unwrap();
+        e.sigma = Values::from_slice(&[0.5, 0.25]).unwrap();
+        let mut cells = Vec::new();
+        e.cells(d, &mut cells);
+        let cols = EstimateMsg::columns(d);
+        assert_eq!(cols.len(), cells.len());
+        assert_eq!(cols[7..], ["xhat0", "xhat1", "sigma0", "sigma1"]);
+        assert_eq!(cells[7..], ["1.0", "2.0", "0.5", "0.25"]);
+        for (cols, cells) in [
+            (GainsMsg::columns(d), {
+                let mut c = Vec::new();
+                GainsMsg::default().cells(d, &mut c);
+                c
+            }),
+            (ControlMsg::columns(d), {
+                let mut c = Vec::new();
+                ControlMsg::default().cells(d, &mut c);
+                c
+            }),
+        ] {
+            assert_eq!(cols.len(), cells.len(), "{cols:?}");
+        }
+    }
+}

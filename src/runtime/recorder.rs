@@ -1,0 +1,243 @@
+//! The recorder process (`obsloop run --record`): subscribes to every topic of the run and
+//! appends each sample, with its receive time, to `<run dir>/record/<topic>.bin`
+//! (`super::record`).
+//!
+//! It is not a stage and stays off the hot path: it runs unpinned at normal priority (the
+//! stages preempt it), wakes every [`POLL_NS`] and drains each subscriber's queue, which holds
+//! [`super::topics::BUFFER`] samples (more than one poll period at the highest accepted rate).
+//! Memory is bounded by the subscribers' queues and one fixed write buffer per topic; a sample
+//! is copied into the buffer without allocating. A write error (a full disk) stops recording
+//! with a warning, and the recorder keeps draining until the run ends, so the loop never notices.
+//! The `gain_status` blackboard is read once per poll (open, read, close, as every reader of it
+//! does, so a restarted controller can recreate it) and recorded when it changed.
+
+use std::collections::BTreeMap;
+
+use iceoryx2::node::Node;
+use iceoryx2::port::subscriber::Subscriber;
+
+use crate::error::Error;
+
+use super::clock::{now_ns, sleep_until_ns};
+use super::gain_status::read_gain_status;
+use super::msg::{ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, MeasurementMsg, StateMsg};
+use super::record::{
+    FORMAT_VERSION, FileHeader, META_FILE, Payload, RECORD_DIR, RecordMeta, SCENARIO_FILE, Writer,
+    topic_path,
+};
+use super::report::{Detail, ProcessReport, RecorderReport};
+use super::runner::SeqCheck;
+use super::settings::Settings;
+use super::signal::stop_requested;
+use super::telemetry::{announce_ready, rss_kib, write_report};
+use super::topics::{Topic, open_topic};
+use super::{Ipc, Process};
+
+/// How often the recorder drains its queues: 10 ms is 1000 samples at the highest accepted rate,
+/// a quarter of a queue.
+pub const POLL_NS: u64 = 10_000_000;
+
+/// One recorded pub/sub topic: its subscriber, its file and its sequence bookkeeping.
+struct Channel<T: Payload> {
+    sub: Subscriber<Ipc, T, ()>,
+    out: Writer<T>,
+    seq: SeqCheck,
+    /// The sample with `FLAG_LAST` was recorded (loop topics).
+    last: bool,
+}
+
+impl<T: Payload> Channel<T> {
+    fn open(node: &Node<Ipc>, s: &Settings, header: &FileHeader) -> Result<Self, Error> {
+        let sub = open_topic::<_, T>(node, s.run_id(), T::TOPIC)?
+            .subscriber_builder()
+            .create()
+            .map_err(Error::failed("recorder subscriber"))?;
+        let dir = s.out.join(RECORD_DIR);
+        Ok(Self {
+            sub,
+            out: Writer::create(&topic_path(&dir, T::TOPIC), header),
+            seq: SeqCheck::default(),
+            last: false,
+        })
+    }
+
+    /// Records every queued sample.
+    fn drain(&mut self) -> Result<(), Error> {
+        while let Some(sample) = self.sub.receive().map_err(Error::failed("receive"))? {
+            let msg = *sample.payload();
+            drop(sample);
+            self.out.push(now_ns(), &msg);
+            match msg.header() {
+                Some(h) => {
+                    self.seq.see(h.seq);
+                    self.last |= h.is_last();
+                }
+                None => self.seq.received += 1,
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Every topic's channel.
+struct Channels {
+    state: Channel<StateMsg>,
+    measurement: Channel<MeasurementMsg>,
+    estimate: Channel<EstimateMsg>,
+    control: Channel<ControlMsg>,
+    gains: Channel<GainsMsg>,
+    status: Writer<GainStatusMsg>,
+    status_seen: u64,
+    last_status: Option<GainStatusMsg>,
+}
+
+impl Channels {
+    fn open(node: &Node<Ipc>, s: &Settings, hash: u64) -> Result<Self, Error> {
+        let dir = s.out.join(RECORD_DIR);
+        let header = |f: fn(u64, u64) -> FileHeader| f(hash, s.period_ns);
+        Ok(Self {
+            state: Channel::open(node, s, &header(FileHeader::of::<StateMsg>))?,
+            measurement: Channel::open(node, s, &header(FileHeader::of::<MeasurementMsg>))?,
+            estimate: Channel::open(node, s, &header(FileHeader::of::<EstimateMsg>))?,
+            control: Channel::open(node, s, &header(FileHeader::of::<ControlMsg>))?,
+            gains: Channel::open(node, s, &header(FileHeader::of::<GainsMsg>))?,
+            status: Writer::create(
+                &topic_path(&dir, Topic::GainStatus),
+                &header(FileHeader::of::<GainStatusMsg>),
+            ),
+            status_seen: 0,
+            last_status: None,
+        })
+    }
+
+    fn drain(&mut self, node: &Node<Ipc>, run_id: &str) -> Result<(), Error> {
+        self.state.drain()?;
+        self.measurement.drain()?;
+        self.estimate.drain()?;
+        self.control.drain()?;
+        self.gains.drain()?;
+        if let Ok(st) = read_gain_status(node, run_id)
+            && self.last_status != Some(st)
+        {
+            self.status.push(now_ns(), &st);
+            self.status_seen += 1;
+            self.last_status = Some(st);
+        }
+        Ok(())
+    }
+
+    /// The plant's last tick has passed every loop topic.
+    fn loop_over(&self) -> bool {
+        self.state.last && self.measurement.last && self.estimate.last && self.control.last
+    }
+
+    fn flush(&mut self) {
+        self.state.out.flush();
+        self.measurement.out.flush();
+        self.estimate.out.flush();
+        self.control.out.flush();
+        self.gains.out.flush();
+        self.status.flush();
+    }
+
+    /// The first write error of any file.
+    fn error(&self) -> Option<String> {
+        [
+            &self.state.out.error,
+            &self.measurement.out.error,
+            &self.estimate.out.error,
+            &self.control.out.error,
+            &self.gains.out.error,
+            &self.status.error,
+        ]
+        .into_iter()
+        .flatten()
+        .next()
+        .cloned()
+    }
+
+    fn report(&self, dir: String) -> RecorderReport {
+        let mut samples = BTreeMap::new();
+        let mut seq_gaps = BTreeMap::new();
+        let mut put = |t: Topic, records: u64, gaps: u64| {
+            samples.insert(t.as_str().to_string(), records);
+            seq_gaps.insert(t.as_str().to_string(), gaps);
+        };
+        put(Topic::State, self.state.out.records, self.state.seq.lost);
+        let m = &self.measurement;
+        put(Topic::Measurement, m.out.records, m.seq.lost);
+        put(Topic::Estimate, self.estimate.out.records, self.estimate.seq.lost);
+        put(Topic::Control, self.control.out.records, self.control.seq.lost);
+        put(Topic::Gains, self.gains.out.records, 0);
+        put(Topic::GainStatus, self.status.records, 0);
+        RecorderReport {
+            dir,
+            samples,
+            seq_gaps,
+            error: self.error(),
+        }
+    }
+}
+
+/// Writes `scenario.toml` and `meta.json` into the recording's directory.
+fn write_meta(s: &Settings, text: &str, hash: u64) -> std::io::Result<()> {
+    let dir = s.out.join(RECORD_DIR);
+    std::fs::create_dir_all(&dir)?;
+    std::fs::write(dir.join(SCENARIO_FILE), text)?;
+    let meta = RecordMeta {
+        format_version: FORMAT_VERSION,
+        contract_version: super::msg::CONTRACT_VERSION,
+        run_id: s.run_id.clone(),
+        scenario: s.args.scenario.clone(),
+        scenario_hash: hash,
+        rate_hz: s.rate_hz,
+        period_ns: s.period_ns,
+        ticks: s.ticks,
+        seed: s.args.seed,
+    };
+    let json = serde_json::to_string_pretty(&meta).map_err(std::io::Error::other)?;
+    std::fs::write(dir.join(META_FILE), json)
+}
+
+/// The recorder's whole run: subscribe, record until the loop's last tick (or a stop request),
+/// report.
+pub fn run(s: &Settings) -> Result<(), Error> {
+    let started = std::time::SystemTime::now();
+    let node = super::node::create(s.run_id(), Process::Recorder.name())?;
+    let text = crate::scenario::source_text(&s.args.scenario)?;
+    let hash = crate::scenario::text_hash(&text);
+    if let Err(e) = write_meta(s, &text, hash) {
+        eprintln!("obsloop-recorder: warning: cannot write the recording's metadata: {e}");
+    }
+    let mut ch = Channels::open(&node, s, hash)?;
+    announce_ready(&s.out, Process::Recorder, Default::default())
+        .map_err(|e| Error::Failed(format!("write ready file: {e}")))?;
+    let rss_start = rss_kib();
+    let mut warned = false;
+    while !ch.loop_over() && !stop_requested() {
+        ch.drain(&node, s.run_id())?;
+        if !warned && let Some(e) = ch.error() {
+            eprintln!("obsloop-recorder: warning: recording stopped ({e}); the loop goes on");
+            warned = true;
+        }
+        sleep_until_ns(now_ns() + POLL_NS);
+    }
+    ch.drain(&node, s.run_id())?;
+    ch.flush();
+    let dir = s.out.join(RECORD_DIR).display().to_string();
+    let report = ProcessReport {
+        name: Process::Recorder,
+        pid: std::process::id(),
+        histograms: Default::default(),
+        counters: None,
+        faults: Vec::new(),
+        end: None,
+        rss_start_kib: Some(rss_start),
+        rss_end_kib: Some(rss_kib()),
+        core: None,
+        realtime: false,
+        detail: Detail::Recorder(ch.report(dir)),
+    };
+    write_report(&s.out, started, &[], report)
+        .map_err(|e| Error::Failed(format!("write telemetry: {e}")))
+}
