@@ -34,6 +34,12 @@ enum Command {
     /// Gain sets for a running loop.
     #[cfg(feature = "runtime")]
     Gains(cli::gains::Args),
+    /// Replay a recorded run (`run --record`) through the EKF and controller, bit for bit.
+    #[cfg(feature = "runtime")]
+    Replay(cli::replay::Args),
+    /// A recorded run as one CSV per topic.
+    #[cfg(feature = "runtime")]
+    Export(cli::export::Args),
 }
 
 fn main() -> ExitCode {
@@ -47,6 +53,10 @@ fn main() -> ExitCode {
         Some(Command::Run(a)) => cli::run::main(a),
         #[cfg(feature = "runtime")]
         Some(Command::Gains(a)) => cli::gains::main(a),
+        #[cfg(feature = "runtime")]
+        Some(Command::Replay(a)) => cli::replay::main(a),
+        #[cfg(feature = "runtime")]
+        Some(Command::Export(a)) => cli::export::main(a),
         #[cfg(feature = "runtime")]
         None => cli::run::main(cli::run::Args::defaults()),
         #[cfg(not(feature = "runtime"))]

@@ -82,7 +82,7 @@ fn push(a: PushArgs) -> Result<(), CliError> {
 
 /// The `[gains]` table of `path` as a message (version and time still 0), one value per input
 /// in each list.
-fn read_gains(path: &Path) -> Result<GainsMsg, CliError> {
+pub fn read_gains(path: &Path) -> Result<GainsMsg, CliError> {
     let name = path.display().to_string();
     let text = std::fs::read_to_string(path)
         .map_err(|e| CliError::Input(format!("cannot read {name}: {e}")))?;

@@ -1,10 +1,14 @@
 //! One module per subcommand. Each parses its arguments, calls the library, and prints.
 
 pub mod evaluate;
+#[cfg(feature = "runtime")]
+pub mod export;
 pub mod figures;
 #[cfg(feature = "runtime")]
 pub mod gains;
 pub mod optimise;
+#[cfg(feature = "runtime")]
+pub mod replay;
 pub mod reproduce;
 #[cfg(feature = "runtime")]
 pub mod run;

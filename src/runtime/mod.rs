@@ -14,7 +14,8 @@
 //! - [`report`]: what each process reports and the run summary; [`telemetry`]: histograms,
 //!   time series and the report files;
 //! - [`service`]: the whole `main` of a service binary; [`optimiser`]: the optimiser process;
-//!   [`recorder`]: the recorder process, writing the format of [`record`].
+//!   [`recorder`]: the recorder process, writing the format of [`record`]; [`replay`]: a
+//!   recording through the EKF and controller tasks again, compared bit for bit.
 
 pub mod clock;
 pub mod gain_status;
@@ -26,6 +27,7 @@ pub mod pool_rc;
 pub mod process;
 pub mod record;
 pub mod recorder;
+pub mod replay;
 pub mod report;
 pub mod runner;
 pub mod schedule;
