@@ -78,7 +78,9 @@ fn print_what_if(a: &Args, w: &WhatIf) {
     println!(
         "what-if (open loop with respect to the plant: the recorded measurements and applied \
          controls through the EKF, the controller under {}):",
-        a.gains.as_ref().map_or(String::new(), |g| g.display().to_string())
+        a.gains
+            .as_ref()
+            .map_or(String::new(), |g| g.display().to_string())
     );
     println!(
         "{} controls compared with the recorded ones: max |Δu| {:.6e}, RMS Δu {:.6e}",

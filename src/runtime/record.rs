@@ -263,7 +263,11 @@ pub fn read<T: Plain>(path: &Path) -> Result<Recording<T>, Error> {
     }
     if header.contract_version != CONTRACT_VERSION {
         let (g, w) = (header.contract_version, CONTRACT_VERSION);
-        return Err(bad("message contract version", g.to_string(), w.to_string()));
+        return Err(bad(
+            "message contract version",
+            g.to_string(),
+            w.to_string(),
+        ));
     }
     if header.type_name != expected.type_name {
         let (g, w) = (header.type_name(), expected.type_name());
@@ -382,13 +386,21 @@ macro_rules! loop_payload {
     };
 }
 
-loop_payload!(StateMsg, Topic::State, [(x, "x", n), (u_applied, "u_applied", p)]);
+loop_payload!(
+    StateMsg,
+    Topic::State,
+    [(x, "x", n), (u_applied, "u_applied", p)]
+);
 loop_payload!(
     MeasurementMsg,
     Topic::Measurement,
     [(y, "y", m), (u_applied, "u_applied", p)]
 );
-loop_payload!(EstimateMsg, Topic::Estimate, [(x_hat, "xhat", n), (sigma, "sigma", n)]);
+loop_payload!(
+    EstimateMsg,
+    Topic::Estimate,
+    [(x_hat, "xhat", n), (sigma, "sigma", n)]
+);
 loop_payload!(ControlMsg, Topic::Control, [(u, "u", p)], gain_version);
 
 impl Payload for GainsMsg {
@@ -496,7 +508,10 @@ mod tests {
         assert_eq!(r.samples, sent);
         assert_eq!(r.truncated_bytes, 0);
 
-        let mut f = std::fs::OpenOptions::new().append(true).open(&path).unwrap();
+        let mut f = std::fs::OpenOptions::new()
+            .append(true)
+            .open(&path)
+            .unwrap();
         f.write_all(&[1, 2, 3]).unwrap();
         let r = read::<ControlMsg>(&path).unwrap();
         assert_eq!((r.samples.len(), r.truncated_bytes), (1000, 3));
@@ -509,7 +524,10 @@ mod tests {
         w.push(0, &StateMsg::default());
         w.flush();
         let e = read::<ControlMsg>(&path).unwrap_err().to_string();
-        assert!(e.contains("control.bin") && e.contains("obsloop::StateMsg"), "{e}");
+        assert!(
+            e.contains("control.bin") && e.contains("obsloop::StateMsg"),
+            "{e}"
+        );
         std::fs::write(&path, b"not a record").unwrap();
         let e = read::<ControlMsg>(&path).unwrap_err();
         assert_eq!(e.exit_code(), 2);

@@ -166,8 +166,16 @@ impl Channels {
         put(Topic::State, self.state.out.records, self.state.seq.lost);
         let m = &self.measurement;
         put(Topic::Measurement, m.out.records, m.seq.lost);
-        put(Topic::Estimate, self.estimate.out.records, self.estimate.seq.lost);
-        put(Topic::Control, self.control.out.records, self.control.seq.lost);
+        put(
+            Topic::Estimate,
+            self.estimate.out.records,
+            self.estimate.seq.lost,
+        );
+        put(
+            Topic::Control,
+            self.control.out.records,
+            self.control.seq.lost,
+        );
         put(Topic::Gains, self.gains.out.records, 0);
         put(Topic::GainStatus, self.status.records, 0);
         RecorderReport {

@@ -57,7 +57,8 @@ impl Recorded {
             ));
         }
         let meta_path = dir.join(META_FILE);
-        let meta_text = std::fs::read_to_string(&meta_path).map_err(|e| input_error(&meta_path, e))?;
+        let meta_text =
+            std::fs::read_to_string(&meta_path).map_err(|e| input_error(&meta_path, e))?;
         let meta: RecordMeta =
             serde_json::from_str(&meta_text).map_err(|e| input_error(&meta_path, e))?;
         let sc_path = dir.join(SCENARIO_FILE);
@@ -275,9 +276,17 @@ fn replay_ekf<const N: usize, const NU: usize, const M: usize>(
             None => out.missing(tick, Topic::Estimate, "no estimate"),
         }
     }
-    for (_, e) in rec.estimates.iter().filter(|(_, e)| !fed.contains(&e.h.seq)) {
+    for (_, e) in rec
+        .estimates
+        .iter()
+        .filter(|(_, e)| !fed.contains(&e.h.seq))
+    {
         let tick = e.h.seq;
-        out.missing(tick, Topic::Estimate, "an estimate of an unrecorded measurement");
+        out.missing(
+            tick,
+            Topic::Estimate,
+            "an estimate of an unrecorded measurement",
+        );
     }
 }
 
@@ -305,7 +314,10 @@ fn replay_controller<const N: usize, const NU: usize>(
         {
             let g = sets.get(&v).ok_or_else(|| {
                 let path = topic_path(&rec.run_dir.join(RECORD_DIR), Topic::Gains);
-                input_error(&path, format!("gain set v{v}, in effect at tick {tick}, is not in it"))
+                input_error(
+                    &path,
+                    format!("gain set v{v}, in effect at tick {tick}, is not in it"),
+                )
             })?;
             ctl.on_gains(g);
             out.swaps.push((v, tick));

@@ -37,6 +37,7 @@ pub fn shm_entries(id: &str) -> Vec<String> {
 }
 
 /// Rows of timeseries.csv as (header, rows).
+#[allow(dead_code)] // not every test binary reads the time series
 pub fn csv(dir: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
     let text = std::fs::read_to_string(dir.join("timeseries.csv")).unwrap();
     let mut lines = text.lines();
@@ -51,6 +52,7 @@ pub fn csv(dir: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
     (header, rows)
 }
 
+#[allow(dead_code)] // not every test binary reads the time series
 pub fn col(header: &[String], name: &str) -> usize {
     header
         .iter()

@@ -465,7 +465,10 @@ fn print_record(s: &RunSummary) {
     let Some(r) = &s.record else { return };
     let total: u64 = r.samples.values().sum();
     let gaps: u64 = r.seq_gaps.values().sum();
-    println!("recorded {total} samples ({gaps} ticks missing from the recorded sequences) to {}", r.dir);
+    println!(
+        "recorded {total} samples ({gaps} ticks missing from the recorded sequences) to {}",
+        r.dir
+    );
     if let Some(e) = &r.error {
         println!("recording stopped early: {e}");
     }
