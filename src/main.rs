@@ -40,6 +40,9 @@ enum Command {
     /// A recorded run as one CSV per topic.
     #[cfg(feature = "runtime")]
     Export(cli::export::Args),
+    /// A run as PNGs: latency percentiles; from a recording, estimates, controls, misses.
+    #[cfg(feature = "runtime")]
+    Plot(cli::plot::Args),
 }
 
 fn main() -> ExitCode {
@@ -57,6 +60,8 @@ fn main() -> ExitCode {
         Some(Command::Replay(a)) => cli::replay::main(a),
         #[cfg(feature = "runtime")]
         Some(Command::Export(a)) => cli::export::main(a),
+        #[cfg(feature = "runtime")]
+        Some(Command::Plot(a)) => cli::plot::main(a),
         #[cfg(feature = "runtime")]
         None => cli::run::main(cli::run::Args::defaults()),
         #[cfg(not(feature = "runtime"))]

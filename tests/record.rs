@@ -264,3 +264,31 @@ fn what_if_replays_under_other_gains_open_loop() {
     assert_eq!(out.status.code(), Some(2));
     assert!(text(&out).1.contains("k1"), "{}", text(&out).1);
 }
+
+#[test]
+fn plot_writes_non_trivial_pngs() {
+    let run = recorded();
+    let out_png = run.dir.join("plots");
+    let out = obsloop()
+        .arg("plot")
+        .arg(&run.dir)
+        .arg("--out")
+        .arg(&out_png)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out).1);
+    for name in [
+        "latency.png",
+        "estimate.png",
+        "controls.png",
+        "deadline_misses.png",
+    ] {
+        let bytes = std::fs::read(out_png.join(name)).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{name} is not a PNG");
+        // IHDR: width and height, big-endian, at bytes 16..24.
+        let width = u32::from_be_bytes(bytes[16..20].try_into().unwrap());
+        assert_eq!(width, 1200, "{name}");
+        // A blank canvas compresses to a few kB; drawn curves and text do not.
+        assert!(bytes.len() > 20_000, "{name}: only {} bytes", bytes.len());
+    }
+}

@@ -8,6 +8,8 @@ pub mod figures;
 pub mod gains;
 pub mod optimise;
 #[cfg(feature = "runtime")]
+pub mod plot;
+#[cfg(feature = "runtime")]
 pub mod replay;
 pub mod reproduce;
 #[cfg(feature = "runtime")]
