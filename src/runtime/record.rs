@@ -554,9 +554,11 @@ mod tests {
     #[test]
     fn export_columns_match_cells() {
         let d = Dims { n: 2, p: 2, m: 1 };
-        let mut e = EstimateMsg::default();
-        e.x_hat = Values::from_slice(&[1.0, 2.0]).unwrap();
-        e.sigma = Values::from_slice(&[0.5, 0.25]).unwrap();
+        let e = EstimateMsg {
+            x_hat: Values::from_slice(&[1.0, 2.0]).unwrap(),
+            sigma: Values::from_slice(&[0.5, 0.25]).unwrap(),
+            ..EstimateMsg::default()
+        };
         let mut cells = Vec::new();
         e.cells(d, &mut cells);
         let cols = EstimateMsg::columns(d);
