@@ -14,7 +14,13 @@
 //!
 //! `cargo bench --bench loop -- [--duration S] [--rates 1000,10000] [--waits hybrid,event,spin]`
 //! (default 10 s per run; the deadline-miss target is stated over 60 s). Prints a table and
-//! writes `runs/bench-loop-<time>.json`. The same executable is re-run as the baselines' peer
+//! writes `runs/bench-loop-<time>.json`.
+//!
+//! `cargo bench --bench loop -- --record-ab [--pairs N] [--duration S] [--rates …] [--waits …]`
+//! instead measures what recording costs the stages: for each rate and strategy, `N` (default 3)
+//! pairs of runs, one without and one with `--record`, alternated so host drift hits both alike;
+//! prints each pair's e2e percentiles and the with/without ratios, writes
+//! `runs/bench-record-<time>.json`. The same executable is re-run as the baselines' peer
 //! processes (selected by `OBSLOOP_BENCH_ROLE`).
 
 use std::os::unix::net::UnixDatagram;
@@ -71,6 +77,11 @@ fn main() {
         .map(String::from)
         .collect();
     let tag = format!("{}-{}", std::process::id(), now_ns() % 1_000_000_000);
+    if std::env::args().any(|a| a == "--record-ab") {
+        let pairs = arg("--pairs").and_then(|v| v.parse().ok()).unwrap_or(3);
+        record_ab(duration, &rates, &waits, pairs, &tag);
+        return;
+    }
 
     // The host's own floor first, at each rate: what any timer-woken process gets here.
     let floors: Vec<(f64, Option<Floor>)> = rates
@@ -298,11 +309,58 @@ fn print_floors(floors: &[(f64, Option<Floor>)], pipe: &[Value]) {
     }
 }
 
+/// Pairs of runs without and with `--record` (see the module doc).
+fn record_ab(duration: f64, rates: &[f64], waits: &[String], pairs: usize, tag: &str) {
+    let q = |v: &Value, k: &str| v["latency_us"]["e2e"][k].as_f64().unwrap_or(f64::NAN);
+    let mut rows = Vec::new();
+    println!("e2e latency µs without → with --record, and with/without ratios");
+    println!(
+        "{:<22} {:>4} {:>18} {:>18} {:>20} {:>8} {:>8}",
+        "setup", "pair", "p50", "p99", "max", "p50 ×", "p99 ×"
+    );
+    for &rate in rates {
+        for w in waits {
+            for i in 0..pairs {
+                let id = |r: &str| format!("bench-rec{r}-{w}-{}-{i}-{tag}", rate as u64);
+                eprintln!("loop bench: {w} {rate} Hz, pair {i}: without, then with --record");
+                let off = pipeline_with(rate, w, duration, &id("off"), &[]);
+                let on = pipeline_with(rate, w, duration, &id("on"), &["--record"]);
+                println!(
+                    "{:<22} {:>4} {:>8.1} → {:>7.1} {:>8.1} → {:>7.1} {:>9.1} → {:>8.1} {:>8.3} {:>8.3}",
+                    format!("{w} {rate} Hz"),
+                    i,
+                    q(&off, "p50"),
+                    q(&on, "p50"),
+                    q(&off, "p99"),
+                    q(&on, "p99"),
+                    q(&off, "max"),
+                    q(&on, "max"),
+                    q(&on, "p50") / q(&off, "p50"),
+                    q(&on, "p99") / q(&off, "p99"),
+                );
+                rows.push(json!({"wait": w, "rate_hz": rate, "pair": i, "without": off, "with_record": on}));
+            }
+        }
+    }
+    let _ = std::fs::create_dir_all("runs");
+    let path = PathBuf::from("runs").join(format!("bench-record-{tag}.json"));
+    let text = serde_json::to_string_pretty(&json!({"duration_s": duration, "runs": rows}));
+    if std::fs::write(&path, text.unwrap_or_default()).is_ok() {
+        println!("\nwritten to {}", path.display());
+    }
+}
+
 /// One `obsloop run --json` of the real pipeline.
 fn pipeline(rate: f64, wait: &str, duration: f64, run_id: &str) -> Value {
+    pipeline_with(rate, wait, duration, run_id, &[])
+}
+
+/// The same with extra `obsloop run` flags.
+fn pipeline_with(rate: f64, wait: &str, duration: f64, run_id: &str, extra: &[&str]) -> Value {
     let out_dir = std::env::temp_dir().join(run_id);
     let out = Command::new(env!("CARGO_BIN_EXE_obsloop"))
         .args(["run", "--json", "--wait", wait, "--run-id", run_id])
+        .args(extra)
         .args([
             "--rate-hz",
             &rate.to_string(),
