@@ -18,6 +18,22 @@ use crate::stage::Stage;
 /// A longer gap is predicted through this many ticks only (the covariance has long saturated).
 pub const MAX_GAP_PREDICTIONS: u64 = 100_000;
 
+/// The time constant of the observability index's window (s): information older than this has
+/// lost `1/e` of its weight.
+pub const OBSERVABILITY_WINDOW_S: f64 = 1.0;
+
+/// How observable the state has been over the recent window, from the information the applied
+/// measurements carried ([`Ekf::information`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObservabilityIndex {
+    /// Smallest eigenvalue of the windowed information matrix: how well the worst-seen direction
+    /// of the state is pinned down (0: unobserved).
+    pub lambda_min: f64,
+    pub lambda_max: f64,
+    /// `λ_max / λ_min` (infinite when `λ_min ≤ 0`).
+    pub cond: f64,
+}
+
 /// Why the last update was skipped.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Skip {
@@ -98,6 +114,53 @@ pub struct Ekf<const N: usize, const NU: usize, const M: usize, H = Model<N, M>>
     last_skip: Option<Skip>,
     skipped: u64,
     updates: u64,
+    /// `R⁻¹`, the measurements' information per sample.
+    r_inv: SMatrix<f64, M, M>,
+    /// `Ad⁻¹` (`e^{−AT}`, always invertible): moves information about `x_{k−1}` to `x_k`.
+    ad_inv: SMatrix<f64, N, N>,
+    /// Weight kept per period, `e^{−T/τ}` with `τ = OBSERVABILITY_WINDOW_S`.
+    forget: f64,
+    /// The windowed information about the current state (see [`Ekf::information`]).
+    info: SMatrix<f64, N, N>,
+}
+
+/// The eigenvalues of a symmetric matrix by cyclic Jacobi rotations, in place on a static matrix
+/// (nalgebra's `SymmetricEigen` needs type-level sizes a const-generic `N` does not provide).
+fn symmetric_eigenvalues<const N: usize>(mut a: SMatrix<f64, N, N>) -> SVector<f64, N> {
+    let scale = a.norm_squared();
+    for _sweep in 0..64 {
+        let off: f64 = (0..N)
+            .flat_map(|p| (0..N).filter(move |&q| q != p).map(move |q| (p, q)))
+            .map(|(p, q)| a[(p, q)] * a[(p, q)])
+            .sum();
+        if off <= 1e-30 * scale || !off.is_finite() {
+            break;
+        }
+        for p in 0..N {
+            for q in p + 1..N {
+                let apq = a[(p, q)];
+                if apq == 0.0 {
+                    continue;
+                }
+                // The rotation that zeroes a_pq (Numerical Recipes §11.1).
+                let theta = (a[(q, q)] - a[(p, p)]) / (2.0 * apq);
+                let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
+                let c = 1.0 / (t * t + 1.0).sqrt();
+                let s = t * c;
+                for k in 0..N {
+                    let (akp, akq) = (a[(k, p)], a[(k, q)]);
+                    a[(k, p)] = c * akp - s * akq;
+                    a[(k, q)] = s * akp + c * akq;
+                }
+                for k in 0..N {
+                    let (apk, aqk) = (a[(p, k)], a[(q, k)]);
+                    a[(p, k)] = c * apk - s * aqk;
+                    a[(q, k)] = s * apk + c * aqk;
+                }
+            }
+        }
+    }
+    a.diagonal()
 }
 
 #[inline]
@@ -117,10 +180,15 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
         x_hat0: SVector<f64, N>,
         p0: SMatrix<f64, N, N>,
     ) -> Self {
+        let var = noise_std.component_mul(noise_std);
         Self {
+            r_inv: SMatrix::from_diagonal(&var.map(|v| if v > 0.0 { 1.0 / v } else { 0.0 })),
+            ad_inv: disc.ad.try_inverse().unwrap_or_else(SMatrix::identity),
+            forget: (-disc.period / OBSERVABILITY_WINDOW_S).exp(),
+            info: SMatrix::zeros(),
             model,
             disc,
-            r: SMatrix::from_diagonal(&noise_std.component_mul(noise_std)),
+            r: SMatrix::from_diagonal(&var),
             x: x_hat0,
             p: symmetrise(&p0),
             previous_seq: None,
@@ -178,6 +246,34 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
         &self.disc
     }
 
+    /// The information the applied measurements gave about the current state over the recent
+    /// window: `O_k = Σ_j w_{k−j} Φ_{j,k}ᵀ H_jᵀ R⁻¹ H_j Φ_{j,k}`, `Φ_{j,k} = Ad^{j−k}` (the state
+    /// at `k` mapped back to sample `j`), `H_j` the Jacobian each update used (at the
+    /// prediction) and weights `w_i = e^{−iT/τ}` (an exponential window, `τ =`
+    /// [`OBSERVABILITY_WINDOW_S`], so it needs no history). It is the discrete local
+    /// observability Gramian of the linearisation along the estimated trajectory, weighted by
+    /// the noise: singular when some direction of the state has not been seen lately.
+    pub fn information(&self) -> &SMatrix<f64, N, N> {
+        &self.info
+    }
+
+    /// λ_min, λ_max and the condition number of [`Ekf::information`] (Jacobi sweeps on an `N×N`
+    /// static matrix: no allocation, but not free; call it at a low rate).
+    pub fn observability_index(&self) -> ObservabilityIndex {
+        let eig = symmetric_eigenvalues(symmetrise(&self.info));
+        let lambda_min = eig.min();
+        let lambda_max = eig.max();
+        ObservabilityIndex {
+            lambda_min,
+            lambda_max,
+            cond: if lambda_min > 0.0 {
+                lambda_max / lambda_min
+            } else {
+                f64::INFINITY
+            },
+        }
+    }
+
     /// Time update over one period with `u` held: `x̂⁻ = Ad x̂ + Bd u`, `P⁻ = Ad P Adᵀ + Qd`.
     /// A non-finite `u` is taken as 0, which is what the plant applies in that case.
     #[inline]
@@ -193,6 +289,10 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
         if x.iter().all(|v| v.is_finite()) && p.iter().all(|v| v.is_finite()) {
             self.x = x;
             self.p = p;
+        }
+        let info = self.ad_inv.transpose() * self.info * self.ad_inv * self.forget;
+        if info.iter().all(|v| v.is_finite()) {
+            self.info = info;
         }
     }
 
@@ -253,6 +353,7 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
         self.p = p;
         self.innovation = nu;
         self.nis = nis;
+        self.info += hj.transpose() * self.r_inv * hj;
         None
     }
 }
