@@ -215,7 +215,7 @@ fn export_writes_one_row_per_recorded_sample() {
     assert_eq!(
         head,
         "recv_ns,seq,t_tick_ns,t_sample_ns,t_pub_ns,t_prev_pub_ns,period_ns,flags,\
-         xhat0,xhat1,sigma0,sigma1"
+         xhat0,xhat1,sigma0,sigma1,obs_lambda_min,obs_cond"
     );
 }
 
@@ -282,6 +282,7 @@ fn plot_writes_non_trivial_pngs() {
         "estimate.png",
         "controls.png",
         "deadline_misses.png",
+        "observability.png",
     ] {
         let bytes = std::fs::read(out_png.join(name)).unwrap();
         assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{name} is not a PNG");

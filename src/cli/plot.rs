@@ -7,7 +7,9 @@
 //!   `controls.png`, the controls with each gain swap marked; `deadline_misses.png`, the misses
 //!   accumulated over the run, counted from the recording as the ticks whose control was
 //!   published after the next tick was due, or never (the plant's own count judges arrival, so
-//!   the two can differ by the few controls that were published in time but arrived late).
+//!   the two can differ by the few controls that were published in time but arrived late);
+//!   `observability.png`, the EKF's live observability index (λ_min and 1/cond of its windowed
+//!   information matrix, `Ekf::information`) as the EKF published it.
 
 use std::path::{Path, PathBuf};
 
@@ -61,6 +63,7 @@ pub fn main(a: Args) -> Result<(), CliError> {
             ("estimate.png", (rec.scenario.n(), 1), estimate_panels(&rec)),
             ("controls.png", (1, 1), vec![controls_panel(&rec)]),
             ("deadline_misses.png", (1, 1), vec![misses_panel(&rec)]),
+            ("observability.png", (1, 1), vec![observability_panel(&rec)]),
         ] {
             let path = a.out.join(name);
             draw(
@@ -233,6 +236,28 @@ fn misses_panel(rec: &Recorded) -> Panel {
         x_label: "t (s)".into(),
         y_label: "misses so far".into(),
         series: vec![Series::line("cumulative misses", pts, PALETTE[1])],
+        ..Panel::default()
+    }
+}
+
+/// log10 of the EKF's published λ_min and λ_min/λ_max over the run (where positive: a rank-
+/// deficient start has none).
+fn observability_panel(rec: &Recorded) -> Panel {
+    let series = |f: fn(&obsloop::runtime::msg::EstimateMsg) -> f64| {
+        rec.estimates
+            .iter()
+            .filter(|(_, e)| f(e) > 0.0 && f(e).is_finite())
+            .map(|(_, e)| (seconds(rec, e.h.seq), f(e).log10()))
+            .collect::<Vec<_>>()
+    };
+    Panel {
+        title: "live observability index (EKF, windowed information)".into(),
+        x_label: "t (s)".into(),
+        y_label: "log10".into(),
+        series: vec![
+            Series::line("λ_min", series(|e| e.obs_lambda_min), PALETTE[0]),
+            Series::line("λ_min / λ_max", series(|e| 1.0 / e.obs_cond), PALETTE[1]),
+        ],
         ..Panel::default()
     }
 }

@@ -167,7 +167,8 @@ pub struct MeasurementMsg {
     pub u_applied: Values,
 }
 
-/// EKF → controller: `x̂_k`.
+/// EKF → controller: `x̂_k`, `σ`, and the live observability index (`Ekf::observability_index`,
+/// refreshed at 10 Hz or every tick below it, held in between).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("obsloop::EstimateMsg")]
@@ -175,6 +176,10 @@ pub struct EstimateMsg {
     pub h: Header,
     pub x_hat: Values,
     pub sigma: Values,
+    /// λ_min of the windowed information matrix.
+    pub obs_lambda_min: f64,
+    /// Its condition number (infinite while λ_min ≤ 0).
+    pub obs_cond: f64,
 }
 
 /// Controller → plant: `u_k`, and which gain set computed it.

@@ -365,7 +365,7 @@ fn value_cells(v: &Values, k: usize, out: &mut Vec<String>) {
 
 /// A loop payload: the header's columns, then its vectors, then its scalars.
 macro_rules! loop_payload {
-    ($t:ty, $topic:expr, [$(($field:ident, $name:literal, $dim:ident)),*] $(, $scalar:ident)?) => {
+    ($t:ty, $topic:expr, [$(($field:ident, $name:literal, $dim:ident)),*] $(, $scalar:ident)*) => {
         impl Payload for $t {
             const TOPIC: Topic = $topic;
             fn header(&self) -> Option<&Header> {
@@ -374,13 +374,13 @@ macro_rules! loop_payload {
             fn columns(d: Dims) -> Vec<String> {
                 let mut c: Vec<String> = HEADER_COLUMNS.iter().map(|s| s.to_string()).collect();
                 $(named(&mut c, $name, d.$dim);)*
-                $(c.push(stringify!($scalar).into());)?
+                $(c.push(stringify!($scalar).into());)*
                 c
             }
             fn cells(&self, d: Dims, out: &mut Vec<String>) {
                 header_cells(&self.h, out);
                 $(value_cells(&self.$field, d.$dim, out);)*
-                $(out.push(self.$scalar.to_string());)?
+                $(out.push(format!("{:?}", self.$scalar));)*
             }
         }
     };
@@ -399,7 +399,9 @@ loop_payload!(
 loop_payload!(
     EstimateMsg,
     Topic::Estimate,
-    [(x_hat, "xhat", n), (sigma, "sigma", n)]
+    [(x_hat, "xhat", n), (sigma, "sigma", n)],
+    obs_lambda_min,
+    obs_cond
 );
 loop_payload!(ControlMsg, Topic::Control, [(u, "u", p)], gain_version);
 
@@ -473,7 +475,7 @@ mod tests {
         assert_eq!(size_of::<Values>(), values);
         assert_eq!(size_of::<StateMsg>(), header + 2 * values);
         assert_eq!(size_of::<MeasurementMsg>(), header + 2 * values);
-        assert_eq!(size_of::<EstimateMsg>(), header + 2 * values);
+        assert_eq!(size_of::<EstimateMsg>(), header + 2 * values + 2 * 8);
         assert_eq!(size_of::<ControlMsg>(), header + values + 8);
         assert_eq!(size_of::<GainsMsg>(), 8 + 8 + 4 + 4 + 4 * 8 * 8);
         let status = 3 * 8 + 2 * 4 + 2 * 8 + super::super::msg::REASON_LEN;
@@ -563,8 +565,18 @@ mod tests {
         e.cells(d, &mut cells);
         let cols = EstimateMsg::columns(d);
         assert_eq!(cols.len(), cells.len());
-        assert_eq!(cols[7..], ["xhat0", "xhat1", "sigma0", "sigma1"]);
-        assert_eq!(cells[7..], ["1.0", "2.0", "0.5", "0.25"]);
+        assert_eq!(
+            cols[7..],
+            [
+                "xhat0",
+                "xhat1",
+                "sigma0",
+                "sigma1",
+                "obs_lambda_min",
+                "obs_cond"
+            ]
+        );
+        assert_eq!(cells[7..], ["1.0", "2.0", "0.5", "0.25", "0.0", "0.0"]);
         for (cols, cells) in [
             (GainsMsg::columns(d), {
                 let mut c = Vec::new();

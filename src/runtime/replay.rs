@@ -201,6 +201,19 @@ impl ReplayReport {
         }
     }
 
+    /// Compares named scalars bit for bit.
+    fn scalars(&mut self, tick: u64, topic: Topic, v: &[(&str, f64, f64)]) {
+        if let Some(&(name, a, b)) = v.iter().find(|(_, a, b)| a.to_bits() != b.to_bits()) {
+            self.diverged(Divergence {
+                tick,
+                topic,
+                field: name.into(),
+                recorded: format!("{a:?} ({:#018x})", a.to_bits()),
+                replayed: format!("{b:?} ({:#018x})", b.to_bits()),
+            });
+        }
+    }
+
     fn missing(&mut self, tick: u64, topic: Topic, what: &str) {
         self.diverged(Divergence {
             tick,
@@ -272,6 +285,11 @@ fn replay_ekf<const N: usize, const NU: usize, const M: usize>(
                 out.estimates_compared += 1;
                 out.values(tick, Topic::Estimate, "x_hat", &r.x_hat, &est.x_hat);
                 out.values(tick, Topic::Estimate, "sigma", &r.sigma, &est.sigma);
+                let index = [
+                    ("obs_lambda_min", r.obs_lambda_min, est.obs_lambda_min),
+                    ("obs_cond", r.obs_cond, est.obs_cond),
+                ];
+                out.scalars(tick, Topic::Estimate, &index);
             }
             None => out.missing(tick, Topic::Estimate, "no estimate"),
         }

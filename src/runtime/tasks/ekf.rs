@@ -5,7 +5,7 @@ use std::path::Path;
 
 use nalgebra::SVector;
 
-use crate::ekf::{Ekf, EkfInput, Estimate};
+use crate::ekf::{Ekf, EkfInput, Estimate, ObservabilityIndex};
 use crate::stage::Stage;
 
 use super::super::Process;
@@ -25,17 +25,26 @@ pub struct EkfTask<const N: usize, const NU: usize, const M: usize> {
     /// Every `decimation(ticks)`-th estimate, preallocated for the run.
     series: Series<ROW>,
     decim: u64,
+    /// The observability index, refreshed every `index_every` ticks (10 Hz).
+    index: ObservabilityIndex,
+    index_every: u64,
 }
 
 impl<const N: usize, const NU: usize, const M: usize> EkfTask<N, NU, M> {
     pub fn new(ekf: Ekf<N, NU, M>, ticks: u64) -> Self {
         let decim = decimation(ticks);
         Self {
-            ekf,
             est: Estimate::default(),
             last: None,
             series: Series::with_capacity((ticks / decim + 2) as usize),
             decim,
+            index_every: ((0.1 / ekf.discrete().period).floor() as u64).max(1),
+            index: ObservabilityIndex {
+                lambda_min: 0.0,
+                lambda_max: 0.0,
+                cond: f64::INFINITY,
+            },
+            ekf,
         }
     }
 
@@ -71,6 +80,11 @@ impl<const N: usize, const NU: usize, const M: usize> Task for EkfTask<N, NU, M>
         self.ekf.step(&Self::input(m), &mut self.est);
         out.x_hat.set(&self.est.x_hat);
         out.sigma.set(&self.est.sigma);
+        if m.h.seq.is_multiple_of(self.index_every) {
+            self.index = self.ekf.observability_index();
+        }
+        out.obs_lambda_min = self.index.lambda_min;
+        out.obs_cond = self.index.cond;
         self.last = Some((m.h.seq, self.est.x_hat));
         if m.h.seq.is_multiple_of(self.decim) || m.h.is_last() {
             let mut row = [0.0; ROW];
