@@ -38,6 +38,15 @@ enum Command {
     /// or sensor.
     #[cfg(feature = "runtime")]
     Schema(cli::schema::Args),
+    /// Replay a recorded run (`run --record`) through the EKF and controller, bit for bit.
+    #[cfg(feature = "runtime")]
+    Replay(cli::replay::Args),
+    /// A recorded run as one CSV per topic.
+    #[cfg(feature = "runtime")]
+    Export(cli::export::Args),
+    /// A run as PNGs: latency percentiles; from a recording, estimates, controls, misses.
+    #[cfg(feature = "runtime")]
+    Plot(cli::plot::Args),
 }
 
 fn main() -> ExitCode {
@@ -53,6 +62,12 @@ fn main() -> ExitCode {
         Some(Command::Gains(a)) => cli::gains::main(a),
         #[cfg(feature = "runtime")]
         Some(Command::Schema(a)) => cli::schema::main(a),
+        #[cfg(feature = "runtime")]
+        Some(Command::Replay(a)) => cli::replay::main(a),
+        #[cfg(feature = "runtime")]
+        Some(Command::Export(a)) => cli::export::main(a),
+        #[cfg(feature = "runtime")]
+        Some(Command::Plot(a)) => cli::plot::main(a),
         #[cfg(feature = "runtime")]
         None => cli::run::main(cli::run::Args::defaults()),
         #[cfg(not(feature = "runtime"))]

@@ -12,15 +12,17 @@ pub enum Process {
     Ekf,
     Controller,
     Optimiser,
+    Recorder,
 }
 
 impl Process {
     /// Every process, in start order: the plant last, since it paces the loop once all are up.
-    pub const ALL: [Process; 5] = [
+    pub const ALL: [Process; 6] = [
         Self::Sensor,
         Self::Ekf,
         Self::Controller,
         Self::Optimiser,
+        Self::Recorder,
         Self::Plant,
     ];
     /// The loop's stages, in data-path order.
@@ -34,6 +36,7 @@ impl Process {
             Self::Ekf => "ekf",
             Self::Controller => "controller",
             Self::Optimiser => "optimiser",
+            Self::Recorder => "recorder",
         }
     }
 
@@ -47,7 +50,15 @@ impl Process {
     }
 
     pub fn is_loop_stage(self) -> bool {
-        self != Self::Optimiser
+        matches!(
+            self,
+            Self::Plant | Self::Sensor | Self::Ekf | Self::Controller
+        )
+    }
+
+    /// Whether a run starts this process: the recorder only when recording.
+    pub fn starts_in(self, recording: bool) -> bool {
+        self != Self::Recorder || recording
     }
 
     /// The loop stages that share a core with an earlier one on small hosts (`placement`).
@@ -58,6 +69,7 @@ impl Process {
             Self::Ekf => 2,
             Self::Controller => 3,
             Self::Optimiser => 4,
+            Self::Recorder => 5,
         }
     }
 }

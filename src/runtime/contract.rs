@@ -17,12 +17,11 @@ use super::msg::{
 };
 use super::topics::{Qos, Topic, resource_prefix};
 
-/// Bumped whenever a payload's layout or meaning changes; part of every payload type name.
-pub const CONTRACT_VERSION: u32 = 1;
+pub use super::msg::CONTRACT_VERSION;
 
 /// [`fingerprint`] of the layouts of [`CONTRACT_VERSION`]: a test fails when a layout changes
 /// and the version does not.
-pub const LAYOUT_FINGERPRINT: u64 = 0x1a5b_765c_fc92_98ae;
+pub const LAYOUT_FINGERPRINT: u64 = 0xd5cf_3ecf_5f4f_5ed3;
 
 /// The iceoryx2 release both sides must run (its shared-memory layout is not stable across
 /// releases).
@@ -125,7 +124,7 @@ describe! {
     Values { len: u32, _pad: u32, v: [f64; MAX_DIM] }
     StateMsg { h: Header, x: Values, u_applied: Values }
     MeasurementMsg { h: Header, y: Values, u_applied: Values }
-    EstimateMsg { h: Header, x_hat: Values, sigma: Values }
+    EstimateMsg { h: Header, x_hat: Values, sigma: Values, obs_lambda_min: f64, obs_cond: f64 }
     ControlMsg { h: Header, u: Values, gain_version: u64 }
     GainsMsg { version: u64, t_pub_ns: u64, inputs: u32, _pad: u32, k: [[f64; MAX_DIM]; 4] }
     GainStatusMsg {

@@ -8,6 +8,28 @@ use iceoryx2::prelude::ZeroCopySend;
 
 use super::topics::TransportError;
 
+/// The message contract's version: bumped whenever a payload's layout changes (it is in every
+/// type name, `super::contract`), and stamped on
+/// every recording (`super::record`) so old recordings are refused, not misread.
+pub const CONTRACT_VERSION: u32 = 1;
+
+/// A payload whose bytes are all it is: `#[repr(C)]`, no implicit padding (every gap is an
+/// explicit `_pad` field), only integers, floats and arrays of them. Any byte pattern of its size
+/// is then a valid value, so a recording can store it as raw bytes and read it back.
+///
+/// # Safety
+/// Implement only for types that satisfy the above.
+pub unsafe trait Plain: Copy + Default + core::fmt::Debug + ZeroCopySend + 'static {}
+
+// SAFETY: each is #[repr(C)] of u64/u32/u8/f64 fields and arrays, padded explicitly (checked by
+// `record::tests::payloads_have_no_implicit_padding`).
+unsafe impl Plain for StateMsg {}
+unsafe impl Plain for MeasurementMsg {}
+unsafe impl Plain for EstimateMsg {}
+unsafe impl Plain for ControlMsg {}
+unsafe impl Plain for GainsMsg {}
+unsafe impl Plain for GainStatusMsg {}
+
 /// Largest state, input or output dimension a message can carry.
 pub const MAX_DIM: usize = 8;
 /// Longest reason text a gain status carries (longer ones are truncated at a char boundary).
@@ -146,7 +168,8 @@ pub struct MeasurementMsg {
     pub u_applied: Values,
 }
 
-/// EKF → controller: `x̂_k`.
+/// EKF → controller: `x̂_k`, `σ`, and the live observability index (`Ekf::observability_index`,
+/// refreshed at 10 Hz or every tick below it, held in between).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("obsloop::v1::EstimateMsg")]
@@ -154,6 +177,10 @@ pub struct EstimateMsg {
     pub h: Header,
     pub x_hat: Values,
     pub sigma: Values,
+    /// λ_min of the windowed information matrix.
+    pub obs_lambda_min: f64,
+    /// Its condition number (infinite while λ_min ≤ 0).
+    pub obs_cond: f64,
 }
 
 /// Controller → plant: `u_k`, and which gain set computed it.
@@ -177,6 +204,18 @@ pub struct GainsMsg {
     pub inputs: u32,
     pub _pad: u32,
     pub k: [[f64; MAX_DIM]; 4],
+}
+
+impl Default for GainsMsg {
+    fn default() -> Self {
+        Self {
+            version: 0,
+            t_pub_ns: 0,
+            inputs: 0,
+            _pad: 0,
+            k: [[0.0; MAX_DIM]; 4],
+        }
+    }
 }
 
 impl GainsMsg {

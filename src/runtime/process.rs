@@ -13,6 +13,7 @@ impl Process {
             Self::Ekf => Some(Topic::Estimate),
             Self::Controller => Some(Topic::Control),
             Self::Optimiser => Some(Topic::Gains),
+            Self::Recorder => None,
         }
     }
 
@@ -23,7 +24,7 @@ impl Process {
             Self::Sensor => Some(Topic::State),
             Self::Ekf => Some(Topic::Measurement),
             Self::Controller => Some(Topic::Estimate),
-            Self::Optimiser => None,
+            Self::Optimiser | Self::Recorder => None,
         }
     }
 }

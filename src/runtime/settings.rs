@@ -45,6 +45,10 @@ pub struct LoopArgs {
     /// whole chain, an external process included) before giving up.
     #[arg(long, default_value_t = 30.0)]
     pub connect_timeout: f64,
+    /// Record every topic to `<out>/record/` (also `[runtime] record = true`): a recorder
+    /// process joins the run, and the plant waits for it before its first tick.
+    #[arg(long)]
+    pub record: bool,
 }
 
 impl LoopArgs {
@@ -59,6 +63,7 @@ impl LoopArgs {
             seed: 1,
             gain_delay: None,
             connect_timeout: 30.0,
+            record: false,
         }
     }
 }
@@ -94,6 +99,8 @@ pub struct Settings {
     pub out: PathBuf,
     pub pin: bool,
     pub rt: bool,
+    /// `--record` or `[runtime] record`.
+    pub record: bool,
 }
 
 fn positive_seconds(field: &str, v: Option<f64>, allow_zero: bool) -> Result<(), Error> {
@@ -129,6 +136,7 @@ impl Settings {
         let out = out.canonicalize().unwrap_or(out);
         Ok(Self {
             period_ns: (1e9 / rate_hz).round() as u64,
+            record: args.record || scenario.runtime.record,
             ticks: (duration_s * rate_hz).round().max(1.0) as u64,
             args,
             run_id,
@@ -186,6 +194,9 @@ impl Settings {
         }
         if self.rt {
             v.push("--rt".into());
+        }
+        if self.record {
+            v.push("--record".into());
         }
         if let Some(d) = self.args.gain_delay {
             v.extend(["--gain-delay".into(), d.to_string()]);

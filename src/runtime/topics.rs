@@ -88,7 +88,7 @@ impl Topic {
         Self::Control,
     ];
 
-    /// Every topic of a run.
+    /// Every topic of a run: what a recording holds (`super::record`).
     pub const ALL: [Topic; 6] = [
         Self::State,
         Self::Measurement,

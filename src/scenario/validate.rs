@@ -404,6 +404,7 @@ fn runtime(rt: &RawRuntime) -> Result<RuntimeSettings, ScenarioError> {
             "runtime.external",
             rt.external.as_deref().unwrap_or_default(),
         )?,
+        record: rt.record.unwrap_or(false),
     })
 }
 

@@ -40,9 +40,9 @@ fn output_publishers(node: &Node<Ipc>, run_id: &str, role: Process) -> Result<Co
         Process::Sensor => publishers::<MeasurementMsg>(node, run_id, Topic::Measurement),
         Process::Ekf => publishers::<EstimateMsg>(node, run_id, Topic::Estimate),
         Process::Controller => publishers::<ControlMsg>(node, run_id, Topic::Control),
-        Process::Optimiser => Err(CliError::Input(
-            "--external: the optimiser is not a loop stage".into(),
-        )),
+        Process::Optimiser | Process::Recorder => Err(CliError::Input(format!(
+            "--external: the {role} is not a loop stage"
+        ))),
     }
 }
 

@@ -85,7 +85,7 @@ impl Plan {
     pub fn started(&self) -> Vec<Process> {
         Process::ALL
             .into_iter()
-            .filter(|p| !self.external.contains(p))
+            .filter(|p| p.starts_in(self.s.record) && !self.external.contains(p))
             .collect()
     }
 
