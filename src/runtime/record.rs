@@ -527,7 +527,7 @@ mod tests {
         w.flush();
         let e = read::<ControlMsg>(&path).unwrap_err().to_string();
         assert!(
-            e.contains("control.bin") && e.contains("obsloop::StateMsg"),
+            e.contains("control.bin") && e.contains("obsloop::v1::StateMsg"),
             "{e}"
         );
         std::fs::write(&path, b"not a record").unwrap();

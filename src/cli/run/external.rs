@@ -10,9 +10,10 @@ use std::path::Path;
 
 use iceoryx2::node::Node;
 use iceoryx2::port::subscriber::Subscriber;
-use iceoryx2::prelude::{PortFactory, ZeroCopySend};
+use iceoryx2::prelude::PortFactory;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
 use obsloop::runtime::report::{Detail, PlantReport, ProcessReport, Ready, StateAt};
+use obsloop::runtime::runner::Stamped;
 use obsloop::runtime::topics::{Topic, open_topic};
 use obsloop::runtime::{Ipc, Process, clock, contract::CONTRACT_VERSION, node, signal};
 
@@ -21,25 +22,45 @@ use super::{CliError, Plan};
 /// States kept for the final estimate-error comparison (as the built-in plant keeps).
 const TAIL: usize = 64;
 
-/// Publisher count of one topic.
-type Count = Box<dyn Fn() -> usize>;
-
-fn publishers<T: core::fmt::Debug + ZeroCopySend + 'static>(
-    node: &Node<Ipc>,
-    run_id: &str,
-    topic: Topic,
-) -> Result<Count, CliError> {
-    let f = open_topic::<_, T>(node, run_id, topic)?;
-    Ok(Box::new(move || f.dynamic_config().number_of_publishers()))
+/// One external role's output topic, as the launcher watches it.
+struct Output {
+    /// How many publishers it has.
+    publishers: Box<dyn Fn() -> usize>,
+    /// Drains what was published since the last call; `true` if the last tick was among it.
+    /// (The plant's states are taken by [`ExternalWatch::take_states`] instead.)
+    drain: Box<dyn FnMut() -> bool>,
 }
 
-/// The publisher count of `role`'s output topic.
-fn output_publishers(node: &Node<Ipc>, run_id: &str, role: Process) -> Result<Count, CliError> {
+fn output<T: Stamped>(node: &Node<Ipc>, run_id: &str, topic: Topic) -> Result<Output, CliError> {
+    let f = open_topic::<_, T>(node, run_id, topic)?;
+    let sub = if topic == Topic::State {
+        None
+    } else {
+        Some(
+            f.subscriber_builder()
+                .create()
+                .map_err(CliError::failed("launcher subscriber"))?,
+        )
+    };
+    Ok(Output {
+        publishers: Box::new(move || f.dynamic_config().number_of_publishers()),
+        drain: Box::new(move || {
+            let mut last = false;
+            while let Some(Ok(Some(sample))) = sub.as_ref().map(|s| s.receive()) {
+                last |= sample.payload().header().is_last();
+            }
+            last
+        }),
+    })
+}
+
+/// The watch on `role`'s output topic.
+fn output_of(node: &Node<Ipc>, run_id: &str, role: Process) -> Result<Output, CliError> {
     match role {
-        Process::Plant => publishers::<StateMsg>(node, run_id, Topic::State),
-        Process::Sensor => publishers::<MeasurementMsg>(node, run_id, Topic::Measurement),
-        Process::Ekf => publishers::<EstimateMsg>(node, run_id, Topic::Estimate),
-        Process::Controller => publishers::<ControlMsg>(node, run_id, Topic::Control),
+        Process::Plant => output::<StateMsg>(node, run_id, Topic::State),
+        Process::Sensor => output::<MeasurementMsg>(node, run_id, Topic::Measurement),
+        Process::Ekf => output::<EstimateMsg>(node, run_id, Topic::Estimate),
+        Process::Controller => output::<ControlMsg>(node, run_id, Topic::Control),
         Process::Optimiser | Process::Recorder => Err(CliError::Input(format!(
             "--external: the {role} is not a loop stage"
         ))),
@@ -71,10 +92,18 @@ pub fn announce(plan: &Plan) {
     );
 }
 
+/// One external role: its output, whether it has published, whether its last tick went out.
+struct Role {
+    role: Process,
+    out: Output,
+    seen: bool,
+    finished: bool,
+}
+
 /// The launcher's view of the external roles.
 pub struct ExternalWatch {
     _node: Node<Ipc>,
-    roles: Vec<(Process, Count, bool)>,
+    roles: Vec<Role>,
     state: Option<Subscriber<Ipc, StateMsg, ()>>,
     first: Option<StateMsg>,
     tail: Vec<StateAt>,
@@ -88,7 +117,14 @@ impl ExternalWatch {
         let roles = plan
             .external
             .iter()
-            .map(|&r| Ok((r, output_publishers(&node, run_id, r)?, false)))
+            .map(|&role| {
+                Ok(Role {
+                    role,
+                    out: output_of(&node, run_id, role)?,
+                    seen: false,
+                    finished: false,
+                })
+            })
             .collect::<Result<_, CliError>>()?;
         let state = if plan.external.contains(&Process::Plant) {
             Some(
@@ -115,7 +151,7 @@ impl ExternalWatch {
         let deadline = clock::now_ns() + plan.s.connect_timeout_ns();
         loop {
             self.poll();
-            if self.roles.iter().all(|(_, _, seen)| *seen) {
+            if self.roles.iter().all(|r| r.seen) {
                 return Ok(true);
             }
             if signal::stop_requested() {
@@ -125,10 +161,14 @@ impl ExternalWatch {
                 let missing: Vec<String> = self
                     .roles
                     .iter()
-                    .filter(|(_, _, seen)| !seen)
-                    .map(|(r, _, _)| {
-                        let t = r.output().map(|t| t.service_name(&plan.s.run_id));
-                        format!("{r} (nothing publishes on {})", t.unwrap_or_default())
+                    .filter(|r| !r.seen)
+                    .map(|r| {
+                        let t = r.role.output().map(|t| t.service_name(&plan.s.run_id));
+                        format!(
+                            "{} (nothing publishes on {})",
+                            r.role,
+                            t.unwrap_or_default()
+                        )
                     })
                     .collect();
                 return Err(CliError::Failed(format!(
@@ -141,19 +181,28 @@ impl ExternalWatch {
         }
     }
 
-    /// Takes what the external plant published since the last call and notes every role seen.
-    /// Returns the roles that were present and are gone.
+    /// Takes what the external roles published since the last call. Returns the roles that
+    /// were present and are gone before their last tick (one that leaves after it has ended).
     pub fn poll(&mut self) -> Vec<Process> {
+        let plant_done = self.take_states();
         let mut gone = Vec::new();
-        for (role, count, seen) in &mut self.roles {
-            let n = count();
-            if n > 0 {
-                *seen = true;
-            } else if *seen {
-                *seen = false;
-                gone.push(*role);
+        for r in &mut self.roles {
+            r.finished |= (r.out.drain)() || (r.role == Process::Plant && plant_done);
+            if (r.out.publishers)() > 0 {
+                r.seen = true;
+            } else if r.seen {
+                r.seen = false;
+                if !r.finished {
+                    gone.push(r.role);
+                }
             }
         }
+        gone
+    }
+
+    /// An external plant's states: its first, its last and its tail. Returns whether the last
+    /// tick's state has arrived.
+    fn take_states(&mut self) -> bool {
         while let Some(Ok(Some(sample))) = self.state.as_ref().map(|s| s.receive()) {
             let m = *sample.payload();
             self.first.get_or_insert(m);
@@ -166,7 +215,7 @@ impl ExternalWatch {
             });
             self.last = Some(m);
         }
-        gone
+        self.last.is_some_and(|m| m.h.is_last())
     }
 
     /// What the launcher saw of an external plant, as the plant's report and ready line, so
