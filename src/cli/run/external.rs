@@ -1,10 +1,12 @@
 //! Loop stages run by outside processes (`--external`): what the launcher tells their authors,
 //! how it waits for them to connect, and how it watches them while the loop runs.
 //!
-//! A stage is *present* once a publisher is on its output topic. The launcher also subscribes to
-//! an external plant's `state` topic: the plant's tick grid and its last states (for the final
-//! estimate error) come from what it publishes, and a plant whose publisher vanishes (dead-node
-//! clean-up removes a killed process's ports) ends the run, as the built-in plant's death does.
+//! A stage is *present* once a publisher is on its output topic. The launcher subscribes to each
+//! external role's output: a role whose publisher vanishes (dead-node clean-up removes a killed
+//! process's ports) before its last tick went out has died, and a dead plant ends the run, as
+//! the built-in plant's death does; one that leaves after its last tick has simply finished. An
+//! external plant's tick grid and last states (for the final estimate error) come from what it
+//! published.
 
 use std::path::Path;
 
