@@ -8,8 +8,9 @@
 //! Memory is bounded by the subscribers' queues and one fixed write buffer per topic; a sample
 //! is copied into the buffer without allocating. A write error (a full disk) stops recording
 //! with a warning, and the recorder keeps draining until the run ends, so the loop never notices.
-//! The `gain_status` blackboard is read once per poll (open, read, close, as every reader of it
-//! does, so a restarted controller can recreate it) and recorded when it changed.
+//! The `gain_status` blackboard is read (open, read, close, as every reader of it does, so a
+//! restarted controller can recreate it) in the polls after each gain set, when its entry can
+//! change, and recorded when it did.
 
 use std::collections::BTreeMap;
 
@@ -89,6 +90,18 @@ struct Channels {
     status: Writer<GainStatusMsg>,
     status_seen: u64,
     last_status: Option<GainStatusMsg>,
+    /// Polls left in which to read the board: its entry only changes in answer to a gain set
+    /// (pending on receipt, in effect at the first control), so it is read for a while after
+    /// each one rather than opened every poll.
+    board_polls: u64,
+    /// How many: half a second, or two loop periods if longer (the first control with a set
+    /// comes at the next tick).
+    board_window: u64,
+}
+
+/// Polls to read the board for after a gain set, at loop period `period_ns`.
+fn board_window(period_ns: u64) -> u64 {
+    (500_000_000 / POLL_NS).max(2 * period_ns / POLL_NS + 1)
 }
 
 impl Channels {
@@ -107,6 +120,8 @@ impl Channels {
             ),
             status_seen: 0,
             last_status: None,
+            board_polls: board_window(s.period_ns),
+            board_window: board_window(s.period_ns),
         })
     }
 
@@ -115,7 +130,15 @@ impl Channels {
         self.measurement.drain()?;
         self.estimate.drain()?;
         self.control.drain()?;
+        let sets = self.gains.seq.received;
         self.gains.drain()?;
+        if self.gains.seq.received != sets {
+            self.board_polls = self.board_window;
+        }
+        if self.board_polls == 0 {
+            return Ok(());
+        }
+        self.board_polls -= 1;
         if let Ok(st) = read_gain_status(node, run_id)
             && self.last_status != Some(st)
         {
