@@ -331,6 +331,29 @@ fn a_python_plant_runs_the_loop() {
 }
 
 #[test]
+fn a_recorded_run_with_a_python_plant_replays_bit_for_bit() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("pyrec");
+    let dir = out_dir(&id);
+    let ex = Examples::new(&id);
+    let run = run_external(&id, &dir, "plant", &["--duration", "2", "--record"]);
+    let plant = ex.start("plant.py", &dir);
+    assert!(finish(plant, "plant.py").status.success());
+    assert!(finish(run, "obsloop run").status.success());
+    let s = summary(&dir);
+    // The plant waited for the recorder too: every state is in the recording.
+    assert_eq!(s["record"]["samples"]["state"], 400, "{}", s["record"]);
+    let replay = obsloop().arg("replay").arg(&dir).output().unwrap();
+    let text = String::from_utf8_lossy(&replay.stdout);
+    assert!(
+        replay.status.success(),
+        "{text}{}",
+        String::from_utf8_lossy(&replay.stderr)
+    );
+    assert!(text.contains("0 divergences"), "{text}");
+}
+
+#[test]
 fn a_python_plant_and_sensor_run_the_loop() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let id = run_id("pyboth");

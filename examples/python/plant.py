@@ -73,8 +73,10 @@ def main():
 
     # Start once the whole chain is up, so no tick is lost: every stage subscribes to its input
     # before it creates its publisher, so a publisher on each topic means all are listening.
+    # `state` also has the launcher's subscriber, and the recorder's when recording.
+    listeners = 2 + (1 if run["record"] else 0)
     chain = [c.open_topic(iox2, node, t) for t in ("measurement", "estimate")] + [control_svc]
-    while state_svc.dynamic_config.number_of_subscribers < 1 or any(
+    while state_svc.dynamic_config.number_of_subscribers < listeners or any(
         t.dynamic_config.number_of_publishers < 1 for t in chain
     ):
         sleep_until_ns(now_ns() + 1_000_000)

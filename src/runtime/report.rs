@@ -404,6 +404,8 @@ pub struct RunInfo {
     pub wait: WaitStrategy,
     pub seed: u64,
     pub external: Vec<Process>,
+    /// A recorder subscribes to every topic: an external plant waits for it too.
+    pub record: bool,
     /// `A` and `B` by rows; the plant starts at `x0`.
     pub a: Vec<Vec<f64>>,
     pub b: Vec<Vec<f64>>,
@@ -439,6 +441,7 @@ impl RunInfo {
             wait: s.wait,
             seed: s.args.seed,
             external: external.to_vec(),
+            record: s.record,
             a: rows(&sc.system.a),
             b: rows(&sc.system.b),
             x0: sc.cost.x0.clone(),
