@@ -101,8 +101,7 @@ macro_rules! describe {
         pub fn types() -> Vec<TypeDesc> {
             vec![$(TypeDesc {
                 name: stringify!($t),
-                // SAFETY: an associated fn returning a static string.
-                type_name: unsafe { <$t as iceoryx2::prelude::ZeroCopySend>::type_name() },
+                type_name: super::msg::type_name::<$t>(),
                 size: size_of::<$t>(),
                 align: align_of::<$t>(),
                 fields: vec![$(Field {

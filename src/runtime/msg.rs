@@ -30,6 +30,14 @@ unsafe impl Plain for ControlMsg {}
 unsafe impl Plain for GainsMsg {}
 unsafe impl Plain for GainStatusMsg {}
 
+/// A payload's iceoryx2 type name (its `#[type_name]`, which carries [`CONTRACT_VERSION`]): what
+/// two sides must agree on to connect.
+pub fn type_name<T: ZeroCopySend>() -> &'static str {
+    // SAFETY: `type_name` only returns the static string of the derive; the payloads are
+    // #[repr(C)] with one layout in every obsloop process, which is all it asks of callers.
+    unsafe { <T as ZeroCopySend>::type_name() }
+}
+
 /// Largest state, input or output dimension a message can carry.
 pub const MAX_DIM: usize = 8;
 /// Longest reason text a gain status carries (longer ones are truncated at a char boundary).

@@ -15,14 +15,13 @@ use std::io::Write;
 use std::marker::PhantomData;
 use std::path::{Path, PathBuf};
 
-use iceoryx2::prelude::ZeroCopySend;
 use serde::{Deserialize, Serialize};
 
 use crate::error::Error;
 
 use super::msg::{
     CONTRACT_VERSION, ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, Header, MeasurementMsg,
-    Plain, StateMsg, Values,
+    Plain, StateMsg, Values, type_name,
 };
 use super::topics::Topic;
 
@@ -47,13 +46,6 @@ pub const META_FILE: &str = "meta.json";
 /// `<dir>/<topic>.bin`.
 pub fn topic_path(dir: &Path, topic: Topic) -> PathBuf {
     dir.join(format!("{}.bin", topic.as_str()))
-}
-
-/// The payload type's name as iceoryx2 knows it (the `#[type_name]` of `msg.rs`).
-pub fn type_name<T: Plain>() -> &'static str {
-    // SAFETY: the message types are #[repr(C)] with one layout in every obsloop process, which
-    // is all `type_name` asks of its callers.
-    unsafe { <T as ZeroCopySend>::type_name() }
 }
 
 /// What a record file says about itself.

@@ -199,6 +199,11 @@ impl LoopRss {
 pub fn announce_ready(dir: &Path, name: Process, mut ready: Ready) -> std::io::Result<()> {
     ready.pid = std::process::id();
     ready.t_ns = super::clock::now_ns();
+    append_ready(dir, name, &ready)
+}
+
+/// Appends `ready` as it is (the launcher writes an external plant's, with its tick grid).
+pub fn append_ready(dir: &Path, name: Process, ready: &Ready) -> std::io::Result<()> {
     let line = serde_json::to_string(&ready).map_err(std::io::Error::other)?;
     let mut f = std::fs::OpenOptions::new()
         .create(true)

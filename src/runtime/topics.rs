@@ -114,31 +114,22 @@ impl Topic {
         format!("obsloop/{run_id}/{}", self.as_str())
     }
 
-    /// The payload's struct name (`super::msg`).
+    /// The payload's struct name (`super::msg`): the last part of its type name.
     pub fn payload_name(self) -> &'static str {
-        match self {
-            Self::State => "StateMsg",
-            Self::Measurement => "MeasurementMsg",
-            Self::Estimate => "EstimateMsg",
-            Self::Control => "ControlMsg",
-            Self::Gains => "GainsMsg",
-            Self::GainStatus => "GainStatusMsg",
-        }
+        let t = self.payload_type();
+        t.rsplit("::").next().unwrap_or(t)
     }
 
     /// The payload's iceoryx2 type name (the contract's, `super::contract`).
     pub fn payload_type(self) -> &'static str {
         use super::msg::*;
-        // SAFETY (of each call): `type_name` is an associated fn returning a static string.
-        unsafe {
-            match self {
-                Self::State => <StateMsg as ZeroCopySend>::type_name(),
-                Self::Measurement => <MeasurementMsg as ZeroCopySend>::type_name(),
-                Self::Estimate => <EstimateMsg as ZeroCopySend>::type_name(),
-                Self::Control => <ControlMsg as ZeroCopySend>::type_name(),
-                Self::Gains => <GainsMsg as ZeroCopySend>::type_name(),
-                Self::GainStatus => <GainStatusMsg as ZeroCopySend>::type_name(),
-            }
+        match self {
+            Self::State => type_name::<StateMsg>(),
+            Self::Measurement => type_name::<MeasurementMsg>(),
+            Self::Estimate => type_name::<EstimateMsg>(),
+            Self::Control => type_name::<ControlMsg>(),
+            Self::Gains => type_name::<GainsMsg>(),
+            Self::GainStatus => type_name::<GainStatusMsg>(),
         }
     }
 
@@ -222,8 +213,7 @@ fn open_error<T: ZeroCopySend>(name: &str, e: PublishSubscribeOpenOrCreateError)
             format!(
                 "its payload type differs from this side's `{}` ({} bytes, alignment {}, contract v{}): \
                  regenerate the other side's types with `obsloop schema`",
-                // SAFETY: an associated fn returning a static string.
-                unsafe { <T as ZeroCopySend>::type_name() },
+                super::msg::type_name::<T>(),
                 size_of::<T>(),
                 align_of::<T>(),
                 super::contract::CONTRACT_VERSION

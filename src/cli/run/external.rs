@@ -16,6 +16,7 @@ use iceoryx2::prelude::PortFactory;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
 use obsloop::runtime::report::{Detail, PlantReport, ProcessReport, Ready, StateAt};
 use obsloop::runtime::runner::Stamped;
+use obsloop::runtime::telemetry::append_ready;
 use obsloop::runtime::topics::{Topic, open_topic};
 use obsloop::runtime::{Ipc, Process, clock, contract::CONTRACT_VERSION, node, signal};
 
@@ -235,8 +236,7 @@ impl ExternalWatch {
             period_ns: Some(h.period_ns),
             ticks: None,
         };
-        let line = serde_json::to_string(&ready).map_err(std::io::Error::other)?;
-        std::fs::write(dir.join("plant.ready"), format!("{line}\n"))?;
+        append_ready(dir, Process::Plant, &ready)?;
         let last = self.last.unwrap_or(first);
         let report = ProcessReport {
             name: Process::Plant,

@@ -249,6 +249,14 @@ impl Supervisor {
         Ok(())
     }
 
+    /// The plant, built-in or external, is gone: it is the loop's clock and state, so the run
+    /// stops.
+    fn stop_without_plant(&mut self) {
+        eprintln!("obsloop run: the plant is the loop; stopping the run");
+        self.terminated_at.get_or_insert(Instant::now());
+        self.signal_running(libc::SIGTERM);
+    }
+
     /// Stops every process started so far and waits for them.
     fn stop_started(&mut self) {
         self.signal_running(libc::SIGTERM);
@@ -296,9 +304,7 @@ impl Supervisor {
                 detail: "external process gone".into(),
             });
             if role == Process::Plant && self.terminated_at.is_none() {
-                eprintln!("obsloop run: the plant is the loop; stopping the run");
-                self.terminated_at = Some(Instant::now());
-                self.signal_running(libc::SIGTERM);
+                self.stop_without_plant();
             }
         }
     }
@@ -364,9 +370,7 @@ impl Supervisor {
             .any(|q| q.name == Process::Plant && q.exit.is_none());
         if name == Process::Plant {
             self.procs[i].exit = Some(st);
-            eprintln!("obsloop run: the plant is the loop; stopping the run");
-            self.terminated_at.get_or_insert(Instant::now());
-            self.signal_running(libc::SIGTERM);
+            self.stop_without_plant();
         } else if self.plan.restart && plant_running && self.procs[i].restarts < MAX_RESTARTS {
             self.restart(i, st);
         } else {
