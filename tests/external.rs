@@ -311,19 +311,38 @@ fn check_loop(s: &Value, id: &str, started: usize) {
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
 
+/// A 2 s loop at 200 Hz with `roles` external, run by the example `scripts` (each with its
+/// extra arguments): every process succeeds. Returns the run id, its directory and summary.
+fn run_with_python(
+    tag: &str,
+    roles: &str,
+    scripts: &[(&str, &[&str])],
+    extra: &[&str],
+) -> (String, PathBuf, Value) {
+    let id = run_id(tag);
+    let dir = out_dir(&id);
+    let ex = Examples::new(&id);
+    let args: Vec<&str> = ["--duration", "2"].iter().chain(extra).copied().collect();
+    let run = run_external(&id, &dir, roles, &args);
+    let children: Vec<(&str, Child)> = scripts
+        .iter()
+        .map(|(script, a)| (*script, ex.start_with(script, &dir, a)))
+        .collect();
+    for (script, child) in children {
+        assert!(finish(child, script).status.success(), "{script} failed");
+    }
+    assert!(
+        finish(run, "obsloop run").status.success(),
+        "obsloop run failed"
+    );
+    let s = summary(&dir);
+    (id, dir, s)
+}
+
 #[test]
 fn a_python_plant_runs_the_loop() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let id = run_id("pyplant");
-    let dir = out_dir(&id);
-    let ex = Examples::new(&id);
-    let run = run_external(&id, &dir, "plant", &["--duration", "2"]);
-    let plant = ex.start("plant.py", &dir);
-    let p = finish(plant, "plant.py");
-    let out = finish(run, "obsloop run");
-    assert!(p.status.success(), "plant.py failed");
-    assert!(out.status.success(), "obsloop run failed");
-    let s = summary(&dir);
+    let (id, _, s) = run_with_python("pyplant", "plant", &[("plant.py", &[])], &[]);
     assert_eq!(s["external"], serde_json::json!(["plant"]));
     check_loop(&s, &id, 4);
     assert_eq!(s["lost_by_hop"]["controller->plant"], Value::Null);
@@ -333,14 +352,7 @@ fn a_python_plant_runs_the_loop() {
 #[test]
 fn a_recorded_run_with_a_python_plant_replays_bit_for_bit() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let id = run_id("pyrec");
-    let dir = out_dir(&id);
-    let ex = Examples::new(&id);
-    let run = run_external(&id, &dir, "plant", &["--duration", "2", "--record"]);
-    let plant = ex.start("plant.py", &dir);
-    assert!(finish(plant, "plant.py").status.success());
-    assert!(finish(run, "obsloop run").status.success());
-    let s = summary(&dir);
+    let (_, dir, s) = run_with_python("pyrec", "plant", &[("plant.py", &[])], &["--record"]);
     // The plant waited for the recorder too: every state is in the recording.
     assert_eq!(s["record"]["samples"]["state"], 400, "{}", s["record"]);
     let replay = obsloop().arg("replay").arg(&dir).output().unwrap();
@@ -356,16 +368,8 @@ fn a_recorded_run_with_a_python_plant_replays_bit_for_bit() {
 #[test]
 fn a_python_plant_and_sensor_run_the_loop() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let id = run_id("pyboth");
-    let dir = out_dir(&id);
-    let ex = Examples::new(&id);
-    let run = run_external(&id, &dir, "plant,sensor", &["--duration", "2"]);
-    let sensor = ex.start("sensor.py", &dir);
-    let plant = ex.start("plant.py", &dir);
-    assert!(finish(plant, "plant.py").status.success());
-    assert!(finish(sensor, "sensor.py").status.success());
-    assert!(finish(run, "obsloop run").status.success());
-    let s = summary(&dir);
+    let scripts: [(&str, &[&str]); 2] = [("sensor.py", &[]), ("plant.py", &[])];
+    let (id, _, s) = run_with_python("pyboth", "plant,sensor", &scripts, &[]);
     check_loop(&s, &id, 3);
     assert_eq!(s["lost_by_hop"]["ekf->controller"], 0);
 }
@@ -373,14 +377,8 @@ fn a_python_plant_and_sensor_run_the_loop() {
 #[test]
 fn non_finite_readings_from_outside_never_reach_the_actuator() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let id = run_id("pynan");
-    let dir = out_dir(&id);
-    let ex = Examples::new(&id);
-    let run = run_external(&id, &dir, "sensor", &["--duration", "2"]);
-    let sensor = ex.start_with("sensor.py", &dir, &["--corrupt-every", "40"]);
-    assert!(finish(sensor, "sensor.py").status.success());
-    assert!(finish(run, "obsloop run").status.success());
-    let s = summary(&dir);
+    let corrupt: &[&str] = &["--corrupt-every", "40"];
+    let (_, dir, s) = run_with_python("pynan", "sensor", &[("sensor.py", corrupt)], &[]);
     // Every 40th reading of 400 is NaN: the EKF skips exactly those updates.
     assert_eq!(s["ekf_skipped_updates"], 10, "{s}");
     let (h, rows) = common::csv(&dir);
