@@ -491,19 +491,21 @@ pub fn scenario_evaluator<const N: usize, const NU: usize, const M: usize>(
 // Observability objectives other than the paper's trace.
 
 /// Which measure `φ` of the discounted Gramian `W_α(t_f) = ∫₀^{t_f} e^{−αt} G(t) dt` the cost
-/// rewards, `G` the integrand of eq. `EmpObsGram`. Every `φ` is `n` times a mean of the
-/// eigenvalues of `W_α`, so `φ(cI) = n·c = tr(cI)` for all four and the same `w` means the same
-/// thing at an isotropic Gramian:
+/// rewards, `G` the integrand of eq. `EmpObsGram`. `J = ∫₀^{t_f} l1 dt − w·φ(W_α(t_f))`.
 ///
-/// | objective | `φ(W)` | mean |
+/// | objective | `φ(W)` | power mean of `λ(W)` |
 /// |---|---|---|
-/// | `trace` (the paper's) | `tr W` | arithmetic |
-/// | `log_det` | `n·exp(log det(W + δI)/n)` | geometric (D-optimal) |
-/// | `inv_trace` | `n² / tr((W + δI)⁻¹)` | harmonic (A-optimal) |
-/// | `min_eig` | `n·softmin_τ(λ(W))` | minimum (E-optimal) |
+/// | `trace` (the paper's) | `tr W` | arithmetic (times `n`) |
+/// | `log_det` | `log det(W + δI) / n` | ln of the geometric (D-optimal) |
+/// | `inv_trace` | `ln n − ln tr((W + δI)⁻¹)` | ln of the harmonic (A-optimal) |
+/// | `min_eig` | `−ln(Σ (λ_i + δ)^{−q})/q`, `q` = [`MIN_EIG_POWER`] | ln of a smooth minimum (E-optimal) |
 ///
-/// `J = ∫₀^{t_f} l1 dt − w·φ(W_α(t_f))`. For `trace` that is the paper's `J = ∫ (l1 − w·l2) dt`
-/// exactly, because `l2 = e^{−αt} tr G(t)`; it is computed as before (the running cost `x_{n+1}`).
+/// For `trace` that is the paper's `J = ∫ (l1 − w·l2) dt` exactly, because
+/// `l2 = e^{−αt} tr G(t)`; it is computed as before (the running cost `x_{n+1}`). The other three
+/// reward the logarithm of a mean eigenvalue, so scaling the output (its units) by `c` shifts `J`
+/// by the constant `−2w ln c` and leaves the optimal gains unchanged; `w` is the cost of one
+/// e-fold of the measure. The trace has no such invariance: how much observability is worth
+/// depends on the units of `y`.
 #[derive(
     Debug,
     Clone,
@@ -521,11 +523,11 @@ pub enum Objective {
     /// `tr W`: the paper's `l2` (default).
     #[default]
     Trace,
-    /// `n·λ_min(W)`, smoothed by a soft-min.
+    /// `ln λ_min(W)`, smoothed by a power mean.
     MinEig,
-    /// `n·det(W + δI)^{1/n}` (a monotone function of `log det`).
+    /// `log det(W + δI) / n`.
     LogDet,
-    /// `n²/tr((W + δI)⁻¹)` (a monotone function of `−tr W⁻¹`).
+    /// `−ln tr((W + δI)⁻¹)` (plus `ln n`).
     InvTrace,
 }
 
@@ -548,13 +550,15 @@ impl std::fmt::Display for Objective {
     }
 }
 
-/// Regularisation `δ = 1e-12·max(1, tr W)` of `log_det` and `inv_trace`: a singular `W` gives
-/// a finite `φ` (and gradient) instead of `−∞`/NaN.
+/// Regularisation `δ = 1e-12·max(1, tr W)` of the non-trace objectives: the eigenvalues enter as
+/// `μ_i = max(λ_i + δ, δ)`, so a singular `W` gives a finite `φ` (and gradient) instead of
+/// `−∞`/NaN.
 pub const REGULARISATION: f64 = 1e-12;
 
-/// Soft-min temperature `τ = κ·tr W / n` of `min_eig`, `κ = 1e-2`: eigenvalues further than a few
-/// `τ` above `λ_min` do not count, a (near-)repeated smallest pair is averaged smoothly.
-pub const SOFTMIN_KAPPA: f64 = 1e-2;
+/// Exponent `q` of `min_eig`'s smooth minimum `m_q(μ) = (Σ μ_i^{−q})^{−1/q}`: it equals `λ_min` for
+/// a distinct smallest eigenvalue, is never above it nor below `n^{−1/q}·λ_min` (18 % at n = 50),
+/// and is smooth where the smallest eigenvalues cross or repeat.
+pub const MIN_EIG_POWER: f64 = 20.0;
 
 /// `φ(W)` and its matrix gradient `Φ = ∂φ/∂W` (so `dφ = Σ_ij Φ_ij dW_ij`), for a symmetric `W`.
 pub fn objective_phi<const N: usize>(
@@ -562,66 +566,57 @@ pub fn objective_phi<const N: usize>(
     w: &SMatrix<f64, N, N>,
 ) -> (f64, SMatrix<f64, N, N>) {
     let sym = (w + w.transpose()) * 0.5;
-    let n = N as f64;
     let tr = sym.trace();
     if objective == Objective::Trace {
         return (tr, SMatrix::identity());
     }
     let eig = DMatrix::from_column_slice(N, N, sym.as_slice()).symmetric_eigen();
-    let lam: [f64; N] = std::array::from_fn(|i| eig.eigenvalues[i]);
-    let v = |i: usize| SVector::<f64, N>::from_fn(|r, _| eig.eigenvectors[(r, i)]);
-    // Spectral function F(λ): φ = F, Φ = Σ_i ∂F/∂λ_i v_i v_iᵀ + c·I for a trace-dependent
-    // parameter (δ or τ) with c = ∂F/∂(tr W).
-    let mut dfdl = [0.0; N];
-    let (phi, c) = match objective {
-        Objective::Trace => unreachable!(),
-        Objective::LogDet | Objective::InvTrace => {
-            let delta = REGULARISATION * tr.max(1.0);
-            let ddelta = if tr > 1.0 { REGULARISATION } else { 0.0 };
-            let mu: [f64; N] = std::array::from_fn(|i| (lam[i] + delta).max(delta));
-            let phi = if objective == Objective::LogDet {
-                let mean_log = mu.iter().map(|m| m.ln()).sum::<f64>() / n;
-                let phi = n * mean_log.exp();
-                for i in 0..N {
-                    dfdl[i] = phi / (n * mu[i]);
-                }
-                phi
-            } else {
-                let s: f64 = mu.iter().map(|m| 1.0 / m).sum();
-                let phi = n * n / s;
-                for i in 0..N {
-                    dfdl[i] = phi * phi / (n * n * mu[i] * mu[i]);
-                }
-                phi
-            };
-            (phi, ddelta * dfdl.iter().sum::<f64>())
-        }
-        Objective::MinEig => {
-            let tau = SOFTMIN_KAPPA * tr / n;
-            let lmin = lam.iter().copied().fold(f64::INFINITY, f64::min);
-            if tau.is_nan() || tau <= 0.0 {
-                // W = 0 (or round-off): φ = n·λ_min, shared over all directions.
-                return (n * lmin, SMatrix::identity());
-            }
-            let e: [f64; N] = std::array::from_fn(|i| (-(lam[i] - lmin) / tau).exp());
-            let s: f64 = e.iter().sum();
-            let soft = lmin - tau * s.ln();
-            let mut mean = 0.0;
-            for i in 0..N {
-                let p = e[i] / s;
-                dfdl[i] = n * p;
-                mean += p * lam[i];
-            }
-            // ∂soft/∂τ = (soft − Σ p_i λ_i)/τ, ∂τ/∂tr W = κ/n.
-            (n * soft, n * (soft - mean) / tau * (SOFTMIN_KAPPA / n))
-        }
-    };
-    let mut g = SMatrix::<f64, N, N>::identity() * c;
-    for (i, d) in dfdl.iter().enumerate() {
-        let vi = v(i);
+    let delta = REGULARISATION * tr.max(1.0);
+    let mu: [f64; N] = std::array::from_fn(|i| (eig.eigenvalues[i] + delta).max(delta));
+    let (phi, dfdmu) = log_power_mean(objective, &mu);
+    // Φ = Σ_i ∂φ/∂μ_i v_i v_iᵀ, plus ∂φ/∂δ·∂δ/∂tr W·I since δ follows tr W.
+    let ddelta = if tr > 1.0 { REGULARISATION } else { 0.0 };
+    let mut g = SMatrix::<f64, N, N>::identity() * (ddelta * dfdmu.iter().sum::<f64>());
+    for (i, d) in dfdmu.iter().enumerate() {
+        let vi = SVector::<f64, N>::from_fn(|r, _| eig.eigenvectors[(r, i)]);
         g += vi * vi.transpose() * *d;
     }
     (phi, g)
+}
+
+/// `ln M(μ)` for the non-trace objectives, `M` the mean of the (shifted) eigenvalues `μ` that the
+/// objective names, and `∂ ln M/∂μ_i`: geometric (`log_det`, `ln M = log det/n`), harmonic
+/// (`inv_trace`, `ln M = ln n − ln tr W⁻¹`), and the smooth minimum `m_q` (`min_eig`).
+fn log_power_mean<const N: usize>(objective: Objective, mu: &[f64; N]) -> (f64, [f64; N]) {
+    let n = N as f64;
+    let mut d = [0.0; N];
+    let phi = match objective {
+        Objective::Trace => unreachable!("trace is the paper's, not a log mean"),
+        Objective::LogDet => {
+            for i in 0..N {
+                d[i] = 1.0 / (n * mu[i]);
+            }
+            mu.iter().map(|m| m.ln()).sum::<f64>() / n
+        }
+        Objective::InvTrace => {
+            let s: f64 = mu.iter().map(|m| 1.0 / m).sum();
+            for i in 0..N {
+                d[i] = 1.0 / (mu[i] * mu[i] * s);
+            }
+            (n / s).ln()
+        }
+        Objective::MinEig => {
+            // ln m_q = ln μ_min − ln(Σ (μ_min/μ_i)^q)/q, each term ≤ 1: no overflow.
+            let lmin = mu.iter().map(|m| m.ln()).fold(f64::INFINITY, f64::min);
+            let e: [f64; N] = std::array::from_fn(|i| (-MIN_EIG_POWER * (mu[i].ln() - lmin)).exp());
+            let s: f64 = e.iter().sum();
+            for i in 0..N {
+                d[i] = e[i] / (s * mu[i]);
+            }
+            lmin - s.ln() / MIN_EIG_POWER
+        }
+    };
+    (phi, d)
 }
 
 /// Every measure of a Gramian side by side: what each objective rewards, and the raw ones.

@@ -151,9 +151,39 @@ fn trace_objective_is_the_papers_cost() {
         "{j_trace} vs {}",
         r.j_of(Objective::Trace)
     );
-    // Every φ is n times a mean of the eigenvalues, at most the arithmetic one (trace).
-    for o in Objective::ALL {
-        assert!(r.j_of(o) >= r.j_of(Objective::Trace) - 1e-9, "{o}");
+}
+
+#[test]
+fn log_objectives_are_the_closed_form_log_means_and_shift_under_scaling() {
+    use nalgebra::{Matrix3, Rotation3, Vector3};
+    // W = R diag(a, b, c) Rᵀ with a rotation R, so the eigenvectors are not the axes.
+    let (a, b, c): (f64, f64, f64) = (0.5, 2.0, 8.0);
+    let r = Rotation3::from_euler_angles(0.3, -0.7, 1.1).into_inner();
+    let w = r * Matrix3::from_diagonal(&Vector3::new(a, b, c)) * r.transpose();
+    let phi = |o, m: &Matrix3<f64>| obsloop::cost::objective_phi(o, m);
+    let closed = [
+        (Objective::LogDet, (a * b * c).ln() / 3.0),
+        (
+            Objective::InvTrace,
+            (3.0 / (1.0 / a + 1.0 / b + 1.0 / c)).ln(),
+        ),
+    ];
+    for (o, want) in closed {
+        let (got, _) = phi(o, &w);
+        assert!((got - want).abs() < 1e-9, "{o}: {got} vs {want}");
+    }
+    // The smooth minimum lies between n^{−1/q}·λ_min and λ_min, at λ_min for a distinct one.
+    let (m, _) = phi(Objective::MinEig, &w);
+    let q = obsloop::cost::MIN_EIG_POWER;
+    assert!(m <= a.ln() + 1e-10 && m >= a.ln() - 3f64.ln() / q, "{m}");
+    assert!((m - a.ln()).abs() < 1e-9, "{m}: (a/b)^q is negligible here");
+    // Scaling W (the output's units) by s shifts each log objective by ln s, so the optimal
+    // gains do not depend on it; the gradient scales by 1/s.
+    let s = 7.0;
+    for o in [Objective::LogDet, Objective::InvTrace, Objective::MinEig] {
+        let ((p1, g1), (p2, g2)) = (phi(o, &w), phi(o, &(w * s)));
+        assert!((p2 - p1 - s.ln()).abs() < 1e-9, "{o}: {p1} → {p2}");
+        assert!((g2 * s - g1).norm() < 1e-9 * g1.norm(), "{o}");
     }
 }
 
@@ -216,13 +246,17 @@ fn optimise(s: &SizedScenario<2, 2, 1>, objective: Objective) -> Gains<2> {
 #[ignore = "prints the README's comparison table (a few seconds)"]
 fn comparison_table() {
     let mut s = sized::<2, 2, 1>(&Scenario::load("holonomic").unwrap());
-    // Optional overrides, to explore: OBJECTIVES_W (cost.w), OBJECTIVES_K1_MAX (k1 bound).
+    // Optional overrides, to explore: OBJECTIVES_W (cost.w), OBJECTIVES_K1_MAX (k1 bound),
+    // OBJECTIVES_RESTARTS (optimiser.restarts).
     let env = |k: &str| std::env::var(k).ok().and_then(|v| v.parse::<f64>().ok());
     if let Some(w) = env("OBJECTIVES_W") {
         s.cost.w = w;
     }
     if let Some(k1) = env("OBJECTIVES_K1_MAX") {
         s.optimiser.bounds[0][1] = k1;
+    }
+    if let Some(r) = env("OBJECTIVES_RESTARTS") {
+        s.optimiser.restarts = r as usize;
     }
     println!("w = {}, k1 ∈ {:?}", s.cost.w, s.optimiser.bounds[0]);
     let seeds = [1u64]; // `obsloop reproduce`'s default seed
@@ -265,5 +299,37 @@ fn comparison_table() {
             ekf_error(&s, *g, &seeds10),
         );
         println!("  k = {:?}", g.as_array());
+    }
+}
+
+#[test]
+fn log_objectives_lift_lambda_min_and_cut_the_estimate_error_against_trace() {
+    // The issue-15 bar on holonomic from x0 = [4, 4]: optimising min_eig or log_det gives at least
+    // 10× the trace optimum's λ_min(W) and at least 5× lower EKF error (control on the estimate,
+    // `obsloop reproduce`'s seed).
+    let s = sized::<2, 2, 1>(&Scenario::load("holonomic").unwrap());
+    let measure = |g: &Gains<2>| {
+        let r = objective_report(
+            &s.lqr,
+            &s.model,
+            CostWeights::from(&s.cost),
+            s.x0,
+            g,
+            Tolerances::DEFAULT,
+        )
+        .unwrap();
+        (r.gramian.min_eig, ekf_error(&s, *g, &[1]))
+    };
+    let (lam_trace, err_trace) = measure(&optimise(&s, Objective::Trace));
+    for o in [Objective::MinEig, Objective::LogDet] {
+        let (lam, err) = measure(&optimise(&s, o));
+        assert!(
+            lam >= 10.0 * lam_trace,
+            "{o}: λ_min {lam:e} vs trace's {lam_trace:e}"
+        );
+        assert!(
+            err * 5.0 <= err_trace,
+            "{o}: EKF error {err:e} vs trace's {err_trace:e}"
+        );
     }
 }
