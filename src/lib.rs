@@ -8,6 +8,8 @@
 //! label from the paper's source (`CARE`, `TV_opt_ctrl`, `EmpObsGram`, `Gamma`, `ModCost`, …).
 
 pub mod alloc_count;
+#[cfg(feature = "zenoh")]
+pub mod bridge;
 pub mod controller;
 pub mod cost;
 pub mod ekf;

@@ -47,6 +47,12 @@ enum Command {
     /// A run as PNGs: latency percentiles; from a recording, estimates, controls, misses.
     #[cfg(feature = "runtime")]
     Plot(cli::plot::Args),
+    /// Bridge a run's gain sets in, gain status and estimates out, over Zenoh.
+    #[cfg(feature = "zenoh")]
+    Bridge(cli::bridge::BridgeArgs),
+    /// Print what a run's bridge sends out over Zenoh (from any host), one JSON line each.
+    #[cfg(feature = "zenoh")]
+    Watch(cli::bridge::WatchArgs),
 }
 
 fn main() -> ExitCode {
@@ -68,6 +74,10 @@ fn main() -> ExitCode {
         Some(Command::Export(a)) => cli::export::main(a),
         #[cfg(feature = "runtime")]
         Some(Command::Plot(a)) => cli::plot::main(a),
+        #[cfg(feature = "zenoh")]
+        Some(Command::Bridge(a)) => cli::bridge::bridge(a),
+        #[cfg(feature = "zenoh")]
+        Some(Command::Watch(a)) => cli::bridge::watch_cmd(a),
         #[cfg(feature = "runtime")]
         None => cli::run::main(cli::run::Args::defaults()),
         #[cfg(not(feature = "runtime"))]

@@ -40,6 +40,10 @@ pub struct PushArgs {
     /// Seconds to wait for the controller's verdict.
     #[arg(long, default_value_t = 3.0)]
     pub timeout: f64,
+    /// Push from another host, through the run's `obsloop bridge`, instead of shared memory.
+    #[cfg(feature = "zenoh")]
+    #[command(flatten)]
+    pub remote: super::bridge::RemotePushArgs,
 }
 
 #[derive(Deserialize)]
@@ -62,6 +66,11 @@ fn push(a: PushArgs) -> Result<(), CliError> {
         )));
     }
     let mut msg = read_gains(&a.file)?;
+    #[cfg(feature = "zenoh")]
+    if a.remote.zenoh.is_set() {
+        let lists = msg.slices().unwrap_or_default().map(<[f64]>::to_vec);
+        return a.remote.push(&a.run_id, lists, a.version, a.timeout);
+    }
     require_live(&a.run_id)?;
     let node = node::create(&a.run_id, "gains-push")?;
     let gains = open_topic::<_, GainsMsg>(&node, &a.run_id, Topic::Gains)?;

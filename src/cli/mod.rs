@@ -1,5 +1,7 @@
 //! One module per subcommand. Each parses its arguments, calls the library, and prints.
 
+#[cfg(feature = "zenoh")]
+pub mod bridge;
 pub mod evaluate;
 #[cfg(feature = "runtime")]
 pub mod export;

@@ -47,6 +47,14 @@ pub struct Args {
     /// `trace`, the paper's).
     #[arg(long, value_enum)]
     pub objective: Option<Objective>,
+    /// Push the result to run RUN_ID on another host, through its `obsloop bridge` (with
+    /// `--zenoh`, `--peer`, `--key-file`).
+    #[cfg(feature = "zenoh")]
+    #[arg(long, value_name = "RUN_ID")]
+    pub push: Option<String>,
+    #[cfg(feature = "zenoh")]
+    #[command(flatten)]
+    pub remote: super::bridge::RemotePushArgs,
 }
 
 struct Optimise<'a> {
@@ -232,6 +240,14 @@ pub fn main(args: Args) -> Result<(), CliError> {
     if let Some(p) = &args.out {
         check_out(p)?;
     }
+    #[cfg(feature = "zenoh")]
+    match &args.push {
+        Some(run_id) => drop(args.remote.check(run_id)?),
+        None if args.remote.zenoh.is_set() => {
+            return Err(CliError::Input("--zenoh: needs --push RUN_ID".into()));
+        }
+        None => {}
+    }
     let sc = Scenario::load(&args.scenario)?;
     let (out, gains) = sc.with_dims(Optimise { args: &args })??;
     if let Some(p) = &args.out {
@@ -241,6 +257,11 @@ pub fn main(args: Args) -> Result<(), CliError> {
         print_json(&out);
     } else {
         print_table(&out, args.out.as_deref());
+    }
+    #[cfg(feature = "zenoh")]
+    if let Some(run_id) = &args.push {
+        let k = [&gains.k1, &gains.k2, &gains.k3, &gains.k4].map(|l| l.to_vec());
+        args.remote.push(run_id, k, None, 5.0)?;
     }
     Ok(())
 }
