@@ -61,8 +61,19 @@ impl Process {
         self != Self::Recorder || recording
     }
 
-    /// The loop stages that share a core with an earlier one on small hosts (`placement`).
-    pub(crate) fn index(self) -> usize {
+    /// Every process by [`Process::index`].
+    pub const BY_INDEX: [Process; 6] = [
+        Self::Plant,
+        Self::Sensor,
+        Self::Ekf,
+        Self::Controller,
+        Self::Optimiser,
+        Self::Recorder,
+    ];
+
+    /// Its number: which loop stages share a core on small hosts (`placement`), and the
+    /// telemetry's `process` field.
+    pub fn index(self) -> usize {
         match self {
             Self::Plant => 0,
             Self::Sensor => 1,

@@ -15,13 +15,16 @@ use super::msg::{
     ControlMsg, EstimateMsg, FLAG_INVALID, FLAG_LAST, GainStatusMsg, GainsMsg, Header, MAX_DIM,
     MeasurementMsg, REASON_LEN, StateMsg, Values,
 };
+use super::msg::{LatencyStats, TELEMETRY_LAST, TelemetryMsg};
 use super::topics::{Qos, Topic, resource_prefix};
 
 pub use super::msg::CONTRACT_VERSION;
 
 /// [`fingerprint`] of the layouts of [`CONTRACT_VERSION`]: a test fails when a layout changes
-/// and the version does not.
-pub const LAYOUT_FINGERPRINT: u64 = 0xd5cf_3ecf_5f4f_5ed3;
+/// and the version does not. v1 gained two payloads (`LatencyStats`, `TelemetryMsg`) without a
+/// bump: no existing layout changed, so a process built against the earlier v1 still connects
+/// to every topic it knows.
+pub const LAYOUT_FINGERPRINT: u64 = 0xa216_8d83_115a_8d18;
 
 /// The iceoryx2 release both sides must run (its shared-memory layout is not stable across
 /// releases).
@@ -130,6 +133,14 @@ describe! {
         active_version: u64, max_seen_version: u64, version: u64, outcome: u32,
         reason_len: u32, tick: u64, latency_ns: u64, reason: [u8; REASON_LEN],
     }
+    LatencyStats { count: u64, p50_ns: u64, p99_ns: u64, max_ns: u64 }
+    TelemetryMsg {
+        process: u32, flags: u32, sample: u64, t_pub_ns: u64, ticks: u64, tick: u64,
+        window: LatencyStats, total: LatencyStats, e2e_window: LatencyStats,
+        e2e_total: LatencyStats, deadline_misses: u64, lost: u64, stale: u64,
+        gain_version: u64, gain_changed_tick: u64, gain_changed_ns: u64, x: Values,
+        sigma: Values, obs_lambda_min: f64, obs_cond: f64, theorem1_margin: f64,
+    }
 }
 
 /// FNV-1a of every payload's name, size, alignment and fields (offsets and types): what a
@@ -192,6 +203,7 @@ pub struct Constants {
     pub reason_len: usize,
     pub flag_last: u32,
     pub flag_invalid: u32,
+    pub telemetry_last: u32,
 }
 
 /// Who publishes and who reads each topic.
@@ -203,6 +215,7 @@ fn ends(t: Topic) -> (&'static str, &'static str) {
         Topic::Control => ("controller", "plant"),
         Topic::Gains => ("optimiser, obsloop gains push", "controller"),
         Topic::GainStatus => ("controller", "optimiser, obsloop gains push"),
+        Topic::Telemetry(p) => (p.name(), "obsloop top"),
     }
 }
 
@@ -212,6 +225,7 @@ impl Contract {
         let config = super::topics::config(run_id).unwrap_or_default();
         let topics = Topic::ALL
             .into_iter()
+            .chain(Topic::TELEMETRY)
             .map(|t| {
                 let (publisher, subscribers) = ends(t);
                 let board = t == Topic::GainStatus;
@@ -250,6 +264,7 @@ impl Contract {
                 reason_len: REASON_LEN,
                 flag_last: FLAG_LAST,
                 flag_invalid: FLAG_INVALID,
+                telemetry_last: TELEMETRY_LAST,
             },
             types: types(),
             topics,

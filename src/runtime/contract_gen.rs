@@ -20,6 +20,7 @@ fn constants(c: &Contract) -> Vec<(&'static str, String)> {
         ("REASON_LEN", k.reason_len.to_string()),
         ("FLAG_LAST", k.flag_last.to_string()),
         ("FLAG_INVALID", k.flag_invalid.to_string()),
+        ("TELEMETRY_LAST", k.telemetry_last.to_string()),
     ]
 }
 
@@ -207,7 +208,7 @@ pub fn c(c: &Contract) -> String {
         let _ = writeln!(
             out,
             "#define OBSLOOP_SERVICE_{} \"{}\"",
-            t.topic.to_uppercase(),
+            t.topic.to_uppercase().replace('/', "_"),
             t.service_name
         );
     }

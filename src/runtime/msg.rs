@@ -29,6 +29,8 @@ unsafe impl Plain for EstimateMsg {}
 unsafe impl Plain for ControlMsg {}
 unsafe impl Plain for GainsMsg {}
 unsafe impl Plain for GainStatusMsg {}
+unsafe impl Plain for LatencyStats {}
+unsafe impl Plain for TelemetryMsg {}
 
 /// A payload's iceoryx2 type name (its `#[type_name]`, which carries [`CONTRACT_VERSION`]): what
 /// two sides must agree on to connect.
@@ -337,5 +339,107 @@ impl GainOutcome {
             2 => Some(Self::Pending),
             _ => None,
         }
+    }
+}
+
+/// `TelemetryMsg::flags`: the process's last sample (its loop is over).
+pub const TELEMETRY_LAST: u32 = 1;
+
+/// Latency percentiles of one histogram (ns; all 0 while it is empty).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("obsloop::v1::LatencyStats")]
+pub struct LatencyStats {
+    pub count: u64,
+    pub p50_ns: u64,
+    pub p99_ns: u64,
+    pub max_ns: u64,
+}
+
+/// Process → `obsloop top`: what one process of the loop looks like now, published on its own
+/// topic (`telemetry/<process>`) about ten times a second, after the tick's output. Fields a
+/// process does not know stay at their defaults: zero counts, empty vectors, NaN indices.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("obsloop::v1::TelemetryMsg")]
+pub struct TelemetryMsg {
+    /// The sender: `Process::index` (plant 0, sensor 1, ekf 2, controller 3, optimiser 4,
+    /// recorder 5).
+    pub process: u32,
+    /// [`TELEMETRY_LAST`].
+    pub flags: u32,
+    /// This sample's number (0, 1, …) and when it was published (CLOCK_MONOTONIC ns).
+    pub sample: u64,
+    pub t_pub_ns: u64,
+    /// Inputs handled (a downstream stage) or ticks run (the plant).
+    pub ticks: u64,
+    /// The newest plant tick the process has seen; the vectors below are for this tick.
+    pub tick: u64,
+    /// The stage's own latency (input publish → output publish; the plant's wake-up
+    /// lateness) over the last completed second, and since the start.
+    pub window: LatencyStats,
+    pub total: LatencyStats,
+    /// Plant sample → control published (the controller only).
+    pub e2e_window: LatencyStats,
+    pub e2e_total: LatencyStats,
+    /// Ticks whose control arrived late or never (the plant only).
+    pub deadline_misses: u64,
+    /// Input samples lost (sequence gaps) and inputs stale on arrival.
+    pub lost: u64,
+    pub stale: u64,
+    /// The gain version in force, the tick it took effect and when (ns; 0 while never changed).
+    pub gain_version: u64,
+    pub gain_changed_tick: u64,
+    pub gain_changed_ns: u64,
+    /// The plant's true state `x`, or the EKF's estimate `x̂` (at `tick`).
+    pub x: Values,
+    /// The EKF's `σ` (at `tick`).
+    pub sigma: Values,
+    /// The EKF's observability index (`EstimateMsg::obs_lambda_min`, `obs_cond`).
+    pub obs_lambda_min: f64,
+    pub obs_cond: f64,
+    /// The optimiser's Theorem 1 margin `min_t (l1 − w·l2)` of the set `gain_version`,
+    /// computed offline from `x0` over `[0, t_f]` (not measured online: see the README).
+    pub theorem1_margin: f64,
+}
+
+impl Default for TelemetryMsg {
+    fn default() -> Self {
+        Self {
+            process: 0,
+            flags: 0,
+            sample: 0,
+            t_pub_ns: 0,
+            ticks: 0,
+            tick: 0,
+            window: LatencyStats::default(),
+            total: LatencyStats::default(),
+            e2e_window: LatencyStats::default(),
+            e2e_total: LatencyStats::default(),
+            deadline_misses: 0,
+            lost: 0,
+            stale: 0,
+            gain_version: 0,
+            gain_changed_tick: 0,
+            gain_changed_ns: 0,
+            x: Values::default(),
+            sigma: Values::default(),
+            obs_lambda_min: f64::NAN,
+            obs_cond: f64::NAN,
+            theorem1_margin: f64::NAN,
+        }
+    }
+}
+
+impl TelemetryMsg {
+    /// The process that sent it; `None` for a value no obsloop process writes.
+    pub fn from(&self) -> Option<crate::process::Process> {
+        crate::process::Process::BY_INDEX
+            .get(self.process as usize)
+            .copied()
+    }
+
+    pub fn is_last(&self) -> bool {
+        self.flags & TELEMETRY_LAST != 0
     }
 }

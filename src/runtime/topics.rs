@@ -5,7 +5,9 @@
 //! Data path per plant tick `k`: `state` (plant) → `measurement` (sensor) → `estimate` (EKF) →
 //! `control` (controller) → plant, applied over `[t_k, t_{k+1}]`. Under the `event` wait strategy
 //! each loop topic also has a wake counter (`super::wake`). Gain sets travel on `gains`; their
-//! outcomes on the `gain_status` blackboard (`super::gain_status`).
+//! outcomes on the `gain_status` blackboard (`super::gain_status`). Each process publishes a
+//! small sample about itself on its own `telemetry/<process>` topic (`super::telemetry`), read
+//! by `obsloop top`.
 
 use core::fmt::Debug;
 
@@ -18,6 +20,7 @@ use iceoryx2::service::Service;
 use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateError;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as TopicFactory;
 
+use super::Process;
 use super::msg::MAX_DIM;
 
 /// Longest run id: it becomes part of every shared-memory file name.
@@ -78,6 +81,8 @@ pub enum Topic {
     Control,
     Gains,
     GainStatus,
+    /// A process's own telemetry ([`super::msg::TelemetryMsg`]).
+    Telemetry(Process),
 }
 
 impl Topic {
@@ -98,8 +103,26 @@ impl Topic {
         Self::GainStatus,
     ];
 
+    /// Every process's telemetry topic (not recorded: `top` reads it live).
+    pub const TELEMETRY: [Topic; 6] = [
+        Self::Telemetry(Process::Plant),
+        Self::Telemetry(Process::Sensor),
+        Self::Telemetry(Process::Ekf),
+        Self::Telemetry(Process::Controller),
+        Self::Telemetry(Process::Optimiser),
+        Self::Telemetry(Process::Recorder),
+    ];
+
     pub fn as_str(self) -> &'static str {
         match self {
+            Self::Telemetry(p) => match p {
+                Process::Plant => "telemetry/plant",
+                Process::Sensor => "telemetry/sensor",
+                Process::Ekf => "telemetry/ekf",
+                Process::Controller => "telemetry/controller",
+                Process::Optimiser => "telemetry/optimiser",
+                Process::Recorder => "telemetry/recorder",
+            },
             Self::State => "state",
             Self::Measurement => "measurement",
             Self::Estimate => "estimate",
@@ -130,6 +153,7 @@ impl Topic {
             Self::Control => type_name::<ControlMsg>(),
             Self::Gains => type_name::<GainsMsg>(),
             Self::GainStatus => type_name::<GainStatusMsg>(),
+            Self::Telemetry(_) => type_name::<TelemetryMsg>(),
         }
     }
 
@@ -143,10 +167,21 @@ impl Topic {
                 max_publishers: 4,
                 ..Qos::LOOP
             },
+            // The latest sample waits for a `top` that attaches late; a short queue is enough
+            // for a reader at 5 Hz of a writer at 10 Hz, and bounds its memory.
+            Self::Telemetry(_) => Qos {
+                history: 1,
+                subscriber_max_buffer_size: TELEMETRY_BUFFER,
+                subscriber_max_borrowed_samples: 1,
+                ..Qos::LOOP
+            },
             _ => Qos::LOOP,
         }
     }
 }
+
+/// How many telemetry samples a reader queues (over a second at the publishing rate).
+pub const TELEMETRY_BUFFER: usize = 16;
 
 /// A publish-subscribe topic's iceoryx2 settings: one value per topic, asked for by every
 /// opener, obsloop's or an external process's (`obsloop schema`).
