@@ -24,23 +24,26 @@ use crate::scenario::{OptimiserMode, Receding, SizedScenario};
 
 use super::clock::{now_ns, sleep_until_ns};
 use super::gain_status::read_gain_status;
-use super::msg::{EstimateMsg, GainOutcome, GainsMsg};
+use super::msg::{EstimateMsg, GainOutcome, GainsMsg, TelemetryMsg};
 use super::report::{
     Detail, GainOutcomeReport, MAX_REPLAN_RECORDS, OptimiserReport, ProcessReport, RecedingReport,
     ReplanCounts, ReplanOutcome, ReplanRecord, SkipReason,
 };
 use super::settings::Settings;
 use super::signal::stop_requested;
-use super::telemetry::{announce_ready, rss_kib, write_report};
+use super::telemetry::{TELEMETRY_HZ, Telemetry, announce_ready, rss_kib, write_report};
 use super::topics::{Topic, open_topic};
 use super::{Ipc, Process};
 
+/// The optimiser's telemetry period (it has no ticks: one sample per period, `tick` 0).
+const TELEMETRY_PERIOD_NS: u64 = 1_000_000_000 / TELEMETRY_HZ;
+
 /// The gain set to publish: eq. `ModCost` minimised from the scenario's `[optimiser]` start and
 /// box. If the optimisation fails, the `[optimiser] start` gains are published instead and the
-/// reason is reported.
+/// reason is reported. The third value is the set's Theorem 1 margin (NaN for the fallback).
 fn optimise<const N: usize, const NU: usize, const M: usize>(
     f: &SizedScenario<N, NU, M>,
-) -> (Gains<NU>, String) {
+) -> (Gains<NU>, String, f64) {
     let opts = crate::optimiser::SynthesisOptions::default();
     match crate::optimiser::optimise_scenario(f, &opts, &mut |_| {}) {
         Ok(syn) => (
@@ -49,6 +52,7 @@ fn optimise<const N: usize, const NU: usize, const M: usize>(
                 "optimised (J = {:.4}, J_lqr = {:.4})",
                 syn.optimum.j, syn.lqr.j
             ),
+            syn.optimum.theorem1_margin,
         ),
         Err(e) => {
             eprintln!(
@@ -57,6 +61,7 @@ fn optimise<const N: usize, const NU: usize, const M: usize>(
             (
                 f.start_gains(),
                 format!("optimiser.start (optimisation failed: {e})"),
+                f64::NAN,
             )
         }
     }
@@ -108,7 +113,7 @@ pub fn run<const N: usize, const NU: usize, const M: usize>(
     announce_ready(&s.out, Process::Optimiser, Default::default())
         .map_err(|e| Error::Failed(format!("write ready file: {e}")))?;
     let t_start = now_ns();
-    let (gains, source) = optimise(f);
+    let (gains, source, margin) = optimise(f);
     let compute_ms = (now_ns() - t_start) as f64 * 1e-6;
     sleep_until_ns(t_start + (s.gain_delay_s() * 1e9) as u64);
     if stop_requested() {
@@ -126,7 +131,18 @@ pub fn run<const N: usize, const NU: usize, const M: usize>(
 
     let mut outcome = None;
     let mut last_poll = 0;
+    let mut tele = Telemetry::open(&node, s.run_id(), Process::Optimiser, TELEMETRY_PERIOD_NS)?;
+    let sample = TelemetryMsg {
+        gain_version: version,
+        theorem1_margin: margin,
+        ..TelemetryMsg::default()
+    };
+    let mut last_tele = 0;
     while !stop_requested() {
+        if now_ns() - last_tele >= TELEMETRY_PERIOD_NS {
+            last_tele = now_ns();
+            tele.publish(sample, last_tele, false);
+        }
         if now_ns() - last_poll > 20_000_000 {
             last_poll = now_ns();
             if let Ok(st) = read_gain_status(&node, s.run_id())
@@ -149,6 +165,7 @@ pub fn run<const N: usize, const NU: usize, const M: usize>(
         let _ = publ.update_connections();
         sleep_until_ns(now_ns() + 5_000_000);
     }
+    tele.publish(sample, now_ns(), true);
     let report = ProcessReport {
         name: Process::Optimiser,
         pid: std::process::id(),

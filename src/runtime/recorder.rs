@@ -21,6 +21,7 @@ use crate::error::Error;
 
 use super::clock::{now_ns, sleep_until_ns};
 use super::gain_status::read_gain_status;
+use super::msg::TelemetryMsg;
 use super::msg::{ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, MeasurementMsg, StateMsg};
 use super::record::{
     FORMAT_VERSION, FileHeader, META_FILE, Payload, RECORD_DIR, RecordMeta, SCENARIO_FILE, Writer,
@@ -30,13 +31,15 @@ use super::report::{Detail, ProcessReport, RecorderReport};
 use super::runner::SeqCheck;
 use super::settings::Settings;
 use super::signal::stop_requested;
-use super::telemetry::{announce_ready, rss_kib, write_report};
+use super::telemetry::{TELEMETRY_HZ, Telemetry, announce_ready, rss_kib, write_report};
 use super::topics::{Topic, open_topic};
 use super::{Ipc, Process};
 
 /// How often the recorder drains its queues: 10 ms is 1000 samples at the highest accepted rate,
 /// a quarter of a queue.
 pub const POLL_NS: u64 = 10_000_000;
+/// Polls between telemetry samples.
+const TELEMETRY_POLLS: u64 = 1_000_000_000 / TELEMETRY_HZ / POLL_NS;
 
 /// One recorded pub/sub topic: its subscriber, its file and its sequence bookkeeping.
 struct Channel<T: Payload> {
@@ -149,6 +152,25 @@ impl Channels {
         Ok(())
     }
 
+    /// The live sample: state records as ticks, the loop topics' sequence gaps as lost, the
+    /// samples dropped after a write error as stale.
+    fn telemetry(&self) -> TelemetryMsg {
+        let loop_gaps = self.state.seq.lost
+            + self.measurement.seq.lost
+            + self.estimate.seq.lost
+            + self.control.seq.lost;
+        let dropped = self.state.out.dropped
+            + self.measurement.out.dropped
+            + self.estimate.out.dropped
+            + self.control.out.dropped;
+        TelemetryMsg {
+            ticks: self.state.out.records,
+            lost: loop_gaps,
+            stale: dropped,
+            ..TelemetryMsg::default()
+        }
+    }
+
     /// The plant's last tick has passed every loop topic.
     fn loop_over(&self) -> bool {
         self.state.last && self.measurement.last && self.estimate.last && self.control.last
@@ -245,8 +267,14 @@ pub fn run(s: &Settings) -> Result<(), Error> {
         .map_err(|e| Error::Failed(format!("write ready file: {e}")))?;
     let rss_start = rss_kib();
     let mut warned = false;
+    let mut tele = Telemetry::open(&node, s.run_id(), Process::Recorder, POLL_NS)?;
+    let mut polls = 0u64;
     while !ch.loop_over() && !stop_requested() {
         ch.drain(&node, s.run_id())?;
+        polls += 1;
+        if polls.is_multiple_of(TELEMETRY_POLLS) {
+            tele.publish(ch.telemetry(), now_ns(), false);
+        }
         if !warned && let Some(e) = ch.error() {
             eprintln!("obsloop-recorder: warning: recording stopped ({e}); the loop goes on");
             warned = true;
@@ -255,6 +283,7 @@ pub fn run(s: &Settings) -> Result<(), Error> {
     }
     ch.drain(&node, s.run_id())?;
     ch.flush();
+    tele.publish(ch.telemetry(), now_ns(), true);
     let dir = s.out.join(RECORD_DIR).display().to_string();
     let report = ProcessReport {
         name: Process::Recorder,

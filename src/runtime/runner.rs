@@ -10,7 +10,9 @@
 //! - **side input**: the controller's gain sets, taken at the tick boundary, and their outcome
 //!   on the `gain_status` board;
 //! - **publishing**: the header forwarded, loan/write/send, the wake counter bumped (`event`);
-//! - **telemetry**: the input→output delay histogram, resident memory, the report at exit;
+//! - **telemetry**: the input→output delay histogram, resident memory, the live sample on the
+//!   process's `telemetry/<process>` topic every tenth of a second (after the tick's output, so
+//!   off its path; the task adds what only it knows, [`Task::telemetry`]), the report at exit;
 //! - **shutdown**: on the plant's last tick, SIGINT/SIGTERM, an upstream that never started, or
 //!   the run's end passing with upstream gone.
 //!
@@ -29,13 +31,13 @@ use crate::scenario::WaitStrategy;
 use super::clock::{now_ns, sleep_until_ns, wait_until_ns};
 use super::gain_status::StatusBoard;
 use super::msg::{ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, Header};
-use super::msg::{MeasurementMsg, StateMsg};
+use super::msg::{MeasurementMsg, StateMsg, TelemetryMsg};
 use super::placement::{Placement, leads_ns, place, realtime};
 use super::report::{Counters, Detail, End, ProcessReport, Ready};
 use super::schedule::Schedule;
 use super::settings::Settings;
 use super::signal::stop_requested;
-use super::telemetry::{Hist, LoopRss, announce_ready, faults_of, write_report};
+use super::telemetry::{Hist, LoopRss, Telemetry, announce_ready, faults_of, stats, write_report};
 use super::topics::{Topic, open_topic, publisher};
 use super::waiter::{Outcome, Waiter};
 use super::wake::Wake;
@@ -139,6 +141,10 @@ pub trait Task {
         Ok(())
     }
 
+    /// Fills what only the stage knows into its telemetry sample for the tick just handled
+    /// (`now_ns`: when). Runs every tenth of a second on the loop thread: must not allocate.
+    fn telemetry(&mut self, _t: &mut TelemetryMsg, _now_ns: u64) {}
+
     /// The stage's own histograms (beyond the runner's delay histogram).
     fn histograms(&self) -> Vec<&Hist> {
         Vec::new()
@@ -184,6 +190,8 @@ pub struct Runner<'s, T: Task> {
     /// The newest published header.
     pub last: Header,
     placement: Placement,
+    /// The live telemetry topic.
+    pub tele: Telemetry,
 }
 
 impl<'s, T: Task> Runner<'s, T> {
@@ -228,7 +236,9 @@ impl<'s, T: Task> Runner<'s, T> {
             Trigger::Input(Waiter::for_stage(s, role, input)?)
         };
         let stale_after = s.scenario.runtime.stale_after;
+        let tele = Telemetry::open(node, run_id, role, s.period_ns)?;
         Ok(Self {
+            tele,
             task,
             s,
             input,
@@ -260,6 +270,7 @@ impl<'s, T: Task> Runner<'s, T> {
             self.run_downstream()?
         };
         self.rss.finish();
+        self.send_telemetry(self.last.seq, now_ns(), true);
         self.task
             .write_files(&self.s.out)
             .map_err(|e| Error::Failed(format!("write time series: {e}")))?;
@@ -374,12 +385,37 @@ impl<'s, T: Task> Runner<'s, T> {
                 ..h
             };
             self.publish(out)?;
-            self.delay.record_between(h.t_pub_ns, self.last.t_pub_ns);
+            let delay = self.last.t_pub_ns.saturating_sub(h.t_pub_ns);
+            self.delay.record_ns(delay);
+            self.tele.delay.record_ns(delay);
             if let Trigger::Input(w) = &mut self.trigger {
                 w.saw(&h);
             }
+            if self.tele.due(h.seq) {
+                self.send_telemetry(h.seq, self.last.t_pub_ns, false);
+            }
         }
         Ok(())
+    }
+
+    /// The live sample for plant tick `tick`, the runner's part then the task's.
+    #[inline]
+    fn send_telemetry(&mut self, tick: u64, now: u64, last: bool) {
+        let mut t = TelemetryMsg {
+            ticks: if T::SOURCE {
+                self.published
+            } else {
+                self.seq.received
+            },
+            tick,
+            window: self.tele.delay.roll(now),
+            total: stats(&self.delay.h),
+            lost: self.seq.lost,
+            stale: self.stale_inputs,
+            ..TelemetryMsg::default()
+        };
+        self.task.telemetry(&mut t, now);
+        self.tele.publish(t, now, last);
     }
 
     /// Stamps the publish time, sends, notifies, and posts any outcome the task has for it.
@@ -460,7 +496,9 @@ impl<'s, T: Task> Runner<'s, T> {
     #[inline]
     pub fn source_tick(&mut self, k: u64, tk: u64) -> Result<(), Error> {
         let now = now_ns();
-        self.delay.record_between(tk, now);
+        let late = now.saturating_sub(tk);
+        self.delay.record_ns(late);
+        self.tele.delay.record_ns(late);
         self.drain(Some(k))?;
         self.watch.check(k, now);
         let at = At {
@@ -474,6 +512,9 @@ impl<'s, T: Task> Runner<'s, T> {
             self.publish(out)?;
         }
         self.rss.see(k);
+        if self.tele.due(k) {
+            self.send_telemetry(k, now_ns(), false);
+        }
         Ok(())
     }
 

@@ -1,6 +1,8 @@
-//! Latency histograms recorded in the loop (fixed bounds: recording never allocates) and the
-//! per-process report written once, at exit: `<name>.hlog` (HdrHistogram interval log, values
-//! in ns) and `<name>.json` (a [`ProcessReport`]), read by `obsloop run`.
+//! Latency histograms recorded in the loop (fixed bounds: recording never allocates), the
+//! live telemetry sample each process publishes on its own topic ([`Telemetry`], read by
+//! `obsloop top`), and the per-process report written once, at exit: `<name>.hlog`
+//! (HdrHistogram interval log, values in ns) and `<name>.json` (a [`ProcessReport`]), read by
+//! `obsloop run`.
 
 use std::io::Write;
 use std::path::Path;
@@ -10,8 +12,15 @@ use hdrhistogram::Histogram;
 use hdrhistogram::serialization::V2Serializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogWriterBuilder, Tag};
 
-use super::Process;
+use iceoryx2::node::Node;
+use iceoryx2::port::publisher::Publisher;
+
+use crate::error::Error;
+
+use super::msg::{LatencyStats, TELEMETRY_LAST, TelemetryMsg};
 use super::report::{LatencySummary, ProcessReport, Ready, StageFault};
+use super::topics::{Topic, open_topic, publisher};
+use super::{Ipc, Process};
 
 /// Highest recordable latency: 60 s in ns (larger values saturate).
 pub const MAX_NS: u64 = 60_000_000_000;
@@ -59,6 +68,136 @@ impl Hist {
     /// The percentiles as JSON.
     pub fn summary_json(&self) -> serde_json::Value {
         serde_json::to_value(self.summary_us()).unwrap_or_default()
+    }
+}
+
+/// A histogram's count, p50, p99 and max (ns; zeros while empty). Walks the counts only up to
+/// the p99 bucket, and allocates nothing.
+pub fn stats(h: &Histogram<u64>) -> LatencyStats {
+    if h.is_empty() {
+        return LatencyStats::default();
+    }
+    LatencyStats {
+        count: h.len(),
+        p50_ns: h.value_at_quantile(0.5),
+        p99_ns: h.value_at_quantile(0.99),
+        max_ns: h.max(),
+    }
+}
+
+/// What "the last second" of the live view is.
+pub const WINDOW_NS: u64 = 1_000_000_000;
+/// Telemetry samples per second, per process.
+pub const TELEMETRY_HZ: u64 = 10;
+
+/// A histogram of the second now filling beside the figures of the last complete one: the live
+/// view's "last second" (the second filling, until the first has completed).
+pub struct Window {
+    h: Histogram<u64>,
+    started_ns: Option<u64>,
+    last: Option<LatencyStats>,
+}
+
+impl Default for Window {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Window {
+    pub fn new() -> Self {
+        Self {
+            h: Histogram::new_with_bounds(1, MAX_NS, 3).expect("static bounds are valid"),
+            started_ns: None,
+            last: None,
+        }
+    }
+
+    #[inline]
+    pub fn record_ns(&mut self, ns: u64) {
+        self.h.saturating_record(ns.max(1));
+    }
+
+    /// The last complete second's figures at `now_ns`, starting a new second once one has
+    /// filled (`reset` keeps the counts array: no allocation).
+    pub fn roll(&mut self, now_ns: u64) -> LatencyStats {
+        let started = *self.started_ns.get_or_insert(now_ns);
+        if now_ns.saturating_sub(started) >= WINDOW_NS {
+            self.last = Some(stats(&self.h));
+            self.h.reset();
+            self.started_ns = Some(now_ns);
+        }
+        self.last.unwrap_or_else(|| stats(&self.h))
+    }
+}
+
+/// A process's telemetry topic: one sample every `every` ticks, at tick multiples of it, so
+/// the plant's `x` and the EKF's `x̂` are for the same tick and the view can compare them.
+/// Publishing allocates nothing (`tests/telemetry_alloc.rs`); a failed send is counted, never
+/// an error: telemetry must not stop the loop.
+pub struct Telemetry {
+    publ: Publisher<Ipc, TelemetryMsg, ()>,
+    process: Process,
+    sample: u64,
+    every: u64,
+    next_tick: u64,
+    pub failed: u64,
+    /// The stage's own latency, windowed (the runner's `delay` has it since the start).
+    pub delay: Window,
+}
+
+impl Telemetry {
+    /// Opens `process`'s telemetry topic; samples every `period_ns · every` ≈ 1 / [`TELEMETRY_HZ`].
+    pub fn open(
+        node: &Node<Ipc>,
+        run_id: &str,
+        process: Process,
+        period_ns: u64,
+    ) -> Result<Self, Error> {
+        let topic = Topic::Telemetry(process);
+        let publ = publisher(
+            &open_topic::<_, TelemetryMsg>(node, run_id, topic)?,
+            run_id,
+            topic,
+        )?;
+        let every = (1_000_000_000 / TELEMETRY_HZ / period_ns.max(1)).max(1);
+        Ok(Self {
+            publ,
+            process,
+            sample: 0,
+            every,
+            next_tick: 0,
+            failed: 0,
+            delay: Window::new(),
+        })
+    }
+
+    /// Whether a sample is due at plant tick `tick`.
+    #[inline]
+    pub fn due(&self, tick: u64) -> bool {
+        tick >= self.next_tick
+    }
+
+    /// Sends `msg` (its `process`, `sample`, `t_pub_ns` and, with `last`, its flag set here)
+    /// and schedules the next sample at the next multiple of the stride after `msg.tick`.
+    pub fn publish(&mut self, mut msg: TelemetryMsg, now_ns: u64, last: bool) {
+        msg.process = self.process.index() as u32;
+        msg.sample = self.sample;
+        msg.t_pub_ns = now_ns;
+        if last {
+            msg.flags |= TELEMETRY_LAST;
+        }
+        self.sample += 1;
+        self.next_tick = (msg.tick / self.every + 1) * self.every;
+        let sent = self
+            .publ
+            .loan_uninit()
+            .map(|s| s.write_payload(msg))
+            .map_err(|_| ())
+            .and_then(|s| s.send().map_err(|_| ()));
+        if sent.is_err() {
+            self.failed += 1;
+        }
     }
 }
 

@@ -17,11 +17,11 @@ use crate::stage::Stage;
 
 use super::super::Process;
 use super::super::msg::{
-    ControlMsg, EstimateMsg, GainOutcome, GainStatusMsg, GainsMsg, REASON_LEN,
+    ControlMsg, EstimateMsg, GainOutcome, GainStatusMsg, GainsMsg, REASON_LEN, TelemetryMsg,
 };
 use super::super::report::{ControllerReport, Detail, Swap};
 use super::super::runner::{At, Emit, Task};
-use super::super::telemetry::Hist;
+use super::super::telemetry::{Hist, Window, stats};
 
 /// Gain swaps remembered for the report (later ones are still applied, just not listed).
 pub const MAX_SWAPS: usize = 64;
@@ -36,6 +36,10 @@ pub struct ControllerTask<const N: usize, const NU: usize> {
     /// Plant sample → control published (end to end through the chain), every control. Kept
     /// here rather than at the plant so it is measured whoever runs the plant.
     pub e2e: Hist,
+    /// The same over the live view's last second.
+    e2e_window: Window,
+    /// The newest swap in effect: (tick, when its first control was published).
+    changed: (u64, u64),
     /// Gain publish → first control computed with it.
     pub swap: Hist,
     pub swaps: heapless::Vec<Swap, MAX_SWAPS>,
@@ -52,6 +56,8 @@ impl<const N: usize, const NU: usize> ControllerTask<N, NU> {
             pending: None,
             u: SVector::zeros(),
             e2e: Hist::new("e2e"),
+            e2e_window: Window::new(),
+            changed: (0, 0),
             swap: Hist::new("swap"),
             swaps: heapless::Vec::new(),
             rejected: 0,
@@ -156,8 +162,11 @@ impl<const N: usize, const NU: usize> Task for ControllerTask<N, NU> {
     /// The first control computed with a new set: the swap is in effect.
     #[inline]
     fn published(&mut self, out: &ControlMsg) -> Option<GainStatusMsg> {
-        self.e2e.record_between(out.h.t_sample_ns, out.h.t_pub_ns);
+        let e2e = out.h.t_pub_ns.saturating_sub(out.h.t_sample_ns);
+        self.e2e.record_ns(e2e);
+        self.e2e_window.record_ns(e2e);
         let (version, t_pub) = self.pending.take()?;
+        self.changed = (out.h.seq, out.h.t_pub_ns);
         let latency_ns = out.h.t_pub_ns.saturating_sub(t_pub);
         self.swap.record_ns(latency_ns);
         let _ = self.swaps.push(Swap {
@@ -169,6 +178,14 @@ impl<const N: usize, const NU: usize> Task for ControllerTask<N, NU> {
         st.tick = out.h.seq;
         st.latency_ns = latency_ns;
         Some(st)
+    }
+
+    /// The gain version in force and when it took effect; the end-to-end latency.
+    fn telemetry(&mut self, t: &mut TelemetryMsg, now_ns: u64) {
+        t.gain_version = self.version;
+        (t.gain_changed_tick, t.gain_changed_ns) = self.changed;
+        t.e2e_window = self.e2e_window.roll(now_ns);
+        t.e2e_total = stats(&self.e2e.h);
     }
 
     fn histograms(&self) -> Vec<&Hist> {

@@ -9,7 +9,7 @@ use crate::ekf::{Ekf, EkfInput, Estimate, ObservabilityIndex};
 use crate::stage::Stage;
 
 use super::super::Process;
-use super::super::msg::{EstimateMsg, FLAG_INVALID, MAX_DIM, MeasurementMsg};
+use super::super::msg::{EstimateMsg, FLAG_INVALID, MAX_DIM, MeasurementMsg, TelemetryMsg};
 use super::super::report::{Detail, EkfReport};
 use super::super::runner::{At, Emit, Task};
 use super::super::telemetry::{Series, decimation};
@@ -94,6 +94,14 @@ impl<const N: usize, const NU: usize, const M: usize> Task for EkfTask<N, NU, M>
             self.series.push(row);
         }
         Emit::Publish
+    }
+
+    /// `x̂`, `σ` of the tick just handled and the observability index in force.
+    fn telemetry(&mut self, t: &mut TelemetryMsg, _now_ns: u64) {
+        t.x.set(&self.est.x_hat);
+        t.sigma.set(&self.est.sigma);
+        t.obs_lambda_min = self.index.lambda_min;
+        t.obs_cond = self.index.cond;
     }
 
     fn write_files(&self, dir: &Path) -> std::io::Result<()> {

@@ -15,7 +15,7 @@ use crate::stage::Stage;
 
 use super::super::Process;
 use super::super::clock::now_ns;
-use super::super::msg::{ControlMsg, MAX_DIM, StateMsg};
+use super::super::msg::{ControlMsg, MAX_DIM, StateMsg, TelemetryMsg};
 use super::super::report::{Detail, PlantReport, StateAt, VersionAt};
 use super::super::runner::{At, Emit, Task};
 use super::super::telemetry::{Series, decimation};
@@ -155,6 +155,16 @@ impl<const N: usize, const NU: usize> Task for PlantTask<N, NU> {
         );
         self.record(at.k, at.t_tick_ns, &u_applied);
         Emit::Publish
+    }
+
+    /// `x_k` of the tick just produced, the misses so far, the gain version last applied.
+    fn telemetry(&mut self, t: &mut TelemetryMsg, _now_ns: u64) {
+        t.deadline_misses = self.deadline_misses;
+        t.gain_version = self.gain_version;
+        if let Some(c) = self.version_changes.last() {
+            t.gain_changed_tick = c.tick;
+        }
+        t.x.set(&self.x);
     }
 
     /// Writes `plant.csv`: seq, t, x, u, gain version.
