@@ -47,6 +47,10 @@ enum Command {
     /// A run as PNGs: latency percentiles; from a recording, estimates, controls, misses.
     #[cfg(feature = "runtime")]
     Plot(cli::plot::Args),
+    /// The live view of a running loop: per-stage latency, misses, gains, estimate error,
+    /// observability.
+    #[cfg(feature = "runtime")]
+    Top(cli::top::Args),
 }
 
 fn main() -> ExitCode {
@@ -68,6 +72,8 @@ fn main() -> ExitCode {
         Some(Command::Export(a)) => cli::export::main(a),
         #[cfg(feature = "runtime")]
         Some(Command::Plot(a)) => cli::plot::main(a),
+        #[cfg(feature = "runtime")]
+        Some(Command::Top(a)) => cli::top::main(a),
         #[cfg(feature = "runtime")]
         None => cli::run::main(cli::run::Args::defaults()),
         #[cfg(not(feature = "runtime"))]

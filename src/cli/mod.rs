@@ -17,6 +17,8 @@ pub mod run;
 #[cfg(feature = "runtime")]
 pub mod schema;
 pub mod simulate;
+#[cfg(feature = "runtime")]
+pub mod top;
 
 /// A failed command: bad input exits 2, anything else 1 (the library's one error type).
 pub use obsloop::Error as CliError;

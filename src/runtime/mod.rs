@@ -16,7 +16,8 @@
 //!   time series and the report files;
 //! - [`service`]: the whole `main` of a service binary; [`optimiser`]: the optimiser process;
 //!   [`recorder`]: the recorder process, writing the format of [`record`]; [`replay`]: a
-//!   recording through the EKF and controller tasks again, compared bit for bit.
+//!   recording through the EKF and controller tasks again, compared bit for bit; [`top`]: the
+//!   live view of a running loop, from its telemetry topics.
 
 pub mod clock;
 pub mod contract;
@@ -40,6 +41,7 @@ pub mod shm;
 pub mod signal;
 pub mod tasks;
 pub mod telemetry;
+pub mod top;
 pub mod topics;
 pub mod waiter;
 pub mod wake;

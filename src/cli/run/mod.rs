@@ -56,6 +56,10 @@ pub struct Args {
     /// services and the contract command, and waits `--connect-timeout` for these to publish.
     #[arg(long, value_delimiter = ',')]
     pub external: Option<Vec<String>>,
+    /// Show the live view (`obsloop top`) in this terminal while the loop runs; the summary
+    /// is printed after it, as without.
+    #[arg(long)]
+    pub live: bool,
 }
 
 impl Args {
@@ -78,6 +82,8 @@ pub struct Plan {
     pub keep_awake: bool,
     /// Loop stages run by outside processes.
     pub external: Vec<Process>,
+    /// `--live`: the view runs in the launcher.
+    pub live: bool,
 }
 
 impl Plan {
@@ -123,6 +129,7 @@ impl Plan {
             restart: a.restart,
             keep_awake: a.keep_awake,
             external,
+            live: a.live,
         })
     }
 }

@@ -18,6 +18,9 @@ use obsloop::runtime::{Process, clock, shm, signal, topics};
 use super::summary::{LauncherFault, plant_clock, summarise};
 use super::{CliError, Plan, external, service_binary, write_run_info};
 
+/// The processes' stderr under `--live`, in the run directory.
+pub const LIVE_LOG: &str = "stderr.log";
+
 /// A process that keeps dying is given up on after this many restarts.
 pub const MAX_RESTARTS: u32 = 5;
 
@@ -96,6 +99,15 @@ fn spawn(
     cmd.args(plan.s.service_command_line(seed_offset))
         .stdin(Stdio::null())
         .stdout(Stdio::null());
+    // Under `--live` the terminal is the view's: the processes' messages go to a file.
+    if plan.live {
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(plan.s.out.join(LIVE_LOG))
+            .map_err(|e| CliError::Failed(format!("cannot open {LIVE_LOG}: {e}")))?;
+        cmd.stderr(log);
+    }
     // SAFETY: prctl is async-signal-safe; nothing else runs between fork and exec.
     unsafe {
         cmd.pre_exec(|| {
@@ -492,7 +504,14 @@ pub fn launch(plan: &Plan) -> Result<RunSummary, CliError> {
     }
     sup.start_all()?;
     sup.connect_external()?;
+    let live = sup
+        .plan
+        .live
+        .then(|| crate::cli::top::Live::start(&sup.plan.s.run_id));
     sup.watch();
+    if let Some(v) = live {
+        v.stop();
+    }
     let plan = &sup.plan;
     let summary = summarise(plan, sup.ends(), &sup.faults, signal::stop_requested())?;
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();

@@ -1,0 +1,136 @@
+//! `obsloop top --run-id ID`: the live view of a running loop in the terminal (ratatui,
+//! crossterm backend), refreshed at 5 Hz from the run's telemetry topics
+//! (`obsloop::runtime::top`). `obsloop run --live` runs the same view in the launcher.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use obsloop::runtime::top::{Board, draw};
+use obsloop::runtime::{clock, node, shm, signal, topics};
+use ratatui::DefaultTerminal;
+use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
+
+use super::CliError;
+
+#[derive(Debug, Clone, clap::Args)]
+pub struct Args {
+    /// The run to watch (its `obsloop run --run-id`).
+    #[arg(long)]
+    pub run_id: String,
+    /// Seconds to wait for a process of the run to be alive before giving up.
+    #[arg(long, default_value_t = 5.0)]
+    pub wait: f64,
+}
+
+/// The view's refresh period: 5 Hz.
+const REFRESH: Duration = Duration::from_millis(200);
+
+pub fn main(a: Args) -> Result<(), CliError> {
+    topics::validate_run_id(&a.run_id)?;
+    if !(a.wait.is_finite() && a.wait >= 0.0) {
+        return Err(CliError::Input(format!(
+            "--wait: must be a finite number of seconds >= 0, got {}",
+            a.wait
+        )));
+    }
+    wait_for_run(&a.run_id, a.wait)?;
+    signal::install();
+    watch(&a.run_id, &AtomicBool::new(false), Interrupt::Quit)
+}
+
+/// Waits up to `wait_s` for a live iceoryx2 node of the run; a run that never shows is bad
+/// input (its id).
+fn wait_for_run(run_id: &str, wait_s: f64) -> Result<(), CliError> {
+    let config = topics::config(run_id)?;
+    let deadline = Instant::now() + Duration::from_secs_f64(wait_s);
+    while !shm::any_node_alive(&config) {
+        if Instant::now() >= deadline {
+            return Err(CliError::Input(format!(
+                "--run-id {run_id}: no running loop has this run id (no live process of it \
+                 within {wait_s} s; start one with `obsloop run --run-id {run_id}`)"
+            )));
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    Ok(())
+}
+
+/// What Ctrl-C in the view does: quit the view (`top`), or stop the run too (`run --live`,
+/// where raw mode keeps the key from raising SIGINT itself).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Interrupt {
+    Quit,
+    StopRun,
+}
+
+/// Shows the view until q, Esc, Ctrl-C, a stop signal, the loop's end or `done`; the terminal
+/// is restored however it ends.
+pub fn watch(run_id: &str, done: &AtomicBool, ctrl_c: Interrupt) -> Result<(), CliError> {
+    let node = node::create(run_id, "top")?;
+    let mut board = Board::attach(&node, run_id)?;
+    let mut terminal = ratatui::try_init()
+        .map_err(|e| CliError::Failed(format!("cannot set up the terminal: {e}")))?;
+    let result = view_loop(&mut terminal, &mut board, run_id, done, ctrl_c);
+    ratatui::restore();
+    result
+}
+
+fn view_loop(
+    terminal: &mut DefaultTerminal,
+    board: &mut Board,
+    run_id: &str,
+    done: &AtomicBool,
+    ctrl_c: Interrupt,
+) -> Result<(), CliError> {
+    let io = |e: std::io::Error| CliError::Failed(format!("terminal: {e}"));
+    loop {
+        board.poll()?;
+        let over = board.loop_over() || done.load(Ordering::Relaxed);
+        terminal
+            .draw(|f| draw(f, board, run_id, clock::now_ns()))
+            .map_err(io)?;
+        if over || signal::stop_requested() {
+            return Ok(());
+        }
+        if event::poll(REFRESH).map_err(io)?
+            && let Event::Key(k) = event::read().map_err(io)?
+            && k.kind == KeyEventKind::Press
+        {
+            let interrupt =
+                k.code == KeyCode::Char('c') && k.modifiers.contains(KeyModifiers::CONTROL);
+            if interrupt && ctrl_c == Interrupt::StopRun {
+                // SAFETY: raise(2) on this process, whose handler (`signal`) only sets a flag.
+                unsafe { libc::raise(libc::SIGINT) };
+            }
+            if interrupt || matches!(k.code, KeyCode::Char('q') | KeyCode::Esc) {
+                return Ok(());
+            }
+        }
+    }
+}
+
+/// `obsloop run --live`: the view on its own thread while the launcher watches the run.
+pub struct Live {
+    done: Arc<AtomicBool>,
+    thread: std::thread::JoinHandle<Result<(), CliError>>,
+}
+
+impl Live {
+    pub fn start(run_id: &str) -> Self {
+        let done = Arc::new(AtomicBool::new(false));
+        let (id, flag) = (run_id.to_string(), done.clone());
+        let thread = std::thread::spawn(move || watch(&id, &flag, Interrupt::StopRun));
+        Self { done, thread }
+    }
+
+    /// Closes the view (the run is over) and hands the terminal back.
+    pub fn stop(self) {
+        self.done.store(true, Ordering::Relaxed);
+        match self.thread.join() {
+            Ok(Err(e)) => eprintln!("obsloop run: warning: the live view failed: {e}"),
+            Err(_) => eprintln!("obsloop run: warning: the live view panicked"),
+            Ok(Ok(())) => {}
+        }
+    }
+}
