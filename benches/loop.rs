@@ -20,8 +20,12 @@
 //! instead measures what recording costs the stages: for each rate and strategy, `N` (default 3)
 //! pairs of runs, one without and one with `--record`, alternated so host drift hits both alike;
 //! prints each pair's e2e percentiles and the with/without ratios, writes
-//! `runs/bench-record-<time>.json`. The same executable is re-run as the baselines' peer
-//! processes (selected by `OBSLOOP_BENCH_ROLE`).
+//! `runs/bench-record-<time>.json`.
+//!
+//! `cargo bench --bench loop -- --top-ab [--pairs N] …` does the same without and with an
+//! `obsloop top` attached (in a detached tmux session, so it renders into a real terminal at
+//! its 5 Hz), writing `runs/bench-top-<time>.json`. The same executable is re-run as the
+//! baselines' peer processes (selected by `OBSLOOP_BENCH_ROLE`).
 
 use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
@@ -79,7 +83,12 @@ fn main() {
     let tag = format!("{}-{}", std::process::id(), now_ns() % 1_000_000_000);
     if std::env::args().any(|a| a == "--record-ab") {
         let pairs = arg("--pairs").and_then(|v| v.parse().ok()).unwrap_or(3);
-        record_ab(duration, &rates, &waits, pairs, &tag);
+        ab(duration, &rates, &waits, pairs, &tag, Variant::Record);
+        return;
+    }
+    if std::env::args().any(|a| a == "--top-ab") {
+        let pairs = arg("--pairs").and_then(|v| v.parse().ok()).unwrap_or(3);
+        ab(duration, &rates, &waits, pairs, &tag, Variant::Top);
         return;
     }
 
@@ -309,11 +318,61 @@ fn print_floors(floors: &[(f64, Option<Floor>)], pipe: &[Value]) {
     }
 }
 
-/// Pairs of runs without and with `--record` (see the module doc).
-fn record_ab(duration: f64, rates: &[f64], waits: &[String], pairs: usize, tag: &str) {
+/// What the second run of each pair adds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Variant {
+    /// `obsloop run --record`.
+    Record,
+    /// An `obsloop top` attached to the run.
+    Top,
+}
+
+impl Variant {
+    fn name(self) -> &'static str {
+        match self {
+            Self::Record => "record",
+            Self::Top => "top",
+        }
+    }
+
+    /// The run with this variant.
+    fn run(self, rate: f64, wait: &str, duration: f64, run_id: &str) -> Value {
+        match self {
+            Self::Record => pipeline_with(rate, wait, duration, run_id, &["--record"]),
+            Self::Top => with_top(run_id, || pipeline_with(rate, wait, duration, run_id, &[])),
+        }
+    }
+}
+
+/// Runs `f` with `obsloop top --run-id run_id` in a detached tmux session of its own; the
+/// session goes with `f`.
+fn with_top(run_id: &str, f: impl FnOnce() -> Value) -> Value {
+    let socket = format!("{run_id}-top");
+    let top = format!(
+        "'{}' top --run-id {run_id} --wait 60",
+        env!("CARGO_BIN_EXE_obsloop")
+    );
+    let tmux = |args: &[&str]| {
+        Command::new("tmux")
+            .args(["-L", &socket])
+            .args(args)
+            .status()
+    };
+    match tmux(&["new-session", "-d", "-x", "120", "-y", "20", &top]) {
+        Ok(st) if st.success() => {}
+        _ => eprintln!("loop bench: cannot start tmux (apt-get install tmux): no top attached"),
+    }
+    let v = f();
+    let _ = tmux(&["kill-server"]);
+    v
+}
+
+/// Pairs of runs without and with the variant (see the module doc).
+fn ab(duration: f64, rates: &[f64], waits: &[String], pairs: usize, tag: &str, with: Variant) {
     let q = |v: &Value, k: &str| v["latency_us"]["e2e"][k].as_f64().unwrap_or(f64::NAN);
     let mut rows = Vec::new();
-    println!("e2e latency µs without → with --record, and with/without ratios");
+    let name = with.name();
+    println!("e2e latency µs without → with {name}, and with/without ratios");
     println!(
         "{:<22} {:>4} {:>18} {:>18} {:>20} {:>8} {:>8}",
         "setup", "pair", "p50", "p99", "max", "p50 ×", "p99 ×"
@@ -321,10 +380,10 @@ fn record_ab(duration: f64, rates: &[f64], waits: &[String], pairs: usize, tag: 
     for &rate in rates {
         for w in waits {
             for i in 0..pairs {
-                let id = |r: &str| format!("bench-rec{r}-{w}-{}-{i}-{tag}", rate as u64);
-                eprintln!("loop bench: {w} {rate} Hz, pair {i}: without, then with --record");
+                let id = |r: &str| format!("bench-{name}{r}-{w}-{}-{i}-{tag}", rate as u64);
+                eprintln!("loop bench: {w} {rate} Hz, pair {i}: without, then with {name}");
                 let off = pipeline_with(rate, w, duration, &id("off"), &[]);
-                let on = pipeline_with(rate, w, duration, &id("on"), &["--record"]);
+                let on = with.run(rate, w, duration, &id("on"));
                 println!(
                     "{:<22} {:>4} {:>8.1} → {:>7.1} {:>8.1} → {:>7.1} {:>9.1} → {:>8.1} {:>8.3} {:>8.3}",
                     format!("{w} {rate} Hz"),
@@ -338,12 +397,14 @@ fn record_ab(duration: f64, rates: &[f64], waits: &[String], pairs: usize, tag: 
                     q(&on, "p50") / q(&off, "p50"),
                     q(&on, "p99") / q(&off, "p99"),
                 );
-                rows.push(json!({"wait": w, "rate_hz": rate, "pair": i, "without": off, "with_record": on}));
+                rows.push(
+                    json!({"wait": w, "rate_hz": rate, "pair": i, "without": off, "with": on}),
+                );
             }
         }
     }
     let _ = std::fs::create_dir_all("runs");
-    let path = PathBuf::from("runs").join(format!("bench-record-{tag}.json"));
+    let path = PathBuf::from("runs").join(format!("bench-{name}-{tag}.json"));
     let text = serde_json::to_string_pretty(&json!({"duration_s": duration, "runs": rows}));
     if std::fs::write(&path, text.unwrap_or_default()).is_ok() {
         println!("\nwritten to {}", path.display());
