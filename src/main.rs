@@ -53,6 +53,10 @@ enum Command {
     /// Print what a run's bridge sends out over Zenoh (from any host), one JSON line each.
     #[cfg(feature = "zenoh")]
     Watch(cli::bridge::WatchArgs),
+    /// The live view of a running loop: per-stage latency, misses, gains, estimate error,
+    /// observability.
+    #[cfg(feature = "runtime")]
+    Top(cli::top::Args),
 }
 
 fn main() -> ExitCode {
@@ -78,6 +82,8 @@ fn main() -> ExitCode {
         Some(Command::Bridge(a)) => cli::bridge::bridge(a),
         #[cfg(feature = "zenoh")]
         Some(Command::Watch(a)) => cli::bridge::watch_cmd(a),
+        #[cfg(feature = "runtime")]
+        Some(Command::Top(a)) => cli::top::main(a),
         #[cfg(feature = "runtime")]
         None => cli::run::main(cli::run::Args::defaults()),
         #[cfg(not(feature = "runtime"))]
