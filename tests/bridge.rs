@@ -11,6 +11,7 @@ use std::process::{Child, Output, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+use common::tmux::{Tmux, shell_quote};
 use common::{obsloop, out_dir, run_id, shm_entries};
 use obsloop::bridge::auth::{PeerKeys, sign};
 use obsloop::bridge::gate::GainGate;
@@ -444,4 +445,61 @@ fn a_keys_file_with_a_short_or_broken_key_is_refused_naming_the_peer() {
         "{}",
         text(&out.stderr)
     );
+}
+
+/// The plant row's tick count on a captured `top` screen.
+fn plant_ticks(lines: &[String]) -> Option<u64> {
+    let row = lines
+        .iter()
+        .find(|l| l.trim_start_matches('│').trim_start().starts_with("plant "))?;
+    row.trim_start_matches('│')
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
+}
+
+#[test]
+fn obsloop_top_over_zenoh_shows_the_remote_loop_live() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("bridge-top");
+    let dir = out_dir(&id);
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let run = spawn_run(&id, &dir, "6");
+    wait_live(&id, &dir);
+    let bridge = obsloop()
+        .args(["bridge", "--run-id", &id, "--zenoh-listen", &ep])
+        .stdout(Stdio::null())
+        .spawn()
+        .unwrap();
+    let bin = shell_quote(env!("CARGO_BIN_EXE_obsloop"));
+    let tmux = Tmux::start(
+        &id,
+        &format!("{bin} top --run-id {id} --zenoh {ep}; echo \"top exited $?\"; sleep 60"),
+    );
+    let full = |l: &[String]| {
+        ["sensor", "ekf", "controller"]
+            .iter()
+            .all(|s| l.iter().any(|r| r.contains(s)))
+            && plant_ticks(l).is_some_and(|t| t > 0)
+    };
+    let first = tmux.wait_for("top --zenoh never showed the stages", full);
+    std::thread::sleep(Duration::from_millis(600));
+    let second = tmux.wait_for("top --zenoh lost its rows", full);
+    eprintln!("obsloop top --zenoh, captured:\n{}", second.join("\n"));
+    assert!(
+        plant_ticks(&second) > plant_ticks(&first),
+        "ticks did not advance"
+    );
+    let end = tmux.wait_for("top --zenoh did not end with the loop", |l| {
+        l.iter().any(|l| l.starts_with("top exited"))
+    });
+    assert!(
+        end.iter().any(|l| l == "top exited 0"),
+        "{}",
+        end.join("\n")
+    );
+    drop(tmux);
+    summary(&run.wait_with_output().unwrap());
+    assert!(bridge.wait_with_output().unwrap().status.success());
 }

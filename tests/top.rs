@@ -14,10 +14,11 @@
 
 mod common;
 
-use std::process::{Child, Command, Stdio};
+use std::process::{Child, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
+use common::tmux::{Tmux, shell_quote};
 use common::{obsloop, out_dir, run_id, shm_entries};
 use obsloop::runtime::top::{Board, draw};
 use obsloop::runtime::{Process, clock, node};
@@ -164,74 +165,6 @@ fn the_view_drawn_from_a_running_loop_shows_every_stage_and_advancing_ticks() {
     drop(board);
     drop(node);
     finish_loop(child, &id);
-}
-
-/// A detached tmux session of its own (own server socket), killed on drop.
-struct Tmux {
-    socket: String,
-}
-
-impl Tmux {
-    fn start(socket: &str, command: &str) -> Self {
-        let ok = Command::new("tmux")
-            .args([
-                "-L",
-                socket,
-                "new-session",
-                "-d",
-                "-x",
-                "120",
-                "-y",
-                "20",
-                command,
-            ])
-            .status()
-            .expect("tmux is needed for the terminal tests (apt-get install tmux)");
-        assert!(ok.success(), "tmux new-session failed");
-        Self {
-            socket: socket.into(),
-        }
-    }
-
-    fn capture(&self) -> Vec<String> {
-        let out = Command::new("tmux")
-            .args(["-L", &self.socket, "capture-pane", "-p"])
-            .output()
-            .unwrap();
-        String::from_utf8_lossy(&out.stdout)
-            .lines()
-            .map(String::from)
-            .collect()
-    }
-
-    /// Captures until `ready` holds for a screen.
-    fn wait_for(&self, what: &str, ready: impl Fn(&[String]) -> bool) -> Vec<String> {
-        let give_up = Instant::now() + PATIENCE;
-        loop {
-            let lines = self.capture();
-            if ready(&lines) {
-                return lines;
-            }
-            assert!(
-                Instant::now() < give_up,
-                "{what}; the screen:\n{}",
-                lines.join("\n")
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        }
-    }
-}
-
-impl Drop for Tmux {
-    fn drop(&mut self) {
-        let _ = Command::new("tmux")
-            .args(["-L", &self.socket, "kill-server"])
-            .status();
-    }
-}
-
-fn shell_quote(s: &str) -> String {
-    format!("'{}'", s.replace('\'', "'\\''"))
 }
 
 #[test]

@@ -20,12 +20,15 @@ use crate::error::Error;
 use crate::runtime::clock::now_ns;
 use crate::runtime::gain_status::read_gain_status;
 use crate::runtime::msg::{EstimateMsg, GainStatusMsg, GainsMsg};
+use crate::runtime::top::Board;
 use crate::runtime::topics::{Topic, open_topic, publisher};
-use crate::runtime::{Ipc, node, shm, signal};
+use crate::runtime::{Ipc, Process, node, shm, signal};
 
 use super::auth::PeerKeys;
 use super::gate::GainGate;
-use super::wire::{RemoteEstimate, RemoteStatus, RemoteTopic, STATUS_HEARTBEAT_S};
+use super::wire::{
+    RemoteEstimate, RemoteStatus, RemoteTopic, STATUS_HEARTBEAT_S, encode_telemetry, telemetry_key,
+};
 
 /// How often the bridge looks at both sides.
 pub const POLL: Duration = Duration::from_millis(5);
@@ -50,6 +53,7 @@ pub struct BridgeReport {
     pub run_id: String,
     pub estimates_sent: u64,
     pub statuses_sent: u64,
+    pub telemetry_sent: u64,
     pub gain_sets_forwarded: u64,
     pub refused: BTreeMap<&'static str, u64>,
     /// Puts Zenoh could not take (a congested or absent far side): dropped, never retried.
@@ -61,11 +65,15 @@ struct Out {
     status: ZPublisher<'static>,
     estimate: ZPublisher<'static>,
     refusals: ZPublisher<'static>,
+    /// By `Process::index`.
+    telemetry: Vec<ZPublisher<'static>>,
 }
 
 struct Local {
     estimates: Subscriber<Ipc, EstimateMsg, ()>,
     gains: Publisher<Ipc, GainsMsg, ()>,
+    /// Every process's telemetry, as `obsloop top` reads it.
+    telemetry: Board,
     node: iceoryx2::node::Node<Ipc>,
 }
 
@@ -80,11 +88,15 @@ pub fn run(session: &Session, opts: &BridgeOptions) -> Result<BridgeReport, Erro
             "no run `{id}` is live on this machine"
         )));
     }
-    let local = open_local(id)?;
+    let mut local = open_local(id)?;
     let out = Out {
         status: declare(session, RemoteTopic::GainStatus.key(id))?,
         estimate: declare(session, RemoteTopic::Estimate.key(id))?,
         refusals: declare(session, RemoteTopic::Refusals.key(id))?,
+        telemetry: Process::BY_INDEX
+            .iter()
+            .map(|p| declare(session, telemetry_key(id, p.name())))
+            .collect::<Result<_, _>>()?,
     };
     let gains_in: pubsub::Subscriber<RingChannelHandler<Sample>> = session
         .declare_subscriber(RemoteTopic::Gains.key(id))
@@ -100,7 +112,7 @@ pub fn run(session: &Session, opts: &BridgeOptions) -> Result<BridgeReport, Erro
         if end_ns.is_some_and(|e| now_ns() >= e) {
             break "duration";
         }
-        if state.step(&local, &out, &gains_in, opts)? {
+        if state.step(&mut local, &out, &gains_in, opts)? {
             break "the run ended";
         }
         std::thread::sleep(POLL);
@@ -120,9 +132,11 @@ fn open_local(id: &str) -> Result<Local, Error> {
         id,
         Topic::Gains,
     )?;
+    let telemetry = Board::attach(&node, id)?;
     Ok(Local {
         estimates,
         gains,
+        telemetry,
         node,
     })
 }
@@ -174,13 +188,23 @@ impl Poll {
     /// One poll of both sides; `true` once the run has ended.
     fn step(
         &mut self,
-        local: &Local,
+        local: &mut Local,
         out: &Out,
         gains_in: &pubsub::Subscriber<RingChannelHandler<Sample>>,
         opts: &BridgeOptions,
     ) -> Result<bool, Error> {
         let now = now_ns();
         let last = self.forward_estimates(local, out, now);
+        let mut sent = 0;
+        local.telemetry.poll_with(|t| {
+            if let Some(z) = out.telemetry.get(t.process as usize) {
+                sent += 1;
+                if z.put(encode_telemetry(t)).wait().is_err() {
+                    self.report.zenoh_put_errors += 1;
+                }
+            }
+        })?;
+        self.report.telemetry_sent += sent;
         while let Ok(Some(sample)) = gains_in.try_recv() {
             self.admit(local, out, &sample.payload().to_bytes(), now);
         }

@@ -2,7 +2,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::runtime::msg::{EstimateMsg, GainOutcome, GainStatusMsg};
+use crate::runtime::contract::LAYOUT_FINGERPRINT;
+use crate::runtime::msg::{EstimateMsg, GainOutcome, GainStatusMsg, TelemetryMsg};
+use crate::runtime::record::{bytes_of, from_bytes};
 
 /// The Zenoh-side topics of a run: `obsloop/<run id>/<name>`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -15,6 +17,9 @@ pub enum RemoteTopic {
     Estimate,
     /// Bridge → remote: a [`Refusal`] for every gain set the bridge refused.
     Refusals,
+    /// Bridge → remote: each process's `TelemetryMsg` (10 Hz), under `telemetry/<process>`, as
+    /// [`encode_telemetry`] bytes.
+    Telemetry,
 }
 
 impl RemoteTopic {
@@ -24,6 +29,7 @@ impl RemoteTopic {
             Self::GainStatus => "gain_status",
             Self::Estimate => "estimate",
             Self::Refusals => "refusals",
+            Self::Telemetry => "telemetry",
         }
     }
 
@@ -31,6 +37,27 @@ impl RemoteTopic {
     pub fn key(self, run_id: &str) -> String {
         format!("obsloop/{run_id}/{}", self.as_str())
     }
+}
+
+/// The key of `process`'s telemetry; `telemetry/*` matches them all.
+pub fn telemetry_key(run_id: &str, process: &str) -> String {
+    format!("{}/{process}", RemoteTopic::Telemetry.key(run_id))
+}
+
+/// A telemetry sample crosses as the contract's own bytes (the same layout `obsloop schema`
+/// publishes) behind the layout fingerprint, so a `top` of another contract refuses it rather
+/// than misreading it.
+pub fn encode_telemetry(t: &TelemetryMsg) -> Vec<u8> {
+    let mut b = LAYOUT_FINGERPRINT.to_le_bytes().to_vec();
+    b.extend_from_slice(bytes_of(t));
+    b
+}
+
+/// The sample of [`encode_telemetry`] bytes; `None` for another length or contract.
+pub fn decode_telemetry(b: &[u8]) -> Option<TelemetryMsg> {
+    let (fp, body) = b.split_at_checked(8)?;
+    let same = fp == LAYOUT_FINGERPRINT.to_le_bytes() && body.len() == size_of::<TelemetryMsg>();
+    same.then(|| from_bytes(body))
 }
 
 /// Seconds between repeats of an unchanged gain status, so a late joiner learns the versions.

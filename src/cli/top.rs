@@ -21,6 +21,10 @@ pub struct Args {
     /// Seconds to wait for a process of the run to be alive before giving up.
     #[arg(long, default_value_t = 5.0)]
     pub wait: f64,
+    /// Watch a run on another host, through its `obsloop bridge`, instead of shared memory.
+    #[cfg(feature = "zenoh")]
+    #[command(flatten)]
+    pub zenoh: obsloop::bridge::session::ZenohArgs,
 }
 
 /// The view's refresh period: 5 Hz.
@@ -34,9 +38,53 @@ pub fn main(a: Args) -> Result<(), CliError> {
             a.wait
         )));
     }
+    #[cfg(feature = "zenoh")]
+    if a.zenoh.is_set() {
+        signal::install();
+        return remote::watch(&a.run_id, &a.zenoh);
+    }
     wait_for_run(&a.run_id, a.wait)?;
     signal::install();
     watch(&a.run_id, &AtomicBool::new(false), Interrupt::Quit)
+}
+
+/// `top --zenoh`: the same board, fed by the bridge's telemetry instead of shared memory.
+#[cfg(feature = "zenoh")]
+mod remote {
+    use std::sync::atomic::AtomicBool;
+
+    use obsloop::bridge::session::{ZenohArgs, open};
+    use obsloop::bridge::wire::{decode_telemetry, telemetry_key};
+    use obsloop::runtime::top::Board;
+    use zenoh::Wait;
+    use zenoh::handlers::RingChannel;
+
+    use super::{CliError, Interrupt, show};
+
+    pub fn watch(run_id: &str, z: &ZenohArgs) -> Result<(), CliError> {
+        let session = open(z)?;
+        let sub = session
+            .declare_subscriber(telemetry_key(run_id, "*"))
+            .with(RingChannel::new(256))
+            .wait()
+            .map_err(|e| CliError::Failed(format!("zenoh subscriber: {e}")))?;
+        let mut poll = |b: &mut Board| {
+            while let Ok(Some(s)) = sub.try_recv() {
+                if let Some(t) = decode_telemetry(&s.payload().to_bytes()) {
+                    b.ingest(t);
+                }
+            }
+            Ok(())
+        };
+        let done = AtomicBool::new(false);
+        show(
+            &mut Board::detached(),
+            &mut poll,
+            run_id,
+            &done,
+            Interrupt::Quit,
+        )
+    }
 }
 
 /// Waits up to `wait_s` for a live iceoryx2 node of the run; a run that never shows is bad
@@ -69,9 +117,22 @@ pub enum Interrupt {
 pub fn watch(run_id: &str, done: &AtomicBool, ctrl_c: Interrupt) -> Result<(), CliError> {
     let node = node::create(run_id, "top")?;
     let mut board = Board::attach(&node, run_id)?;
+    let mut poll = |b: &mut Board| b.poll();
+    show(&mut board, &mut poll, run_id, done, ctrl_c)
+}
+
+/// The board in the terminal, refreshed by `poll`, until the view ends; the terminal is restored
+/// however it ends.
+fn show(
+    board: &mut Board,
+    poll: &mut dyn FnMut(&mut Board) -> Result<(), obsloop::Error>,
+    run_id: &str,
+    done: &AtomicBool,
+    ctrl_c: Interrupt,
+) -> Result<(), CliError> {
     let mut terminal = ratatui::try_init()
         .map_err(|e| CliError::Failed(format!("cannot set up the terminal: {e}")))?;
-    let result = view_loop(&mut terminal, &mut board, run_id, done, ctrl_c);
+    let result = view_loop(&mut terminal, board, poll, run_id, done, ctrl_c);
     ratatui::restore();
     result
 }
@@ -79,13 +140,14 @@ pub fn watch(run_id: &str, done: &AtomicBool, ctrl_c: Interrupt) -> Result<(), C
 fn view_loop(
     terminal: &mut DefaultTerminal,
     board: &mut Board,
+    poll: &mut dyn FnMut(&mut Board) -> Result<(), obsloop::Error>,
     run_id: &str,
     done: &AtomicBool,
     ctrl_c: Interrupt,
 ) -> Result<(), CliError> {
     let io = |e: std::io::Error| CliError::Failed(format!("terminal: {e}"));
     loop {
-        board.poll()?;
+        poll(board)?;
         let over = board.loop_over() || done.load(Ordering::Relaxed);
         terminal
             .draw(|f| draw(f, board, run_id, clock::now_ns()))

@@ -121,13 +121,13 @@ impl FileHeader {
 
 /// The bytes of a payload.
 #[inline]
-fn bytes_of<T: Plain>(msg: &T) -> &[u8] {
+pub(crate) fn bytes_of<T: Plain>(msg: &T) -> &[u8] {
     // SAFETY: `Plain` types have no padding, so all `size_of::<T>()` bytes are initialised.
     unsafe { core::slice::from_raw_parts((msg as *const T).cast::<u8>(), size_of::<T>()) }
 }
 
 /// A payload from its bytes (`b.len() == size_of::<T>()`).
-fn from_bytes<T: Plain>(b: &[u8]) -> T {
+pub(crate) fn from_bytes<T: Plain>(b: &[u8]) -> T {
     assert_eq!(b.len(), size_of::<T>(), "record payload size");
     // SAFETY: the length is checked, and any byte pattern is a valid `Plain` value.
     unsafe { core::ptr::read_unaligned(b.as_ptr().cast::<T>()) }

@@ -64,20 +64,50 @@ impl Board {
         })
     }
 
+    /// A board fed by [`Board::ingest`] only (from another transport: `top --zenoh`).
+    pub fn detached() -> Self {
+        Self {
+            subs: Vec::new(),
+            topics: Vec::new(),
+            latest: [None; 6],
+            plant: [None; PLANT_RECENT],
+            received: 0,
+        }
+    }
+
     /// Takes every queued sample.
     pub fn poll(&mut self) -> Result<(), Error> {
-        for (p, sub) in &self.subs {
-            while let Some(s) = sub.receive().map_err(Error::failed("receive telemetry"))? {
+        self.poll_with(|_| {})
+    }
+
+    /// Takes every queued sample, handing each to `each` too (the bridge forwards them).
+    pub fn poll_with(&mut self, mut each: impl FnMut(&TelemetryMsg)) -> Result<(), Error> {
+        for i in 0..self.subs.len() {
+            while let Some(s) = self.subs[i]
+                .1
+                .receive()
+                .map_err(Error::failed("receive telemetry"))?
+            {
                 let t = *s.payload();
                 drop(s);
-                self.received += 1;
-                self.latest[p.index()] = Some(t);
-                if *p == Process::Plant {
-                    self.plant[(t.tick as usize) % PLANT_RECENT] = Some(t);
-                }
+                each(&t);
+                self.ingest(t);
             }
         }
         Ok(())
+    }
+
+    /// Files one sample under its sender (`TelemetryMsg::process`); an unknown sender is
+    /// ignored.
+    pub fn ingest(&mut self, t: TelemetryMsg) {
+        let Some(&p) = Process::BY_INDEX.get(t.process as usize) else {
+            return;
+        };
+        self.received += 1;
+        self.latest[p.index()] = Some(t);
+        if p == Process::Plant {
+            self.plant[(t.tick as usize) % PLANT_RECENT] = Some(t);
+        }
     }
 
     /// The newest sample of `p`.
@@ -99,7 +129,7 @@ impl Board {
             .iter()
             .map(|t| t.dynamic_config().number_of_publishers())
             .sum();
-        if self.received > 0 && publishers == 0 {
+        if self.received > 0 && publishers == 0 && !self.topics.is_empty() {
             return true;
         }
         let mut seen = Process::LOOP
