@@ -115,7 +115,10 @@ pub fn run(session: &Session, opts: &BridgeOptions) -> Result<BridgeReport, Erro
         if state.step(&mut local, &out, &gains_in, opts)? {
             break "the run ended";
         }
-        std::thread::sleep(POLL);
+        // Sleep until the next poll, but wake for a gain set: it goes on at once.
+        if let Ok(Some(sample)) = gains_in.recv_timeout(POLL) {
+            state.admit(&local, &out, &sample.payload().to_bytes(), now_ns());
+        }
     };
     Ok(state.report)
 }
