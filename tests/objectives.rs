@@ -240,6 +240,19 @@ fn optimise(s: &SizedScenario<2, 2, 1>, objective: Objective) -> Gains<2> {
     .gains
 }
 
+/// Every measure of `g` on holonomic at the scenario's weights.
+fn report(s: &SizedScenario<2, 2, 1>, g: &Gains<2>) -> obsloop::cost::ObjectiveReport {
+    objective_report(
+        &s.lqr,
+        &s.model,
+        CostWeights::from(&s.cost),
+        s.x0,
+        g,
+        Tolerances::DEFAULT,
+    )
+    .unwrap()
+}
+
 /// The comparison table of the README: `cargo test --release --test objectives --
 /// --ignored --nocapture comparison_table`.
 #[test]
@@ -274,15 +287,7 @@ fn comparison_table() {
     );
     println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|");
     for (i, (name, g)) in rows.iter().enumerate() {
-        let r = objective_report(
-            &s.lqr,
-            &s.model,
-            CostWeights::from(&s.cost),
-            s.x0,
-            g,
-            Tolerances::DEFAULT,
-        )
-        .unwrap();
+        let r = report(&s, g);
         let own = if (1..=4).contains(&i) {
             format!("{:.4}", r.j_of(Objective::ALL[i - 1]))
         } else {
@@ -308,18 +313,7 @@ fn log_objectives_lift_lambda_min_and_cut_the_estimate_error_against_trace() {
     // 10× the trace optimum's λ_min(W) and at least 5× lower EKF error (control on the estimate,
     // `obsloop reproduce`'s seed).
     let s = sized::<2, 2, 1>(&Scenario::load("holonomic").unwrap());
-    let measure = |g: &Gains<2>| {
-        let r = objective_report(
-            &s.lqr,
-            &s.model,
-            CostWeights::from(&s.cost),
-            s.x0,
-            g,
-            Tolerances::DEFAULT,
-        )
-        .unwrap();
-        (r.gramian.min_eig, ekf_error(&s, *g, &[1]))
-    };
+    let measure = |g: &Gains<2>| (report(&s, g).gramian.min_eig, ekf_error(&s, *g, &[1]));
     let (lam_trace, err_trace) = measure(&optimise(&s, Objective::Trace));
     for o in [Objective::MinEig, Objective::LogDet] {
         let (lam, err) = measure(&optimise(&s, o));

@@ -121,11 +121,14 @@ pub fn watch(run_id: &str, done: &AtomicBool, ctrl_c: Interrupt) -> Result<(), C
     show(&mut board, &mut poll, run_id, done, ctrl_c)
 }
 
+/// What refills the board before each frame: the run's topics, or the bridge's Zenoh stream.
+type Poll<'a> = dyn FnMut(&mut Board) -> Result<(), obsloop::Error> + 'a;
+
 /// The board in the terminal, refreshed by `poll`, until the view ends; the terminal is restored
 /// however it ends.
 fn show(
     board: &mut Board,
-    poll: &mut dyn FnMut(&mut Board) -> Result<(), obsloop::Error>,
+    poll: &mut Poll,
     run_id: &str,
     done: &AtomicBool,
     ctrl_c: Interrupt,
@@ -140,7 +143,7 @@ fn show(
 fn view_loop(
     terminal: &mut DefaultTerminal,
     board: &mut Board,
-    poll: &mut dyn FnMut(&mut Board) -> Result<(), obsloop::Error>,
+    poll: &mut Poll,
     run_id: &str,
     done: &AtomicBool,
     ctrl_c: Interrupt,
