@@ -1,6 +1,7 @@
 //! One `u(x)` evaluation (eq. `TV_opt_ctrl`) and one `J` + Gramian evaluation (eq. `ModCost`)
 //! for the built-in scenarios at default settings.
 
+use nalgebra::Const;
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -12,8 +13,8 @@ use obsloop::gains::Gains;
 use obsloop::scenario::{Scenario, SizedScenario};
 
 fn bench(c: &mut Criterion) {
-    let h: SizedScenario<2, 2, 1> =
-        SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap();
+    let h: SizedScenario<Const<2>, Const<2>, Const<1>> =
+        SizedScenario::fixed(&Scenario::load("holonomic").unwrap()).unwrap();
     let g = Gains::new([[1.0, 0.2], [0.5, 0.5], [1.5, 0.3], [1.5, 0.0]]).unwrap();
     let x = SVector::<f64, 2>::new(4.0, 3.5);
     c.bench_function("u(x) holonomic", |b| {
@@ -23,8 +24,8 @@ fn bench(c: &mut Criterion) {
     c.bench_function("J+Gramian holonomic (DOP853, default tol)", |b| {
         b.iter(|| ev.evaluate(black_box(&g)).unwrap().j)
     });
-    let cs: SizedScenario<3, 1, 2> =
-        SizedScenario::new(&Scenario::load("consensus").unwrap()).unwrap();
+    let cs: SizedScenario<Const<3>, Const<1>, Const<2>> =
+        SizedScenario::fixed(&Scenario::load("consensus").unwrap()).unwrap();
     let gc = Gains::new([[0.7], [1.0], [2.0], [0.3]]).unwrap();
     let mut evc = scenario_evaluator(&cs);
     c.bench_function("J+Gramian consensus (DOP853, default tol)", |b| {

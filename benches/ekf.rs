@@ -1,5 +1,6 @@
 //! One EKF step (predict with `u`, update with one bearing ratio) on the holonomic example.
 
+use nalgebra::Const;
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
@@ -12,9 +13,10 @@ use obsloop::sim::Stages;
 use obsloop::stage::Stage;
 
 fn ekf_step(c: &mut Criterion) {
-    let s: SizedScenario<2, 2, 1> =
-        SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap();
-    let mut ekf: Ekf<2, 2, 1, Model<2, 1>> = Stages::new(&s, Gains::LQR, s.x0, 1).ekf;
+    let s: SizedScenario<Const<2>, Const<2>, Const<1>> =
+        SizedScenario::fixed(&Scenario::load("holonomic").unwrap()).unwrap();
+    let mut ekf: Ekf<Const<2>, Const<2>, Const<1>, Model<Const<2>, Const<1>>> =
+        Stages::new(&s, Gains::LQR, s.x0, 1).ekf;
     // Alternating controls keep the state oscillating in a well-conditioned region however many
     // iterations criterion runs.
     let inputs = [0.3, -0.3].map(|d| EkfInput {

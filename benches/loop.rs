@@ -23,13 +23,14 @@
 //! `runs/bench-record-<time>.json`. The same executable is re-run as the baselines' peer
 //! processes (selected by `OBSLOOP_BENCH_ROLE`).
 
+use nalgebra::{DefaultAllocator, Dim, OVector, U1};
+use obsloop::dims::{Alloc, InputDim};
 use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use iceoryx2::prelude::*;
-use nalgebra::SVector;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, FLAG_LAST, MeasurementMsg, StateMsg};
 use obsloop::runtime::topics::{Topic, open_topic};
 use obsloop::runtime::{node, placement, shm, signal};
@@ -524,13 +525,13 @@ fn uds_pipeline(rate: f64, duration: f64, tag: &str) -> Value {
     v
 }
 
-fn stages<const N: usize, const NU: usize, const M: usize>(
-    f: &SizedScenario<N, NU, M>,
-    rate: f64,
-) -> Stages<N, NU, M> {
+fn stages<N: Dim, NU: InputDim, M: Dim>(f: &SizedScenario<N, NU, M>, rate: f64) -> Stages<N, NU, M>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let mut f = f.clone();
     f.ekf.sample_period = 1.0 / rate;
-    Stages::new(&f, f.gains, f.x0, 1)
+    Stages::new(&f, f.gains.clone(), f.x0.clone(), 1)
 }
 
 struct UdsPlant {
@@ -542,10 +543,11 @@ struct UdsPlant {
 
 impl WithDims for UdsPlant {
     type Output = Value;
-    fn run<const N: usize, const NU: usize, const M: usize>(
-        self,
-        f: &SizedScenario<N, NU, M>,
-    ) -> Value {
+    fn run<N: Dim, NU: InputDim, M: Dim>(self, f: &SizedScenario<N, NU, M>) -> Value
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
+        let (nd, pd, _) = f.dims();
         let period = (1e9 / self.rate) as u64;
         let ticks = (self.duration * self.rate) as u64;
         let mut plant = stages(f, self.rate).plant;
@@ -554,8 +556,8 @@ impl WithDims for UdsPlant {
         let mut e2e = Hist::new("e2e");
         let mut wake = Hist::new("wake");
         let (mut misses, mut buf) = (0u64, [0u8; 512]);
-        let mut x = SVector::<f64, N>::zeros();
-        let mut u = SVector::<f64, NU>::zeros();
+        let mut x = OVector::zeros_generic(nd, U1);
+        let mut u = OVector::zeros_generic(pd, U1);
         let t0 = now_ns() + 50_000_000;
         for k in 0..ticks {
             let tk = t0 + k * period;
@@ -566,7 +568,7 @@ impl WithDims for UdsPlant {
                 if let Some(c) = from_bytes::<ControlMsg>(&buf[..n]) {
                     e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
                     if c.h.seq < k {
-                        u = c.u.get::<NU>().unwrap_or(u);
+                        c.u.get_into(&mut u);
                     }
                     got |= c.h.seq + 1 == k;
                 }
@@ -605,7 +607,11 @@ struct UdsStage {
 
 impl WithDims for UdsStage {
     type Output = ();
-    fn run<const N: usize, const NU: usize, const M: usize>(self, f: &SizedScenario<N, NU, M>) {
+    fn run<N: Dim, NU: InputDim, M: Dim>(self, f: &SizedScenario<N, NU, M>)
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
+        let (nd, pd, md) = f.dims();
         let (me, next) = match self.role.as_str() {
             "uds-sensor" => ("sensor", "ekf"),
             "uds-ekf" => ("ekf", "controller"),
@@ -615,9 +621,11 @@ impl WithDims for UdsStage {
         let next = sock(&self.dir, next);
         // The period only matters for the discretisation; messages carry the real one.
         let mut st = stages(f, 1000.0);
-        let mut reading = obsloop::sensor::Reading::<M>::default();
-        let mut est = obsloop::ekf::Estimate::<N, M>::default();
-        let mut u = SVector::<f64, NU>::zeros();
+        let mut reading = obsloop::sensor::Reading::zeros(md);
+        let mut est = obsloop::ekf::Estimate::zeros(nd, md);
+        let mut input = obsloop::ekf::EkfInput::zeros(pd, md);
+        let mut x = OVector::zeros_generic(nd, U1);
+        let mut u = OVector::zeros_generic(pd, U1);
         let mut buf = [0u8; 512];
         loop {
             let Ok(n) = s.recv(&mut buf) else { return };
@@ -627,8 +635,10 @@ impl WithDims for UdsStage {
                     let Some(m) = from_bytes::<StateMsg>(&buf[..n]) else {
                         continue;
                     };
-                    st.sensor
-                        .step(&m.x.get::<N>().unwrap_or_else(SVector::zeros), &mut reading);
+                    if !m.x.get_into(&mut x) {
+                        x.fill(0.0);
+                    }
+                    st.sensor.step(&x, &mut reading);
                     let mut o = MeasurementMsg {
                         h: m.h,
                         u_applied: m.u_applied,
@@ -644,12 +654,14 @@ impl WithDims for UdsStage {
                     let Some(m) = from_bytes::<MeasurementMsg>(&buf[..n]) else {
                         continue;
                     };
-                    let input = obsloop::ekf::EkfInput::<NU, M> {
-                        seq: m.h.seq,
-                        y: m.y.get::<M>().unwrap_or_else(SVector::zeros),
-                        valid: true,
-                        u: m.u_applied.get::<NU>().unwrap_or_else(SVector::zeros),
-                    };
+                    input.seq = m.h.seq;
+                    input.valid = true;
+                    if !m.y.get_into(&mut input.y) {
+                        input.y.fill(0.0);
+                    }
+                    if !m.u_applied.get_into(&mut input.u) {
+                        input.u.fill(0.0);
+                    }
                     st.ekf.step(&input, &mut est);
                     let mut o = EstimateMsg {
                         h: m.h,
@@ -665,8 +677,10 @@ impl WithDims for UdsStage {
                     let Some(m) = from_bytes::<EstimateMsg>(&buf[..n]) else {
                         continue;
                     };
-                    st.controller
-                        .step(&m.x_hat.get::<N>().unwrap_or_else(SVector::zeros), &mut u);
+                    if !m.x_hat.get_into(&mut x) {
+                        x.fill(0.0);
+                    }
+                    st.controller.step(&x, &mut u);
                     let mut o = ControlMsg {
                         h: m.h,
                         ..Default::default()

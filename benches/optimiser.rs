@@ -2,6 +2,7 @@
 //! `J` + exact gradient (eq. `XK_0_dot`), and one full single-start optimisation (projected
 //! BFGS, including the finite-difference Hessian and the LQR comparison at the end).
 
+use nalgebra::Const;
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -14,9 +15,9 @@ use obsloop::sensitivity::scenario_sensitivity;
 
 fn scenario<const N: usize, const NU: usize, const M: usize>(
     name: &str,
-) -> SizedScenario<N, NU, M> {
-    let mut s: SizedScenario<N, NU, M> =
-        SizedScenario::new(&Scenario::load(name).unwrap()).unwrap();
+) -> SizedScenario<Const<N>, Const<NU>, Const<M>> {
+    let mut s: SizedScenario<Const<N>, Const<NU>, Const<M>> =
+        SizedScenario::fixed(&Scenario::load(name).unwrap()).unwrap();
     s.optimiser.restarts = 0;
     s
 }

@@ -6,12 +6,15 @@
 //! cost `x_{n+1}` and, when asked, the `n×n` Gramian integrand. Everything is generic over
 //! [`Real`] so `crate::sensitivity` differentiates exactly these functions.
 
+use std::marker::PhantomData;
 use std::ops::ControlFlow;
 
-use nalgebra::{DMatrix, SMatrix, SVector};
+use nalgebra::allocator::Allocator;
+use nalgebra::{DMatrix, DefaultAllocator, Dim, OMatrix, OVector, U1};
 
 use crate::controller::{closed_loop, tv_opt_ctrl};
-use crate::gains::Gains;
+use crate::dims::Alloc;
+use crate::gains::{GainRows, Gains};
 use crate::measurement::Measurement;
 use crate::ode::{Integrator, OdeError, OdeSystem, Scheme, Stats, Tolerances};
 use crate::real::Real;
@@ -45,21 +48,24 @@ impl From<&crate::scenario::CostSettings> for CostWeights {
 
 /// Eq. `l1_l2_costs`, first line: `l1 = xᵀQx + uᵀRu`.
 #[inline]
-pub fn l1<T: Real, const N: usize, const NU: usize>(
-    lqr: &Lqr<N, NU>,
-    x: &SVector<T, N>,
-    u: &SVector<T, NU>,
-) -> T {
+pub fn l1<T: Real, N: Dim, NU: Dim>(lqr: &Lqr<N, NU>, x: &OVector<T, N>, u: &OVector<T, NU>) -> T
+where
+    DefaultAllocator: Alloc<N, NU, U1>,
+{
     quad(&lqr.q, x) + quad(&lqr.r, u)
 }
 
 /// `vᵀ M v` for a constant matrix and a generic vector.
 #[inline]
-fn quad<T: Real, const D: usize>(m: &SMatrix<f64, D, D>, v: &SVector<T, D>) -> T {
+fn quad<T: Real, D: Dim>(m: &OMatrix<f64, D, D>, v: &OVector<T, D>) -> T
+where
+    DefaultAllocator: Allocator<D, D> + Allocator<D>,
+{
     let mut s = T::zero();
-    for i in 0..D {
+    let d = v.len();
+    for i in 0..d {
         let mut row = T::zero();
-        for j in 0..D {
+        for j in 0..d {
             row += v[j] * m[(i, j)];
         }
         s += v[i] * row;
@@ -69,24 +75,34 @@ fn quad<T: Real, const D: usize>(m: &SMatrix<f64, D, D>, v: &SVector<T, D>) -> T
 
 /// `(h(x^{+i}) − h(x^{−i}))` for every `i`: the output differences both `l2` and the Gramian use.
 #[inline]
-pub fn output_differences<T: Real, const N: usize, const M: usize>(
+pub fn output_differences<T: Real, N: Dim, M: Dim>(
     model: &impl Measurement<N, M>,
-    pert: &[[SVector<T, N>; 2]; N],
-) -> [SVector<T, M>; N] {
-    std::array::from_fn(|i| model.difference(&model.h(&pert[i][0]), &model.h(&pert[i][1])))
+    pert: &Perturbed<T, N>,
+) -> OVector<OVector<T, M>, N>
+where
+    DefaultAllocator: Alloc<N, U1, M>,
+{
+    pert.map(|[plus, minus]| {
+        let mut d = model.h(&plus);
+        model.difference_in_place(&mut d, &model.h(&minus));
+        d
+    })
 }
 
 /// Eq. `l1_l2_costs`, second line: `l2 = e^{−αt}/(4ε²) Σ_i ‖h(x^{+i}) − h(x^{−i})‖²`, the
 /// discounted integrand of eq. `TraceGram`.
 #[inline]
-pub fn l2<T: Real, const N: usize, const M: usize>(
+pub fn l2<T: Real, N: Dim, M: Dim>(
     model: &impl Measurement<N, M>,
     w: &CostWeights,
     t: f64,
-    pert: &[[SVector<T, N>; 2]; N],
-) -> T {
+    pert: &Perturbed<T, N>,
+) -> T
+where
+    DefaultAllocator: Alloc<N, U1, M>,
+{
     let mut s = T::zero();
-    for d in output_differences(model, pert) {
+    for d in output_differences(model, pert).iter() {
         for v in d.iter() {
             s += *v * *v;
         }
@@ -100,71 +116,98 @@ pub fn l2<T: Real, const N: usize, const M: usize>(
 /// SRS)BᵀPx`, so this is the paper's expression without forming the matrix (a test checks the
 /// identity).
 #[inline]
-pub fn gamma<T: Real, const N: usize, const NU: usize, const M: usize>(
+pub fn gamma<T: Real, N: Dim, NU: Dim, M: Dim>(
     lqr: &Lqr<N, NU>,
     model: &impl Measurement<N, M>,
-    k: &[[T; NU]; 4],
+    k: &GainRows<T, NU>,
     w: &CostWeights,
     t: f64,
-    x: &SVector<T, N>,
-    pert: &[[SVector<T, N>; 2]; N],
-) -> T {
+    x: &OVector<T, N>,
+    pert: &Perturbed<T, N>,
+) -> T
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let u = tv_opt_ctrl(lqr, k, x);
     l1(lqr, x, &u) - l2(model, w, t, pert) * w.w
 }
 
+/// The perturbed trajectories `x^{±i}`: `pert[i][0]` = `x^{+i}`, `pert[i][1]` = `x^{−i}`.
+pub type Perturbed<T, N> = OVector<[OVector<T, N>; 2], N>;
+
 /// The trajectories of eq. `AugStateEq` without the running cost: `x` and `x^{±i}`
 /// (`pert[i][0]` = `x^{+i}`, `pert[i][1]` = `x^{−i}`).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Trajectories<T, const N: usize> {
-    pub x: SVector<T, N>,
-    pub pert: [[SVector<T, N>; 2]; N],
+#[derive(Debug, Clone, PartialEq)]
+pub struct Trajectories<T: Real, N: Dim>
+where
+    DefaultAllocator: Allocator<N>,
+{
+    pub x: OVector<T, N>,
+    pub pert: Perturbed<T, N>,
 }
 
-impl<T: Real, const N: usize> Trajectories<T, N> {
+impl<T: Real, N: Dim> Copy for Trajectories<T, N>
+where
+    DefaultAllocator: Allocator<N>,
+    OVector<T, N>: Copy,
+    Perturbed<T, N>: Copy,
+{
+}
+
+impl<T: Real, N: Dim> Trajectories<T, N>
+where
+    DefaultAllocator: Allocator<N>,
+{
     /// Number of reals: `n + 2n·n`.
-    pub const LEN: usize = N + 2 * N * N;
+    pub const fn len(n: usize) -> usize {
+        n + 2 * n * n
+    }
 
     /// `x̄(0)` of eq. `AugStateEq`: `x0` and `x0 ± εe_i`.
-    pub fn initial(x0: &SVector<T, N>, eps: f64) -> Self {
-        let pert = std::array::from_fn(|i| {
-            let mut plus = *x0;
-            let mut minus = *x0;
+    pub fn initial(x0: &OVector<T, N>, eps: f64) -> Self {
+        let pert = OVector::from_fn_generic(x0.shape_generic().0, U1, |i, _| {
+            let mut plus = x0.clone();
+            let mut minus = x0.clone();
             plus[i] += T::from_f64(eps);
             minus[i] -= T::from_f64(eps);
             [plus, minus]
         });
-        Self { x: *x0, pert }
+        Self {
+            x: x0.clone(),
+            pert,
+        }
     }
 
     /// The `2n + 1` state vectors in storage order.
-    fn vectors(&self) -> impl Iterator<Item = &SVector<T, N>> {
+    fn vectors(&self) -> impl Iterator<Item = &OVector<T, N>> {
         std::iter::once(&self.x).chain(self.pert.iter().flatten())
     }
 
-    fn vectors_mut(&mut self) -> impl Iterator<Item = &mut SVector<T, N>> {
+    fn vectors_mut(&mut self) -> impl Iterator<Item = &mut OVector<T, N>> {
         std::iter::once(&mut self.x).chain(self.pert.iter_mut().flatten())
     }
 
     /// Applies `f` to each of the `2n + 1` states.
-    pub fn map(&self, mut f: impl FnMut(&SVector<T, N>) -> SVector<T, N>) -> Self {
-        let mut out = *self;
+    pub fn map(&self, mut f: impl FnMut(&OVector<T, N>) -> OVector<T, N>) -> Self {
+        let mut out = self.clone();
         for (o, v) in out.vectors_mut().zip(self.vectors()) {
             *o = f(v);
         }
         out
     }
 
-    /// Reads the state from `y[0..LEN]` with `conv` turning each stored real into a `T`
-    /// (`conv(index, value)`, so dual numbers can attach their sensitivities).
-    pub fn read(y: &[f64], mut conv: impl FnMut(usize, f64) -> T) -> Self {
+    /// Reads the `n` states' trajectories from `y[0..len(n)]` with `conv` turning each stored
+    /// real into a `T` (`conv(index, value)`, so dual numbers can attach their sensitivities).
+    pub fn read(n: N, y: &[f64], mut conv: impl FnMut(usize, f64) -> T) -> Self {
+        let zero = OVector::from_element_generic(n, U1, T::zero());
         let mut out = Self {
-            x: SVector::zeros(),
-            pert: [[SVector::zeros(); 2]; N],
+            pert: OVector::from_element_generic(n, U1, [zero.clone(), zero.clone()]),
+            x: zero,
         };
+        let n = n.value();
         for (v, vec) in out.vectors_mut().enumerate() {
-            for d in 0..N {
-                let idx = v * N + d;
+            for d in 0..n {
+                let idx = v * n + d;
                 vec[d] = conv(idx, y[idx]);
             }
         }
@@ -173,9 +216,10 @@ impl<T: Real, const N: usize> Trajectories<T, N> {
 
     /// Writes each real through `put(index, value)`.
     pub fn write(&self, mut put: impl FnMut(usize, T)) {
+        let n = self.x.len();
         for (v, vec) in self.vectors().enumerate() {
-            for d in 0..N {
-                put(v * N + d, vec[d]);
+            for d in 0..n {
+                put(v * n + d, vec[d]);
             }
         }
     }
@@ -185,22 +229,28 @@ impl<T: Real, const N: usize> Trajectories<T, N> {
 /// `ẋ = (A − B(R⁻¹ + S(x))BᵀP)x`, and `ẋ_{n+1} = Γ` (eq. `NewVar`). Returns `(d/dt of the
 /// trajectories, Γ)`.
 #[inline]
-pub fn aug_state_eq<T: Real, const N: usize, const NU: usize, const M: usize>(
+pub fn aug_state_eq<T: Real, N: Dim, NU: Dim, M: Dim>(
     lqr: &Lqr<N, NU>,
     model: &impl Measurement<N, M>,
-    k: &[[T; NU]; 4],
+    k: &GainRows<T, NU>,
     w: &CostWeights,
     t: f64,
     s: &Trajectories<T, N>,
-) -> (Trajectories<T, N>, T) {
+) -> (Trajectories<T, N>, T)
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let ds = s.map(|x| closed_loop(lqr, k, x));
     (ds, gamma(lqr, model, k, w, t, &s.x, &s.pert))
 }
 
 /// The empirical observability Gramian (eq. `EmpObsGram`) and the measures the literature uses.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Gramian<const N: usize> {
-    pub matrix: SMatrix<f64, N, N>,
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gramian<N: Dim>
+where
+    DefaultAllocator: Allocator<N, N>,
+{
+    pub matrix: OMatrix<f64, N, N>,
     pub trace: f64,
     pub min_eig: f64,
     pub max_eig: f64,
@@ -209,17 +259,28 @@ pub struct Gramian<const N: usize> {
     pub cond: f64,
 }
 
-impl<const N: usize> Gramian<N> {
-    pub fn from_matrix(m: SMatrix<f64, N, N>) -> Self {
-        let sym = (m + m.transpose()) * 0.5;
-        // Generic `Const<N>` lacks nalgebra's decompositions; the measures are not on a hot path.
-        let dynamic = DMatrix::from_column_slice(N, N, sym.as_slice());
+impl<N: Dim> Copy for Gramian<N>
+where
+    DefaultAllocator: Allocator<N, N>,
+    OMatrix<f64, N, N>: Copy,
+{
+}
+
+impl<N: Dim> Gramian<N>
+where
+    DefaultAllocator: Allocator<N, N>,
+{
+    pub fn from_matrix(m: OMatrix<f64, N, N>) -> Self {
+        let sym = (&m + m.transpose()) * 0.5;
+        // The measures are not on a hot path: one dynamic decomposition serves every size.
+        let n = sym.nrows();
+        let dynamic = DMatrix::from_column_slice(n, n, sym.as_slice());
         let eig = dynamic.clone().symmetric_eigenvalues();
         let min_eig = eig.min();
         let max_eig = eig.max();
         Self {
-            matrix: sym,
             trace: sym.trace(),
+            matrix: sym,
             min_eig,
             max_eig,
             det: dynamic.determinant(),
@@ -234,19 +295,26 @@ impl<const N: usize> Gramian<N> {
 
 /// Integrand of eq. `EmpObsGram`: `(1/4ε²)(y^{+i} − y^{−i})ᵀ(y^{+j} − y^{−j})`.
 #[inline]
-pub fn emp_obs_gram_integrand<const N: usize, const M: usize>(
+pub fn emp_obs_gram_integrand<N: Dim, M: Dim>(
     model: &impl Measurement<N, M>,
     eps: f64,
-    pert: &[[SVector<f64, N>; 2]; N],
-) -> SMatrix<f64, N, N> {
+    pert: &Perturbed<f64, N>,
+) -> OMatrix<f64, N, N>
+where
+    DefaultAllocator: Alloc<N, U1, M>,
+{
     let d = output_differences(model, pert);
     let scale = 1.0 / (4.0 * eps * eps);
-    SMatrix::from_fn(|i, j| d[i].dot(&d[j]) * scale)
+    let n = d.shape_generic().0;
+    OMatrix::from_fn_generic(n, n, |i, j| d[i].dot(&d[j]) * scale)
 }
 
 /// Everything one closed-loop cost evaluation yields.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Evaluation<const N: usize> {
+#[derive(Debug, Clone, PartialEq)]
+pub struct Evaluation<N: Dim>
+where
+    DefaultAllocator: Allocator<N, N> + Allocator<N>,
+{
     /// `J` under [`Evaluation::objective`]: `x_{n+1}(t_f)` (eq. `ModCost`) for `trace`, else
     /// `∫ l1 dt − w·φ(W_α(t_f))` (see [`Objective`]).
     pub j: f64,
@@ -260,11 +328,22 @@ pub struct Evaluation<const N: usize> {
     pub theorem1_margin: f64,
     /// Time of that minimum.
     pub theorem1_margin_t: f64,
-    pub x_final: SVector<f64, N>,
+    pub x_final: OVector<f64, N>,
     pub stats: Stats,
 }
 
-impl<const N: usize> Evaluation<N> {
+impl<N: Dim> Copy for Evaluation<N>
+where
+    DefaultAllocator: Allocator<N, N> + Allocator<N>,
+    OMatrix<f64, N, N>: Copy,
+    OVector<f64, N>: Copy,
+{
+}
+
+impl<N: Dim> Evaluation<N>
+where
+    DefaultAllocator: Allocator<N, N> + Allocator<N>,
+{
     /// Theorem 1's condition `l1 − w·l2 > 0` failed somewhere on the horizon.
     pub fn theorem1_violated(&self) -> bool {
         self.theorem1_margin <= 0.0
@@ -275,6 +354,7 @@ impl<const N: usize> Evaluation<N> {
     /// `discounted` is where `W_α` is stored (`None` for `trace`).
     #[allow(clippy::too_many_arguments)]
     pub(crate) fn from_state(
+        n: N,
         y: &[f64],
         j_at: usize,
         gramian: core::ops::Range<usize>,
@@ -285,7 +365,7 @@ impl<const N: usize> Evaluation<N> {
     ) -> Self {
         let (j, discounted) = match discounted {
             Some(r) if weights.objective != Objective::Trace => {
-                let wa = SMatrix::<f64, N, N>::from_column_slice(&y[r]);
+                let wa = OMatrix::from_column_slice_generic(n, n, &y[r]);
                 let (phi, _) = objective_phi(weights.objective, &wa);
                 // x_{n+1} = ∫ l1 − w·tr W_α, so ∫ l1 = x_{n+1} + w·tr W_α.
                 let j = y[j_at] + weights.w * (wa.trace() - phi);
@@ -295,12 +375,12 @@ impl<const N: usize> Evaluation<N> {
         };
         Self {
             j,
-            gramian: Gramian::from_matrix(SMatrix::from_column_slice(&y[gramian])),
+            gramian: Gramian::from_matrix(OMatrix::from_column_slice_generic(n, n, &y[gramian])),
             objective: weights.objective,
             discounted,
             theorem1_margin: margin.min,
             theorem1_margin_t: margin.at,
-            x_final: SVector::from_column_slice(&y[..N]),
+            x_final: OVector::from_column_slice_generic(n, U1, &y[..n.value()]),
             stats,
         }
     }
@@ -323,16 +403,18 @@ impl MarginMonitor {
 
     /// Observes the state `y` (led by its [`Trajectories`]) at time `t` under gains `k`.
     #[inline]
-    pub(crate) fn observe<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+    pub(crate) fn observe<N: Dim, NU: Dim, M: Dim, H: Measurement<N, M>>(
         &mut self,
         lqr: &Lqr<N, NU>,
         model: &H,
-        k: &[[f64; NU]; 4],
+        k: &GainRows<f64, NU>,
         w: &CostWeights,
         t: f64,
         y: &[f64],
-    ) {
-        let s = Trajectories::<f64, N>::read(y, |_, v| v);
+    ) where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
+        let s = Trajectories::<f64, N>::read(lqr.n(), y, |_, v| v);
         let u = tv_opt_ctrl(lqr, k, &s.x);
         let m = l1(lqr, &s.x, &u) - w.w * l2(model, w, t, &s.pert);
         if m < self.min {
@@ -344,14 +426,18 @@ impl MarginMonitor {
 
 /// Integrates eqs. `AugStateEq` and `EmpObsGram` for one gain set; reusable across evaluations
 /// (the integrator's workspace is allocated once).
-pub struct CostEvaluator<'a, const N: usize, const NU: usize, const M: usize, H> {
+pub struct CostEvaluator<'a, N: Dim, NU: Dim, M: Dim, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     pub lqr: &'a Lqr<N, NU>,
     pub model: &'a H,
     pub weights: CostWeights,
-    pub x0: SVector<f64, N>,
+    pub x0: OVector<f64, N>,
     pub tol: Tolerances,
     integrator: Integrator,
     y: Vec<f64>,
+    outputs: PhantomData<fn() -> M>,
 }
 
 /// Layout of the f64 state: trajectories, then `x_{n+1}`, then the `n×n` Gramian integral,
@@ -369,50 +455,58 @@ const fn state_len(n: usize, objective: Objective) -> usize {
     }
 }
 
-struct AugOde<'a, const N: usize, const NU: usize, const M: usize, H> {
+struct AugOde<'a, N: Dim, NU: Dim, M: Dim, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     lqr: &'a Lqr<N, NU>,
     model: &'a H,
-    k: [[f64; NU]; 4],
+    k: &'a GainRows<f64, NU>,
     w: CostWeights,
+    outputs: PhantomData<fn() -> M>,
 }
 
-impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> OdeSystem
-    for AugOde<'_, N, NU, M, H>
+impl<N: Dim, NU: Dim, M: Dim, H: Measurement<N, M>> OdeSystem for AugOde<'_, N, NU, M, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
 {
     #[inline]
     fn rhs(&mut self, t: f64, y: &[f64], dy: &mut [f64]) {
-        let (traj, cost, _) = layout(N);
-        let s = Trajectories::<f64, N>::read(y, |_, v| v);
-        let (ds, g) = aug_state_eq(self.lqr, self.model, &self.k, &self.w, t, &s);
+        let n = self.lqr.n();
+        let (traj, cost, end) = layout(n.value());
+        let s = Trajectories::<f64, N>::read(n, y, |_, v| v);
+        let (ds, g) = aug_state_eq(self.lqr, self.model, self.k, &self.w, t, &s);
         ds.write(|i, v| dy[i] = v);
         dy[traj] = g;
         let gram = emp_obs_gram_integrand(self.model, self.w.eps, &s.pert);
-        let end = layout(N).2;
         dy[cost..end].copy_from_slice(gram.as_slice());
         if dy.len() > end {
             let wa = discounted_gram_integrand(self.model, &self.w, t, &s.pert);
-            dy[end..].copy_from_slice(wa.as_flattened());
+            dy[end..].copy_from_slice(wa.as_slice());
         }
     }
 }
 
-impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
-    CostEvaluator<'a, N, NU, M, H>
+impl<'a, N: Dim, NU: Dim, M: Dim, H: Measurement<N, M>> CostEvaluator<'a, N, NU, M, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
 {
     pub fn new(
         lqr: &'a Lqr<N, NU>,
         model: &'a H,
         weights: CostWeights,
-        x0: SVector<f64, N>,
+        x0: OVector<f64, N>,
     ) -> Self {
+        let len = state_len(lqr.a.nrows(), weights.objective);
         Self {
             lqr,
             model,
             weights,
             x0,
             tol: Tolerances::DEFAULT,
-            integrator: Integrator::new(Scheme::Dop853, state_len(N, weights.objective)),
-            y: vec![0.0; state_len(N, weights.objective)],
+            integrator: Integrator::new(Scheme::Dop853, len),
+            y: vec![0.0; len],
+            outputs: PhantomData,
         }
     }
 
@@ -421,16 +515,17 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
     /// the valid range: keep every gain at least `3h` inside it.
     pub fn central_difference_gradient(
         &mut self,
-        k: &[[f64; NU]; 4],
+        k: &GainRows<f64, NU>,
         h: f64,
-    ) -> Result<[[f64; NU]; 4], OdeError> {
-        let mut out = [[0.0; NU]; 4];
+    ) -> Result<GainRows<f64, NU>, OdeError> {
+        let mut out = k.clone().map(|r| r * 0.0);
         for j in 0..4 {
-            for i in 0..NU {
+            for i in 0..k[0].len() {
                 let mut f = |m: f64| -> Result<f64, OdeError> {
-                    let mut kk = *k;
+                    let mut kk = k.clone();
                     kk[j][i] += m * h;
-                    let g = Gains::new(kk).expect("central differences stay inside the gain box");
+                    let g =
+                        Gains::from_rows(kk).expect("central differences stay inside the gain box");
                     Ok(self.evaluate(&g)?.j)
                 };
                 let d =
@@ -443,8 +538,9 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
 
     /// `J`, the Gramian and the Theorem 1 margin for gain set `gains`.
     pub fn evaluate(&mut self, gains: &Gains<NU>) -> Result<Evaluation<N>, OdeError> {
-        let (traj, cost, total) = layout(N);
-        let len = state_len(N, self.weights.objective);
+        let n = self.lqr.n();
+        let (traj, cost, total) = layout(n.value());
+        let len = state_len(n.value(), self.weights.objective);
         if self.y.len() != len {
             self.integrator = Integrator::new(Scheme::Dop853, len);
             self.y = vec![0.0; len];
@@ -452,23 +548,25 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
         let y = &mut self.y[..];
         y.fill(0.0);
         Trajectories::initial(&self.x0, self.weights.eps).write(|i, v| y[i] = v);
+        let k = gains.as_array();
         let mut sys = AugOde {
             lqr: self.lqr,
             model: self.model,
-            k: *gains.as_array(),
+            k,
             w: self.weights,
+            outputs: PhantomData,
         };
         let (lqr, model, weights) = (self.lqr, self.model, self.weights);
-        let k = *gains.as_array();
         let mut margin = MarginMonitor::new();
         let stats = self
             .integrator
             .integrate(&mut sys, 0.0, weights.tf, y, self.tol, |t, y| {
-                margin.observe(lqr, model, &k, &weights, t, y);
+                margin.observe(lqr, model, k, &weights, t, y);
                 ControlFlow::Continue(())
             })?;
         let discounted = (len > total).then_some(total..len);
         Ok(Evaluation::from_state(
+            n,
             y,
             traj,
             cost..total,
@@ -481,10 +579,13 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
 }
 
 /// The evaluator for a scenario's system, measurement and `[cost]` settings.
-pub fn scenario_evaluator<const N: usize, const NU: usize, const M: usize>(
+pub fn scenario_evaluator<N: Dim, NU: Dim, M: Dim>(
     s: &crate::scenario::SizedScenario<N, NU, M>,
-) -> CostEvaluator<'_, N, NU, M, crate::measurement::Model<N, M>> {
-    CostEvaluator::new(&s.lqr, &s.model, CostWeights::from(&s.cost), s.x0)
+) -> CostEvaluator<'_, N, NU, M, crate::measurement::Model<N, M>>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+    CostEvaluator::new(&s.lqr, &s.model, CostWeights::from(&s.cost), s.x0.clone())
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -557,40 +658,45 @@ pub const REGULARISATION: f64 = 1e-12;
 pub const SOFTMIN_KAPPA: f64 = 1e-2;
 
 /// `φ(W)` and its matrix gradient `Φ = ∂φ/∂W` (so `dφ = Σ_ij Φ_ij dW_ij`), for a symmetric `W`.
-pub fn objective_phi<const N: usize>(
+pub fn objective_phi<N: Dim>(
     objective: Objective,
-    w: &SMatrix<f64, N, N>,
-) -> (f64, SMatrix<f64, N, N>) {
+    w: &OMatrix<f64, N, N>,
+) -> (f64, OMatrix<f64, N, N>)
+where
+    DefaultAllocator: Allocator<N, N> + Allocator<N>,
+{
     let sym = (w + w.transpose()) * 0.5;
-    let n = N as f64;
+    let (dn, nn) = (w.shape_generic().0, w.nrows());
+    let n = nn as f64;
     let tr = sym.trace();
+    let identity = || OMatrix::identity_generic(dn, dn);
     if objective == Objective::Trace {
-        return (tr, SMatrix::identity());
+        return (tr, identity());
     }
-    let eig = DMatrix::from_column_slice(N, N, sym.as_slice()).symmetric_eigen();
-    let lam: [f64; N] = std::array::from_fn(|i| eig.eigenvalues[i]);
-    let v = |i: usize| SVector::<f64, N>::from_fn(|r, _| eig.eigenvectors[(r, i)]);
+    let eig = DMatrix::from_column_slice(nn, nn, sym.as_slice()).symmetric_eigen();
+    let lam: Vec<f64> = eig.eigenvalues.iter().copied().collect();
+    let v = |i: usize| OVector::<f64, N>::from_fn_generic(dn, U1, |r, _| eig.eigenvectors[(r, i)]);
     // Spectral function F(λ): φ = F, Φ = Σ_i ∂F/∂λ_i v_i v_iᵀ + c·I for a trace-dependent
     // parameter (δ or τ) with c = ∂F/∂(tr W).
-    let mut dfdl = [0.0; N];
+    let mut dfdl = vec![0.0; nn];
     let (phi, c) = match objective {
         Objective::Trace => unreachable!(),
         Objective::LogDet | Objective::InvTrace => {
             let delta = REGULARISATION * tr.max(1.0);
             let ddelta = if tr > 1.0 { REGULARISATION } else { 0.0 };
-            let mu: [f64; N] = std::array::from_fn(|i| (lam[i] + delta).max(delta));
+            let mu: Vec<f64> = lam.iter().map(|l| (l + delta).max(delta)).collect();
             let phi = if objective == Objective::LogDet {
                 let mean_log = mu.iter().map(|m| m.ln()).sum::<f64>() / n;
                 let phi = n * mean_log.exp();
-                for i in 0..N {
-                    dfdl[i] = phi / (n * mu[i]);
+                for (d, m) in dfdl.iter_mut().zip(&mu) {
+                    *d = phi / (n * m);
                 }
                 phi
             } else {
                 let s: f64 = mu.iter().map(|m| 1.0 / m).sum();
                 let phi = n * n / s;
-                for i in 0..N {
-                    dfdl[i] = phi * phi / (n * n * mu[i] * mu[i]);
+                for (d, m) in dfdl.iter_mut().zip(&mu) {
+                    *d = phi * phi / (n * n * m * m);
                 }
                 phi
             };
@@ -601,13 +707,13 @@ pub fn objective_phi<const N: usize>(
             let lmin = lam.iter().copied().fold(f64::INFINITY, f64::min);
             if tau.is_nan() || tau <= 0.0 {
                 // W = 0 (or round-off): φ = n·λ_min, shared over all directions.
-                return (n * lmin, SMatrix::identity());
+                return (n * lmin, identity());
             }
-            let e: [f64; N] = std::array::from_fn(|i| (-(lam[i] - lmin) / tau).exp());
+            let e: Vec<f64> = lam.iter().map(|l| (-(l - lmin) / tau).exp()).collect();
             let s: f64 = e.iter().sum();
             let soft = lmin - tau * s.ln();
             let mut mean = 0.0;
-            for i in 0..N {
+            for i in 0..nn {
                 let p = e[i] / s;
                 dfdl[i] = n * p;
                 mean += p * lam[i];
@@ -616,10 +722,10 @@ pub fn objective_phi<const N: usize>(
             (n * soft, n * (soft - mean) / tau * (SOFTMIN_KAPPA / n))
         }
     };
-    let mut g = SMatrix::<f64, N, N>::identity() * c;
+    let mut g = identity() * c;
     for (i, d) in dfdl.iter().enumerate() {
         let vi = v(i);
-        g += vi * vi.transpose() * *d;
+        g.ger(*d, &vi, &vi, 1.0);
     }
     (phi, g)
 }
@@ -638,8 +744,12 @@ pub struct Measures {
 }
 
 impl Measures {
-    pub fn of<const N: usize>(g: &Gramian<N>) -> Self {
-        let eig = DMatrix::from_column_slice(N, N, g.matrix.as_slice()).symmetric_eigenvalues();
+    pub fn of<N: Dim>(g: &Gramian<N>) -> Self
+    where
+        DefaultAllocator: Allocator<N, N>,
+    {
+        let n = g.matrix.nrows();
+        let eig = DMatrix::from_column_slice(n, n, g.matrix.as_slice()).symmetric_eigenvalues();
         let delta = REGULARISATION * g.trace.max(1.0);
         let mu = eig.iter().map(|l| (l + delta).max(delta));
         Self {
@@ -655,22 +765,24 @@ impl Measures {
 /// `e^{−αt}·G(t)`, the integrand of the discounted Gramian `W_α` (generic, so the sensitivity
 /// evaluator differentiates it).
 #[inline]
-pub fn discounted_gram_integrand<T: Real, const N: usize, const M: usize>(
+pub fn discounted_gram_integrand<T: Real, N: Dim, M: Dim>(
     model: &impl Measurement<N, M>,
     w: &CostWeights,
     t: f64,
-    pert: &[[SVector<T, N>; 2]; N],
-) -> [[T; N]; N] {
+    pert: &Perturbed<T, N>,
+) -> OMatrix<T, N, N>
+where
+    DefaultAllocator: Alloc<N, U1, M>,
+{
     let d = output_differences(model, pert);
     let scale = (-w.alpha * t).exp() / (4.0 * w.eps * w.eps);
-    std::array::from_fn(|j| {
-        std::array::from_fn(|i| {
-            let mut s = T::zero();
-            for (a, b) in d[i].iter().zip(d[j].iter()) {
-                s += *a * *b;
-            }
-            s * scale
-        })
+    let n = d.shape_generic().0;
+    OMatrix::from_fn_generic(n, n, |i, j| {
+        let mut s = T::zero();
+        for (a, b) in d[i].iter().zip(d[j].iter()) {
+            s += *a * *b;
+        }
+        s * scale
     })
 }
 
@@ -691,14 +803,17 @@ impl ObjectiveReport {
 }
 
 /// [`ObjectiveReport`] of `gains` (four evaluations, one per objective, at `tol`).
-pub fn objective_report<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+pub fn objective_report<N: Dim, NU: Dim, M: Dim, H: Measurement<N, M>>(
     lqr: &Lqr<N, NU>,
     model: &H,
     weights: CostWeights,
-    x0: SVector<f64, N>,
+    x0: OVector<f64, N>,
     gains: &Gains<NU>,
     tol: Tolerances,
-) -> Result<ObjectiveReport, OdeError> {
+) -> Result<ObjectiveReport, OdeError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let mut j = [0.0; 4];
     let mut gramian = None;
     let mut discounted = None;
@@ -710,7 +825,7 @@ pub fn objective_report<const N: usize, const NU: usize, const M: usize, H: Meas
                 objective: o,
                 ..weights
             },
-            x0,
+            x0.clone(),
         );
         ev.tol = tol;
         let e = ev.evaluate(gains)?;

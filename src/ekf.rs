@@ -9,7 +9,10 @@
 //! singular innovation covariance) is skipped and counted; the estimate is then the prediction,
 //! never a NaN.
 
-use nalgebra::{SMatrix, SVector};
+use nalgebra::allocator::Allocator;
+use nalgebra::{Const, DefaultAllocator, Dim, OMatrix, OVector, U1};
+
+use crate::dims::Alloc;
 
 use crate::measurement::{Measurement, Model};
 use crate::plant::Discrete;
@@ -48,96 +51,258 @@ pub enum Skip {
 }
 
 /// EKF stage input: the reading at sample `k` and the control applied over `[k−1, k]`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct EkfInput<const NU: usize, const M: usize> {
+#[derive(Debug, Clone, PartialEq)]
+pub struct EkfInput<NU: Dim, M: Dim>
+where
+    DefaultAllocator: Allocator<NU> + Allocator<M>,
+{
     /// The sample's tick `k`. Ticks between the previous input's and this one never reached the
     /// filter (a dropped measurement, a sensor outage): it predicts through them with `u`. A
     /// repeated or older tick means no gap.
     pub seq: u64,
-    pub y: SVector<f64, M>,
+    pub y: OVector<f64, M>,
     /// `false`: the sensor could not measure (the update is skipped).
     pub valid: bool,
     /// `u_{k−1}`; ignored on the first step (nothing has been applied yet).
-    pub u: SVector<f64, NU>,
+    pub u: OVector<f64, NU>,
 }
 
-impl<const NU: usize, const M: usize> Default for EkfInput<NU, M> {
-    fn default() -> Self {
+impl<NU: Dim, M: Dim> Copy for EkfInput<NU, M>
+where
+    DefaultAllocator: Allocator<NU> + Allocator<M>,
+    OVector<f64, NU>: Copy,
+    OVector<f64, M>: Copy,
+{
+}
+
+impl<NU: Dim, M: Dim> EkfInput<NU, M>
+where
+    DefaultAllocator: Allocator<NU> + Allocator<M>,
+{
+    /// Zeros at `p` inputs and `m` outputs: the input buffer an EKF stage reads from.
+    pub fn zeros(p: NU, m: M) -> Self {
         Self {
             seq: 0,
-            y: SVector::zeros(),
+            y: OVector::zeros_generic(m, U1),
             valid: false,
-            u: SVector::zeros(),
+            u: OVector::zeros_generic(p, U1),
         }
     }
 }
 
+impl<const NU: usize, const M: usize> Default for EkfInput<Const<NU>, Const<M>> {
+    fn default() -> Self {
+        Self::zeros(Const, Const)
+    }
+}
+
 /// EKF stage output at sample `k`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Estimate<const N: usize, const M: usize> {
+#[derive(Debug, Clone, PartialEq)]
+pub struct Estimate<N: Dim, M: Dim>
+where
+    DefaultAllocator: Allocator<N> + Allocator<M>,
+{
     /// The posterior mean `x̂_k` (the prediction if the update was skipped).
-    pub x_hat: SVector<f64, N>,
+    pub x_hat: OVector<f64, N>,
     /// `σ_i = √P_ii`: the ±3σ bounds are `x̂ ± 3σ`.
-    pub sigma: SVector<f64, N>,
+    pub sigma: OVector<f64, N>,
     /// `ν = y ⊖ h(x̂⁻)` (angle-wrapped by `Measurement::difference`); zero if skipped.
-    pub innovation: SVector<f64, M>,
+    pub innovation: OVector<f64, M>,
     /// Normalised innovation squared `νᵀS⁻¹ν` (χ²_M if the filter is consistent); 0 if skipped.
     pub nis: f64,
     pub skipped: bool,
 }
 
-impl<const N: usize, const M: usize> Default for Estimate<N, M> {
-    fn default() -> Self {
+impl<N: Dim, M: Dim> Copy for Estimate<N, M>
+where
+    DefaultAllocator: Allocator<N> + Allocator<M>,
+    OVector<f64, N>: Copy,
+    OVector<f64, M>: Copy,
+{
+}
+
+impl<N: Dim, M: Dim> Estimate<N, M>
+where
+    DefaultAllocator: Allocator<N> + Allocator<M>,
+{
+    /// Zeros at `n` states and `m` outputs: the output buffer an EKF stage writes into.
+    pub fn zeros(n: N, m: M) -> Self {
         Self {
-            x_hat: SVector::zeros(),
-            sigma: SVector::zeros(),
-            innovation: SVector::zeros(),
+            x_hat: OVector::zeros_generic(n, U1),
+            sigma: OVector::zeros_generic(n, U1),
+            innovation: OVector::zeros_generic(m, U1),
             nis: 0.0,
             skipped: false,
         }
     }
 }
 
+impl<const N: usize, const M: usize> Default for Estimate<Const<N>, Const<M>> {
+    fn default() -> Self {
+        Self::zeros(Const, Const)
+    }
+}
+
 /// The filter. `H` is the measurement model (the scenario's [`Model`] by default).
 #[derive(Debug, Clone)]
-pub struct Ekf<const N: usize, const NU: usize, const M: usize, H = Model<N, M>> {
+pub struct Ekf<N: Dim, NU: Dim, M: Dim, H = Model<N, M>>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     model: H,
     disc: Discrete<N, NU>,
-    r: SMatrix<f64, M, M>,
-    x: SVector<f64, N>,
-    p: SMatrix<f64, N, N>,
+    r: OMatrix<f64, M, M>,
+    x: OVector<f64, N>,
+    p: OMatrix<f64, N, N>,
     /// The newest sample's tick; `None` before the first.
     previous_seq: Option<u64>,
     gap_predictions: u64,
-    innovation: SVector<f64, M>,
+    innovation: OVector<f64, M>,
     nis: f64,
     last_skip: Option<Skip>,
     skipped: u64,
     updates: u64,
     /// `R⁻¹`, the measurements' information per sample.
-    r_inv: SMatrix<f64, M, M>,
+    r_inv: OMatrix<f64, M, M>,
     /// `Ad⁻¹` (`e^{−AT}`, always invertible): moves information about `x_{k−1}` to `x_k`.
-    ad_inv: SMatrix<f64, N, N>,
+    ad_inv: OMatrix<f64, N, N>,
     /// Weight kept per period, `e^{−T/τ}` with `τ = OBSERVABILITY_WINDOW_S`.
     forget: f64,
     /// The windowed information about the current state (see [`Ekf::information`]).
-    info: SMatrix<f64, N, N>,
+    info: OMatrix<f64, N, N>,
+    /// `Adᵀ` and `Ad⁻ᵀ`, so products need no transposed temporaries.
+    ad_t: OMatrix<f64, N, N>,
+    ad_inv_t: OMatrix<f64, N, N>,
+    /// Buffers of one step, allocated here once: a step allocates nothing at any size.
+    w: Work<N, M>,
 }
 
-/// The eigenvalues of a symmetric matrix by cyclic Jacobi rotations, in place on a static matrix
-/// (nalgebra's `SymmetricEigen` needs type-level sizes a const-generic `N` does not provide).
-fn symmetric_eigenvalues<const N: usize>(mut a: SMatrix<f64, N, N>) -> SVector<f64, N> {
+/// The preallocated buffers of [`Ekf::predict`] and [`Ekf::update`].
+#[derive(Debug, Clone)]
+struct Work<N: Dim, M: Dim>
+where
+    DefaultAllocator: Alloc<N, U1, M>,
+{
+    x: OVector<f64, N>,
+    nn: OMatrix<f64, N, N>,
+    nn2: OMatrix<f64, N, N>,
+    nn3: OMatrix<f64, N, N>,
+    h: OMatrix<f64, M, N>,
+    ht: OMatrix<f64, N, M>,
+    k: OMatrix<f64, N, M>,
+    kt: OMatrix<f64, M, N>,
+    s: OMatrix<f64, M, M>,
+    hx: OVector<f64, M>,
+    nu: OVector<f64, M>,
+    z: OVector<f64, M>,
+}
+
+impl<N: Dim, M: Dim> Work<N, M>
+where
+    DefaultAllocator: Alloc<N, U1, M>,
+{
+    fn new(n: N, m: M) -> Self {
+        Self {
+            x: OVector::zeros_generic(n, U1),
+            nn: OMatrix::zeros_generic(n, n),
+            nn2: OMatrix::zeros_generic(n, n),
+            nn3: OMatrix::zeros_generic(n, n),
+            h: OMatrix::zeros_generic(m, n),
+            ht: OMatrix::zeros_generic(n, m),
+            k: OMatrix::zeros_generic(n, m),
+            kt: OMatrix::zeros_generic(m, n),
+            s: OMatrix::zeros_generic(m, m),
+            hx: OVector::zeros_generic(m, U1),
+            nu: OVector::zeros_generic(m, U1),
+            z: OVector::zeros_generic(m, U1),
+        }
+    }
+}
+
+/// `m ← (m + mᵀ)/2`, in place.
+fn symmetrise_in_place<N: Dim>(m: &mut OMatrix<f64, N, N>)
+where
+    DefaultAllocator: Allocator<N, N>,
+{
+    let n = m.nrows();
+    for i in 0..n {
+        for j in i + 1..n {
+            let v = (m[(i, j)] + m[(j, i)]) * 0.5;
+            m[(i, j)] = v;
+            m[(j, i)] = v;
+        }
+    }
+}
+
+/// The lower Cholesky factor of the symmetric `a`, in place (its lower triangle); `false` if
+/// `a` is not positive definite. A small written-out factorisation, so a workspace can be
+/// factored without moving it.
+fn cholesky_in_place<D: Dim>(a: &mut OMatrix<f64, D, D>) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = a.nrows();
+    for j in 0..n {
+        let mut d = a[(j, j)];
+        for k in 0..j {
+            d -= a[(j, k)] * a[(j, k)];
+        }
+        if !(d > 0.0) {
+            return false;
+        }
+        let l = d.sqrt();
+        a[(j, j)] = l;
+        for i in j + 1..n {
+            let mut v = a[(i, j)];
+            for k in 0..j {
+                v -= a[(i, k)] * a[(j, k)];
+            }
+            a[(i, j)] = v / l;
+        }
+    }
+    true
+}
+
+/// Solves `L Lᵀ z = b` in place (`b` becomes `z`), `L` the lower triangle of `l`.
+fn cholesky_solve<D: Dim>(l: &OMatrix<f64, D, D>, b: &mut [f64])
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = b.len();
+    for i in 0..n {
+        let mut v = b[i];
+        for k in 0..i {
+            v -= l[(i, k)] * b[k];
+        }
+        b[i] = v / l[(i, i)];
+    }
+    for i in (0..n).rev() {
+        let mut v = b[i];
+        for k in i + 1..n {
+            v -= l[(k, i)] * b[k];
+        }
+        b[i] = v / l[(i, i)];
+    }
+}
+
+/// The eigenvalues of a symmetric matrix by cyclic Jacobi rotations, in place: they end on the
+/// diagonal of `a` (no allocation at any size, unlike nalgebra's `SymmetricEigen`).
+fn symmetric_eigenvalues_in_place<N: Dim>(a: &mut OMatrix<f64, N, N>)
+where
+    DefaultAllocator: Allocator<N, N>,
+{
     let scale = a.norm_squared();
+    let n = a.nrows();
     for _sweep in 0..64 {
-        let off: f64 = (0..N)
-            .flat_map(|p| (0..N).filter(move |&q| q != p).map(move |q| (p, q)))
+        let off: f64 = (0..n)
+            .flat_map(|p| (0..n).filter(move |&q| q != p).map(move |q| (p, q)))
             .map(|(p, q)| a[(p, q)] * a[(p, q)])
             .sum();
         if off <= 1e-30 * scale || !off.is_finite() {
             break;
         }
-        for p in 0..N {
-            for q in p + 1..N {
+        for p in 0..n {
+            for q in p + 1..n {
                 let apq = a[(p, q)];
                 if apq == 0.0 {
                     continue;
@@ -147,12 +312,12 @@ fn symmetric_eigenvalues<const N: usize>(mut a: SMatrix<f64, N, N>) -> SVector<f
                 let t = theta.signum() / (theta.abs() + (theta * theta + 1.0).sqrt());
                 let c = 1.0 / (t * t + 1.0).sqrt();
                 let s = t * c;
-                for k in 0..N {
+                for k in 0..n {
                     let (akp, akq) = (a[(k, p)], a[(k, q)]);
                     a[(k, p)] = c * akp - s * akq;
                     a[(k, q)] = s * akp + c * akq;
                 }
-                for k in 0..N {
+                for k in 0..n {
                     let (apk, aqk) = (a[(p, k)], a[(q, k)]);
                     a[(p, k)] = c * apk - s * aqk;
                     a[(q, k)] = s * apk + c * aqk;
@@ -160,15 +325,20 @@ fn symmetric_eigenvalues<const N: usize>(mut a: SMatrix<f64, N, N>) -> SVector<f
             }
         }
     }
-    a.diagonal()
 }
 
 #[inline]
-fn symmetrise<const N: usize>(m: &SMatrix<f64, N, N>) -> SMatrix<f64, N, N> {
+fn symmetrise<N: Dim>(m: &OMatrix<f64, N, N>) -> OMatrix<f64, N, N>
+where
+    DefaultAllocator: Allocator<N, N>,
+{
     (m + m.transpose()) * 0.5
 }
 
-impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<N, NU, M, H> {
+impl<N: Dim, NU: Dim, M: Dim, H: Measurement<N, M>> Ekf<N, NU, M, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     /// `disc` is the loop period's discretisation (its `qd` is the filter's process noise),
     /// `noise_std` the measurement noise (`R = diag(noise_std²)`), `x_hat0, p0` the prior at
     /// the first sample (paper: `1.25·x0`, `I`). `p0` must be symmetric positive definite (the
@@ -176,24 +346,33 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
     pub fn new(
         model: H,
         disc: Discrete<N, NU>,
-        noise_std: &SVector<f64, M>,
-        x_hat0: SVector<f64, N>,
-        p0: SMatrix<f64, N, N>,
+        noise_std: &OVector<f64, M>,
+        x_hat0: OVector<f64, N>,
+        p0: OMatrix<f64, N, N>,
     ) -> Self {
         let var = noise_std.component_mul(noise_std);
+        let (dn, dm) = (x_hat0.shape_generic().0, noise_std.shape_generic().0);
+        let ad_inv = disc
+            .ad
+            .clone()
+            .try_inverse()
+            .unwrap_or_else(|| OMatrix::identity_generic(dn, dn));
         Self {
-            r_inv: SMatrix::from_diagonal(&var.map(|v| if v > 0.0 { 1.0 / v } else { 0.0 })),
-            ad_inv: disc.ad.try_inverse().unwrap_or_else(SMatrix::identity),
+            r_inv: OMatrix::from_diagonal(&var.map(|v| if v > 0.0 { 1.0 / v } else { 0.0 })),
+            ad_t: disc.ad.transpose(),
+            ad_inv_t: ad_inv.transpose(),
+            ad_inv,
+            w: Work::new(dn, dm),
             forget: (-disc.period / OBSERVABILITY_WINDOW_S).exp(),
-            info: SMatrix::zeros(),
+            info: OMatrix::zeros_generic(dn, dn),
             model,
             disc,
-            r: SMatrix::from_diagonal(&var),
+            r: OMatrix::from_diagonal(&var),
             x: x_hat0,
             p: symmetrise(&p0),
             previous_seq: None,
             gap_predictions: 0,
-            innovation: SVector::zeros(),
+            innovation: OVector::zeros_generic(noise_std.shape_generic().0, U1),
             nis: 0.0,
             last_skip: None,
             skipped: 0,
@@ -201,23 +380,23 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
         }
     }
 
-    pub fn x_hat(&self) -> &SVector<f64, N> {
+    pub fn x_hat(&self) -> &OVector<f64, N> {
         &self.x
     }
-    pub fn covariance(&self) -> &SMatrix<f64, N, N> {
+    pub fn covariance(&self) -> &OMatrix<f64, N, N> {
         &self.p
     }
     /// `√diag P`.
-    pub fn sigma(&self) -> SVector<f64, N> {
+    pub fn sigma(&self) -> OVector<f64, N> {
         self.p.diagonal().map(|v| v.max(0.0).sqrt())
     }
     /// `(x̂ − 3σ, x̂ + 3σ)` per state.
-    pub fn three_sigma_bounds(&self) -> (SVector<f64, N>, SVector<f64, N>) {
+    pub fn three_sigma_bounds(&self) -> (OVector<f64, N>, OVector<f64, N>) {
         let s = self.sigma() * 3.0;
-        (self.x - s, self.x + s)
+        (&self.x - &s, &self.x + s)
     }
     /// The last innovation (zero if the last update was skipped).
-    pub fn innovation(&self) -> &SVector<f64, M> {
+    pub fn innovation(&self) -> &OVector<f64, M> {
         &self.innovation
     }
     /// The last normalised innovation squared (0 if skipped).
@@ -253,16 +432,20 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
     /// [`OBSERVABILITY_WINDOW_S`], so it needs no history). It is the discrete local
     /// observability Gramian of the linearisation along the estimated trajectory, weighted by
     /// the noise: singular when some direction of the state has not been seen lately.
-    pub fn information(&self) -> &SMatrix<f64, N, N> {
+    pub fn information(&self) -> &OMatrix<f64, N, N> {
         &self.info
     }
 
     /// λ_min, λ_max and the condition number of [`Ekf::information`] (Jacobi sweeps on an `N×N`
     /// static matrix: no allocation, but not free; call it at a low rate).
-    pub fn observability_index(&self) -> ObservabilityIndex {
-        let eig = symmetric_eigenvalues(symmetrise(&self.info));
-        let lambda_min = eig.min();
-        let lambda_max = eig.max();
+    pub fn observability_index(&mut self) -> ObservabilityIndex {
+        // On the workspace: the EKF process takes the index every 0.1 s, without allocating.
+        self.w.nn.copy_from(&self.info);
+        symmetrise_in_place(&mut self.w.nn);
+        symmetric_eigenvalues_in_place(&mut self.w.nn);
+        let eig = (0..self.w.nn.nrows()).map(|i| self.w.nn[(i, i)]);
+        let lambda_min = eig.clone().fold(f64::INFINITY, f64::min);
+        let lambda_max = eig.fold(f64::NEG_INFINITY, f64::max);
         ObservabilityIndex {
             lambda_min,
             lambda_max,
@@ -277,22 +460,24 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
     /// Time update over one period with `u` held: `x̂⁻ = Ad x̂ + Bd u`, `P⁻ = Ad P Adᵀ + Qd`.
     /// A non-finite `u` is taken as 0, which is what the plant applies in that case.
     #[inline]
-    pub fn predict(&mut self, u: &SVector<f64, NU>) {
-        let u = if u.iter().all(|v| v.is_finite()) {
-            *u
-        } else {
-            SVector::zeros()
-        };
-        let x = self.disc.propagate(&self.x, &u);
-        let p = symmetrise(&(self.disc.ad * self.p * self.disc.ad.transpose() + self.disc.qd));
+    pub fn predict(&mut self, u: &OVector<f64, NU>) {
+        let w = &mut self.w;
+        // `propagate_into` applies a non-finite `u` as zero.
+        self.disc.propagate_into(&self.x, u, &mut w.x);
+        self.disc.ad.mul_to(&self.p, &mut w.nn);
+        w.nn.mul_to(&self.ad_t, &mut w.nn2);
+        w.nn2 += &self.disc.qd;
+        symmetrise_in_place(&mut w.nn2);
         // Only reachable with absurd inputs (overflow); keeping the old values beats a NaN.
-        if x.iter().all(|v| v.is_finite()) && p.iter().all(|v| v.is_finite()) {
-            self.x = x;
-            self.p = p;
+        if w.x.iter().all(|v| v.is_finite()) && w.nn2.iter().all(|v| v.is_finite()) {
+            self.x.copy_from(&w.x);
+            self.p.copy_from(&w.nn2);
         }
-        let info = self.ad_inv.transpose() * self.info * self.ad_inv * self.forget;
-        if info.iter().all(|v| v.is_finite()) {
-            self.info = info;
+        self.ad_inv_t.mul_to(&self.info, &mut w.nn);
+        w.nn.mul_to(&self.ad_inv, &mut w.nn2);
+        w.nn2 *= self.forget;
+        if w.nn2.iter().all(|v| v.is_finite()) {
+            self.info.copy_from(&w.nn2);
         }
     }
 
@@ -300,7 +485,7 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
     /// line: the common tick has no gap, and its path stays as short as before.
     #[cold]
     #[inline(never)]
-    fn predict_gap(&mut self, u: &SVector<f64, NU>, missed: u64) {
+    fn predict_gap(&mut self, u: &OVector<f64, NU>, missed: u64) {
         let missed = missed.min(MAX_GAP_PREDICTIONS);
         for _ in 0..missed {
             self.predict(u);
@@ -311,7 +496,7 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
     /// Measurement update with `y` (`valid` as flagged by the sensor). Returns why it was
     /// skipped, if it was.
     #[inline]
-    pub fn update(&mut self, y: &SVector<f64, M>, valid: bool) -> Option<Skip> {
+    pub fn update(&mut self, y: &OVector<f64, M>, valid: bool) -> Option<Skip> {
         let skip = self.try_update(y, valid);
         if skip.is_some() {
             self.innovation.fill(0.0);
@@ -325,41 +510,70 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Ekf<
     }
 
     #[inline]
-    fn try_update(&mut self, y: &SVector<f64, M>, valid: bool) -> Option<Skip> {
+    fn try_update(&mut self, y: &OVector<f64, M>, valid: bool) -> Option<Skip> {
         if !valid || !y.iter().all(|v| v.is_finite()) {
             return Some(Skip::BadReading);
         }
         if !self.model.is_valid(&self.x) {
             return Some(Skip::ModelInvalid);
         }
-        let hj = self.model.jacobian(&self.x);
-        let nu = self.model.difference(y, &self.model.h(&self.x));
-        let pht = self.p * hj.transpose();
-        let s = symmetrise(&(hj * pht + self.r));
-        let Some(chol) = s.cholesky() else {
+        let w = &mut self.w;
+        w.h.fill(0.0);
+        self.model.jacobian_into(&self.x, &mut w.h);
+        self.model.h_into(&self.x, &mut w.hx);
+        w.nu.copy_from(y);
+        self.model.difference_in_place(&mut w.nu, &w.hx);
+        // S = H P Hᵀ + R, with H P kept: it becomes Kᵀ below.
+        w.h.mul_to(&self.p, &mut w.kt);
+        w.h.transpose_to(&mut w.ht);
+        w.kt.mul_to(&w.ht, &mut w.s);
+        w.s += &self.r;
+        symmetrise_in_place(&mut w.s);
+        if !cholesky_in_place(&mut w.s) {
             return Some(Skip::SingularInnovation);
-        };
-        // K = P Hᵀ S⁻¹, from S Kᵀ = H P (S and P symmetric).
-        let k = chol.solve(&pht.transpose()).transpose();
-        let nis = nu.dot(&chol.solve(&nu));
-        let x = self.x + k * nu;
-        let ikh = SMatrix::<f64, N, N>::identity() - k * hj;
-        let p = symmetrise(&(ikh * self.p * ikh.transpose() + k * self.r * k.transpose()));
-        let finite = x.iter().chain(p.iter()).all(|v| v.is_finite()) && nis.is_finite();
-        if !finite || p.cholesky().is_none() {
+        }
+        // K = P Hᵀ S⁻¹, from S Kᵀ = H P (S and P symmetric): one solve per column of H P.
+        let m = w.s.nrows();
+        for col in w.kt.as_mut_slice().chunks_exact_mut(m) {
+            cholesky_solve(&w.s, col);
+        }
+        w.kt.transpose_to(&mut w.k);
+        w.z.copy_from(&w.nu);
+        cholesky_solve(&w.s, w.z.as_mut_slice());
+        let nis = w.nu.dot(&w.z);
+        w.x.copy_from(&self.x);
+        w.x.gemv(1.0, &w.k, &w.nu, 1.0);
+        // P = (I − KH) P (I − KH)ᵀ + K R Kᵀ (Joseph form).
+        w.nn.gemm(-1.0, &w.k, &w.h, 0.0);
+        for i in 0..w.nn.nrows() {
+            w.nn[(i, i)] += 1.0;
+        }
+        w.nn.mul_to(&self.p, &mut w.nn2);
+        w.nn.transpose_to(&mut w.nn3);
+        w.nn2.mul_to(&w.nn3, &mut w.nn);
+        w.k.mul_to(&self.r, &mut w.ht);
+        w.nn.gemm(1.0, &w.ht, &w.kt, 1.0);
+        symmetrise_in_place(&mut w.nn);
+        let finite = w.x.iter().chain(w.nn.iter()).all(|v| v.is_finite()) && nis.is_finite();
+        w.nn3.copy_from(&w.nn);
+        if !finite || !cholesky_in_place(&mut w.nn3) {
             return Some(Skip::BadPosterior);
         }
-        self.x = x;
-        self.p = p;
-        self.innovation = nu;
+        self.x.copy_from(&w.x);
+        self.p.copy_from(&w.nn);
+        self.innovation.copy_from(&w.nu);
         self.nis = nis;
-        self.info += hj.transpose() * self.r_inv * hj;
+        // Information Hᵀ R⁻¹ H of this sample.
+        w.h.transpose_to(&mut w.ht);
+        w.ht.mul_to(&self.r_inv, &mut w.k);
+        self.info.gemm(1.0, &w.k, &w.h, 1.0);
         None
     }
 }
 
-impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Stage
-    for Ekf<N, NU, M, H>
+impl<N: Dim, NU: Dim, M: Dim, H: Measurement<N, M>> Stage for Ekf<N, NU, M, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
 {
     type Input = EkfInput<NU, M>;
     type Output = Estimate<N, M>;
@@ -381,9 +595,11 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Stag
             self.previous_seq = Some(input.seq);
         }
         let skip = self.update(&input.y, input.valid);
-        out.x_hat = self.x;
-        out.sigma = self.sigma();
-        out.innovation = self.innovation;
+        out.x_hat.copy_from(&self.x);
+        for (i, s) in out.sigma.iter_mut().enumerate() {
+            *s = self.p[(i, i)].max(0.0).sqrt();
+        }
+        out.innovation.copy_from(&self.innovation);
         out.nis = self.nis;
         out.skipped = skip.is_some();
     }

@@ -6,6 +6,8 @@
 
 use std::f64::consts::FRAC_PI_2;
 
+use nalgebra::allocator::Allocator;
+use nalgebra::{ArrayStorage, Const, DefaultAllocator, Dim, OVector, SVector, U1};
 use serde::{Deserialize, Serialize};
 
 /// Why a gain set was refused. Each variant names the gain, the input index and the value.
@@ -46,76 +48,167 @@ pub struct GainsTable {
 pub const GAIN_NAMES: [&str; 4] = ["k1", "k2", "k3", "k4"];
 
 /// A validated gain set for `P` inputs: `k[j][i]` is `k_{(j+1)_i}` in the paper's notation.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Gains<const NU: usize> {
-    k: [[f64; NU]; 4],
+/// `k[j][i]`: gain `k_{j+1}` of input `i`, one vector of `P` values per gain.
+pub type GainRows<T, P> = [OVector<T, P>; 4];
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gains<P: Dim>
+where
+    DefaultAllocator: Allocator<P>,
+{
+    k: GainRows<f64, P>,
 }
 
-impl<const NU: usize> Gains<NU> {
+impl<P: Dim> Copy for Gains<P>
+where
+    DefaultAllocator: Allocator<P>,
+    OVector<f64, P>: Copy,
+{
+}
+
+/// Every list has `p` values.
+fn check_lengths(p: usize, k: [&[f64]; 4]) -> Result<(), GainError> {
+    for (j, src) in k.iter().enumerate() {
+        if src.len() != p {
+            return Err(GainError::Length {
+                name: GAIN_NAMES[j],
+                expected: p,
+                got: src.len(),
+            });
+        }
+    }
+    Ok(())
+}
+
+/// `k1_i ≥ 0`, `k2_i ≥ 0`, `k4_i ∈ [0, π/2]`, all finite.
+fn check_values(k: [&[f64]; 4]) -> Result<(), GainError> {
+    for (j, row) in k.iter().enumerate() {
+        for (index, &value) in row.iter().enumerate() {
+            let name = GAIN_NAMES[j];
+            if !value.is_finite() {
+                return Err(GainError::NonFinite { name, index, value });
+            }
+            let bounds = match j {
+                0 | 1 if value < 0.0 => Some("[0, inf)"),
+                3 if !(0.0..=FRAC_PI_2).contains(&value) => Some("[0, pi/2]"),
+                _ => None,
+            };
+            if let Some(bounds) = bounds {
+                return Err(GainError::OutOfRange {
+                    name,
+                    index,
+                    value,
+                    bounds,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Fixed-size arrays `k[j][i]` as gain rows (tests and benches write gains this way).
+pub fn rows<const NU: usize>(k: [[f64; NU]; 4]) -> GainRows<f64, Const<NU>> {
+    k.map(SVector::from)
+}
+
+/// Gain rows as fixed-size arrays `k[j][i]`.
+pub fn arrays<const NU: usize>(k: &GainRows<f64, Const<NU>>) -> [[f64; NU]; 4] {
+    std::array::from_fn(|j| std::array::from_fn(|i| k[j][i]))
+}
+
+impl<const NU: usize> Gains<Const<NU>> {
     /// Pure LQR: `k1 = 0`, so `S ≡ 0` (`k2 = 1` keeps the set inside the optimiser's default box).
     pub const LQR: Self = Self {
-        k: [[0.0; NU], [1.0; NU], [0.0; NU], [0.0; NU]],
+        k: [
+            SVector::from_array_storage(ArrayStorage([[0.0; NU]])),
+            SVector::from_array_storage(ArrayStorage([[1.0; NU]])),
+            SVector::from_array_storage(ArrayStorage([[0.0; NU]])),
+            SVector::from_array_storage(ArrayStorage([[0.0; NU]])),
+        ],
     };
+
+    /// [`Gains::from_rows`] of fixed-size arrays.
+    pub fn new(k: [[f64; NU]; 4]) -> Result<Self, GainError> {
+        Self::from_rows(k.map(SVector::from))
+    }
+
+    /// [`Gains::from_slices_at`] at this compile-time input count.
+    pub fn from_slices(k: [&[f64]; 4]) -> Result<Self, GainError> {
+        Self::from_slices_at(Const, k)
+    }
+
+    /// [`Gains::from_table_at`] at this compile-time input count.
+    pub fn from_table(t: &GainsTable) -> Result<Self, GainError> {
+        Self::from_table_at(Const, t)
+    }
+}
+
+impl<P: Dim> Gains<P>
+where
+    DefaultAllocator: Allocator<P>,
+{
+    /// Pure LQR at `p` inputs (see [`Gains::LQR`]).
+    pub fn lqr(p: P) -> Self {
+        let row = |v: f64| OVector::from_element_generic(p, U1, v);
+        Self {
+            k: [row(0.0), row(1.0), row(0.0), row(0.0)],
+        }
+    }
 
     /// Validates `k1_i ≥ 0`, `k2_i ≥ 0`, `k4_i ∈ [0, π/2]` (closed: optimal gains sit on π/2), all
     /// finite.
-    pub fn new(k: [[f64; NU]; 4]) -> Result<Self, GainError> {
-        for (j, row) in k.iter().enumerate() {
-            for (index, &value) in row.iter().enumerate() {
-                let name = GAIN_NAMES[j];
-                if !value.is_finite() {
-                    return Err(GainError::NonFinite { name, index, value });
-                }
-                let bounds = match j {
-                    0 | 1 if value < 0.0 => Some("[0, inf)"),
-                    3 if !(0.0..=FRAC_PI_2).contains(&value) => Some("[0, pi/2]"),
-                    _ => None,
-                };
-                if let Some(bounds) = bounds {
-                    return Err(GainError::OutOfRange {
-                        name,
-                        index,
-                        value,
-                        bounds,
-                    });
-                }
-            }
-        }
+    pub fn from_rows(k: GainRows<f64, P>) -> Result<Self, GainError> {
+        check_values([0, 1, 2, 3].map(|j| k[j].as_slice()))?;
         Ok(Self { k })
     }
 
-    /// Validates lists of any length (from a file or a message) against `P` inputs.
-    pub fn from_slices(k: [&[f64]; 4]) -> Result<Self, GainError> {
-        let mut out = [[0.0; NU]; 4];
-        for (j, src) in k.iter().enumerate() {
-            if src.len() != NU {
-                return Err(GainError::Length {
-                    name: GAIN_NAMES[j],
-                    expected: NU,
-                    got: src.len(),
-                });
-            }
-            out[j].copy_from_slice(src);
-        }
-        Self::new(out)
+    /// Validates lists of any length (from a file or a message) against `p` inputs.
+    pub fn from_slices_at(p: P, k: [&[f64]; 4]) -> Result<Self, GainError> {
+        check_lengths(p.value(), k)?;
+        Self::from_rows(k.map(|src| OVector::from_column_slice_generic(p, U1, src)))
     }
 
-    pub fn from_table(t: &GainsTable) -> Result<Self, GainError> {
-        Self::from_slices([&t.k1, &t.k2, &t.k3, &t.k4])
+    /// Validates `k` as [`Gains::from_slices_at`] does and, if valid, copies it into `self`:
+    /// a gain message is taken without allocating at any size.
+    pub fn copy_from_slices(&mut self, k: [&[f64]; 4]) -> Result<(), GainError> {
+        check_lengths(self.p().value(), k)?;
+        check_values(k)?;
+        for (row, src) in self.k.iter_mut().zip(k) {
+            row.as_mut_slice().copy_from_slice(src);
+        }
+        Ok(())
+    }
+
+    pub fn from_table_at(p: P, t: &GainsTable) -> Result<Self, GainError> {
+        Self::from_slices_at(p, [&t.k1, &t.k2, &t.k3, &t.k4])
+    }
+
+    /// Copies `other` into `self` row by row (the derived `clone_from` would allocate at run-time
+    /// sizes). Both have the same input count.
+    pub fn copy_from(&mut self, other: &Self) {
+        for (row, src) in self.k.iter_mut().zip(&other.k) {
+            row.copy_from(src);
+        }
     }
 
     pub fn to_table(&self) -> GainsTable {
+        let v = |j: usize| self.k[j].as_slice().to_vec();
         GainsTable {
-            k1: self.k[0].to_vec(),
-            k2: self.k[1].to_vec(),
-            k3: self.k[2].to_vec(),
-            k4: self.k[3].to_vec(),
+            k1: v(0),
+            k2: v(1),
+            k3: v(2),
+            k4: v(3),
         }
     }
 
     /// `k[j][i]`: gain `k_{j+1}` of input `i`.
-    pub fn as_array(&self) -> &[[f64; NU]; 4] {
+    pub fn as_array(&self) -> &GainRows<f64, P> {
         &self.k
+    }
+
+    /// The number of inputs.
+    pub fn p(&self) -> P {
+        self.k[0].shape_generic().0
     }
 }
 
@@ -125,8 +218,8 @@ mod tests {
 
     #[test]
     fn accepts_the_closed_interval_for_k4() {
-        assert!(Gains::<1>::new([[0.0], [0.0], [-3.0], [FRAC_PI_2]]).is_ok());
-        assert!(Gains::<1>::new([[0.0], [0.0], [0.0], [0.0]]).is_ok());
+        assert!(Gains::<Const<1>>::new([[0.0], [0.0], [-3.0], [FRAC_PI_2]]).is_ok());
+        assert!(Gains::<Const<1>>::new([[0.0], [0.0], [0.0], [0.0]]).is_ok());
     }
 
     #[test]
@@ -149,7 +242,8 @@ mod tests {
 
     #[test]
     fn rejects_wrong_length() {
-        let err = Gains::<2>::from_slices([&[0.0], &[0.0; 2], &[0.0; 2], &[0.0; 2]]).unwrap_err();
+        let err =
+            Gains::<Const<2>>::from_slices([&[0.0], &[0.0; 2], &[0.0; 2], &[0.0; 2]]).unwrap_err();
         assert_eq!(
             err,
             GainError::Length {
@@ -162,7 +256,8 @@ mod tests {
 
     #[test]
     fn table_round_trip() {
-        let g = Gains::<2>::new([[0.5, 0.1], [1.0, 2.0], [1.0, -1.0], [0.5, FRAC_PI_2]]).unwrap();
+        let g = Gains::<Const<2>>::new([[0.5, 0.1], [1.0, 2.0], [1.0, -1.0], [0.5, FRAC_PI_2]])
+            .unwrap();
         assert_eq!(Gains::from_table(&g.to_table()).unwrap(), g);
     }
 }

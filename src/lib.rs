@@ -10,6 +10,7 @@
 pub mod alloc_count;
 pub mod controller;
 pub mod cost;
+pub mod dims;
 pub mod ekf;
 pub mod error;
 pub mod fault;

@@ -4,7 +4,8 @@
 
 use std::f64::consts::PI;
 
-use nalgebra::{SMatrix, SVector};
+use nalgebra::allocator::Allocator;
+use nalgebra::{DefaultAllocator, Dim, OMatrix, OVector, U1};
 
 use crate::real::Real;
 
@@ -14,42 +15,77 @@ pub const RATIO_MIN_REL_DEN: f64 = 1e-6;
 pub const BEACON_MIN_DISTANCE: f64 = 1e-9;
 
 /// A measurement `y = h(x) ∈ R^M` of a state `x ∈ R^N`.
-pub trait Measurement<const N: usize, const M: usize> {
-    /// `h(x)`, generic so the optimiser can differentiate it with dual numbers.
-    fn h<T: Real>(&self, x: &SVector<T, N>) -> SVector<T, M>;
-    /// `∂h/∂x` at `x` (analytic).
-    fn jacobian(&self, x: &SVector<f64, N>) -> SMatrix<f64, M, N>;
+///
+/// The `_into` methods write into a preallocated output (the sensor and the EKF call them every
+/// tick); the others are conveniences that return a new value.
+pub trait Measurement<N: Dim, M: Dim>
+where
+    DefaultAllocator: Allocator<N> + Allocator<M> + Allocator<M, N>,
+{
+    /// The number of outputs.
+    fn m(&self) -> M;
+    /// `h(x)` into `y`, generic so the optimiser can differentiate it with dual numbers.
+    fn h_into<T: Real>(&self, x: &OVector<T, N>, y: &mut OVector<T, M>);
+    /// `∂h/∂x` at `x` (analytic) into `jac`; entries it does not set are left as they are, so
+    /// `jac` must start zeroed.
+    fn jacobian_into(&self, x: &OVector<f64, N>, jac: &mut OMatrix<f64, M, N>);
     /// Whether `h` is defined and well conditioned at `x` (e.g. `x1` not near 0 for `x2/x1`).
-    fn is_valid(&self, x: &SVector<f64, N>) -> bool;
-    /// `a − b` as an output difference: angles are wrapped to `(−π, π]`, so a bearing crossing
-    /// the branch cut is not a jump of `2π`.
-    fn difference<T: Real>(&self, a: &SVector<T, M>, b: &SVector<T, M>) -> SVector<T, M> {
-        a - b
+    fn is_valid(&self, x: &OVector<f64, N>) -> bool;
+    /// `a − b` as an output difference, into `a`: angles are wrapped to `(−π, π]`, so a bearing
+    /// crossing the branch cut is not a jump of `2π`.
+    fn difference_in_place<T: Real>(&self, a: &mut OVector<T, M>, b: &OVector<T, M>) {
+        for (x, y) in a.iter_mut().zip(b.iter()) {
+            *x -= *y;
+        }
+    }
+    /// `h(x)` as a new vector.
+    fn h<T: Real>(&self, x: &OVector<T, N>) -> OVector<T, M> {
+        let mut y = OVector::from_element_generic(self.m(), U1, T::zero());
+        self.h_into(x, &mut y);
+        y
+    }
+    /// `∂h/∂x` at `x` as a new matrix.
+    fn jacobian(&self, x: &OVector<f64, N>) -> OMatrix<f64, M, N> {
+        let mut jac = OMatrix::zeros_generic(self.m(), x.shape_generic().0);
+        self.jacobian_into(x, &mut jac);
+        jac
+    }
+    /// `a − b` as an output difference (see [`Measurement::difference_in_place`]).
+    fn difference<T: Real>(&self, a: &OVector<T, M>, b: &OVector<T, M>) -> OVector<T, M> {
+        let mut d = a.clone();
+        self.difference_in_place(&mut d, b);
+        d
     }
 }
 
 /// `y_j = x[num_j] / x[den_j]`: the paper's bearing `x2/x1` and the consensus `[x2/x1, x3/x1]`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Ratio<const M: usize> {
-    pub num: [usize; M],
-    pub den: [usize; M],
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ratio {
+    pub num: Vec<usize>,
+    pub den: Vec<usize>,
 }
 
-impl<const N: usize, const M: usize> Measurement<N, M> for Ratio<M> {
-    #[inline]
-    fn h<T: Real>(&self, x: &SVector<T, N>) -> SVector<T, M> {
-        SVector::from_fn(|j, _| x[self.num[j]] / x[self.den[j]])
+impl<N: Dim, M: Dim> Measurement<N, M> for Ratio
+where
+    DefaultAllocator: Allocator<N> + Allocator<M> + Allocator<M, N>,
+{
+    fn m(&self) -> M {
+        M::from_usize(self.num.len())
     }
-    fn jacobian(&self, x: &SVector<f64, N>) -> SMatrix<f64, M, N> {
-        let mut jac = SMatrix::zeros();
-        for j in 0..M {
+    #[inline]
+    fn h_into<T: Real>(&self, x: &OVector<T, N>, y: &mut OVector<T, M>) {
+        for (j, yj) in y.iter_mut().enumerate() {
+            *yj = x[self.num[j]] / x[self.den[j]];
+        }
+    }
+    fn jacobian_into(&self, x: &OVector<f64, N>, jac: &mut OMatrix<f64, M, N>) {
+        for j in 0..self.num.len() {
             let d = x[self.den[j]];
             jac[(j, self.num[j])] += 1.0 / d;
             jac[(j, self.den[j])] -= x[self.num[j]] / (d * d);
         }
-        jac
     }
-    fn is_valid(&self, x: &SVector<f64, N>) -> bool {
+    fn is_valid(&self, x: &OVector<f64, N>) -> bool {
         let scale = x.norm().max(1.0);
         x.iter().all(|v| v.is_finite())
             && self
@@ -60,56 +96,70 @@ impl<const N: usize, const M: usize> Measurement<N, M> for Ratio<M> {
 }
 
 /// Fixed beacons in the plane or in space; the vehicle position is `x[0..dim]`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Beacons<const M: usize> {
-    pub at: [[f64; 3]; M],
-    /// 2 or 3.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Beacons {
+    pub at: Vec<[f64; 3]>,
     pub dim: usize,
 }
 
-impl<const M: usize> Beacons<M> {
-    fn distance<const N: usize>(&self, j: usize, x: &SVector<f64, N>) -> f64 {
+impl Beacons {
+    fn distance<N: Dim>(&self, j: usize, x: &OVector<f64, N>) -> f64
+    where
+        DefaultAllocator: Allocator<N>,
+    {
         (0..self.dim)
             .map(|d| (x[d] - self.at[j][d]).powi(2))
             .sum::<f64>()
             .sqrt()
     }
-    fn all_apart<const N: usize>(&self, x: &SVector<f64, N>) -> bool {
-        x.iter().all(|v| v.is_finite()) && (0..M).all(|j| self.distance(j, x) > BEACON_MIN_DISTANCE)
+    fn all_apart<N: Dim>(&self, x: &OVector<f64, N>) -> bool
+    where
+        DefaultAllocator: Allocator<N>,
+    {
+        x.iter().all(|v| v.is_finite())
+            && (0..self.at.len()).all(|j| self.distance(j, x) > BEACON_MIN_DISTANCE)
     }
 }
 
 /// `y_j = atan2(x2 − b_j2, x1 − b_j1)`: the planar angle from beacon `j` to the vehicle.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Bearing<const M: usize>(pub Beacons<M>);
+#[derive(Debug, Clone, PartialEq)]
+pub struct Bearing(pub Beacons);
 
-impl<const N: usize, const M: usize> Measurement<N, M> for Bearing<M> {
-    #[inline]
-    fn h<T: Real>(&self, x: &SVector<T, N>) -> SVector<T, M> {
-        SVector::from_fn(|j, _| {
-            let b = self.0.at[j];
-            (x[1] + -b[1]).atan2(x[0] + -b[0])
-        })
+impl<N: Dim, M: Dim> Measurement<N, M> for Bearing
+where
+    DefaultAllocator: Allocator<N> + Allocator<M> + Allocator<M, N>,
+{
+    fn m(&self) -> M {
+        M::from_usize(self.0.at.len())
     }
-    fn jacobian(&self, x: &SVector<f64, N>) -> SMatrix<f64, M, N> {
-        let mut jac = SMatrix::zeros();
-        for j in 0..M {
-            let (dx, dy) = (x[0] - self.0.at[j][0], x[1] - self.0.at[j][1]);
+    #[inline]
+    fn h_into<T: Real>(&self, x: &OVector<T, N>, y: &mut OVector<T, M>) {
+        for (yj, b) in y.iter_mut().zip(&self.0.at) {
+            *yj = (x[1] + -b[1]).atan2(x[0] + -b[0]);
+        }
+    }
+    fn jacobian_into(&self, x: &OVector<f64, N>, jac: &mut OMatrix<f64, M, N>) {
+        for (j, b) in self.0.at.iter().enumerate() {
+            let (dx, dy) = (x[0] - b[0], x[1] - b[1]);
             let r2 = dx * dx + dy * dy;
             jac[(j, 0)] = -dy / r2;
             jac[(j, 1)] = dx / r2;
         }
-        jac
     }
-    fn is_valid(&self, x: &SVector<f64, N>) -> bool {
-        let planar = Beacons { dim: 2, ..self.0 };
+    fn is_valid(&self, x: &OVector<f64, N>) -> bool {
+        // A bearing is planar: only the first two coordinates matter.
+        let planar = Beacons {
+            dim: 2,
+            ..self.0.clone()
+        };
         planar.all_apart(x)
     }
-    fn difference<T: Real>(&self, a: &SVector<T, M>, b: &SVector<T, M>) -> SVector<T, M> {
-        SVector::from_fn(|j, _| wrap_angle(a[j] - b[j]))
+    fn difference_in_place<T: Real>(&self, a: &mut OVector<T, M>, b: &OVector<T, M>) {
+        for (x, y) in a.iter_mut().zip(b.iter()) {
+            *x = wrap_angle(*x - *y);
+        }
     }
 }
-
 /// An angle difference mapped to `(−π, π]` (derivative parts unchanged: the shift is constant).
 #[inline]
 pub fn wrap_angle<T: Real>(d: T) -> T {
@@ -123,67 +173,84 @@ pub fn wrap_angle<T: Real>(d: T) -> T {
 }
 
 /// `y_j = ‖x[0..dim] − b_j‖`: range to beacon `j` (single-beacon or long-baseline navigation).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Range<const M: usize>(pub Beacons<M>);
+#[derive(Debug, Clone, PartialEq)]
+pub struct Range(pub Beacons);
 
-impl<const N: usize, const M: usize> Measurement<N, M> for Range<M> {
+impl<N: Dim, M: Dim> Measurement<N, M> for Range
+where
+    DefaultAllocator: Allocator<N> + Allocator<M> + Allocator<M, N>,
+{
+    fn m(&self) -> M {
+        M::from_usize(self.0.at.len())
+    }
     #[inline]
-    fn h<T: Real>(&self, x: &SVector<T, N>) -> SVector<T, M> {
-        SVector::from_fn(|j, _| {
+    fn h_into<T: Real>(&self, x: &OVector<T, N>, y: &mut OVector<T, M>) {
+        for (yj, b) in y.iter_mut().zip(&self.0.at) {
             let mut s = T::zero();
-            for d in 0..self.0.dim {
-                let e = x[d] + -self.0.at[j][d];
+            for (d, bd) in b.iter().enumerate().take(self.0.dim) {
+                let e = x[d] + -*bd;
                 s += e * e;
             }
-            s.sqrt()
-        })
+            *yj = s.sqrt();
+        }
     }
-    fn jacobian(&self, x: &SVector<f64, N>) -> SMatrix<f64, M, N> {
-        let mut jac = SMatrix::zeros();
-        for j in 0..M {
+    fn jacobian_into(&self, x: &OVector<f64, N>, jac: &mut OMatrix<f64, M, N>) {
+        for (j, b) in self.0.at.iter().enumerate() {
             let r = self.0.distance(j, x);
-            for d in 0..self.0.dim {
-                jac[(j, d)] = (x[d] - self.0.at[j][d]) / r;
+            for (d, bd) in b.iter().enumerate().take(self.0.dim) {
+                jac[(j, d)] = (x[d] - bd) / r;
             }
         }
-        jac
     }
-    fn is_valid(&self, x: &SVector<f64, N>) -> bool {
+    fn is_valid(&self, x: &OVector<f64, N>) -> bool {
         self.0.all_apart(x)
     }
 }
 
 /// `y = Cx`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Linear<const N: usize, const M: usize> {
-    pub c: SMatrix<f64, M, N>,
+#[derive(Debug, Clone, PartialEq)]
+pub struct Linear<N: Dim, M: Dim>
+where
+    DefaultAllocator: Allocator<M, N>,
+{
+    pub c: OMatrix<f64, M, N>,
 }
 
-impl<const N: usize, const M: usize> Measurement<N, M> for Linear<N, M> {
+impl<N: Dim, M: Dim> Measurement<N, M> for Linear<N, M>
+where
+    DefaultAllocator: Allocator<N> + Allocator<M> + Allocator<M, N>,
+{
+    fn m(&self) -> M {
+        self.c.shape_generic().0
+    }
     #[inline]
-    fn h<T: Real>(&self, x: &SVector<T, N>) -> SVector<T, M> {
-        SVector::from_fn(|j, _| {
+    fn h_into<T: Real>(&self, x: &OVector<T, N>, y: &mut OVector<T, M>) {
+        let n = self.c.ncols();
+        for (j, yj) in y.iter_mut().enumerate() {
             let mut s = T::zero();
-            for i in 0..N {
+            for i in 0..n {
                 s += x[i] * self.c[(j, i)];
             }
-            s
-        })
+            *yj = s;
+        }
     }
-    fn jacobian(&self, _x: &SVector<f64, N>) -> SMatrix<f64, M, N> {
-        self.c
+    fn jacobian_into(&self, _x: &OVector<f64, N>, jac: &mut OMatrix<f64, M, N>) {
+        jac.copy_from(&self.c);
     }
-    fn is_valid(&self, x: &SVector<f64, N>) -> bool {
+    fn is_valid(&self, x: &OVector<f64, N>) -> bool {
         x.iter().all(|v| v.is_finite())
     }
 }
 
 /// The model a scenario selects, as one concrete type.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Model<const N: usize, const M: usize> {
-    Ratio(Ratio<M>),
-    Bearing(Bearing<M>),
-    Range(Range<M>),
+#[derive(Debug, Clone, PartialEq)]
+pub enum Model<N: Dim, M: Dim>
+where
+    DefaultAllocator: Allocator<M, N>,
+{
+    Ratio(Ratio),
+    Bearing(Bearing),
+    Range(Range),
     Linear(Linear<N, M>),
 }
 
@@ -198,31 +265,39 @@ macro_rules! each_model {
     };
 }
 
-impl<const N: usize, const M: usize> Measurement<N, M> for Model<N, M> {
+impl<N: Dim, M: Dim> Measurement<N, M> for Model<N, M>
+where
+    DefaultAllocator: Allocator<N> + Allocator<M> + Allocator<M, N>,
+{
     #[inline]
-    fn h<T: Real>(&self, x: &SVector<T, N>) -> SVector<T, M> {
-        each_model!(self, m => Measurement::<N, M>::h(m, x))
+    fn m(&self) -> M {
+        each_model!(self, m => Measurement::<N, M>::m(m))
     }
     #[inline]
-    fn jacobian(&self, x: &SVector<f64, N>) -> SMatrix<f64, M, N> {
-        each_model!(self, m => Measurement::<N, M>::jacobian(m, x))
+    fn h_into<T: Real>(&self, x: &OVector<T, N>, y: &mut OVector<T, M>) {
+        each_model!(self, m => Measurement::<N, M>::h_into(m, x, y))
     }
     #[inline]
-    fn is_valid(&self, x: &SVector<f64, N>) -> bool {
+    fn jacobian_into(&self, x: &OVector<f64, N>, jac: &mut OMatrix<f64, M, N>) {
+        each_model!(self, m => Measurement::<N, M>::jacobian_into(m, x, jac))
+    }
+    #[inline]
+    fn is_valid(&self, x: &OVector<f64, N>) -> bool {
         each_model!(self, m => Measurement::<N, M>::is_valid(m, x))
     }
     #[inline]
-    fn difference<T: Real>(&self, a: &SVector<T, M>, b: &SVector<T, M>) -> SVector<T, M> {
-        each_model!(self, m => Measurement::<N, M>::difference(m, a, b))
+    fn difference_in_place<T: Real>(&self, a: &mut OVector<T, M>, b: &OVector<T, M>) {
+        each_model!(self, m => Measurement::<N, M>::difference_in_place(m, a, b))
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::{Const, SMatrix, SVector, U2, U3};
 
     fn fd_jacobian<const N: usize, const M: usize>(
-        m: &impl Measurement<N, M>,
+        m: &impl Measurement<Const<N>, Const<M>>,
         x: &SVector<f64, N>,
     ) -> SMatrix<f64, M, N> {
         let h = 1e-6;
@@ -235,18 +310,18 @@ mod tests {
         })
     }
 
-    fn models() -> Vec<Model<3, 2>> {
+    fn models() -> Vec<Model<U3, U2>> {
         let beacons = Beacons {
-            at: [[0.0, 0.0, 0.0], [10.0, -2.0, 1.0]],
+            at: vec![[0.0, 0.0, 0.0], [10.0, -2.0, 1.0]],
             dim: 2,
         };
         vec![
             Model::Ratio(Ratio {
-                num: [1, 2],
-                den: [0, 0],
+                num: vec![1, 2],
+                den: vec![0, 0],
             }),
-            Model::Bearing(Bearing(beacons)),
-            Model::Range(Range(beacons)),
+            Model::Bearing(Bearing(beacons.clone())),
+            Model::Range(Range(beacons.clone())),
             Model::Range(Range(Beacons { dim: 3, ..beacons })),
             Model::Linear(Linear {
                 c: SMatrix::<f64, 2, 3>::new(1.0, 2.0, 0.0, 0.0, -1.0, 3.0),
@@ -265,14 +340,17 @@ mod tests {
 
     #[test]
     fn ratio_is_the_papers_bearing() {
-        let m = Ratio { num: [1], den: [0] };
+        let m = Ratio {
+            num: vec![1],
+            den: vec![0],
+        };
         let y: SVector<f64, 1> = m.h(&SVector::<f64, 2>::new(4.0, 2.0));
         assert_eq!(y[0], 0.5);
-        assert!(!Measurement::<2, 1>::is_valid(
+        assert!(!Measurement::<U2, U1>::is_valid(
             &m,
             &SVector::<f64, 2>::new(0.0, 2.0)
         ));
-        assert!(Measurement::<2, 1>::is_valid(
+        assert!(Measurement::<U2, U1>::is_valid(
             &m,
             &SVector::<f64, 2>::new(0.1, 2.0)
         ));
@@ -281,12 +359,12 @@ mod tests {
     #[test]
     fn bearing_difference_wraps_across_the_branch_cut() {
         let b = Bearing(Beacons {
-            at: [[0.0; 3]],
+            at: vec![[0.0; 3]],
             dim: 2,
         });
         let above: SVector<f64, 1> = b.h(&SVector::<f64, 2>::new(-1.0, 1e-3));
         let below: SVector<f64, 1> = b.h(&SVector::<f64, 2>::new(-1.0, -1e-3));
-        let d = Measurement::<2, 1>::difference(&b, &above, &below)[0];
+        let d = Measurement::<U2, U1>::difference(&b, &above, &below)[0];
         assert!((d + 2e-3).abs() < 1e-9, "{d}");
     }
 

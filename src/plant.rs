@@ -4,87 +4,156 @@
 //! The discretisation lives here once ([`zoh`], [`van_loan`]); the EKF propagates with exactly
 //! the matrices the plant integrates with, so on a noise-free run the prediction is exact.
 
-use nalgebra::{DMatrix, SMatrix, SVector};
+use nalgebra::allocator::Allocator;
+use nalgebra::{DMatrix, DefaultAllocator, Dim, OMatrix, OVector};
+
+use crate::system::LqrAlloc;
 
 use crate::sensor::Gaussian;
 use crate::stage::Stage;
 
 /// The exact discretisation of `ẋ = Ax + Bu` over `T` with `u` held: `x⁺ = Ad x + Bd u`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Discrete<const N: usize, const NU: usize> {
+#[derive(Debug, Clone, PartialEq)]
+pub struct Discrete<N: Dim, NU: Dim>
+where
+    DefaultAllocator: LqrAlloc<N, NU>,
+{
     /// `Ad = e^{AT}`.
-    pub ad: SMatrix<f64, N, N>,
+    pub ad: OMatrix<f64, N, N>,
     /// `Bd = ∫₀ᵀ e^{As} ds · B`.
-    pub bd: SMatrix<f64, N, NU>,
+    pub bd: OMatrix<f64, N, NU>,
     /// Covariance of the noise accumulated over one period (`∫₀ᵀ e^{As} Qc e^{Aᵀs} ds`).
-    pub qd: SMatrix<f64, N, N>,
+    pub qd: OMatrix<f64, N, N>,
     pub period: f64,
 }
 
+impl<N: Dim, NU: Dim> Copy for Discrete<N, NU>
+where
+    DefaultAllocator: LqrAlloc<N, NU>,
+    OMatrix<f64, N, N>: Copy,
+    OMatrix<f64, N, NU>: Copy,
+{
+}
+
+/// The `(r, c)` block of size `(rd, cd)` of `e`.
+fn block<R: Dim, C: Dim>(e: &DMatrix<f64>, at: (usize, usize), rd: R, cd: C) -> OMatrix<f64, R, C>
+where
+    DefaultAllocator: Allocator<R, C>,
+{
+    OMatrix::from_fn_generic(rd, cd, |i, j| e[(at.0 + i, at.1 + j)])
+}
+
+/// The matrix exponential, outside any generic context (so no size bound shadows nalgebra's
+/// impls for `Dyn`).
+fn expm(m: DMatrix<f64>) -> DMatrix<f64> {
+    m.exp()
+}
+
+/// `m[at..] = scale · src`, one block of an exponential's argument.
+fn put<R: Dim, C: Dim>(
+    m: &mut DMatrix<f64>,
+    at: (usize, usize),
+    src: &OMatrix<f64, R, C>,
+    scale: f64,
+) where
+    DefaultAllocator: Allocator<R, C>,
+{
+    for ((i, j), v) in (0..src.ncols())
+        .flat_map(|j| (0..src.nrows()).map(move |i| (i, j)))
+        .zip(src.iter())
+    {
+        m[(at.0 + i, at.1 + j)] = v * scale;
+    }
+}
+
 /// Zero-order hold: `exp([[A, B], [0, 0]]·T) = [[Ad, Bd], [0, I]]`.
-///
-/// Computed once at construction (it allocates), never on the hot path.
-pub fn zoh<const N: usize, const NU: usize>(
-    a: &SMatrix<f64, N, N>,
-    b: &SMatrix<f64, N, NU>,
+pub fn zoh<N: Dim, NU: Dim>(
+    a: &OMatrix<f64, N, N>,
+    b: &OMatrix<f64, N, NU>,
     period: f64,
-) -> (SMatrix<f64, N, N>, SMatrix<f64, N, NU>) {
-    let mut m = DMatrix::<f64>::zeros(N + NU, N + NU);
-    m.view_mut((0, 0), (N, N)).copy_from(&(a * period));
-    m.view_mut((0, N), (N, NU)).copy_from(&(b * period));
-    let e = m.exp();
-    (
-        e.fixed_view::<N, N>(0, 0).into_owned(),
-        e.fixed_view::<N, NU>(0, N).into_owned(),
-    )
+) -> (OMatrix<f64, N, N>, OMatrix<f64, N, NU>)
+where
+    DefaultAllocator: LqrAlloc<N, NU>,
+{
+    let (dn, dp) = (a.shape_generic().0, b.shape_generic().1);
+    let (n, p) = (dn.value(), dp.value());
+    let mut m = DMatrix::<f64>::zeros(n + p, n + p);
+    put(&mut m, (0, 0), a, period);
+    put(&mut m, (0, n), b, period);
+    let e = expm(m);
+    (block(&e, (0, 0), dn, dn), block(&e, (0, n), dn, dp))
 }
 
 /// Van Loan's method for the discrete process-noise covariance of white noise with spectral
 /// density `Qc`: `exp([[−A, Qc], [0, Aᵀ]]·T) = [[·, F12], [0, F22]]`, `Qd = F22ᵀ F12`.
 ///
 /// Symmetrised, since `F22ᵀ F12` is symmetric only up to rounding.
-pub fn van_loan<const N: usize>(
-    a: &SMatrix<f64, N, N>,
-    qc: &SMatrix<f64, N, N>,
+pub fn van_loan<N: Dim>(
+    a: &OMatrix<f64, N, N>,
+    qc: &OMatrix<f64, N, N>,
     period: f64,
-) -> SMatrix<f64, N, N> {
-    let mut m = DMatrix::<f64>::zeros(2 * N, 2 * N);
-    m.view_mut((0, 0), (N, N)).copy_from(&(-a * period));
-    m.view_mut((0, N), (N, N)).copy_from(&(qc * period));
-    m.view_mut((N, N), (N, N))
-        .copy_from(&(a.transpose() * period));
-    let e = m.exp();
-    let f12 = e.fixed_view::<N, N>(0, N).into_owned();
-    let f22 = e.fixed_view::<N, N>(N, N).into_owned();
+) -> OMatrix<f64, N, N>
+where
+    DefaultAllocator: Allocator<N, N>,
+{
+    let dn = a.shape_generic().0;
+    let n = dn.value();
+    let mut m = DMatrix::<f64>::zeros(2 * n, 2 * n);
+    put(&mut m, (0, 0), a, -period);
+    put(&mut m, (0, n), qc, period);
+    put(&mut m, (n, n), &a.transpose(), period);
+    let e = expm(m);
+    let f12 = block(&e, (0, n), dn, dn);
+    let f22 = block(&e, (n, n), dn, dn);
     let qd = f22.transpose() * f12;
-    (qd + qd.transpose()) * 0.5
+    (&qd + qd.transpose()) * 0.5
 }
 
-impl<const N: usize, const NU: usize> Discrete<N, NU> {
+impl<N: Dim, NU: Dim> Discrete<N, NU>
+where
+    DefaultAllocator: LqrAlloc<N, NU> + Allocator<N> + Allocator<NU>,
+{
     /// `Qc = q·I` (`q` = `ekf.process_noise`, 0 for none). `period` must be finite and > 0.
     pub fn new(
-        a: &SMatrix<f64, N, N>,
-        b: &SMatrix<f64, N, NU>,
+        a: &OMatrix<f64, N, N>,
+        b: &OMatrix<f64, N, NU>,
         process_noise: f64,
         period: f64,
     ) -> Self {
         let (ad, bd) = zoh(a, b, period);
+        let dn = a.shape_generic().0;
         let qd = if process_noise > 0.0 {
             van_loan(
                 a,
-                &(SMatrix::<f64, N, N>::identity() * process_noise),
+                &(OMatrix::identity_generic(dn, dn) * process_noise),
                 period,
             )
         } else {
-            SMatrix::zeros()
+            OMatrix::zeros_generic(dn, dn)
         };
         Self { ad, bd, qd, period }
     }
 
     /// `Ad x + Bd u`.
     #[inline]
-    pub fn propagate(&self, x: &SVector<f64, N>, u: &SVector<f64, NU>) -> SVector<f64, N> {
-        self.ad * x + self.bd * u
+    pub fn propagate(&self, x: &OVector<f64, N>, u: &OVector<f64, NU>) -> OVector<f64, N> {
+        let mut out = x.clone();
+        self.propagate_into(x, u, &mut out);
+        out
+    }
+
+    /// `out = Ad x + Bd u` (no allocation at any size); a non-finite `u` is applied as zero.
+    #[inline]
+    pub fn propagate_into(
+        &self,
+        x: &OVector<f64, N>,
+        u: &OVector<f64, NU>,
+        out: &mut OVector<f64, N>,
+    ) {
+        self.ad.mul_to(x, out);
+        if u.iter().all(|v| v.is_finite()) {
+            out.gemv(1.0, &self.bd, u, 1.0);
+        }
     }
 }
 
@@ -94,19 +163,28 @@ impl<const N: usize, const NU: usize> Discrete<N, NU> {
 /// later `step(u_{k−1})` advances one period and publishes `x_k`. With process noise, `x_k`
 /// gets a draw from `N(0, Qd)`.
 #[derive(Debug, Clone)]
-pub struct Plant<const N: usize, const NU: usize> {
+pub struct Plant<N: Dim, NU: Dim>
+where
+    DefaultAllocator: LqrAlloc<N, NU> + Allocator<N>,
+{
     disc: Discrete<N, NU>,
-    x: SVector<f64, N>,
+    x: OVector<f64, N>,
     started: bool,
     /// Lower Cholesky factor of `Qd`, when there is process noise.
-    noise: Option<(SMatrix<f64, N, N>, Gaussian)>,
+    noise: Option<(OMatrix<f64, N, N>, Gaussian)>,
+    /// Workspace for a noise draw.
+    w: OVector<f64, N>,
 }
 
-impl<const N: usize, const NU: usize> Plant<N, NU> {
+impl<N: Dim, NU: Dim> Plant<N, NU>
+where
+    DefaultAllocator: LqrAlloc<N, NU> + Allocator<N> + Allocator<NU>,
+{
     /// A noise-free plant (`Qd` of `disc` ignored).
-    pub fn new(disc: Discrete<N, NU>, x0: SVector<f64, N>) -> Self {
+    pub fn new(disc: Discrete<N, NU>, x0: OVector<f64, N>) -> Self {
         Self {
             disc,
+            w: x0.clone(),
             x: x0,
             started: false,
             noise: None,
@@ -115,15 +193,19 @@ impl<const N: usize, const NU: usize> Plant<N, NU> {
 
     /// A plant with process noise `N(0, disc.qd)` per period, drawn from a stream seeded by
     /// `seed`. A zero or non-positive-definite `Qd` gives a noise-free plant.
-    pub fn with_noise(disc: Discrete<N, NU>, x0: SVector<f64, N>, seed: u64) -> Self {
-        let noise = disc.qd.cholesky().map(|c| (c.l(), Gaussian::new(seed)));
+    pub fn with_noise(disc: Discrete<N, NU>, x0: OVector<f64, N>, seed: u64) -> Self {
+        let noise = disc
+            .qd
+            .clone()
+            .cholesky()
+            .map(|c| (c.l(), Gaussian::new(seed)));
         Self {
             noise,
             ..Self::new(disc, x0)
         }
     }
 
-    pub fn state(&self) -> &SVector<f64, N> {
+    pub fn state(&self) -> &OVector<f64, N> {
         &self.x
     }
 
@@ -132,33 +214,35 @@ impl<const N: usize, const NU: usize> Plant<N, NU> {
     }
 }
 
-impl<const N: usize, const NU: usize> Stage for Plant<N, NU> {
-    type Input = SVector<f64, NU>;
-    type Output = SVector<f64, N>;
+impl<N: Dim, NU: Dim> Stage for Plant<N, NU>
+where
+    DefaultAllocator: LqrAlloc<N, NU> + Allocator<N> + Allocator<NU>,
+{
+    type Input = OVector<f64, NU>;
+    type Output = OVector<f64, N>;
 
-    /// A non-finite control is applied as zero: the plant never absorbs a NaN.
+    /// A non-finite control is applied as zero: the plant never absorbs a NaN. Allocation-free
+    /// at every size.
     #[inline]
-    fn step(&mut self, u: &SVector<f64, NU>, x_next: &mut SVector<f64, N>) {
+    fn step(&mut self, u: &OVector<f64, NU>, x_next: &mut OVector<f64, N>) {
         if self.started {
-            let u = if u.iter().all(|v| v.is_finite()) {
-                *u
-            } else {
-                SVector::zeros()
-            };
-            self.x = self.disc.propagate(&self.x, &u);
+            self.disc.propagate_into(&self.x, u, x_next);
             if let Some((l, rng)) = &mut self.noise {
-                let w = SVector::<f64, N>::from_fn(|_, _| rng.next_normal());
-                self.x += *l * w;
+                self.w.iter_mut().for_each(|v| *v = rng.next_normal());
+                x_next.gemv(1.0, l, &self.w, 1.0);
             }
+            self.x.copy_from(x_next);
+        } else {
+            x_next.copy_from(&self.x);
         }
         self.started = true;
-        *x_next = self.x;
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::{SMatrix, SVector};
 
     #[test]
     fn zoh_of_zero_a_is_euler_exact() {

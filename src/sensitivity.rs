@@ -15,29 +15,47 @@
 
 use std::ops::ControlFlow;
 
-use nalgebra::SVector;
+use std::marker::PhantomData;
+
+use nalgebra::allocator::Allocator;
+use nalgebra::{DefaultAllocator, Dim, OMatrix, OVector};
 
 use crate::cost::{
     CostWeights, Evaluation, MarginMonitor, Objective, Trajectories, aug_state_eq,
     discounted_gram_integrand, emp_obs_gram_integrand, objective_phi,
 };
-use crate::gains::Gains;
+use crate::dims::{Alloc, GainDual, InputDim};
+use crate::gains::{GainRows, Gains};
 use crate::measurement::Measurement;
 use crate::ode::{Integrator, OdeError, OdeSystem, Scheme, Tolerances};
-use crate::real::Dual;
+use crate::real::Real;
 use crate::scenario::SizedScenario;
 use crate::system::Lqr;
 
 /// `J`, its gradient with respect to every gain, and the rest of the evaluation (Gramian,
 /// Theorem 1 margin) from the same integration.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Gradient<const N: usize, const NU: usize> {
+#[derive(Debug, Clone, PartialEq)]
+pub struct Gradient<N: Dim, NU: Dim>
+where
+    DefaultAllocator: Allocator<N, N> + Allocator<N> + Allocator<NU>,
+{
     pub evaluation: Evaluation<N>,
     /// `dj_dk[j][i] = ∂J/∂k_{j+1,i}`, the layout of [`Gains::as_array`].
-    pub dj_dk: [[f64; NU]; 4],
+    pub dj_dk: GainRows<f64, NU>,
 }
 
-impl<const N: usize, const NU: usize> Gradient<N, NU> {
+impl<N: Dim, NU: Dim> Copy for Gradient<N, NU>
+where
+    DefaultAllocator: Allocator<N, N> + Allocator<N> + Allocator<NU>,
+    Evaluation<N>: Copy,
+    OVector<f64, NU>: Copy,
+{
+}
+
+impl<N: Dim, NU: Dim> Gradient<N, NU>
+where
+    DefaultAllocator: Allocator<N, N> + Allocator<N> + Allocator<NU>,
+{
     pub fn j(&self) -> f64 {
         self.evaluation.j
     }
@@ -62,55 +80,62 @@ const fn state_len(n: usize, p: usize, objective: Objective) -> usize {
     }
 }
 
+/// A stored real `v` with its sensitivity row `y[at..at + 4p]` as a dual number.
 #[inline]
-fn eps_at<const NU: usize>(y: &[f64], at: usize) -> [[f64; NU]; 4] {
-    std::array::from_fn(|j| std::array::from_fn(|i| y[at + j * NU + i]))
+fn dual_at<D: GainDual>(v: f64, y: &[f64], at: usize, p: usize) -> D {
+    D::from_parts(v, |j, i| y[at + j * p + i], p)
 }
 
+/// Stores the sensitivity row of `d` at `dy[at..at + 4p]`.
 #[inline]
-fn put_eps<const NU: usize>(dy: &mut [f64], at: usize, eps: &[[f64; NU]; 4]) {
-    for (j, row) in eps.iter().enumerate() {
-        dy[at + j * NU..at + (j + 1) * NU].copy_from_slice(row);
+fn put_eps<D: GainDual>(dy: &mut [f64], at: usize, d: &D, p: usize) {
+    for j in 0..4 {
+        for i in 0..p {
+            dy[at + j * p + i] = d.eps(j, i);
+        }
     }
 }
 
 /// Eq. `XK_0_dot` together with eqs. `AugStateEq` and `EmpObsGram`.
-struct SensOde<'a, const N: usize, const NU: usize, const M: usize, H> {
+struct SensOde<'a, N: Dim, NU: InputDim, M: Dim, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     lqr: &'a Lqr<N, NU>,
     model: &'a H,
-    k: [[Dual<4, NU>; NU]; 4],
+    k: GainRows<NU::Dual, NU>,
     w: CostWeights,
+    outputs: PhantomData<fn() -> M>,
 }
 
-impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> OdeSystem
-    for SensOde<'_, N, NU, M, H>
+impl<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>> OdeSystem for SensOde<'_, N, NU, M, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
 {
     #[inline]
     fn rhs(&mut self, t: f64, y: &[f64], dy: &mut [f64]) {
-        let (traj, sens, _) = layout(N, NU);
-        let width = 4 * NU;
-        let s = Trajectories::<Dual<4, NU>, N>::read(y, |idx, v| Dual {
-            re: v,
-            eps: eps_at(y, sens + idx * width),
-        });
+        let (n, p) = (self.lqr.n(), self.lqr.p().value());
+        let (traj, sens, wa) = layout(n.value(), p);
+        let width = 4 * p;
+        let s =
+            Trajectories::<NU::Dual, N>::read(n, y, |idx, v| dual_at(v, y, sens + idx * width, p));
         let (ds, g) = aug_state_eq(self.lqr, self.model, &self.k, &self.w, t, &s);
         ds.write(|idx, d| {
-            dy[idx] = d.re;
-            put_eps(dy, sens + idx * width, &d.eps);
+            dy[idx] = d.re();
+            put_eps(dy, sens + idx * width, &d, p);
         });
-        dy[traj] = g.re;
-        put_eps(dy, sens + traj * width, &g.eps);
-        let pert = Trajectories::<f64, N>::read(y, |_, v| v).pert;
+        dy[traj] = g.re();
+        put_eps(dy, sens + traj * width, &g, p);
+        let pert = Trajectories::<f64, N>::read(n, y, |_, v| v).pert;
         let gram = emp_obs_gram_integrand(self.model, self.w.eps, &pert);
         dy[traj + 1..sens].copy_from_slice(gram.as_slice());
-        let wa = layout(N, NU).2;
         if dy.len() > wa {
             // ∂W_α/∂k from the same dual trajectories: the integrand in dual numbers.
-            let w_sens = wa + N * N;
+            let w_sens = wa + n.value() * n.value();
             let g = discounted_gram_integrand(self.model, &self.w, t, &s.pert);
-            for (idx, d) in g.as_flattened().iter().enumerate() {
-                dy[wa + idx] = d.re;
-                put_eps(dy, w_sens + idx * width, &d.eps);
+            for (idx, d) in g.iter().enumerate() {
+                dy[wa + idx] = d.re();
+                put_eps(dy, w_sens + idx * width, d, p);
             }
         }
     }
@@ -118,26 +143,31 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> OdeS
 
 /// Integrates `J`, `∂J/∂k`, the Gramian and the Theorem 1 margin for one gain set; reusable
 /// across evaluations (the integrator's workspace and the state are allocated once).
-pub struct SensitivityEvaluator<'a, const N: usize, const NU: usize, const M: usize, H> {
+pub struct SensitivityEvaluator<'a, N: Dim, NU: Dim, M: Dim, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     pub lqr: &'a Lqr<N, NU>,
     pub model: &'a H,
     pub weights: CostWeights,
-    pub x0: SVector<f64, N>,
+    pub x0: OVector<f64, N>,
     pub tol: Tolerances,
     integrator: Integrator,
     y: Vec<f64>,
+    outputs: PhantomData<fn() -> M>,
 }
 
-impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
-    SensitivityEvaluator<'a, N, NU, M, H>
+impl<'a, N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>> SensitivityEvaluator<'a, N, NU, M, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
 {
     pub fn new(
         lqr: &'a Lqr<N, NU>,
         model: &'a H,
         weights: CostWeights,
-        x0: SVector<f64, N>,
+        x0: OVector<f64, N>,
     ) -> Self {
-        let total = state_len(N, NU, weights.objective);
+        let total = state_len(lqr.a.nrows(), lqr.b.ncols(), weights.objective);
         Self {
             lqr,
             model,
@@ -146,6 +176,7 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
             tol: Tolerances::DEFAULT,
             integrator: Integrator::new(Scheme::Dop853, total),
             y: vec![0.0; total],
+            outputs: PhantomData,
         }
     }
 
@@ -157,9 +188,11 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
     /// `J` and `∂J/∂k` for any real gains, valid or not: the formulas are smooth across the
     /// validity bounds, and a finite-difference Hessian at `k1 = 0` or `k4 = π/2` needs points
     /// just beyond them. Never hand such gains to the loop.
-    pub fn evaluate_raw(&mut self, k: &[[f64; NU]; 4]) -> Result<Gradient<N, NU>, OdeError> {
-        let (traj, sens, base) = layout(N, NU);
-        let len = state_len(N, NU, self.weights.objective);
+    pub fn evaluate_raw(&mut self, k: &GainRows<f64, NU>) -> Result<Gradient<N, NU>, OdeError> {
+        let (n, p) = (self.lqr.n(), self.lqr.p().value());
+        let nn = n.value();
+        let (traj, sens, base) = layout(nn, p);
+        let len = state_len(nn, p, self.weights.objective);
         if self.y.len() != len {
             self.integrator = Integrator::new(Scheme::Dop853, len);
             self.y = vec![0.0; len];
@@ -170,8 +203,13 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
         let mut sys = SensOde {
             lqr: self.lqr,
             model: self.model,
-            k: std::array::from_fn(|j| std::array::from_fn(|i| Dual::variable(k[j][i], j, i))),
+            k: std::array::from_fn(|j| {
+                k[j].map_with_location(|i, _, v| {
+                    NU::Dual::from_parts(v, |a, b| f64::from(u8::from((a, b) == (j, i))), p)
+                })
+            }),
             w: self.weights,
+            outputs: PhantomData,
         };
         let (lqr, model, weights) = (self.lqr, self.model, self.weights);
         let mut margin = MarginMonitor::new();
@@ -181,19 +219,22 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
                 margin.observe(lqr, model, k, &weights, t, y);
                 ControlFlow::Continue(())
             })?;
-        let discounted = (len > base).then_some(base..base + N * N);
-        let mut dj_dk: [[f64; NU]; 4] = eps_at(y, sens + traj * 4 * NU);
+        let discounted = (len > base).then_some(base..base + nn * nn);
+        let eps_at = |at: usize| -> GainRows<f64, NU> {
+            std::array::from_fn(|j| k[j].map_with_location(|i, _, _| y[at + j * p + i]))
+        };
+        let mut dj_dk = eps_at(sens + traj * 4 * p);
         if let Some(r) = &discounted {
             // J = x_{n+1} + w·(tr W_α − φ(W_α)): dJ = dx_{n+1} + w·Σ_ij (δ_ij − Φ_ij) dW_ij.
-            let wa = nalgebra::SMatrix::<f64, N, N>::from_column_slice(&y[r.clone()]);
+            let wa = OMatrix::from_column_slice_generic(n, n, &y[r.clone()]);
             let (_, phi_grad) = objective_phi(weights.objective, &wa);
-            let w_sens = base + N * N;
-            for idx in 0..N * N {
-                let (i, j) = (idx % N, idx / N);
+            let w_sens = base + nn * nn;
+            for idx in 0..nn * nn {
+                let (i, j) = (idx % nn, idx / nn);
                 let c = weights.w * (f64::from(u8::from(i == j)) - phi_grad[(i, j)]);
-                let d: [[f64; NU]; 4] = eps_at(y, w_sens + idx * 4 * NU);
+                let d = eps_at(w_sens + idx * 4 * p);
                 for (row, drow) in dj_dk.iter_mut().zip(d) {
-                    for (v, dv) in row.iter_mut().zip(drow) {
+                    for (v, dv) in row.iter_mut().zip(drow.iter()) {
                         *v += c * dv;
                     }
                 }
@@ -201,6 +242,7 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
         }
         Ok(Gradient {
             evaluation: Evaluation::from_state(
+                n,
                 y,
                 traj,
                 traj + 1..sens,
@@ -215,17 +257,23 @@ impl<'a, const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
 }
 
 /// The sensitivity evaluator for a scenario's system, measurement and `[cost]` settings.
-pub fn scenario_sensitivity<const N: usize, const NU: usize, const M: usize>(
+pub fn scenario_sensitivity<N: Dim, NU: InputDim, M: Dim>(
     s: &SizedScenario<N, NU, M>,
-) -> SensitivityEvaluator<'_, N, NU, M, crate::measurement::Model<N, M>> {
-    SensitivityEvaluator::new(&s.lqr, &s.model, CostWeights::from(&s.cost), s.x0)
+) -> SensitivityEvaluator<'_, N, NU, M, crate::measurement::Model<N, M>>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+    SensitivityEvaluator::new(&s.lqr, &s.model, CostWeights::from(&s.cost), s.x0.clone())
 }
 
 /// `J` and `∂J/∂k` of `gains` in scenario `s`, at default tolerances (one-off use; loops should
 /// keep a [`SensitivityEvaluator`]).
-pub fn gradient<const N: usize, const NU: usize, const M: usize>(
+pub fn gradient<N: Dim, NU: InputDim, M: Dim>(
     s: &SizedScenario<N, NU, M>,
     gains: &Gains<NU>,
-) -> Result<Gradient<N, NU>, OdeError> {
+) -> Result<Gradient<N, NU>, OdeError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     scenario_sensitivity(s).evaluate(gains)
 }

@@ -5,7 +5,8 @@
 //! `rand::StdRng`: its output is fixed by this file, not by a crate version, so a seed names the
 //! same run bit for bit on every machine and every future build.
 
-use nalgebra::SVector;
+use nalgebra::allocator::Allocator;
+use nalgebra::{DefaultAllocator, Dim, OVector, U1};
 
 use crate::measurement::{Measurement, Model};
 use crate::stage::Stage;
@@ -63,39 +64,70 @@ impl Gaussian {
 
 /// One sensor reading. `valid = false` means `h` is undefined or ill-conditioned at the true
 /// state (e.g. `x1 ≈ 0` for `x2/x1`); `y` is then all zeros, never NaN.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Reading<const M: usize> {
-    pub y: SVector<f64, M>,
+#[derive(Debug, Clone, PartialEq)]
+pub struct Reading<M: Dim>
+where
+    DefaultAllocator: Allocator<M>,
+{
+    pub y: OVector<f64, M>,
     pub valid: bool,
 }
 
-impl<const M: usize> Default for Reading<M> {
-    fn default() -> Self {
+impl<M: Dim> Copy for Reading<M>
+where
+    DefaultAllocator: Allocator<M>,
+    OVector<f64, M>: Copy,
+{
+}
+
+impl<M: Dim> Reading<M>
+where
+    DefaultAllocator: Allocator<M>,
+{
+    /// An invalid reading of `m` zeros: the output buffer a sensor stage writes into.
+    pub fn zeros(m: M) -> Self {
         Self {
-            y: SVector::zeros(),
+            y: OVector::zeros_generic(m, U1),
             valid: false,
         }
     }
 }
 
-/// The sensor stage. Input: the true state; output: a noisy [`Reading`].
-#[derive(Debug, Clone)]
-pub struct Sensor<const N: usize, const M: usize, H = Model<N, M>> {
-    model: H,
-    noise_std: SVector<f64, M>,
-    rng: Gaussian,
-    invalid: u64,
+impl<const M: usize> Default for Reading<nalgebra::Const<M>> {
+    fn default() -> Self {
+        Self::zeros(nalgebra::Const)
+    }
 }
 
-impl<const N: usize, const M: usize, H: Measurement<N, M>> Sensor<N, M, H> {
+/// The sensor stage. Input: the true state; output: a noisy [`Reading`].
+#[derive(Debug, Clone)]
+pub struct Sensor<N: Dim, M: Dim, H = Model<N, M>>
+where
+    DefaultAllocator: Allocator<M, N> + Allocator<M>,
+{
+    model: H,
+    noise_std: OVector<f64, M>,
+    rng: Gaussian,
+    invalid: u64,
+    /// Workspace for one noise draw.
+    v: OVector<f64, M>,
+    states: std::marker::PhantomData<fn() -> N>,
+}
+
+impl<N: Dim, M: Dim, H: Measurement<N, M>> Sensor<N, M, H>
+where
+    DefaultAllocator: Allocator<N> + Allocator<M> + Allocator<M, N>,
+{
     /// `noise_std[j]` is the standard deviation of output `j` (validated `> 0` by the scenario;
     /// 0 gives a noise-free sensor).
-    pub fn new(model: H, noise_std: SVector<f64, M>, seed: u64) -> Self {
+    pub fn new(model: H, noise_std: OVector<f64, M>, seed: u64) -> Self {
         Self {
             model,
+            v: noise_std.clone(),
             noise_std,
             rng: Gaussian::new(seed),
             invalid: 0,
+            states: std::marker::PhantomData,
         }
     }
 
@@ -103,7 +135,7 @@ impl<const N: usize, const M: usize, H: Measurement<N, M>> Sensor<N, M, H> {
         &self.model
     }
 
-    pub fn noise_std(&self) -> &SVector<f64, M> {
+    pub fn noise_std(&self) -> &OVector<f64, M> {
         &self.noise_std
     }
 
@@ -113,18 +145,23 @@ impl<const N: usize, const M: usize, H: Measurement<N, M>> Sensor<N, M, H> {
     }
 }
 
-impl<const N: usize, const M: usize, H: Measurement<N, M>> Stage for Sensor<N, M, H> {
-    type Input = SVector<f64, N>;
+impl<N: Dim, M: Dim, H: Measurement<N, M>> Stage for Sensor<N, M, H>
+where
+    DefaultAllocator: Allocator<N> + Allocator<M> + Allocator<M, N>,
+{
+    type Input = OVector<f64, N>;
     type Output = Reading<M>;
 
     #[inline]
-    fn step(&mut self, x: &SVector<f64, N>, out: &mut Reading<M>) {
+    fn step(&mut self, x: &OVector<f64, N>, out: &mut Reading<M>) {
         // Draw first, whatever the validity: the noise stream stays aligned with the tick count.
-        let v = SVector::<f64, M>::from_fn(|j, _| self.noise_std[j] * self.rng.next_normal());
+        for (v, s) in self.v.iter_mut().zip(self.noise_std.iter()) {
+            *v = s * self.rng.next_normal();
+        }
         if self.model.is_valid(x) {
-            let y = self.model.h(x) + v;
-            if y.iter().all(|e| e.is_finite()) {
-                out.y = y;
+            self.model.h_into(x, &mut out.y);
+            out.y += &self.v;
+            if out.y.iter().all(|e| e.is_finite()) {
                 out.valid = true;
                 return;
             }
@@ -139,6 +176,7 @@ impl<const N: usize, const M: usize, H: Measurement<N, M>> Stage for Sensor<N, M
 mod tests {
     use super::*;
     use crate::measurement::Ratio;
+    use nalgebra::{SVector, U2};
 
     #[test]
     fn normal_stream_has_unit_moments_and_is_reproducible() {
@@ -175,8 +213,11 @@ mod tests {
 
     #[test]
     fn invalid_state_is_flagged_not_nan() {
-        let model = Ratio { num: [1], den: [0] };
-        let mut s = Sensor::<2, 1, _>::new(model, SVector::<f64, 1>::new(0.01), 1);
+        let model = Ratio {
+            num: vec![1],
+            den: vec![0],
+        };
+        let mut s = Sensor::<U2, U1, _>::new(model, SVector::<f64, 1>::new(0.01), 1);
         let mut r = Reading::default();
         s.step(&SVector::<f64, 2>::new(0.0, 1.0), &mut r);
         assert!(!r.valid);

@@ -13,7 +13,9 @@
 //! does in the runtime: neither the EKF nor the controller runs, the plant holds `u_{k−1}`, and
 //! the EKF predicts through the gap at its next sample.
 
-use nalgebra::SVector;
+use nalgebra::{DefaultAllocator, Dim, OVector, U1};
+
+use crate::dims::Alloc;
 use serde::Serialize;
 
 use crate::controller::Controller;
@@ -44,21 +46,27 @@ pub const PLANT_SEED_OFFSET: u64 = 0x005E_ED0F_91A7;
 
 /// The four stages of a scenario, built the same way for the simulation and the runtime.
 #[derive(Debug, Clone)]
-pub struct Stages<const N: usize, const NU: usize, const M: usize> {
+pub struct Stages<N: Dim, NU: Dim, M: Dim>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     pub plant: Plant<N, NU>,
     pub sensor: Sensor<N, M>,
     pub ekf: Ekf<N, NU, M>,
     pub controller: Controller<N, NU>,
 }
 
-impl<const N: usize, const NU: usize, const M: usize> Stages<N, NU, M> {
+impl<N: Dim, NU: Dim, M: Dim> Stages<N, NU, M>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     /// The paper's settings from the scenario: period `ekf.sample_period`, `x̂0 =
-    /// ekf.x_hat0_scale·x0`, `P0 = ekf.p0`, process noise `ekf.process_noise·I` in both the plant
+    /// ekf.x_hat0_scale·x0 + ekf.x_hat0_offset`, `P0 = ekf.p0`, process noise `ekf.process_noise·I` in both the plant
     /// and the filter. The sensor draws from `seed`, the plant from `seed + PLANT_SEED_OFFSET`.
     pub fn new(
         s: &SizedScenario<N, NU, M>,
         gains: Gains<NU>,
-        x0: SVector<f64, N>,
+        x0: OVector<f64, N>,
         seed: u64,
     ) -> Self {
         Self::at_period(s, gains, x0, seed, s.ekf.sample_period)
@@ -68,46 +76,58 @@ impl<const N: usize, const NU: usize, const M: usize> Stages<N, NU, M> {
     pub fn at_period(
         s: &SizedScenario<N, NU, M>,
         gains: Gains<NU>,
-        x0: SVector<f64, N>,
+        x0: OVector<f64, N>,
         seed: u64,
         period: f64,
     ) -> Self {
         let disc = Discrete::new(&s.lqr.a, &s.lqr.b, s.ekf.process_noise, period);
+        let offset =
+            OVector::from_column_slice_generic(x0.shape_generic().0, U1, &s.ekf.x_hat0_offset);
+        let x_hat0 = &x0 * s.ekf.x_hat0_scale + offset;
         Self {
-            plant: Plant::with_noise(disc, x0, seed.wrapping_add(PLANT_SEED_OFFSET)),
-            sensor: Sensor::new(s.model, s.noise_std, seed),
-            ekf: Ekf::new(s.model, disc, &s.noise_std, x0 * s.ekf.x_hat0_scale, s.p0),
-            controller: Controller::new(s.lqr, gains),
+            plant: Plant::with_noise(disc.clone(), x0, seed.wrapping_add(PLANT_SEED_OFFSET)),
+            sensor: Sensor::new(s.model.clone(), s.noise_std.clone(), seed),
+            ekf: Ekf::new(s.model.clone(), disc, &s.noise_std, x_hat0, s.p0.clone()),
+            controller: Controller::new(s.lqr.clone(), gains),
         }
     }
 }
 
 /// The stages plus the messages between them.
 #[derive(Debug, Clone)]
-pub struct Loop<const N: usize, const NU: usize, const M: usize> {
+pub struct Loop<N: Dim, NU: Dim, M: Dim>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     pub stages: Stages<N, NU, M>,
     /// Feed the controller the EKF estimate (`true`) or the true state.
     pub use_estimate: bool,
-    pub x: SVector<f64, N>,
+    pub x: OVector<f64, N>,
     pub reading: Reading<M>,
     pub ekf_input: EkfInput<NU, M>,
     pub estimate: Estimate<N, M>,
     /// The control of the last tick (`u_{k−1}` at the start of tick `k`; 0 before tick 0).
-    pub u: SVector<f64, NU>,
+    pub u: OVector<f64, NU>,
     /// The next tick.
     pub k: u64,
 }
 
-impl<const N: usize, const NU: usize, const M: usize> Loop<N, NU, M> {
+impl<N: Dim, NU: Dim, M: Dim> Loop<N, NU, M>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+    /// The loop with every message buffer allocated here, once.
     pub fn new(stages: Stages<N, NU, M>, use_estimate: bool) -> Self {
+        let (n, p) = (stages.controller.lqr().n(), stages.controller.lqr().p());
+        let m = stages.sensor.noise_std().shape_generic().0;
         Self {
             stages,
             use_estimate,
-            x: SVector::zeros(),
-            reading: Reading::default(),
-            ekf_input: EkfInput::default(),
-            estimate: Estimate::default(),
-            u: SVector::zeros(),
+            x: OVector::zeros_generic(n, U1),
+            reading: Reading::zeros(m),
+            ekf_input: EkfInput::zeros(p, m),
+            estimate: Estimate::zeros(n, m),
+            u: OVector::zeros_generic(p, U1),
             k: 0,
         }
     }
@@ -132,19 +152,17 @@ impl<const N: usize, const NU: usize, const M: usize> Loop<N, NU, M> {
         if !delivered {
             return;
         }
-        self.ekf_input = EkfInput {
-            seq: self.k - 1,
-            y: self.reading.y,
-            valid: self.reading.valid,
-            u: self.u,
-        };
+        self.ekf_input.seq = self.k - 1;
+        self.ekf_input.y.copy_from(&self.reading.y);
+        self.ekf_input.valid = self.reading.valid;
+        self.ekf_input.u.copy_from(&self.u);
         st.ekf.step(&self.ekf_input, &mut self.estimate);
         let feedback = if self.use_estimate {
-            self.estimate.x_hat
+            &self.estimate.x_hat
         } else {
-            self.x
+            &self.x
         };
-        st.controller.step(&feedback, &mut self.u);
+        st.controller.step(feedback, &mut self.u);
     }
 }
 
@@ -271,18 +289,24 @@ pub enum SimError {
 
 /// Runs the closed loop of scenario `s` with `gains` from `t = 0` to `tf` (samples `0..=K`,
 /// `K = round(tf / T)`).
-pub fn simulate<const N: usize, const NU: usize, const M: usize>(
+pub fn simulate<N: Dim, NU: Dim, M: Dim>(
     s: &SizedScenario<N, NU, M>,
     gains: Gains<NU>,
     opts: &SimOptions,
-) -> Result<SimRun, SimError> {
+) -> Result<SimRun, SimError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let x0 = initial_state(s, opts)?;
     let tf = horizon(s, opts)?;
     let period = s.ekf.sample_period;
     let steps = (tf / period).round().max(1.0) as usize;
     let samples = steps + 1;
 
-    let mut lp = Loop::new(Stages::new(s, gains, x0, opts.seed), opts.use_estimate);
+    let mut lp = Loop::new(
+        Stages::new(s, gains, x0.clone(), opts.seed),
+        opts.use_estimate,
+    );
     let prior_error = (lp.stages.ekf.x_hat() - x0).norm();
     let mut run = SimRun::empty(samples, summary_head(s, opts, samples, prior_error));
     for k in 0..samples {
@@ -298,30 +322,37 @@ pub fn simulate<const N: usize, const NU: usize, const M: usize>(
 }
 
 /// `opts.x0` checked (length `N`, finite), or the scenario's `cost.x0`.
-fn initial_state<const N: usize, const NU: usize, const M: usize>(
+fn initial_state<N: Dim, NU: Dim, M: Dim>(
     s: &SizedScenario<N, NU, M>,
     opts: &SimOptions,
-) -> Result<SVector<f64, N>, SimError> {
+) -> Result<OVector<f64, N>, SimError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let Some(v) = &opts.x0 else {
-        return Ok(s.x0);
+        return Ok(s.x0.clone());
     };
-    if v.len() != N {
+    let n = s.lqr.n();
+    if v.len() != n.value() {
         return Err(SimError::X0Length {
-            expected: N,
+            expected: n.value(),
             got: v.len(),
         });
     }
     if let Some((index, &value)) = v.iter().enumerate().find(|(_, v)| !v.is_finite()) {
         return Err(SimError::X0NonFinite { index, value });
     }
-    Ok(SVector::from_column_slice(v))
+    Ok(OVector::from_column_slice_generic(n, U1, v))
 }
 
 /// `opts.tf`, or the scenario's `cost.tf`; finite and positive.
-fn horizon<const N: usize, const NU: usize, const M: usize>(
+fn horizon<N: Dim, NU: Dim, M: Dim>(
     s: &SizedScenario<N, NU, M>,
     opts: &SimOptions,
-) -> Result<f64, SimError> {
+) -> Result<f64, SimError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let tf = opts.tf.unwrap_or(s.cost.tf);
     if !(tf.is_finite() && tf > 0.0) {
         return Err(SimError::Horizon(tf));
@@ -330,12 +361,15 @@ fn horizon<const N: usize, const NU: usize, const M: usize>(
 }
 
 /// The summary's settings, its statistics still zero (see [`summarise`]).
-fn summary_head<const N: usize, const NU: usize, const M: usize>(
+fn summary_head<N: Dim, NU: Dim, M: Dim>(
     s: &SizedScenario<N, NU, M>,
     opts: &SimOptions,
     samples: usize,
     prior_error: f64,
-) -> SimSummary {
+) -> SimSummary
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     SimSummary {
         scenario: s.name.clone(),
         seed: opts.seed,
@@ -373,11 +407,10 @@ impl SimRun {
     }
 
     /// Appends the loop's messages after a tick as the sample at `t`.
-    fn record<const N: usize, const NU: usize, const M: usize>(
-        &mut self,
-        t: f64,
-        lp: &Loop<N, NU, M>,
-    ) {
+    fn record<N: Dim, NU: Dim, M: Dim>(&mut self, t: f64, lp: &Loop<N, NU, M>)
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
         self.t.push(t);
         self.x.push(lp.x.as_slice().to_vec());
         self.x_hat.push(lp.estimate.x_hat.as_slice().to_vec());
@@ -391,22 +424,24 @@ impl SimRun {
 }
 
 /// Fills the summary's statistics from the recorded samples and the stages' counters.
-fn summarise<const N: usize, const NU: usize, const M: usize>(
+fn summarise<N: Dim, NU: Dim, M: Dim>(
     run: &mut SimRun,
     s: &SizedScenario<N, NU, M>,
     lp: &Loop<N, NU, M>,
-) {
+) where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let samples = run.t.len();
     let err = run.estimate_error();
     let tail = (samples as f64 * 0.2).ceil().max(1.0) as usize;
     let tail_sq: f64 = err[samples - tail..].iter().map(|e| e * e).sum();
-    let inside = inside_3sigma::<N>(run);
-    let j = trapezoid_cost::<N, NU, M>(run, s);
+    let inside = inside_3sigma(run);
+    let j = trapezoid_cost(run, s);
     let mean_nis = mean_applied_nis(run);
     let sm = &mut run.summary;
     sm.estimate_error_final = err[samples - 1];
     sm.estimate_error_rms_last20 = (tail_sq / tail as f64).sqrt();
-    sm.inside_3sigma_fraction = inside as f64 / (samples * N) as f64;
+    sm.inside_3sigma_fraction = inside as f64 / (samples * s.lqr.a.nrows()) as f64;
     sm.state_final = run.x[samples - 1].clone();
     sm.j = j;
     sm.skipped_updates = lp.stages.ekf.skipped_count();
@@ -416,10 +451,10 @@ fn summarise<const N: usize, const NU: usize, const M: usize>(
 }
 
 /// The number of (sample, state) pairs with `|x̂_i − x_i| ≤ 3σ_i`.
-fn inside_3sigma<const N: usize>(run: &SimRun) -> usize {
+fn inside_3sigma(run: &SimRun) -> usize {
     let mut inside = 0usize;
     for k in 0..run.t.len() {
-        for i in 0..N {
+        for i in 0..run.x[k].len() {
             if (run.x_hat[k][i] - run.x[k][i]).abs() <= 3.0 * run.sigma[k][i] {
                 inside += 1;
             }
@@ -430,22 +465,21 @@ fn inside_3sigma<const N: usize>(run: &SimRun) -> usize {
 
 /// `∫ (xᵀQx + uᵀRu) dt`: `xᵀQx` by the trapezoid rule on the samples, `uᵀRu` exactly (`u_k` is
 /// held over `[t_k, t_{k+1}]`).
-fn trapezoid_cost<const N: usize, const NU: usize, const M: usize>(
-    run: &SimRun,
-    s: &SizedScenario<N, NU, M>,
-) -> f64 {
+fn trapezoid_cost<N: Dim, NU: Dim, M: Dim>(run: &SimRun, s: &SizedScenario<N, NU, M>) -> f64
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let period = s.ekf.sample_period;
-    let q = &s.lqr.q;
-    let r = &s.lqr.r;
+    let (q, r) = (&s.lqr.q, &s.lqr.r);
+    let (n, p) = (s.lqr.n(), s.lqr.p());
     let xqx = |v: &[f64]| {
-        let x = SVector::<f64, N>::from_column_slice(v);
-        (x.transpose() * q * x)[0]
+        let x = OVector::from_column_slice_generic(n, U1, v);
+        x.dot(&(q * &x))
     };
     let mut j = 0.0;
     for k in 0..run.t.len() - 1 {
-        let u = SVector::<f64, NU>::from_column_slice(&run.u[k]);
-        j += 0.5 * period * (xqx(&run.x[k]) + xqx(&run.x[k + 1]))
-            + period * (u.transpose() * r * u)[0];
+        let u = OVector::from_column_slice_generic(p, U1, &run.u[k]);
+        j += 0.5 * period * (xqx(&run.x[k]) + xqx(&run.x[k + 1])) + period * u.dot(&(r * &u));
     }
     j
 }

@@ -1,6 +1,9 @@
 //! The linear plant `ẋ = Ax + Bu` with its LQR solution, as fixed-size matrices for the hot paths.
 
-use nalgebra::{DMatrix, SMatrix};
+use nalgebra::allocator::Allocator;
+use nalgebra::{DMatrix, DefaultAllocator, Dim, OMatrix};
+
+use crate::dims::sized;
 
 use crate::lqr::{CareError, CareSolution, solve_care};
 
@@ -26,57 +29,88 @@ impl LinearSystem {
     }
 }
 
-/// Everything the controller, the cost and the sensitivities need, sized at compile time.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Lqr<const N: usize, const NU: usize> {
-    pub a: SMatrix<f64, N, N>,
-    pub b: SMatrix<f64, N, NU>,
-    pub q: SMatrix<f64, N, N>,
-    pub r: SMatrix<f64, NU, NU>,
-    /// The stabilising solution of eq. `CARE`.
-    pub p: SMatrix<f64, N, N>,
-    /// `K = R⁻¹BᵀP` (eq. `u_LQR`: `u = −Kx`).
-    pub k: SMatrix<f64, NU, N>,
-    pub bt_p: SMatrix<f64, NU, N>,
-    pub r_inv: SMatrix<f64, NU, NU>,
-    /// Relative residual of eq. `CARE` at `p`.
+/// The matrix shapes of [`Lqr`] (implied by [`crate::dims::Alloc`]).
+pub trait LqrAlloc<N: Dim, NU: Dim>:
+    Allocator<N, N> + Allocator<N, NU> + Allocator<NU, N> + Allocator<NU, NU>
+{
+}
+
+impl<N: Dim, NU: Dim> LqrAlloc<N, NU> for DefaultAllocator where
+    DefaultAllocator: Allocator<N, N> + Allocator<N, NU> + Allocator<NU, N> + Allocator<NU, NU>
+{
+}
+
+/// Everything the controller, the cost and the sensitivities need, at compile-time (`Const`) or run-time (`Dyn`) sizes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Lqr<N: Dim, NU: Dim>
+where
+    DefaultAllocator: LqrAlloc<N, NU>,
+{
+    pub a: OMatrix<f64, N, N>,
+    pub b: OMatrix<f64, N, NU>,
+    pub q: OMatrix<f64, N, N>,
+    pub r: OMatrix<f64, NU, NU>,
+    pub p: OMatrix<f64, N, N>,
+    /// `K = R⁻¹BᵀP` (eq. `u_LQR`).
+    pub k: OMatrix<f64, NU, N>,
+    /// `BᵀP`, the common factor of eq. `TV_opt_ctrl`.
+    pub bt_p: OMatrix<f64, NU, N>,
+    pub r_inv: OMatrix<f64, NU, NU>,
     pub care_residual: f64,
 }
 
-impl<const N: usize, const NU: usize> Lqr<N, NU> {
-    /// Solves eq. `CARE` for `sys` and fixes the sizes. The caller has checked `sys` is `N×P`.
+impl<N: Dim, NU: Dim> Copy for Lqr<N, NU>
+where
+    DefaultAllocator: LqrAlloc<N, NU>,
+    OMatrix<f64, N, N>: Copy,
+    OMatrix<f64, N, NU>: Copy,
+    OMatrix<f64, NU, N>: Copy,
+    OMatrix<f64, NU, NU>: Copy,
+{
+}
+
+impl<N: Dim, NU: Dim> Lqr<N, NU>
+where
+    DefaultAllocator: LqrAlloc<N, NU>,
+{
+    /// Solves eq. `CARE` for `sys` and stores its matrices at the sizes `(n, p)`.
     ///
     /// # Panics
-    /// If `sys` is not `N` states by `P` inputs (a dispatch bug, not a user error).
-    pub fn new(sys: &LinearSystem) -> Result<Self, CareError> {
-        assert_eq!(
-            (sys.n(), sys.p()),
-            (N, NU),
-            "Lqr::new: dimension dispatch mismatch"
-        );
+    /// If `sys` is not `n × p` (a dimension dispatch bug).
+    pub fn new(sys: &LinearSystem, n: N, p: NU) -> Result<Self, CareError> {
         let sol = sys.solve_care()?;
-        let fix = |m: &DMatrix<f64>| m.fixed_view::<N, N>(0, 0).into_owned();
-        let b = sys.b.fixed_view::<N, NU>(0, 0).into_owned();
-        let r = sys.r.fixed_view::<NU, NU>(0, 0).into_owned();
-        let p = fix(&sol.p);
+        let b = sized(&sys.b, n, p);
+        let r = sized(&sys.r, p, p);
+        let pm = sized(&sol.p, n, n);
         let r_inv = r
+            .clone()
             .try_inverse()
             .ok_or(CareError::NotPositiveDefinite { field: "system.r" })?;
         Ok(Self {
-            a: fix(&sys.a),
+            a: sized(&sys.a, n, n),
+            bt_p: b.transpose() * &pm,
             b,
-            q: fix(&sys.q),
+            q: sized(&sys.q, n, n),
             r,
-            p,
-            k: sol.k.fixed_view::<NU, N>(0, 0).into_owned(),
-            bt_p: b.transpose() * p,
+            p: pm,
+            k: sized(&sol.k, p, n),
             r_inv,
             care_residual: sol.residual,
         })
     }
 
-    /// Closed-loop matrix of pure LQR, `Ā = A − BK`.
-    pub fn a_closed(&self) -> SMatrix<f64, N, N> {
-        self.a - self.b * self.k
+    /// The number of states.
+    pub fn n(&self) -> N {
+        self.a.shape_generic().0
+    }
+
+    /// The number of inputs.
+    pub fn p(&self) -> NU {
+        self.b.shape_generic().1
+    }
+
+    /// `A − BK`.
+    pub fn a_closed(&self) -> OMatrix<f64, N, N> {
+        &self.a - &self.b * &self.k
     }
 }

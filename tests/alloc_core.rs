@@ -1,5 +1,6 @@
 //! `u(x)` (eq. `TV_opt_ctrl`) allocates nothing: proved with a counting global allocator.
 
+use nalgebra::Const;
 use nalgebra::SVector;
 
 use obsloop::controller::Controller;
@@ -12,8 +13,8 @@ static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
 
 #[test]
 fn controller_step_allocates_nothing() {
-    let s: SizedScenario<2, 2, 1> =
-        SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap();
+    let s: SizedScenario<Const<2>, Const<2>, Const<1>> =
+        SizedScenario::fixed(&Scenario::load("holonomic").unwrap()).unwrap();
     let g = Gains::new([[1.0, 0.2], [0.5, 0.5], [1.5, 0.3], [1.5, 0.0]]).unwrap();
     let mut c = Controller::new(s.lqr, g);
     let mut u = SVector::<f64, 2>::zeros();

@@ -10,7 +10,8 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
-use nalgebra::SVector;
+use nalgebra::{DefaultAllocator, Dim, OVector, U1};
+use obsloop::dims::{Alloc, InputDim};
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, GainsMsg, Header};
 use obsloop::runtime::runner::Runner;
 use obsloop::runtime::settings::{LoopArgs, Settings};
@@ -18,7 +19,7 @@ use obsloop::runtime::tasks::ControllerTask;
 use obsloop::runtime::topics::{Topic, open_topic};
 use obsloop::runtime::{clock, node, shm};
 use obsloop::scenario::WaitStrategy;
-use obsloop::scenario::{Scenario, SizedScenario, WithDims};
+use obsloop::scenario::{COMPILED_DIMS, Scenario, SizedScenario, WithDims};
 
 struct Counting;
 static COUNTING: AtomicBool = AtomicBool::new(false);
@@ -49,7 +50,11 @@ struct Body(String);
 
 impl WithDims for Body {
     type Output = ();
-    fn run<const N: usize, const NU: usize, const M: usize>(self, f: &SizedScenario<N, NU, M>) {
+    fn run<N: Dim, NU: InputDim, M: Dim>(self, f: &SizedScenario<N, NU, M>)
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
+        let (nd, pd, _) = f.dims();
         let id = self.0;
         // Event: the runner also bumps the control topic's wake counter after each control.
         let args = LoopArgs {
@@ -60,8 +65,8 @@ impl WithDims for Body {
         };
         let s = Settings::resolve(args, id.clone(), false, false).unwrap();
         let node = node::create(&id, "alloc-test").unwrap();
-        let ctrl = obsloop::controller::Controller::new(f.lqr, f.gains);
-        let mut tick = Runner::new(&node, &s, ControllerTask::<N, NU>::new(ctrl)).unwrap();
+        let ctrl = obsloop::controller::Controller::new(f.lqr.clone(), f.gains.clone());
+        let mut tick = Runner::new(&node, &s, ControllerTask::new(ctrl)).unwrap();
         let est_pub = open_topic::<_, EstimateMsg>(&node, &id, Topic::Estimate)
             .unwrap()
             .publisher_builder()
@@ -79,7 +84,8 @@ impl WithDims for Body {
             .unwrap();
         let start = f.start_gains();
         let k = start.as_array();
-        let set = |version| GainsMsg::from_lists(version, [&k[0], &k[1], &k[2], &k[3]]).unwrap();
+        let k = [0, 1, 2, 3].map(|j| k[j].as_slice());
+        let set = |version| GainsMsg::from_lists(version, k).unwrap();
 
         let mut allocs_per_phase = Vec::new();
         let mut heavy = Vec::with_capacity(16);
@@ -110,9 +116,10 @@ impl WithDims for Body {
                     },
                     ..EstimateMsg::default()
                 };
-                est.x_hat.set(&SVector::<f64, N>::from_fn(|r, _| {
-                    4.0 - 0.001 * (seq as f64) + r as f64
-                }));
+                est.x_hat
+                    .set(&OVector::<f64, N>::from_fn_generic(nd, U1, |r, _| {
+                        4.0 - 0.001 * (seq as f64) + r as f64
+                    }));
                 est_pub.send_copy(est).unwrap();
 
                 let before = ALLOCS.load(Ordering::SeqCst);
@@ -131,7 +138,7 @@ impl WithDims for Body {
                     .expect("a control per estimate")
                     .payload();
                 assert_eq!(c.h.seq, seq);
-                assert!(c.u.get::<NU>().unwrap().iter().all(|v| v.is_finite()));
+                assert!(c.u.get(pd).unwrap().iter().all(|v| v.is_finite()));
                 let version = match (phase, i) {
                     ("warm-up", ..100) => 0,
                     ("warm-up", _) | ("measured", ..5000) => 1,
@@ -153,7 +160,8 @@ impl WithDims for Body {
             },
             ..EstimateMsg::default()
         };
-        old.x_hat.set(&SVector::<f64, N>::repeat(1.0));
+        old.x_hat
+            .set(&OVector::<f64, N>::from_element_generic(nd, U1, 1.0));
         est_pub.send_copy(old).unwrap();
         ALLOCS.store(0, Ordering::SeqCst);
         COUNTING.store(true, Ordering::SeqCst);
@@ -190,14 +198,19 @@ impl WithDims for Body {
 /// `harness = false`: libtest's output capture allocates on every `eprintln!` (the refused gain
 /// set is logged), which a real process's unbuffered stderr does not.
 fn main() {
-    let id = format!("alloc-{}", std::process::id());
-    Scenario::load("holonomic")
-        .unwrap()
-        .with_dims(Body(id.clone()))
-        .unwrap();
-    // The node is gone; iceoryx2's per-prefix management segment would stay for good.
-    shm::remove_run_files(std::path::Path::new("/dev/shm"), &id);
-    println!(
-        "controller_alloc: 10000 ticks (receive, gains, compute, publish), zero allocations: ok"
-    );
+    // holonomic at fixed sizes; (5, 2, 3) at run-time sizes (not compiled in).
+    for (tag, scenario) in [("h", "holonomic"), ("d", "tests/data/linear-5-2-3.toml")] {
+        let id = format!("alloc-{tag}-{}", std::process::id());
+        let sc = Scenario::load(scenario).unwrap();
+        assert_eq!(
+            (sc.n(), sc.p(), sc.m()) == (5, 2, 3),
+            !COMPILED_DIMS.contains(&(sc.n(), sc.p(), sc.m()))
+        );
+        sc.with_dims(Body(id.clone())).unwrap();
+        // The node is gone; iceoryx2's per-prefix management segment would stay for good.
+        shm::remove_run_files(std::path::Path::new("/dev/shm"), &id);
+        println!(
+            "controller_alloc {scenario}: 10000 ticks (receive, gains, compute, publish), zero allocations: ok"
+        );
+    }
 }

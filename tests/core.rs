@@ -1,5 +1,6 @@
 //! The paper's closed forms and Proposition 1, checked on the library's controller and cost.
 
+use nalgebra::Const;
 use std::f64::consts::FRAC_PI_2;
 
 use nalgebra::{DMatrix, SMatrix, SVector};
@@ -12,12 +13,12 @@ use obsloop::measurement::{Linear, Model};
 use obsloop::ode::Tolerances;
 use obsloop::scenario::{Scenario, SizedScenario};
 
-fn holonomic() -> SizedScenario<2, 2, 1> {
-    SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap()
+fn holonomic() -> SizedScenario<Const<2>, Const<2>, Const<1>> {
+    SizedScenario::fixed(&Scenario::load("holonomic").unwrap()).unwrap()
 }
 
-fn consensus() -> SizedScenario<3, 1, 2> {
-    SizedScenario::new(&Scenario::load("consensus").unwrap()).unwrap()
+fn consensus() -> SizedScenario<Const<3>, Const<1>, Const<2>> {
+    SizedScenario::fixed(&Scenario::load("consensus").unwrap()).unwrap()
 }
 
 #[test]
@@ -25,7 +26,7 @@ fn holonomic_lqr_is_identity() {
     let s = holonomic();
     assert!((s.lqr.p - SMatrix::<f64, 2, 2>::identity()).abs().max() < 1e-9);
     let x = SVector::<f64, 2>::new(4.0, -3.0);
-    let u = tv_opt_ctrl(&s.lqr, Gains::<2>::LQR.as_array(), &x);
+    let u = tv_opt_ctrl(&s.lqr, Gains::<Const<2>>::LQR.as_array(), &x);
     assert!((u + x).abs().max() < 1e-9, "u_LQR = -x, got {u}");
 }
 
@@ -78,7 +79,11 @@ fn a_valid_gain_set_that_overflows_falls_back_to_lqr_not_nan() {
 }
 
 /// Eq. `Gamma`'s first term written as the paper writes it.
-fn gamma_literal(s: &SizedScenario<2, 2, 1>, g: &Gains<2>, x: &SVector<f64, 2>) -> f64 {
+fn gamma_literal(
+    s: &SizedScenario<Const<2>, Const<2>, Const<1>>,
+    g: &Gains<Const<2>>,
+    x: &SVector<f64, 2>,
+) -> f64 {
     let sd = s_diag(g.as_array(), x.norm());
     let sm = SMatrix::<f64, 2, 2>::from_diagonal(&SVector::from(sd));
     let pb = s.lqr.p * s.lqr.b;
@@ -86,7 +91,7 @@ fn gamma_literal(s: &SizedScenario<2, 2, 1>, g: &Gains<2>, x: &SVector<f64, 2>) 
     (x.transpose() * (pb * inner * pb.transpose() + s.lqr.q) * x)[0]
 }
 
-fn gains_strategy() -> impl Strategy<Value = Gains<2>> {
+fn gains_strategy() -> impl Strategy<Value = Gains<Const<2>>> {
     (
         prop::array::uniform2(0.0..5.0f64),
         prop::array::uniform2(0.0..20.0f64),
@@ -139,7 +144,7 @@ fn default_integration_matches_tight_reference() {
     let h = holonomic();
     let c = consensus();
     let hg = [
-        Gains::<2>::LQR,
+        Gains::<Const<2>>::LQR,
         Gains::new([[0.5, 0.1], [1.0, 1.0], [1.0, 1.0], [0.5, 0.5]]).unwrap(),
         Gains::new([[1.0, 0.0], [0.5, 0.5], [1.5, 0.0], [FRAC_PI_2, 0.0]]).unwrap(),
     ];
@@ -181,7 +186,7 @@ fn linear_gramian(abar: &DMatrix<f64>, c: &DMatrix<f64>, tf: f64) -> DMatrix<f64
 fn empirical_gramian_of_linear_output_is_the_linear_gramian() {
     let h = holonomic();
     let c = SMatrix::<f64, 1, 2>::new(1.0, 0.3);
-    let model: Model<2, 1> = Model::Linear(Linear { c });
+    let model: Model<Const<2>, Const<1>> = Model::Linear(Linear { c });
     // A stable non-trivial closed loop: A = [[0,1],[-1,-0.5]] is not holonomic's, so build an LQR.
     let sys = obsloop::system::LinearSystem {
         a: DMatrix::from_row_slice(2, 2, &[0.0, 1.0, -1.0, -0.5]),
@@ -189,7 +194,7 @@ fn empirical_gramian_of_linear_output_is_the_linear_gramian() {
         q: DMatrix::identity(2, 2),
         r: DMatrix::identity(2, 2),
     };
-    let lqr = obsloop::system::Lqr::<2, 2>::new(&sys).unwrap();
+    let lqr = obsloop::system::Lqr::new(&sys, Const::<2>, Const::<2>).unwrap();
     for eps in [1e-1, 1e-2, 1e-4] {
         let w = CostWeights {
             eps,

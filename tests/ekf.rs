@@ -2,6 +2,7 @@
 //! matrices and its own (Taylor-series) discretisation, plus the skip rules and the covariance
 //! invariants.
 
+use nalgebra::Const;
 use nalgebra::{DMatrix, DVector, SMatrix, SVector};
 use obsloop::ekf::{Ekf, EkfInput, Estimate, Skip};
 use obsloop::measurement::{Linear, Measurement, Ratio};
@@ -89,7 +90,8 @@ fn linear_measurement_matches_plain_kalman_filter() {
     let p0 = SMatrix::<f64, 3, 3>::new(2.0, 0.3, 0.0, 0.3, 1.0, 0.1, 0.0, 0.1, 0.5);
 
     let disc = Discrete::new(&a, &b, q, t);
-    let mut ekf: Ekf<3, 2, 2, _> = Ekf::new(Linear { c }, disc, &noise_std, x0, p0);
+    let mut ekf: Ekf<Const<3>, Const<2>, Const<2>, _> =
+        Ekf::new(Linear { c }, disc, &noise_std, x0, p0);
 
     let (ad, bd, qd) = discretise_dyn(
         &DMatrix::from_column_slice(3, 3, a.as_slice()),
@@ -177,7 +179,7 @@ fn nis_is_chi_square_on_a_consistent_linear_problem() {
     let noise_std = SVector::<f64, 2>::new(0.2, 0.1);
     let disc = Discrete::new(&a, &b, 0.1, 0.05);
     let qd_l = disc.qd.cholesky().unwrap().l();
-    let mut ekf: Ekf<2, 1, 2, _> = Ekf::new(
+    let mut ekf: Ekf<Const<2>, Const<1>, Const<2>, _> = Ekf::new(
         Linear { c },
         disc,
         &noise_std,
@@ -213,10 +215,13 @@ fn nis_is_chi_square_on_a_consistent_linear_problem() {
     assert!((mean - 2.0).abs() < 0.1, "mean NIS {mean}");
 }
 
-fn holonomic_ekf(x_hat0: SVector<f64, 2>) -> Ekf<2, 2, 1, Ratio<1>> {
+fn holonomic_ekf(x_hat0: SVector<f64, 2>) -> Ekf<Const<2>, Const<2>, Const<1>, Ratio> {
     let disc = Discrete::new(&SMatrix::zeros(), &SMatrix::identity(), 0.0, 0.05);
     Ekf::new(
-        Ratio { num: [1], den: [0] },
+        Ratio {
+            num: vec![1],
+            den: vec![0],
+        },
         disc,
         &SVector::<f64, 1>::new(0.005),
         x_hat0,
@@ -283,8 +288,11 @@ fn unusable_measurements_are_skipped_and_counted_never_nan() {
 /// Runs 2000 precise bearing updates along a circle; returns (skipped, reasons seen).
 fn stress(noise_std: f64, p0: f64) -> (u64, Vec<Skip>) {
     let disc = Discrete::new(&SMatrix::zeros(), &SMatrix::identity(), 1e-6, 0.05);
-    let mut ekf: Ekf<2, 2, 1, _> = Ekf::new(
-        Ratio { num: [1], den: [0] },
+    let mut ekf: Ekf<Const<2>, Const<2>, Const<1>, _> = Ekf::new(
+        Ratio {
+            num: vec![1],
+            den: vec![0],
+        },
         disc,
         &SVector::<f64, 1>::new(noise_std),
         SVector::<f64, 2>::new(3.0, 1.0),
@@ -339,12 +347,12 @@ fn bearing_innovation_is_wrapped() {
     use obsloop::measurement::{Beacons, Bearing};
     let disc = Discrete::new(&SMatrix::zeros(), &SMatrix::identity(), 0.0, 0.05);
     let model = Bearing(Beacons {
-        at: [[0.0; 3]],
+        at: vec![[0.0; 3]],
         dim: 2,
     });
     // Estimate just above the negative x axis, reading just below it: the innovation is small.
-    let mut ekf: Ekf<2, 2, 1, _> = Ekf::new(
-        model,
+    let mut ekf: Ekf<Const<2>, Const<2>, Const<1>, _> = Ekf::new(
+        model.clone(),
         disc,
         &SVector::<f64, 1>::new(0.01),
         SVector::<f64, 2>::new(-1.0, 0.01),

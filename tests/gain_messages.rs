@@ -3,6 +3,7 @@
 //! every valid one applied; and the closed loop still converges after a burst of random valid
 //! swaps, as Proposition 1 promises.
 
+use nalgebra::Const;
 use std::f64::consts::FRAC_PI_2;
 
 use nalgebra::SVector;
@@ -15,8 +16,8 @@ use obsloop::runtime::msg::{GainsMsg, MAX_DIM};
 use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::stage::Stage;
 
-fn holonomic() -> SizedScenario<2, 2, 1> {
-    SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap()
+fn holonomic() -> SizedScenario<Const<2>, Const<2>, Const<1>> {
+    SizedScenario::fixed(&Scenario::load("holonomic").unwrap()).unwrap()
 }
 
 /// The paper's conditions, written independently of `Gains::new`.
@@ -66,13 +67,13 @@ proptest! {
         let s = holonomic();
         let mut ctrl = Controller::new(s.lqr, Gains::LQR);
         let before = *ctrl.gains();
-        let verdict = msg.slices().map(Gains::<2>::from_slices);
+        let verdict = msg.slices().map(Gains::<Const<2>>::from_slices);
         match verdict {
             Some(Ok(g)) => {
                 prop_assert!(is_valid(&msg, 2), "accepted an invalid set: {msg:?}");
                 ctrl.set_gains(g);
                 for j in 0..4 {
-                    prop_assert_eq!(&ctrl.gains().as_array()[j][..], &msg.k[j][..2]);
+                    prop_assert_eq!(ctrl.gains().as_array()[j].as_slice(), &msg.k[j][..2]);
                 }
                 let mut u = SVector::<f64, 2>::zeros();
                 Stage::step(&mut ctrl, &SVector::<f64, 2>::new(4.0, 3.0), &mut u);

@@ -2,8 +2,10 @@
 //! `J = ∫ l1 dt − w·φ(W_α(t_f))` from the forward sensitivities against 6th-order central
 //! differences of `J`, finiteness at a singular Gramian, and what optimising each buys.
 
+use nalgebra::Const;
 use obsloop::cost::{CostEvaluator, CostWeights, Measures, Objective, objective_report};
 use obsloop::gains::Gains;
+use obsloop::gains::{arrays, rows};
 use obsloop::ode::Tolerances;
 use obsloop::optimiser::{SynthesisOptions, optimise_gains};
 use obsloop::rng::SplitMix64;
@@ -39,12 +41,12 @@ w = 2.0
 
 fn sized<const N: usize, const NU: usize, const M: usize>(
     sc: &Scenario,
-) -> SizedScenario<N, NU, M> {
-    SizedScenario::new(sc).unwrap()
+) -> SizedScenario<Const<N>, Const<NU>, Const<M>> {
+    SizedScenario::fixed(sc).unwrap()
 }
 
 fn weights<const N: usize, const NU: usize, const M: usize>(
-    s: &SizedScenario<N, NU, M>,
+    s: &SizedScenario<Const<N>, Const<NU>, Const<M>>,
     objective: Objective,
 ) -> CostWeights {
     CostWeights {
@@ -62,13 +64,13 @@ fn random_gains<const NU: usize>(rng: &mut SplitMix64) -> [[f64; NU]; 4] {
 
 /// Sixth-order central differences of `J` (the f64 cost evaluator, tight tolerances).
 fn fd_gradient<const N: usize, const NU: usize, const M: usize>(
-    s: &SizedScenario<N, NU, M>,
+    s: &SizedScenario<Const<N>, Const<NU>, Const<M>>,
     w: CostWeights,
     k: &[[f64; NU]; 4],
 ) -> [[f64; NU]; 4] {
     let mut ev = CostEvaluator::new(&s.lqr, &s.model, w, s.x0);
     ev.tol = Tolerances::TIGHT;
-    ev.central_difference_gradient(k, 2e-3).unwrap()
+    arrays(&ev.central_difference_gradient(&rows(*k), 2e-3).unwrap())
 }
 
 fn check<const N: usize, const NU: usize, const M: usize>(sc: &Scenario, seed: u64) {
@@ -79,7 +81,7 @@ fn check<const N: usize, const NU: usize, const M: usize>(sc: &Scenario, seed: u
         let w = weights(&s, objective);
         let mut sens = SensitivityEvaluator::new(&s.lqr, &s.model, w, s.x0);
         sens.tol = Tolerances::TIGHT;
-        let g = sens.evaluate_raw(&k).unwrap();
+        let g = sens.evaluate_raw(&rows(k)).unwrap();
         let mut ev = CostEvaluator::new(&s.lqr, &s.model, w, s.x0);
         ev.tol = Tolerances::TIGHT;
         let j = ev.evaluate(&Gains::new(k).unwrap()).unwrap().j;
@@ -180,7 +182,11 @@ fn singular_gramian_gives_finite_cost_and_gradient() {
 }
 
 /// `obsloop::sim` EKF runs, control on the estimate: RMS estimate error over the last 20 %.
-fn ekf_error(s: &SizedScenario<2, 2, 1>, g: Gains<2>, seeds: &[u64]) -> f64 {
+fn ekf_error(
+    s: &SizedScenario<Const<2>, Const<2>, Const<1>>,
+    g: Gains<Const<2>>,
+    seeds: &[u64],
+) -> f64 {
     let mut sum = 0.0;
     for &seed in seeds {
         let opts = SimOptions {
@@ -196,7 +202,10 @@ fn ekf_error(s: &SizedScenario<2, 2, 1>, g: Gains<2>, seeds: &[u64]) -> f64 {
     sum / seeds.len() as f64
 }
 
-fn optimise(s: &SizedScenario<2, 2, 1>, objective: Objective) -> Gains<2> {
+fn optimise(
+    s: &SizedScenario<Const<2>, Const<2>, Const<1>>,
+    objective: Objective,
+) -> Gains<Const<2>> {
     optimise_gains(
         &s.lqr,
         &s.model,
@@ -227,7 +236,7 @@ fn comparison_table() {
     println!("w = {}, k1 ∈ {:?}", s.cost.w, s.optimiser.bounds[0]);
     let seeds = [1u64]; // `obsloop reproduce`'s default seed
     let seeds10: Vec<u64> = (1..=10).collect();
-    let mut rows: Vec<(String, Gains<2>)> = vec![("LQR".into(), Gains::LQR)];
+    let mut rows: Vec<(String, Gains<Const<2>>)> = vec![("LQR".into(), Gains::LQR)];
     for o in Objective::ALL {
         rows.push((format!("optimised: {o}"), optimise(&s, o)));
     }

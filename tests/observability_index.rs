@@ -3,19 +3,20 @@
 //! direction only, so λ_min of the windowed information stays at the noise floor; the optimised
 //! and hand-tuned gains bend the path off the ray and λ_min rises far above it.
 
+use nalgebra::Const;
 use obsloop::gains::Gains;
 use obsloop::optimiser::{SynthesisOptions, optimise_scenario};
 use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sim::{HOLONOMIC_HAND_TUNED, Loop, Stages};
 
-fn holonomic() -> SizedScenario<2, 2, 1> {
-    SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap()
+fn holonomic() -> SizedScenario<Const<2>, Const<2>, Const<1>> {
+    SizedScenario::fixed(&Scenario::load("holonomic").unwrap()).unwrap()
 }
 
 /// `(λ_min, 1/cond)` of the index at t = 0.5 s and 1 s (one window), controller on the estimate.
 fn index_over_first_window(
-    s: &SizedScenario<2, 2, 1>,
-    gains: Gains<2>,
+    s: &SizedScenario<Const<2>, Const<2>, Const<1>>,
+    gains: Gains<Const<2>>,
     seed: u64,
 ) -> Vec<(f64, f64)> {
     let mut lp = Loop::new(Stages::new(s, gains, s.x0, seed), true);

@@ -2,6 +2,7 @@
 //! with known minima, then the paper's two examples, the eigenvector starts no gain set can
 //! help, and the Theorem 1 rule for `w`.
 
+use nalgebra::Const;
 use std::f64::consts::FRAC_PI_2;
 
 use nalgebra::SVector;
@@ -16,14 +17,16 @@ use obsloop::optimiser::{
 };
 use obsloop::scenario::{Scenario, SizedScenario};
 
-fn fixed<const N: usize, const NU: usize, const M: usize>(name: &str) -> SizedScenario<N, NU, M> {
-    SizedScenario::new(&Scenario::load(name).unwrap()).unwrap()
+fn fixed<const N: usize, const NU: usize, const M: usize>(
+    name: &str,
+) -> SizedScenario<Const<N>, Const<NU>, Const<M>> {
+    SizedScenario::fixed(&Scenario::load(name).unwrap()).unwrap()
 }
 
 /// A single start keeps these tests fast; the CLI default uses restarts.
 fn single_start<const N: usize, const NU: usize, const M: usize>(
-    mut s: SizedScenario<N, NU, M>,
-) -> SizedScenario<N, NU, M> {
+    mut s: SizedScenario<Const<N>, Const<NU>, Const<M>>,
+) -> SizedScenario<Const<N>, Const<NU>, Const<M>> {
     s.optimiser.restarts = 0;
     s
 }
@@ -156,7 +159,7 @@ fn holonomic_optimum_beats_lqr_and_makes_the_range_observable() {
     assert!(opt.x_final.norm() < 1e-3, "{:?}", opt.x_final);
     assert!(r.theorem1_ok && opt.theorem1_margin > 0.0);
     for j in 0..4 {
-        for v in r.gains.as_array()[j] {
+        for &v in r.gains.as_array()[j].iter() {
             let [lo, hi] = s.optimiser.bounds[j];
             assert!(
                 (lo..=hi).contains(&v),
@@ -218,7 +221,7 @@ fn uniform(state: &mut u64) -> f64 {
     v
 }
 
-fn random_box_gains<const NU: usize>(state: &mut u64, bounds: &[[f64; 2]; 4]) -> Gains<NU> {
+fn random_box_gains<const NU: usize>(state: &mut u64, bounds: &[[f64; 2]; 4]) -> Gains<Const<NU>> {
     let k = std::array::from_fn(|j| {
         std::array::from_fn(|_| bounds[j][0] + (bounds[j][1] - bounds[j][0]) * uniform(state))
     });
@@ -327,7 +330,8 @@ fn j_is_unbounded_below_once_k1_may_grow() {
     // the problem well posed.
     let s = fixed::<2, 2, 1>("holonomic");
     let mut ev = scenario_evaluator(&s);
-    let j = |ev: &mut obsloop::cost::CostEvaluator<'_, 2, 2, 1, _>, k1: f64| {
+    let j = |ev: &mut obsloop::cost::CostEvaluator<'_, Const<2>, Const<2>, Const<1>, _>,
+             k1: f64| {
         ev.evaluate(&Gains::new([[k1, 0.0], [0.5, 0.5], [0.0, 0.0], [FRAC_PI_2, 0.0]]).unwrap())
             .unwrap()
             .j

@@ -3,6 +3,7 @@
 //! independently, not worse than that start; a second replan from its own result finds nothing
 //! better by the margin.
 
+use nalgebra::Const;
 use nalgebra::SVector;
 
 use obsloop::cost::CostEvaluator;
@@ -12,8 +13,8 @@ use obsloop::optimiser::SynthesisOptions;
 use obsloop::optimiser::receding::{improves, replan, replan_weights};
 use obsloop::scenario::{Receding, Scenario, SizedScenario};
 
-fn holonomic() -> SizedScenario<2, 2, 1> {
-    SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap()
+fn holonomic() -> SizedScenario<Const<2>, Const<2>, Const<1>> {
+    SizedScenario::fixed(&Scenario::load("holonomic").unwrap()).unwrap()
 }
 
 const RECEDING: Receding = Receding {
@@ -23,12 +24,16 @@ const RECEDING: Receding = Receding {
 };
 
 /// `J` of `g` from `x_hat` over the replan's horizon, by a fresh evaluator.
-fn j(s: &SizedScenario<2, 2, 1>, x_hat: SVector<f64, 2>, g: &Gains<2>) -> f64 {
+fn j(
+    s: &SizedScenario<Const<2>, Const<2>, Const<1>>,
+    x_hat: SVector<f64, 2>,
+    g: &Gains<Const<2>>,
+) -> f64 {
     let mut e = CostEvaluator::new(&s.lqr, &s.model, replan_weights(s, &RECEDING), x_hat);
     e.evaluate(g).unwrap().j
 }
 
-fn flat(g: &Gains<2>) -> Vec<f64> {
+fn flat(g: &Gains<Const<2>>) -> Vec<f64> {
     g.as_array().iter().flatten().copied().collect()
 }
 
@@ -49,7 +54,7 @@ fn a_replan_is_warm_started_and_never_worse_than_its_start() {
     // Warm start: the first search starts from the gains in force (inside the box here).
     assert_eq!(p.starts[0].start, flat(&in_force));
     // The result is a valid gain set inside the [optimiser] box.
-    let g = Gains::new(*p.gains.as_array()).unwrap();
+    let g = Gains::from_rows(p.gains.as_array().clone()).unwrap();
     for (row, [lo, hi]) in g.as_array().iter().zip(s.optimiser.bounds) {
         assert!(row.iter().all(|v| (lo..=hi).contains(v)), "{row:?}");
     }

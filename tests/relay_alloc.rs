@@ -17,6 +17,8 @@
 //! The runner's outputs must also be the in-process loop's, bit for bit and in order: it ran
 //! the real stage once per input and forwarded every header.
 
+use nalgebra::{DefaultAllocator, Dim, Dyn, U1, U2};
+use obsloop::dims::{Alloc, InputDim};
 use std::path::PathBuf;
 
 use obsloop::alloc_count::allocations;
@@ -32,7 +34,7 @@ use obsloop::runtime::tasks::{EkfTask, SensorTask};
 use obsloop::runtime::topics::open_topic;
 use obsloop::runtime::wake::Wake;
 use obsloop::runtime::{Process, node, shm};
-use obsloop::scenario::{SizedScenario, WaitStrategy, WithDims};
+use obsloop::scenario::{SizedScenario, WaitStrategy};
 use obsloop::sim::Loop;
 
 #[global_allocator]
@@ -325,9 +327,14 @@ struct Body<'a> {
     which: Which,
 }
 
-impl WithDims for Body<'_> {
-    type Output = ();
-    fn run<const N: usize, const NU: usize, const M: usize>(self, f: &SizedScenario<N, NU, M>) {
+impl Body<'_> {
+    /// Generic over the sizes; the in-process upstream moves to the relay's thread, hence `Send`
+    /// (the visitor of `Scenario::with_dims` cannot ask for it, so `check_scenario` dispatches).
+    fn run<N: Dim, NU: InputDim, M: Dim>(self, f: &SizedScenario<N, NU, M>)
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+        Loop<N, NU, M>: Send,
+    {
         let s = self.s;
         let what = format!("{:?}/{:?}", self.which, s.wait);
         // The upstream: the in-process loop with the stages the services build.
@@ -350,7 +357,7 @@ impl WithDims for Body<'_> {
                     Some((input, out))
                 };
                 // What obsloop-sensor runs.
-                let o = relay(s, source, SensorTask::new(stages(s, f).sensor));
+                let o = relay(s, source, SensorTask::new(stages(s, f).sensor, f.lqr.n()));
                 verify(&what, &o, s.ticks, 0, |m: &MeasurementMsg| {
                     (bits(&m.y), bits(&m.u_applied))
                 });
@@ -405,7 +412,13 @@ impl Drop for Cleanup {
 }
 
 fn check(which: Which, wait: WaitStrategy) {
-    let run_id = format!("relayalloc-{}-{which:?}-{wait:?}", std::process::id()).to_lowercase();
+    check_scenario("holonomic", which, wait);
+}
+
+fn check_scenario(scenario: &str, which: Which, wait: WaitStrategy) {
+    let tag = if scenario == "holonomic" { "h" } else { "d" };
+    let run_id =
+        format!("relayalloc-{}-{tag}-{which:?}-{wait:?}", std::process::id()).to_lowercase();
     let out = std::env::temp_dir().join(&run_id);
     let _cleanup = Cleanup {
         run_id: run_id.clone(),
@@ -416,11 +429,18 @@ fn check(which: Which, wait: WaitStrategy) {
         duration: Some(2.0),
         wait: Some(wait),
         out: Some(out),
-        ..LoopArgs::for_scenario("holonomic")
+        ..LoopArgs::for_scenario(scenario)
     };
     let s = Settings::resolve(args, run_id, false, false).unwrap();
     assert_eq!(s.ticks, 2000);
-    s.scenario.with_dims(Body { s: &s, which }).unwrap();
+    let body = Body { s: &s, which };
+    let sc = &s.scenario;
+    if scenario == "holonomic" {
+        body.run(&SizedScenario::<U2, U2, U1>::fixed(sc).unwrap());
+    } else {
+        let dyn_dims = (Dyn(sc.n()), Dyn(sc.p()), Dyn(sc.m()));
+        body.run(&SizedScenario::new(sc, dyn_dims.0, dyn_dims.1, dyn_dims.2).unwrap());
+    }
 }
 
 #[test]
@@ -451,4 +471,23 @@ fn ekf_relay_event_allocates_nothing_after_warm_up() {
 #[test]
 fn ekf_relay_hybrid_allocates_nothing_after_warm_up() {
     check(Which::Ekf, WaitStrategy::Hybrid);
+}
+
+/// (5, 2, 3) is not compiled in: the same relays at run-time sizes allocate nothing either.
+#[test]
+fn sensor_relay_at_a_run_time_size_allocates_nothing_after_warm_up() {
+    check_scenario(
+        "tests/data/linear-5-2-3.toml",
+        Which::Sensor,
+        WaitStrategy::Hybrid,
+    );
+}
+
+#[test]
+fn ekf_relay_at_a_run_time_size_allocates_nothing_after_warm_up() {
+    check_scenario(
+        "tests/data/linear-5-2-3.toml",
+        Which::Ekf,
+        WaitStrategy::Hybrid,
+    );
 }

@@ -386,3 +386,123 @@ fn replans_longer_than_their_period_are_skipped_as_late_not_queued() {
     }
     assert_eq!(s["invalid_gains_rejected"], 0);
 }
+
+/// A size with no fixed-size instantiation, (5, 2, 2) with linear outputs, runs end to end at
+/// run-time sizes: every process exits 0, the histograms fill, the estimate converges.
+#[test]
+fn a_run_time_size_runs_end_to_end() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("dyn");
+    let dir = out_dir(&id);
+    let scenario = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/linear-5-2-2.toml");
+    let out = obsloop()
+        .args([
+            "run",
+            "--scenario",
+            scenario,
+            "--duration",
+            "4",
+            "--json",
+            "--run-id",
+            &id,
+        ])
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "obsloop run failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = parse(&out);
+    check_common(&s, &id);
+    assert_eq!(s["ticks"], 800);
+    assert_eq!(
+        s["gain_version_final"], 1,
+        "the optimiser's set was not swapped in"
+    );
+    let e2e = s["latency_us"]["e2e"]["count"].as_u64().unwrap();
+    assert!(e2e >= 790, "e2e histogram holds {e2e} of 800 ticks");
+    let (h, rows) = csv(&dir);
+    let err = |r: &Vec<f64>| {
+        (0..5)
+            .map(|i| (r[col(&h, &format!("x{i}"))] - r[col(&h, &format!("xhat{i}"))]).powi(2))
+            .sum::<f64>()
+            .sqrt()
+    };
+    let initial = err(&rows[0]);
+    let last = s["estimate_error_final"].as_f64().unwrap();
+    assert!(initial > 0.5, "initial error {initial}");
+    assert!(
+        last < 0.05 * initial,
+        "estimate did not converge: {initial} -> {last}"
+    );
+}
+
+/// Beyond the message capacity `obsloop run` refuses the scenario at load, naming the field and
+/// the limit, with the bad-input exit code; `evaluate` takes the same file.
+#[test]
+fn run_refuses_a_size_over_its_limit() {
+    let dir = out_dir(&run_id("limit"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let n = obsloop::dims::MAX_RUN_STATES + 1;
+    let eye = |k: usize| {
+        let rows: Vec<String> = (0..k)
+            .map(|i| {
+                let r: Vec<&str> = (0..k)
+                    .map(|j| if i == j { "-1.0" } else { "0.0" })
+                    .collect();
+                format!("[{}]", r.join(", "))
+            })
+            .collect();
+        format!("[{}]", rows.join(", "))
+    };
+    let b: Vec<String> = (0..n)
+        .map(|i| {
+            if i == 0 {
+                "[1.0]".into()
+            } else {
+                "[0.0]".into()
+            }
+        })
+        .collect();
+    let c: Vec<&str> = (0..n).map(|i| if i == 0 { "1.0" } else { "0.0" }).collect();
+    let text = format!(
+        "name = \"big\"\n[system]\na = {a}\nb = [{b}]\nq = {q}\nr = [[1.0]]\n\
+         [measurement]\nkind = \"linear\"\nc = [[{c}]]\nnoise_std = [0.1]\n\
+         [gains]\nk1 = [0.0]\nk2 = [1.0]\nk3 = [0.0]\nk4 = [0.0]\n\
+         [cost]\nx0 = [{x0}]\neps = 0.01\ntf = 1.0\nalpha = 1.0\nw = 1.0\n",
+        a = eye(n).replace("-1.0", "-1.0"),
+        b = b.join(", "),
+        q = eye(n).replace("-1.0", "1.0"),
+        c = c.join(", "),
+        x0 = vec!["1.0"; n].join(", "),
+    );
+    let path = dir.join("big.toml");
+    std::fs::write(&path, text).unwrap();
+    let out = obsloop()
+        .arg("run")
+        .arg("--scenario")
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2), "{out:?}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("system.a") && err.contains(&format!("limit of {}", n - 1)),
+        "{err}"
+    );
+    let ok = obsloop()
+        .arg("evaluate")
+        .arg("--scenario")
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        ok.status.success(),
+        "{}",
+        String::from_utf8_lossy(&ok.stderr)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

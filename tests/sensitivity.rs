@@ -1,7 +1,9 @@
 //! The forward-sensitivity gradient (eq. `XK_0_dot`) against independent truth: high-order
 //! central differences of `J` computed by `cost::CostEvaluator`, both at tight tolerances.
 
+use nalgebra::Const;
 use nalgebra::SVector;
+use obsloop::gains::{arrays, rows};
 
 use obsloop::cost::scenario_evaluator;
 use obsloop::gains::Gains;
@@ -10,8 +12,10 @@ use obsloop::rng::SplitMix64;
 use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sensitivity::{gradient, scenario_sensitivity};
 
-fn fixed<const N: usize, const NU: usize, const M: usize>(name: &str) -> SizedScenario<N, NU, M> {
-    SizedScenario::new(&Scenario::load(name).unwrap()).unwrap()
+fn fixed<const N: usize, const NU: usize, const M: usize>(
+    name: &str,
+) -> SizedScenario<Const<N>, Const<NU>, Const<M>> {
+    SizedScenario::fixed(&Scenario::load(name).unwrap()).unwrap()
 }
 
 /// Random gains strictly inside the valid set, far enough from its bounds for the stencil.
@@ -24,14 +28,14 @@ fn random_gains<const NU: usize>(rng: &mut SplitMix64) -> [[f64; NU]; 4] {
 
 /// Sixth-order central difference of `J` in gain `(j, i)`.
 fn fd_gradient<const N: usize, const NU: usize, const M: usize>(
-    s: &SizedScenario<N, NU, M>,
+    s: &SizedScenario<Const<N>, Const<NU>, Const<M>>,
     x0: SVector<f64, N>,
     k: &[[f64; NU]; 4],
 ) -> [[f64; NU]; 4] {
     let mut ev = scenario_evaluator(s);
     ev.x0 = x0;
     ev.tol = Tolerances::TIGHT;
-    ev.central_difference_gradient(k, 2e-3).unwrap()
+    arrays(&ev.central_difference_gradient(&rows(*k), 2e-3).unwrap())
 }
 
 /// Largest component-wise relative error, each component relative to `max(|fd|, 1e-3‖fd‖∞)` so
@@ -62,9 +66,9 @@ fn check<const N: usize, const NU: usize, const M: usize>(
         let k = random_gains::<NU>(&mut rng);
         let start = if case == 0 { s.x0 } else { x0(&mut rng) };
         sens.x0 = start;
-        let g = sens.evaluate_raw(&k).unwrap();
+        let g = sens.evaluate_raw(&rows(k)).unwrap();
         let fd = fd_gradient(&s, start, &k);
-        let (rel, norm_rel) = compare(&g.dj_dk, &fd);
+        let (rel, norm_rel) = compare(&arrays(&g.dj_dk), &fd);
         eprintln!(
             "{name} x0={:?} k={k:?}\n  ad={:?}\n  fd={fd:?}\n  rel={rel:.2e} norm={norm_rel:.2e}",
             start.as_slice(),
@@ -142,10 +146,10 @@ fn default_tolerances_agree_with_tight_ones() {
     let s = fixed::<2, 2, 1>("holonomic");
     let k = [[0.5, 0.1], [1.0, 1.0], [1.0, 1.0], [0.5, 0.5]];
     let mut sens = scenario_sensitivity(&s);
-    let d = sens.evaluate_raw(&k).unwrap();
+    let d = sens.evaluate_raw(&rows(k)).unwrap();
     sens.tol = Tolerances::TIGHT;
-    let t = sens.evaluate_raw(&k).unwrap();
-    let (rel, _) = compare(&d.dj_dk, &t.dj_dk);
+    let t = sens.evaluate_raw(&rows(k)).unwrap();
+    let (rel, _) = compare(&arrays(&d.dj_dk), &arrays(&t.dj_dk));
     assert!(rel < 1e-7, "default vs tight gradient: {rel:e}");
     assert!((d.j() - t.j()).abs() < 1e-8 * t.j().abs());
 }

@@ -2,6 +2,8 @@
 //! allocated once in the evaluator. The only allocations of an evaluation are the fixed few of
 //! the final Gramian eigen-decomposition, so their count does not grow with the number of steps.
 
+use nalgebra::Const;
+use obsloop::gains::rows;
 use obsloop::ode::Tolerances;
 use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sensitivity::scenario_sensitivity;
@@ -11,15 +13,16 @@ static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
 
 #[test]
 fn allocations_do_not_grow_with_the_number_of_steps() {
-    let s: SizedScenario<2, 2, 1> =
-        SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap();
+    let s: SizedScenario<Const<2>, Const<2>, Const<1>> =
+        SizedScenario::fixed(&Scenario::load("holonomic").unwrap()).unwrap();
     let k = [[0.5, 0.1], [1.0, 1.0], [1.0, 1.0], [0.5, 0.5]];
     let mut sens = scenario_sensitivity(&s);
     let mut count = |tol: Tolerances| {
         sens.tol = tol;
-        sens.evaluate_raw(&k).unwrap();
+        sens.evaluate_raw(&rows(k)).unwrap();
         let mut r = None;
-        let allocs = obsloop::alloc_count::allocations_during(|| r = Some(sens.evaluate_raw(&k)));
+        let allocs =
+            obsloop::alloc_count::allocations_during(|| r = Some(sens.evaluate_raw(&rows(k))));
         (allocs, r.unwrap().unwrap().evaluation.stats.rhs_evals)
     };
     let (loose, loose_evals) = count(Tolerances::new(1e-6, 1e-8));

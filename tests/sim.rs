@@ -1,16 +1,17 @@
 //! The closed loop on the paper's holonomic example: the augmented control makes the EKF
 //! converge, LQR leaves the range along the bearing ray unobserved.
 
+use nalgebra::Const;
 use nalgebra::SVector;
 use obsloop::gains::Gains;
 use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sim::{HOLONOMIC_HAND_TUNED, Loop, SimOptions, SimRun, Stages, simulate};
 
-fn holonomic() -> SizedScenario<2, 2, 1> {
-    SizedScenario::new(&Scenario::load("holonomic").unwrap()).unwrap()
+fn holonomic() -> SizedScenario<Const<2>, Const<2>, Const<1>> {
+    SizedScenario::fixed(&Scenario::load("holonomic").unwrap()).unwrap()
 }
 
-fn run(gains: Gains<2>, seed: u64, use_estimate: bool) -> SimRun {
+fn run(gains: Gains<Const<2>>, seed: u64, use_estimate: bool) -> SimRun {
     let opts = SimOptions {
         seed,
         use_estimate,

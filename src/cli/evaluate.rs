@@ -65,10 +65,13 @@ struct Evaluate(Option<Objective>);
 
 impl WithDims for Evaluate {
     type Output = Result<Value, CliError>;
-    fn run<const N: usize, const NU: usize, const M: usize>(
+    fn run<N: nalgebra::Dim, NU: obsloop::dims::InputDim, M: nalgebra::Dim>(
         self,
         f: &SizedScenario<N, NU, M>,
-    ) -> Self::Output {
+    ) -> Self::Output
+    where
+        nalgebra::DefaultAllocator: obsloop::dims::Alloc<N, NU, M>,
+    {
         let mut s = f.clone();
         if let Some(o) = self.0 {
             s.cost.objective = o;
@@ -78,7 +81,7 @@ impl WithDims for Evaluate {
             &s.lqr,
             &s.model,
             CostWeights::from(&s.cost),
-            s.x0,
+            s.x0.clone(),
             &s.gains,
             obsloop::ode::Tolerances::DEFAULT,
         )
@@ -93,7 +96,7 @@ impl WithDims for Evaluate {
         let g = &ev.gramian;
         Ok(json!({
             "scenario": s.name,
-            "n": N, "p_inputs": NU, "m": M,
+            "n": s.lqr.a.nrows(), "p_inputs": s.lqr.b.ncols(), "m": s.noise_std.len(),
             "p": rows(&s.lqr.p),
             "k_lqr": rows(&s.lqr.k),
             "care_residual": s.lqr.care_residual,

@@ -53,7 +53,11 @@ struct Optimise<'a> {
     args: &'a Args,
 }
 
-fn gramian_json<const N: usize>(g: &Gramian<N>) -> Value {
+fn gramian_json<N: nalgebra::Dim>(g: &Gramian<N>) -> Value
+where
+    nalgebra::DefaultAllocator:
+        nalgebra::allocator::Allocator<N, N> + nalgebra::allocator::Allocator<N>,
+{
     json!({ "trace": g.trace, "min_eig": g.min_eig, "max_eig": g.max_eig, "det": g.det })
 }
 
@@ -61,12 +65,15 @@ fn table_json(t: &GainsTable) -> Value {
     json!({ "k1": t.k1, "k2": t.k2, "k3": t.k3, "k4": t.k4 })
 }
 
-fn report<const N: usize, const NU: usize, const M: usize>(
+fn report<N: nalgebra::Dim, NU: obsloop::dims::InputDim, M: nalgebra::Dim>(
     s: &SizedScenario<N, NU, M>,
     r: &Synthesis<N, NU>,
     measures: [&ObjectiveReport; 2],
     elapsed: f64,
-) -> Value {
+) -> Value
+where
+    nalgebra::DefaultAllocator: obsloop::dims::Alloc<N, NU, M>,
+{
     let name = |&(j, i): &(usize, usize)| format!("{}[{i}]", GAIN_NAMES[j]);
     let finite = |v: f64| if v.is_finite() { json!(v) } else { json!(null) };
     json!({
@@ -80,7 +87,7 @@ fn report<const N: usize, const NU: usize, const M: usize>(
         "measures_lqr": objective_report_json(measures[1]),
         "gramian_opt": gramian_json(&r.optimum.gramian),
         "gramian_lqr": gramian_json(&r.lqr.gramian),
-        "gradient": r.gradient.iter().map(|row| row.to_vec()).collect::<Vec<_>>(),
+        "gradient": r.gradient.iter().map(|row| row.as_slice().to_vec()).collect::<Vec<_>>(),
         "projected_gradient": r.projected_gradient,
         "termination": r.termination.as_str(),
         "iterations": r.iterations,
@@ -106,10 +113,13 @@ fn report<const N: usize, const NU: usize, const M: usize>(
 
 impl WithDims for Optimise<'_> {
     type Output = Result<(Value, GainsTable), CliError>;
-    fn run<const N: usize, const NU: usize, const M: usize>(
+    fn run<N: nalgebra::Dim, NU: obsloop::dims::InputDim, M: nalgebra::Dim>(
         self,
         f: &SizedScenario<N, NU, M>,
-    ) -> Self::Output {
+    ) -> Self::Output
+    where
+        nalgebra::DefaultAllocator: obsloop::dims::Alloc<N, NU, M>,
+    {
         let mut s = f.clone();
         if let Some(o) = self.args.objective {
             s.cost.objective = o;
@@ -169,10 +179,10 @@ impl WithDims for Optimise<'_> {
         })?;
         let elapsed = t0.elapsed().as_secs_f64();
         let all = |g| {
-            objective_report(&s.lqr, &s.model, r.weights, s.x0, g, opts.tol)
+            objective_report(&s.lqr, &s.model, r.weights, s.x0.clone(), g, opts.tol)
                 .map_err(|e| CliError::Failed(format!("integration failed: {e}")))
         };
-        let (m_opt, m_lqr) = (all(&r.gains)?, all(&obsloop::gains::Gains::LQR)?);
+        let (m_opt, m_lqr) = (all(&r.gains)?, all(&obsloop::gains::Gains::lqr(s.lqr.p()))?);
         Ok((
             report(&s, &r, [&m_opt, &m_lqr], elapsed),
             r.gains.to_table(),

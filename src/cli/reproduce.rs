@@ -11,6 +11,7 @@
 //!   observability Gramian accumulated up to `t` (eq. `EmpObsGram`).
 //! - `report.md`: the figures and the table (J, Gramian trace / λ_min, EKF figures).
 
+use nalgebra::Const;
 use std::fmt::Write as _;
 use std::ops::ControlFlow;
 use std::path::{Path, PathBuf};
@@ -74,8 +75,8 @@ fn sample(y0: &[f64], tf: f64, sys: &mut impl OdeSystem) -> Result<Vec<(f64, Vec
 
 /// Samples `(t, x)` of the closed loop `ẋ = closed_loop(x)` from `x0` (see [`sample`]).
 fn trajectory<const N: usize, const NU: usize, const M: usize>(
-    s: &SizedScenario<N, NU, M>,
-    gains: &Gains<NU>,
+    s: &SizedScenario<Const<N>, Const<NU>, Const<M>>,
+    gains: &Gains<Const<NU>>,
     x0: SVector<f64, N>,
 ) -> Result<Vec<(f64, SVector<f64, N>)>, CliError> {
     let k = gains.as_array();
@@ -97,15 +98,15 @@ fn trajectory<const N: usize, const NU: usize, const M: usize>(
 ///
 /// Three states only: nalgebra's symmetric eigensolver needs a concrete size.
 fn gramian_curve<const NU: usize, const M: usize>(
-    s: &SizedScenario<3, NU, M>,
-    gains: &Gains<NU>,
+    s: &SizedScenario<Const<3>, Const<NU>, Const<M>>,
+    gains: &Gains<Const<NU>>,
 ) -> Result<Vec<(f64, f64, f64)>, CliError> {
     const N: usize = 3;
     const TRAJ: usize = 2 * N * N;
     let eps = s.cost.eps;
     let k = gains.as_array();
-    let pert = |y: &[f64]| -> [[SVector<f64, N>; 2]; N] {
-        std::array::from_fn(|i| {
+    let pert = |y: &[f64]| -> obsloop::cost::Perturbed<f64, Const<N>> {
+        SVector::from_fn(|i, _| {
             std::array::from_fn(|sgn| SVector::from_column_slice(&y[(2 * i + sgn) * N..][..N]))
         })
     };
@@ -223,14 +224,14 @@ struct Column<const NU: usize> {
     name: String,
     /// File-name tag of its EKF figures.
     tag: &'static str,
-    gains: Gains<NU>,
+    gains: Gains<Const<NU>>,
     /// Where the gains came from, for the report.
     source: String,
 }
 
 /// What every column of a scenario yields.
 struct Results<const N: usize> {
-    eval: Evaluation<N>,
+    eval: Evaluation<Const<N>>,
     /// Control on the estimate, on the true state.
     on_estimate: SimSummary,
     on_truth: SimSummary,
@@ -240,9 +241,9 @@ fn e3(v: f64) -> String {
     format!("{v:.3e}")
 }
 
-fn gains_text<const NU: usize>(g: &Gains<NU>) -> String {
+fn gains_text<const NU: usize>(g: &Gains<Const<NU>>) -> String {
     let k = g.as_array();
-    let f = |row: &[f64; NU]| {
+    let f = |row: &SVector<f64, NU>| {
         let v: Vec<String> = row.iter().map(|x| format!("{x:.4}")).collect();
         format!("[{}]", v.join(", "))
     };
@@ -258,9 +259,9 @@ fn gains_text<const NU: usize>(g: &Gains<NU>) -> String {
 /// The LQR column, the primary augmented set (`--gains`, else the optimiser, else hand-tuned),
 /// and the hand-tuned set when it is not already the primary.
 fn columns<const N: usize, const NU: usize, const M: usize>(
-    s: &SizedScenario<N, NU, M>,
-    given: Option<(Gains<NU>, String)>,
-    hand_tuned: Gains<NU>,
+    s: &SizedScenario<Const<N>, Const<NU>, Const<M>>,
+    given: Option<(Gains<Const<NU>>, String)>,
+    hand_tuned: Gains<Const<NU>>,
     hand_tuned_name: &str,
 ) -> Vec<Column<NU>> {
     let mut cols = vec![Column {
@@ -336,7 +337,7 @@ fn columns<const N: usize, const NU: usize, const M: usize>(
 }
 
 fn results<const N: usize, const NU: usize, const M: usize>(
-    s: &SizedScenario<N, NU, M>,
+    s: &SizedScenario<Const<N>, Const<NU>, Const<M>>,
     cols: &[Column<NU>],
     seed: u64,
 ) -> Result<Vec<(Results<N>, SimRun, SimRun)>, CliError> {
@@ -450,7 +451,7 @@ fn style(i: usize) -> (plotters::style::RGBColor, bool) {
 
 /// Fig. ObsTrajs: `traj_holonomic.png`, the closed loop from `[±4, ±4]` for every column.
 fn fig_trajectories(
-    h: &SizedScenario<2, 2, 1>,
+    h: &SizedScenario<Const<2>, Const<2>, Const<1>>,
     cols: &[Column<2>],
     dir: &Path,
 ) -> Result<(), CliError> {
@@ -482,7 +483,7 @@ fn fig_trajectories(
 
 /// Fig. ObsCtrls: `controls_holonomic.png`, `u(t)` from the scenario's `x0`.
 fn fig_controls(
-    h: &SizedScenario<2, 2, 1>,
+    h: &SizedScenario<Const<2>, Const<2>, Const<1>>,
     cols: &[Column<2>],
     dir: &Path,
 ) -> Result<(), CliError> {
@@ -554,7 +555,7 @@ fn fig_ekf<const N: usize>(
 /// `consensus.png`: the agents' states and `λ_min` of the Gramian accumulated up to `t`.
 /// Returns the report's check of the curve's end against the cost module's Gramian.
 fn fig_consensus<const NU: usize, const M: usize>(
-    cs: &SizedScenario<3, NU, M>,
+    cs: &SizedScenario<Const<3>, Const<NU>, Const<M>>,
     cols: &[Column<NU>],
     res: &[Results<3>],
     dir: &Path,
@@ -648,7 +649,11 @@ struct Report<'a> {
 }
 
 /// `report.md`: both scenarios' gain sets, tables and figures.
-fn report_md(args: &Args, h: &SizedScenario<2, 2, 1>, r: &Report<'_>) -> String {
+fn report_md(
+    args: &Args,
+    h: &SizedScenario<Const<2>, Const<2>, Const<1>>,
+    r: &Report<'_>,
+) -> String {
     let mut md = String::new();
     let _ = write!(
         md,
@@ -712,10 +717,15 @@ pub fn main(args: Args) -> Result<(), CliError> {
     let dir = args.out.as_path();
     let fail = |e: String| CliError::Failed(e);
 
-    let h: SizedScenario<2, 2, 1> = SizedScenario::new(&Scenario::load("holonomic")?)?;
+    let h: SizedScenario<Const<2>, Const<2>, Const<1>> =
+        SizedScenario::fixed(&Scenario::load("holonomic")?)?;
     let given = match &args.gains {
         Some(path) => Some((
-            gains_for::<2>(&read_gains_file(path)?, &format!("--gains {path}"))?,
+            gains_for(
+                Const::<2>,
+                &read_gains_file(path)?,
+                &format!("--gains {path}"),
+            )?,
             format!("from `{path}`"),
         )),
         None => None,
@@ -727,7 +737,8 @@ pub fn main(args: Args) -> Result<(), CliError> {
     fig_controls(&h, &cols, dir)?;
     let ekf_md = fig_ekf(&cols, &res, dir)?;
 
-    let cs: SizedScenario<3, 1, 2> = SizedScenario::new(&Scenario::load("consensus")?)?;
+    let cs: SizedScenario<Const<3>, Const<1>, Const<2>> =
+        SizedScenario::fixed(&Scenario::load("consensus")?)?;
     let c_hand = Gains::new(CONSENSUS_HAND_TUNED).map_err(|e| fail(e.to_string()))?;
     let c_cols = columns(
         &cs,

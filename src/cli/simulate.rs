@@ -46,8 +46,15 @@ pub fn read_gains_file(path: &str) -> Result<GainsTable, CliError> {
 }
 
 /// Validates `table` for `P` inputs; `origin` names where it came from in the error.
-pub fn gains_for<const NU: usize>(table: &GainsTable, origin: &str) -> Result<Gains<NU>, CliError> {
-    Gains::from_table(table).map_err(|e| CliError::Input(format!("{origin}: {e}")))
+pub fn gains_for<NU: obsloop::dims::InputDim>(
+    p: NU,
+    table: &GainsTable,
+    origin: &str,
+) -> Result<Gains<NU>, CliError>
+where
+    nalgebra::DefaultAllocator: nalgebra::allocator::Allocator<NU>,
+{
+    Gains::from_table_at(p, table).map_err(|e| CliError::Input(format!("{origin}: {e}")))
 }
 
 struct Run {
@@ -57,13 +64,16 @@ struct Run {
 
 impl WithDims for Run {
     type Output = Result<SimRun, CliError>;
-    fn run<const N: usize, const NU: usize, const M: usize>(
+    fn run<N: nalgebra::Dim, NU: obsloop::dims::InputDim, M: nalgebra::Dim>(
         self,
         s: &SizedScenario<N, NU, M>,
-    ) -> Self::Output {
+    ) -> Self::Output
+    where
+        nalgebra::DefaultAllocator: obsloop::dims::Alloc<N, NU, M>,
+    {
         let gains = match &self.gains {
-            Some((t, origin)) => gains_for::<NU>(t, origin)?,
-            None => s.gains,
+            Some((t, origin)) => gains_for(s.lqr.p(), t, origin)?,
+            None => s.gains.clone(),
         };
         simulate(s, gains, &self.opts).map_err(|e| CliError::Input(e.to_string()))
     }

@@ -13,14 +13,15 @@
 pub mod receding;
 pub mod solver;
 
-use nalgebra::DMatrix;
+use nalgebra::{DMatrix, DefaultAllocator, Dim, OVector, U1};
 
 use self::solver::{
     Bounds, Iterate, Minimum, Options, Problem, ProjectedBfgs, ProjectedGradient, Solver,
     Termination,
 };
 use crate::cost::{CostEvaluator, CostWeights, Evaluation};
-use crate::gains::{GAIN_NAMES, Gains};
+use crate::dims::{Alloc, InputDim};
+use crate::gains::{GAIN_NAMES, GainRows, Gains};
 use crate::measurement::Measurement;
 use crate::ode::{OdeError, Tolerances};
 use crate::scenario::{OptimiserSettings, SizedScenario};
@@ -33,32 +34,45 @@ use crate::system::Lqr;
 /// `J` as a function of box-normalised gains `z ∈ [0, 1]^{4P}`, `k = lo + z·(hi − lo)` (index
 /// `j·P + i` is `k_{j+1,i}`). Normalising makes the four gains, whose ranges differ by a factor
 /// of 20, equally scaled for the solvers.
-pub struct GainProblem<'a, const N: usize, const NU: usize, const M: usize, H> {
+pub struct GainProblem<'a, N: Dim, NU: InputDim, M: Dim, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     pub sens: SensitivityEvaluator<'a, N, NU, M, H>,
     pub bounds: [[f64; 2]; 4],
     /// The last evaluation, for the caller's monitors.
     pub last: Option<crate::sensitivity::Gradient<N, NU>>,
 }
 
-impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
-    GainProblem<'_, N, NU, M, H>
+impl<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>> GainProblem<'_, N, NU, M, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
 {
     fn width(&self, j: usize) -> f64 {
         self.bounds[j][1] - self.bounds[j][0]
     }
 
-    pub fn to_gains(&self, z: &[f64]) -> [[f64; NU]; 4] {
+    /// The number of inputs `p`.
+    fn inputs(&self) -> usize {
+        self.sens.lqr.b.ncols()
+    }
+
+    pub fn to_gains(&self, z: &[f64]) -> GainRows<f64, NU> {
+        let p = self.inputs();
         std::array::from_fn(|j| {
-            std::array::from_fn(|i| self.bounds[j][0] + z[j * NU + i] * self.width(j))
+            OVector::from_fn_generic(self.sens.lqr.p(), U1, |i, _| {
+                self.bounds[j][0] + z[j * p + i] * self.width(j)
+            })
         })
     }
 
-    pub fn to_unit(&self, k: &[[f64; NU]; 4]) -> Vec<f64> {
-        let mut z = vec![0.0; 4 * NU];
+    pub fn to_unit(&self, k: &GainRows<f64, NU>) -> Vec<f64> {
+        let p = self.inputs();
+        let mut z = vec![0.0; 4 * p];
         for j in 0..4 {
-            for i in 0..NU {
+            for i in 0..p {
                 let w = self.width(j);
-                z[j * NU + i] = if w > 0.0 {
+                z[j * p + i] = if w > 0.0 {
                     (k[j][i] - self.bounds[j][0]) / w
                 } else {
                     0.0
@@ -70,11 +84,12 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
 
     /// Bounds in normalised coordinates: `[0, 1]`, or `[0, 0]` for a gain whose box is a point.
     pub fn unit_bounds(&self) -> Bounds {
-        let mut b = Bounds::unit(4 * NU);
+        let p = self.inputs();
+        let mut b = Bounds::unit(4 * p);
         for j in 0..4 {
             if self.width(j) == 0.0 {
-                for i in 0..NU {
-                    b.hi[j * NU + i] = 0.0;
+                for i in 0..p {
+                    b.hi[j * p + i] = 0.0;
                 }
             }
         }
@@ -82,23 +97,26 @@ impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>
     }
 }
 
-impl<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>> Problem
-    for GainProblem<'_, N, NU, M, H>
+impl<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>> Problem for GainProblem<'_, N, NU, M, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
 {
     type Error = OdeError;
     fn dim(&self) -> usize {
-        4 * NU
+        4 * self.inputs()
     }
     fn cost_gradient(&mut self, z: &[f64], grad: &mut [f64]) -> Result<f64, OdeError> {
         let k = self.to_gains(z);
         let r = self.sens.evaluate_raw(&k)?;
+        let p = self.inputs();
         for j in 0..4 {
-            for i in 0..NU {
-                grad[j * NU + i] = r.dj_dk[j][i] * self.width(j);
+            for i in 0..p {
+                grad[j * p + i] = r.dj_dk[j][i] * self.width(j);
             }
         }
+        let j = r.j();
         self.last = Some(r);
-        Ok(r.j())
+        Ok(j)
     }
 }
 
@@ -229,11 +247,14 @@ pub struct StartOutcome {
 
 /// The synthesised gains and everything the CLI reports.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Synthesis<const N: usize, const NU: usize> {
+pub struct Synthesis<N: Dim, NU: InputDim>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     pub gains: Gains<NU>,
     /// Evaluation of `gains` at the final weights.
     pub optimum: Evaluation<N>,
-    pub gradient: [[f64; NU]; 4],
+    pub gradient: GainRows<f64, NU>,
     /// Pure LQR (`k1 = 0`) at the final weights: `J_lqr` and its Gramian.
     pub lqr: Evaluation<N>,
     /// The final `w` and `α` (after the Theorem 1 rule).
@@ -300,17 +321,20 @@ pub fn starts(start: &[f64], restarts: usize, p: usize, seed: u64) -> Vec<Vec<f6
 /// and continues from that result (the paper's rule after Theorem 1). Reports the Hessian of
 /// the result and `J_lqr` at the final weights.
 #[allow(clippy::too_many_arguments)]
-pub fn optimise_gains<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+pub fn optimise_gains<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
     lqr: &Lqr<N, NU>,
     model: &H,
     weights: CostWeights,
-    x0: nalgebra::SVector<f64, N>,
+    x0: OVector<f64, N>,
     settings: &OptimiserSettings,
     opts: &SynthesisOptions,
     progress: &mut dyn FnMut(&Progress),
-) -> Result<Synthesis<N, NU>, SynthesisError> {
-    let start = checked_start::<NU>(settings)?;
-    let mut sens = SensitivityEvaluator::new(lqr, model, weights, x0);
+) -> Result<Synthesis<N, NU>, SynthesisError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+    let start = checked_start(lqr.p(), settings)?;
+    let mut sens = SensitivityEvaluator::new(lqr, model, weights, x0.clone());
     sens.tol = opts.tol;
     let mut problem = GainProblem {
         sens,
@@ -321,7 +345,7 @@ pub fn optimise_gains<const N: usize, const NU: usize, const M: usize, H: Measur
     let candidates = starts(
         &problem.to_unit(start.as_array()),
         settings.restarts,
-        NU,
+        lqr.b.ncols(),
         opts.seed,
     );
     let round = theorem1_rounds(
@@ -331,7 +355,7 @@ pub fn optimise_gains<const N: usize, const NU: usize, const M: usize, H: Measur
         opts.max_weight_halvings,
         progress,
     )?;
-    let gains = Gains::new(round.k)?;
+    let gains = Gains::from_rows(round.k.clone())?;
     let hessian = hessian(
         &mut problem.sens,
         &round.k,
@@ -342,10 +366,10 @@ pub fn optimise_gains<const N: usize, const NU: usize, const M: usize, H: Measur
     )
     .map_err(integration("Hessian"))?;
     let weights = problem.sens.weights;
-    let mut lqr_eval = CostEvaluator::new(lqr, model, weights, x0);
+    let mut lqr_eval = CostEvaluator::new(lqr, model, weights, x0.clone());
     lqr_eval.tol = opts.tol;
     let lqr_result = lqr_eval
-        .evaluate(&Gains::LQR)
+        .evaluate(&Gains::lqr(lqr.p()))
         .map_err(integration("LQR gains"))?;
     Ok(synthesis(
         gains, round, &search, weights, lqr_result, hessian,
@@ -358,12 +382,17 @@ fn integration(what: &'static str) -> impl Fn(OdeError) -> SynthesisError {
 }
 
 /// The `[optimiser]` start as gains, each inside its box.
-fn checked_start<const NU: usize>(
+fn checked_start<NU: InputDim>(
+    p: NU,
     settings: &OptimiserSettings,
-) -> Result<Gains<NU>, SynthesisError> {
-    let start = Gains::<NU>::from_table(&settings.start)?;
+) -> Result<Gains<NU>, SynthesisError>
+where
+    DefaultAllocator:
+        nalgebra::allocator::Allocator<NU> + nalgebra::allocator::Allocator<nalgebra::U4, NU>,
+{
+    let start = Gains::from_table_at(p, &settings.start)?;
     for ((name, [lo, hi]), row) in GAIN_NAMES.iter().zip(settings.bounds).zip(start.as_array()) {
-        for &v in row {
+        for &v in row.iter() {
             if !(lo..=hi).contains(&v) {
                 return Err(SynthesisError::StartOutside {
                     name,
@@ -390,23 +419,29 @@ struct MultiStart {
 }
 
 /// The best result of the last weight round, evaluated with its gradient.
-struct Round<const N: usize, const NU: usize> {
+struct Round<N: Dim, NU: InputDim>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     best: Minimum,
     outcomes: Vec<StartOutcome>,
-    k: [[f64; NU]; 4],
+    k: GainRows<f64, NU>,
     at: crate::sensitivity::Gradient<N, NU>,
     violated: bool,
 }
 
 /// The paper's rule after Theorem 1: search from `candidates`; while the margin is negative at
 /// the best result (and halvings remain), halve `w` and search again from that result.
-fn theorem1_rounds<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+fn theorem1_rounds<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
     problem: &mut GainProblem<'_, N, NU, M, H>,
     search: &mut MultiStart,
     mut candidates: Vec<Vec<f64>>,
     max_halvings: usize,
     progress: &mut dyn FnMut(&Progress),
-) -> Result<Round<N, NU>, SynthesisError> {
+) -> Result<Round<N, NU>, SynthesisError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     loop {
         let (best, outcomes) = search.round(problem, &candidates, progress)?;
         let k = problem.to_gains(&best.x);
@@ -449,12 +484,15 @@ impl MultiStart {
 
     /// One weight round: a search from each candidate, the best result and every start's
     /// outcome. A start whose own trajectory cannot be integrated is skipped, not fatal.
-    fn round<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+    fn round<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
         &mut self,
         problem: &mut GainProblem<'_, N, NU, M, H>,
         candidates: &[Vec<f64>],
         progress: &mut dyn FnMut(&Progress),
-    ) -> Result<(Minimum, Vec<StartOutcome>), SynthesisError> {
+    ) -> Result<(Minimum, Vec<StartOutcome>), SynthesisError>
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
         let w = problem.sens.weights.w;
         let mut best: Option<Minimum> = None;
         let mut outcomes = Vec::with_capacity(candidates.len());
@@ -478,7 +516,11 @@ impl MultiStart {
             self.iterations += m.iterations;
             self.evaluations += m.evaluations;
             outcomes.push(StartOutcome {
-                start: problem.to_gains(z0).iter().flatten().copied().collect(),
+                start: problem
+                    .to_gains(z0)
+                    .iter()
+                    .flat_map(|r| r.iter().copied())
+                    .collect(),
                 j: m.f,
                 iterations: m.iterations,
                 termination: m.termination,
@@ -509,12 +551,15 @@ impl MultiStart {
 }
 
 /// The error when no start could be integrated: the first start's own failure.
-fn every_start_failed<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+fn every_start_failed<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
     problem: &mut GainProblem<'_, N, NU, M, H>,
     z0: &[f64],
-) -> SynthesisError {
+) -> SynthesisError
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let source = problem
-        .cost_gradient(z0, &mut vec![0.0; 4 * NU])
+        .cost_gradient(z0, &mut vec![0.0; z0.len()])
         .err()
         .unwrap_or(OdeError::NonFinite { t: 0.0 });
     SynthesisError::Integration {
@@ -524,14 +569,17 @@ fn every_start_failed<const N: usize, const NU: usize, const M: usize, H: Measur
 }
 
 /// Assembles the report of a finished synthesis.
-fn synthesis<const N: usize, const NU: usize>(
+fn synthesis<N: Dim, NU: InputDim>(
     gains: Gains<NU>,
     round: Round<N, NU>,
     search: &MultiStart,
     weights: CostWeights,
     lqr: Evaluation<N>,
     hessian: Hessian,
-) -> Synthesis<N, NU> {
+) -> Synthesis<N, NU>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     Synthesis {
         gains,
         optimum: round.at.evaluation,
@@ -551,16 +599,19 @@ fn synthesis<const N: usize, const NU: usize>(
 }
 
 /// [`optimise_gains`] for a scenario's system, measurement, `[cost]` and `[optimiser]` tables.
-pub fn optimise_scenario<const N: usize, const NU: usize, const M: usize>(
+pub fn optimise_scenario<N: Dim, NU: InputDim, M: Dim>(
     s: &SizedScenario<N, NU, M>,
     opts: &SynthesisOptions,
     progress: &mut dyn FnMut(&Progress),
-) -> Result<Synthesis<N, NU>, SynthesisError> {
+) -> Result<Synthesis<N, NU>, SynthesisError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     optimise_gains(
         &s.lqr,
         &s.model,
         CostWeights::from(&s.cost),
-        s.x0,
+        s.x0.clone(),
         &s.optimiser,
         opts,
         progress,
@@ -569,14 +620,17 @@ pub fn optimise_scenario<const N: usize, const NU: usize, const M: usize>(
 
 /// Central differences of the exact gradient on the free gains: those not held at a bound by an
 /// outward gradient. Steps may leave the box (the formulas are smooth across it).
-fn hessian<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+fn hessian<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
     sens: &mut SensitivityEvaluator<'_, N, NU, M, H>,
-    k: &[[f64; NU]; 4],
-    grad: &[[f64; NU]; 4],
+    k: &GainRows<f64, NU>,
+    grad: &GainRows<f64, NU>,
     bounds: &[[f64; 2]; 4],
     m: &Minimum,
     rel_step: f64,
-) -> Result<Hessian, OdeError> {
+) -> Result<Hessian, OdeError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let (free, inert) = free_gains(k, grad, bounds, m);
     let h = difference_matrix(sens, k, bounds, &free, rel_step)?;
     let (min_eig, max_eig, curvature) = curvature(&h);
@@ -593,18 +647,22 @@ fn hessian<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>
 /// `(free, inert)` gains `(j, i)` (see [`Hessian`]); the rest are held at a bound by an outward
 /// gradient larger than the solver's final projected gradient.
 #[allow(clippy::type_complexity)]
-fn free_gains<const NU: usize>(
-    k: &[[f64; NU]; 4],
-    grad: &[[f64; NU]; 4],
+fn free_gains<NU: InputDim>(
+    k: &GainRows<f64, NU>,
+    grad: &GainRows<f64, NU>,
     bounds: &[[f64; 2]; 4],
     m: &Minimum,
-) -> (Vec<(usize, usize)>, Vec<(usize, usize)>) {
+) -> (Vec<(usize, usize)>, Vec<(usize, usize)>)
+where
+    DefaultAllocator:
+        nalgebra::allocator::Allocator<NU> + nalgebra::allocator::Allocator<nalgebra::U4, NU>,
+{
     let mut free = Vec::new();
     let mut inert = Vec::new();
     for j in 0..4 {
         let [lo, hi] = bounds[j];
         let width = hi - lo;
-        for i in 0..NU {
+        for i in 0..k[0].len() {
             let v = k[j][i];
             let g = grad[j][i];
             let tol = 1e-9 * width.max(1.0);
@@ -622,21 +680,24 @@ fn free_gains<const NU: usize>(
 }
 
 /// The symmetrised central-difference matrix of the exact gradient on `free`, in gain units.
-fn difference_matrix<const N: usize, const NU: usize, const M: usize, H: Measurement<N, M>>(
+fn difference_matrix<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
     sens: &mut SensitivityEvaluator<'_, N, NU, M, H>,
-    k: &[[f64; NU]; 4],
+    k: &GainRows<f64, NU>,
     bounds: &[[f64; 2]; 4],
     free: &[(usize, usize)],
     rel_step: f64,
-) -> Result<DMatrix<f64>, OdeError> {
+) -> Result<DMatrix<f64>, OdeError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let nf = free.len();
     let mut h = DMatrix::zeros(nf, nf);
     for (c, &(j, i)) in free.iter().enumerate() {
         let step = rel_step * (bounds[j][1] - bounds[j][0]).max(1e-3);
-        let mut kp = *k;
+        let mut kp = k.clone();
         kp[j][i] += step;
         let gp = sens.evaluate_raw(&kp)?.dj_dk;
-        let mut km = *k;
+        let mut km = k.clone();
         km[j][i] -= step;
         let gm = sens.evaluate_raw(&km)?.dj_dk;
         for (r, &(jr, ir)) in free.iter().enumerate() {

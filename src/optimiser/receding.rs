@@ -8,17 +8,22 @@
 //! cost the two gain sets are compared under), no Hessian and no LQR comparison: a replan has
 //! to fit in its period.
 
-use nalgebra::SVector;
+use nalgebra::{DefaultAllocator, OVector};
 
 use super::{GainProblem, MultiStart, StartOutcome, SynthesisError, SynthesisOptions, integration};
 use crate::cost::{CostEvaluator, CostWeights};
+use crate::dims::{Alloc, InputDim};
 use crate::gains::Gains;
 use crate::scenario::{Receding, SizedScenario};
 use crate::sensitivity::SensitivityEvaluator;
 
 /// The result of one replan from one estimate.
 #[derive(Debug, Clone, PartialEq)]
-pub struct Replan<const NU: usize> {
+pub struct Replan<NU: InputDim>
+where
+    DefaultAllocator:
+        nalgebra::allocator::Allocator<NU> + nalgebra::allocator::Allocator<nalgebra::U4, NU>,
+{
     /// The best gains found.
     pub gains: Gains<NU>,
     /// `J` of the gains in force and of [`Replan::gains`], from the same `x̂` over the same
@@ -40,10 +45,13 @@ pub fn improves(j_before: f64, j_after: f64, margin: f64) -> bool {
 }
 
 /// The scenario's cost weights with the replan's horizon as `t_f`.
-pub fn replan_weights<const N: usize, const NU: usize, const M: usize>(
+pub fn replan_weights<N: nalgebra::Dim, NU: InputDim, M: nalgebra::Dim>(
     s: &SizedScenario<N, NU, M>,
     r: &Receding,
-) -> CostWeights {
+) -> CostWeights
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     CostWeights {
         tf: r.horizon,
         ..CostWeights::from(&s.cost)
@@ -56,18 +64,21 @@ pub fn replan_weights<const N: usize, const NU: usize, const M: usize>(
 /// identical gains on both inputs keep the state on its unobservable ray, so the warm start alone
 /// could never leave them. The verdict compares `J` of the result with `J` of `in_force` (not of
 /// its projection: those are the gains the loop would keep).
-pub fn replan<const N: usize, const NU: usize, const M: usize>(
+pub fn replan<N: nalgebra::Dim, NU: InputDim, M: nalgebra::Dim>(
     s: &SizedScenario<N, NU, M>,
-    x_hat: SVector<f64, N>,
+    x_hat: OVector<f64, N>,
     in_force: &Gains<NU>,
     r: &Receding,
     opts: &SynthesisOptions,
-) -> Result<Replan<NU>, SynthesisError> {
+) -> Result<Replan<NU>, SynthesisError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     if !x_hat.iter().all(|v| v.is_finite()) {
         return Err(SynthesisError::NonFiniteEstimate);
     }
     let weights = replan_weights(s, r);
-    let mut evaluator = CostEvaluator::new(&s.lqr, &s.model, weights, x_hat);
+    let mut evaluator = CostEvaluator::new(&s.lqr, &s.model, weights, x_hat.clone());
     evaluator.tol = opts.tol;
     let j_before = evaluator
         .evaluate(in_force)
@@ -87,7 +98,7 @@ pub fn replan<const N: usize, const NU: usize, const M: usize>(
     }
     let mut search = MultiStart::new(problem.unit_bounds(), &s.optimiser, opts);
     let (best, starts) = search.round(&mut problem, &candidates, &mut |_| {})?;
-    let gains = Gains::new(problem.to_gains(&best.x))?;
+    let gains = Gains::from_rows(problem.to_gains(&best.x))?;
     let j_after = evaluator.evaluate(&gains).map_err(integration("result"))?.j;
     Ok(Replan {
         gains,

@@ -5,6 +5,8 @@
 //! CLOCK_MONOTONIC sample time, so any process can measure a stage delay with one subtraction.
 
 use iceoryx2::prelude::ZeroCopySend;
+use nalgebra::allocator::Allocator;
+use nalgebra::{DefaultAllocator, Dim, OVector};
 
 use super::topics::TransportError;
 
@@ -38,8 +40,9 @@ pub fn type_name<T: ZeroCopySend>() -> &'static str {
     unsafe { <T as ZeroCopySend>::type_name() }
 }
 
-/// Largest state, input or output dimension a message can carry.
-pub const MAX_DIM: usize = 8;
+/// Largest state, input or output dimension a message can carry (the run limits of
+/// [`crate::dims::RUN_LIMITS`] are this capacity).
+pub const MAX_DIM: usize = crate::dims::MAX_RUN_DIM;
 /// Longest reason text a gain status carries (longer ones are truncated at a char boundary).
 pub const REASON_LEN: usize = 160;
 
@@ -81,19 +84,40 @@ impl Values {
         Ok(v)
     }
 
-    /// Copies a statically sized vector in; `K ≤ MAX_DIM` is checked at compile time.
+    /// Copies a vector in. Its length is at most `MAX_DIM` by the run limits checked at
+    /// start-up; anything beyond is not carried (the loop must not panic).
     #[inline]
-    pub fn set<const K: usize>(&mut self, x: &nalgebra::SVector<f64, K>) {
-        const { assert!(K <= MAX_DIM) };
-        self.len = K as u32;
-        self.v[..K].copy_from_slice(x.as_slice());
+    pub fn set<D: Dim>(&mut self, x: &OVector<f64, D>)
+    where
+        DefaultAllocator: Allocator<D>,
+    {
+        let k = x.len().min(MAX_DIM);
+        self.len = k as u32;
+        self.v[..k].copy_from_slice(&x.as_slice()[..k]);
     }
 
-    /// The first `K` values; `None` if this vector does not hold exactly `K`.
+    /// Copies the values into `out` (no allocation); `false`, leaving `out` as it was, if this
+    /// vector does not hold exactly `out.len()`.
     #[inline]
-    pub fn get<const K: usize>(&self) -> Option<nalgebra::SVector<f64, K>> {
-        (self.len as usize == K && K <= MAX_DIM)
-            .then(|| nalgebra::SVector::<f64, K>::from_column_slice(&self.v[..K]))
+    pub fn get_into<D: Dim>(&self, out: &mut OVector<f64, D>) -> bool
+    where
+        DefaultAllocator: Allocator<D>,
+    {
+        let k = out.len();
+        let ok = self.len as usize == k && k <= MAX_DIM;
+        if ok {
+            out.as_mut_slice().copy_from_slice(&self.v[..k]);
+        }
+        ok
+    }
+
+    /// The values as a new vector of `d` entries; `None` if this vector does not hold `d`.
+    pub fn get<D: Dim>(&self, d: D) -> Option<OVector<f64, D>>
+    where
+        DefaultAllocator: Allocator<D>,
+    {
+        let mut out = OVector::zeros_generic(d, nalgebra::U1);
+        self.get_into(&mut out).then_some(out)
     }
 
     pub fn as_slice(&self) -> &[f64] {
@@ -132,13 +156,16 @@ impl Header {
 impl StateMsg {
     /// The plant's message for tick `seq` of `ticks`, due at `t_tick_ns` and sampled at
     /// `t_sample_ns` (`t_pub_ns` is the publisher's to set).
-    pub fn for_tick<const N: usize, const NU: usize>(
+    pub fn for_tick<N: Dim, NU: Dim>(
         seq: u64,
         ticks: u64,
         (t_tick_ns, t_sample_ns, period_ns): (u64, u64, u64),
-        x: &nalgebra::SVector<f64, N>,
-        u_applied: &nalgebra::SVector<f64, NU>,
-    ) -> Self {
+        x: &OVector<f64, N>,
+        u_applied: &OVector<f64, NU>,
+    ) -> Self
+    where
+        DefaultAllocator: Allocator<N> + Allocator<NU>,
+    {
         let mut m = Self {
             h: Header {
                 seq,

@@ -14,7 +14,9 @@ use std::collections::VecDeque;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
-use nalgebra::SVector;
+use nalgebra::{DefaultAllocator, Dim, OVector};
+
+use crate::dims::{Alloc, InputDim};
 
 use crate::error::Error;
 use crate::gains::Gains;
@@ -38,9 +40,10 @@ use super::{Ipc, Process};
 /// The gain set to publish: eq. `ModCost` minimised from the scenario's `[optimiser]` start and
 /// box. If the optimisation fails, the `[optimiser] start` gains are published instead and the
 /// reason is reported.
-fn optimise<const N: usize, const NU: usize, const M: usize>(
-    f: &SizedScenario<N, NU, M>,
-) -> (Gains<NU>, String) {
+fn optimise<N: Dim, NU: InputDim, M: Dim>(f: &SizedScenario<N, NU, M>) -> (Gains<NU>, String)
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let opts = crate::optimiser::SynthesisOptions::default();
     match crate::optimiser::optimise_scenario(f, &opts, &mut |_| {}) {
         Ok(syn) => (
@@ -78,22 +81,30 @@ fn next_version(
 }
 
 /// Sends gain set `gains` as `version`, stamped with its publication time.
-fn send_gains<const NU: usize>(
+fn send_gains<NU: InputDim>(
     publ: &Publisher<Ipc, GainsMsg, ()>,
     version: u64,
     gains: &Gains<NU>,
-) -> Result<(), Error> {
+) -> Result<(), Error>
+where
+    DefaultAllocator:
+        nalgebra::allocator::Allocator<NU> + nalgebra::allocator::Allocator<nalgebra::U4, NU>,
+{
     let k = gains.as_array();
-    let mut msg = GainsMsg::from_lists(version, [&k[0], &k[1], &k[2], &k[3]])?;
+    let k = [0, 1, 2, 3].map(|j| k[j].as_slice());
+    let mut msg = GainsMsg::from_lists(version, [k[0], k[1], k[2], k[3]])?;
     msg.t_pub_ns = now_ns();
     publ.send_copy(msg).map_err(Error::failed("send gains"))?;
     Ok(())
 }
 
-pub fn run<const N: usize, const NU: usize, const M: usize>(
+pub fn run<N: Dim, NU: InputDim, M: Dim>(
     s: &Settings,
     f: &SizedScenario<N, NU, M>,
-) -> Result<(), Error> {
+) -> Result<(), Error>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let started = std::time::SystemTime::now();
     let node = super::node::create(s.run_id(), Process::Optimiser.name())?;
     let publ = open_topic::<_, GainsMsg>(&node, s.run_id(), Topic::Gains)?
@@ -121,7 +132,7 @@ pub fn run<const N: usize, const NU: usize, const M: usize>(
     eprintln!("obsloop-optimiser: published gain set v{version} ({source})");
     let rss_start_kib = rss_kib();
     if let Some(r) = &mut replanner {
-        r.start(now_ns(), gains, version);
+        r.start(now_ns(), gains.clone(), version);
     }
 
     let mut outcome = None;
@@ -251,13 +262,16 @@ impl EstimateTap {
 
     /// The newest estimate not used before, as a state of `N` finite values; or why there is
     /// none. Either way the estimate counts as used.
-    fn take<const N: usize>(&mut self) -> Result<(u64, SVector<f64, N>), SkipReason> {
+    fn take<N: Dim>(&mut self, n: N) -> Result<(u64, OVector<f64, N>), SkipReason>
+    where
+        DefaultAllocator: nalgebra::allocator::Allocator<N>,
+    {
         let m = self
             .latest
             .filter(|m| self.used_seq.is_none_or(|u| m.h.seq > u))
             .ok_or(SkipReason::NoEstimate)?;
         self.used_seq = Some(m.h.seq);
-        match m.x_hat.get::<N>() {
+        match m.x_hat.get(n) {
             Some(x) if x.iter().all(|v| v.is_finite()) => Ok((m.h.seq, x)),
             _ => Err(SkipReason::NonFiniteEstimate),
         }
@@ -265,7 +279,10 @@ impl EstimateTap {
 }
 
 /// Receding mode's state: the schedule, the gains in force and the records.
-struct Replanner<const N: usize, const NU: usize> {
+struct Replanner<N: Dim, NU: InputDim>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     r: Receding,
     tap: EstimateTap,
     /// `None` until the first set is out.
@@ -275,9 +292,13 @@ struct Replanner<const N: usize, const NU: usize> {
     counts: ReplanCounts,
     records: VecDeque<ReplanRecord>,
     dropped: u64,
+    states: std::marker::PhantomData<fn() -> N>,
 }
 
-impl<const N: usize, const NU: usize> Replanner<N, NU> {
+impl<N: Dim, NU: InputDim> Replanner<N, NU>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     fn new(node: &iceoryx2::node::Node<Ipc>, s: &Settings, r: Receding) -> Result<Self, Error> {
         Ok(Self {
             r,
@@ -287,6 +308,7 @@ impl<const N: usize, const NU: usize> Replanner<N, NU> {
             counts: ReplanCounts::default(),
             records: VecDeque::with_capacity(MAX_REPLAN_RECORDS),
             dropped: 0,
+            states: std::marker::PhantomData,
         })
     }
 
@@ -300,13 +322,16 @@ impl<const N: usize, const NU: usize> Replanner<N, NU> {
     }
 
     /// Keeps the estimate current; runs the due slot, if any, and skips those it overran.
-    fn poll<const M: usize>(
+    fn poll<M: Dim>(
         &mut self,
         node: &iceoryx2::node::Node<Ipc>,
         s: &Settings,
         f: &SizedScenario<N, NU, M>,
         publ: &Publisher<Ipc, GainsMsg, ()>,
-    ) -> Result<(), Error> {
+    ) -> Result<(), Error>
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
         self.tap.drain()?;
         let Some(due) = self.slots.map(|sl| sl.due_ns()) else {
             return Ok(());
@@ -324,19 +349,25 @@ impl<const N: usize, const NU: usize> Replanner<N, NU> {
     }
 
     /// One replan from the newest estimate.
-    fn run_slot<const M: usize>(
+    fn run_slot<M: Dim>(
         &mut self,
         node: &iceoryx2::node::Node<Ipc>,
         s: &Settings,
         f: &SizedScenario<N, NU, M>,
         publ: &Publisher<Ipc, GainsMsg, ()>,
-    ) -> ReplanRecord {
+    ) -> ReplanRecord
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
         let t0 = now_ns();
-        let (seq, x_hat) = match self.tap.take::<N>() {
+        let (seq, x_hat) = match self.tap.take(f.lqr.n()) {
             Ok(v) => v,
             Err(reason) => return skipped(t0, reason, self.tap.used_seq),
         };
-        let in_force = self.in_force.map_or(f.gains, |(_, g)| g);
+        let in_force = self
+            .in_force
+            .as_ref()
+            .map_or_else(|| f.gains.clone(), |(_, g)| g.clone());
         let result = replan(f, x_hat, &in_force, &self.r, &SynthesisOptions::default());
         let (j_before, j_after, gains, outcome) = match result {
             Err(e) => (
@@ -354,9 +385,10 @@ impl<const N: usize, const NU: usize> Replanner<N, NU> {
                 ReplanOutcome::NotBetter,
             ),
             Ok(p) => {
+                let table = p.gains.to_table();
                 let outcome = self.publish(node, s, publ, p.gains);
                 let sent = matches!(outcome, ReplanOutcome::Published { .. });
-                let gains = sent.then(|| p.gains.to_table());
+                let gains = sent.then_some(table);
                 (Some(p.j_before), Some(p.j_after), gains, outcome)
             }
         };
@@ -389,7 +421,7 @@ impl<const N: usize, const NU: usize> Replanner<N, NU> {
             Ok(st) => st.max_seen_version,
             Err(e) => return failed(format!("gain status unavailable: {e}")),
         };
-        let version = (seen + 1).max(self.in_force.map_or(0, |(v, _)| v) + 1);
+        let version = (seen + 1).max(self.in_force.as_ref().map_or(0, |(v, _)| *v) + 1);
         if let Err(e) = send_gains(publ, version, &gains) {
             return failed(e.to_string());
         }

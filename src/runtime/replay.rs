@@ -13,6 +13,9 @@ use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
 
 use crate::error::Error;
+use nalgebra::{DefaultAllocator, Dim};
+
+use crate::dims::{Alloc, InputDim};
 use crate::scenario::{Scenario, SizedScenario, WithDims, text_hash};
 
 use super::msg::{
@@ -244,10 +247,10 @@ struct Exact<'a>(&'a Recorded);
 
 impl WithDims for Exact<'_> {
     type Output = Result<ReplayReport, Error>;
-    fn run<const N: usize, const NU: usize, const M: usize>(
-        self,
-        f: &SizedScenario<N, NU, M>,
-    ) -> Self::Output {
+    fn run<N: Dim, NU: InputDim, M: Dim>(self, f: &SizedScenario<N, NU, M>) -> Self::Output
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
         let rec = self.0;
         let st = stages_at(f, rec.meta.seed, rec.meta.period_ns);
         let mut out = ReplayReport {
@@ -265,11 +268,13 @@ impl WithDims for Exact<'_> {
 }
 
 /// Each recorded measurement through the EKF task; its estimate against the recorded one.
-fn replay_ekf<const N: usize, const NU: usize, const M: usize>(
+fn replay_ekf<N: Dim, NU: InputDim, M: Dim>(
     rec: &Recorded,
     mut ekf: EkfTask<N, NU, M>,
     out: &mut ReplayReport,
-) {
+) where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let mut recorded: HashMap<u64, &EstimateMsg> = HashMap::new();
     for (_, e) in &rec.estimates {
         recorded.entry(e.h.seq).or_insert(e);
@@ -310,11 +315,14 @@ fn replay_ekf<const N: usize, const NU: usize, const M: usize>(
 
 /// Each recorded estimate that got a control through the controller task, gain sets taken at
 /// the ticks they were in effect; its control against the recorded one.
-fn replay_controller<const N: usize, const NU: usize>(
+fn replay_controller<N: Dim, NU: InputDim>(
     rec: &Recorded,
     mut ctl: ControllerTask<N, NU>,
     out: &mut ReplayReport,
-) -> Result<(), Error> {
+) -> Result<(), Error>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     let mut recorded: HashMap<u64, &ControlMsg> = HashMap::new();
     for (_, c) in &rec.controls {
         recorded.entry(c.h.seq).or_insert(c);
@@ -378,10 +386,10 @@ struct WhatIfRun<'a>(&'a Recorded, &'a GainsMsg);
 
 impl WithDims for WhatIfRun<'_> {
     type Output = Result<WhatIf, Error>;
-    fn run<const N: usize, const NU: usize, const M: usize>(
-        self,
-        f: &SizedScenario<N, NU, M>,
-    ) -> Self::Output {
+    fn run<N: Dim, NU: InputDim, M: Dim>(self, f: &SizedScenario<N, NU, M>) -> Self::Output
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
         let WhatIfRun(rec, gains) = self;
         let st = stages_at(f, rec.meta.seed, rec.meta.period_ns);
         let mut ekf = EkfTask::new(st.ekf, rec.meta.ticks);
@@ -397,7 +405,8 @@ impl WithDims for WhatIfRun<'_> {
         }
         let recorded: HashMap<u64, &ControlMsg> =
             rec.controls.iter().map(|(_, c)| (c.h.seq, c)).collect();
-        let (mut sq, mut max) = (vec![0.0; NU], vec![0.0f64; NU]);
+        let p = f.lqr.b.ncols();
+        let (mut sq, mut max) = (vec![0.0; p], vec![0.0f64; p]);
         let mut controls = 0u64;
         for (_, m) in &rec.measurements {
             let mut est = EstimateMsg::default();
@@ -408,7 +417,7 @@ impl WithDims for WhatIfRun<'_> {
             let mut u = ControlMsg::default();
             ctl.process(&est, &at_of(&m.h), &mut u);
             controls += 1;
-            for i in 0..NU {
+            for i in 0..p {
                 let d = u.u.v[i] - r.u.v[i];
                 sq[i] += d * d;
                 max[i] = max[i].max(d.abs());
@@ -417,9 +426,9 @@ impl WithDims for WhatIfRun<'_> {
         let n = controls.max(1) as f64;
         Ok(WhatIf {
             controls,
-            per_input: (0..NU).map(|i| (max[i], (sq[i] / n).sqrt())).collect(),
+            per_input: (0..p).map(|i| (max[i], (sq[i] / n).sqrt())).collect(),
             max_abs: max.iter().copied().fold(0.0, f64::max),
-            rms: (sq.iter().sum::<f64>() / (n * NU as f64)).sqrt(),
+            rms: (sq.iter().sum::<f64>() / (n * p as f64)).sqrt(),
         })
     }
 }

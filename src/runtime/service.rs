@@ -6,6 +6,9 @@ use std::process::ExitCode;
 use clap::Parser;
 
 use crate::error::Error;
+use nalgebra::{DefaultAllocator, Dim};
+
+use crate::dims::{Alloc, InputDim};
 use crate::scenario::{SizedScenario, WithDims};
 use crate::sim::Stages;
 
@@ -41,18 +44,19 @@ struct Dispatch<'a>(Process, &'a Settings);
 
 impl WithDims for Dispatch<'_> {
     type Output = Result<(), Error>;
-    fn run<const N: usize, const NU: usize, const M: usize>(
-        self,
-        f: &SizedScenario<N, NU, M>,
-    ) -> Self::Output {
+    fn run<N: Dim, NU: InputDim, M: Dim>(self, f: &SizedScenario<N, NU, M>) -> Self::Output
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
         let Dispatch(p, s) = self;
+        let n = f.lqr.n();
         if p == Process::Optimiser {
             return super::optimiser::run(s, f);
         }
         let st = stages(s, f);
         match p {
             Process::Plant => run_stage(s, PlantTask::new(st.plant, s.ticks, s.period_ns)),
-            Process::Sensor => run_stage(s, SensorTask::new(st.sensor)),
+            Process::Sensor => run_stage(s, SensorTask::new(st.sensor, n)),
             Process::Ekf => run_stage(s, EkfTask::new(st.ekf, s.ticks)),
             Process::Controller => run_stage(s, ControllerTask::new(st.controller)),
             Process::Optimiser | Process::Recorder => unreachable!("handled above"),
@@ -62,21 +66,33 @@ impl WithDims for Dispatch<'_> {
 
 /// The run's four stages, built by the same constructor as `obsloop simulate`, at the loop's
 /// period.
-pub fn stages<const N: usize, const NU: usize, const M: usize>(
+pub fn stages<N: Dim, NU: InputDim, M: Dim>(
     s: &Settings,
     f: &SizedScenario<N, NU, M>,
-) -> Stages<N, NU, M> {
+) -> Stages<N, NU, M>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     stages_at(f, s.args.seed, s.period_ns)
 }
 
 /// The run's stages from what a recording keeps (seed, period): `obsloop replay` rebuilds the
 /// EKF and controller with this, the very constructor the processes used.
-pub fn stages_at<const N: usize, const NU: usize, const M: usize>(
+pub fn stages_at<N: Dim, NU: InputDim, M: Dim>(
     f: &SizedScenario<N, NU, M>,
     seed: u64,
     period_ns: u64,
-) -> Stages<N, NU, M> {
-    Stages::at_period(f, f.gains, f.x0, seed, period_ns as f64 * 1e-9)
+) -> Stages<N, NU, M>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+    Stages::at_period(
+        f,
+        f.gains.clone(),
+        f.x0.clone(),
+        seed,
+        period_ns as f64 * 1e-9,
+    )
 }
 
 /// One loop stage as a process: its node, the runner, the report.

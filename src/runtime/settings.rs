@@ -120,6 +120,12 @@ impl Settings {
     pub fn resolve(args: LoopArgs, run_id: String, pin: bool, rt: bool) -> Result<Self, Error> {
         super::topics::validate_run_id(&run_id)?;
         let scenario = Scenario::load(&args.scenario)?;
+        let (n, p, m) = (scenario.n(), scenario.p(), scenario.m());
+        if let Some((field, message)) = crate::dims::exceeded(&crate::dims::RUN_LIMITS, n, p, m) {
+            return Err(Error::Input(format!(
+                "scenario: {field}: {message} of obsloop run (the message capacity)"
+            )));
+        }
         let rate_hz = args.rate_hz.unwrap_or(scenario.runtime.rate_hz);
         validate_rate("--rate-hz", rate_hz).map_err(|e| Error::Input(e.to_string()))?;
         positive_seconds("--duration", args.duration, false)?;

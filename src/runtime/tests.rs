@@ -46,8 +46,8 @@ fn values_round_trip_and_length_check() {
     let x = nalgebra::SVector::<f64, 3>::new(1.0, 2.0, 3.0);
     let mut v = Values::default();
     v.set(&x);
-    assert_eq!(v.get::<3>(), Some(x));
-    assert_eq!(v.get::<2>(), None);
+    assert_eq!(v.get(nalgebra::Const::<3>), Some(x));
+    assert_eq!(v.get(nalgebra::Const::<2>), None);
     assert!(Values::from_slice(&[0.0; MAX_DIM + 1]).is_err());
 }
 

@@ -4,14 +4,16 @@
 //! Parsing has two layers: serde reads the file strictly into the `raw` types (unknown fields are
 //! errors), then `validate` checks every shape and value, table by table, and names the field at
 //! fault. The result is dynamically sized; [`Scenario::with_dims`] hands it to generic code at
-//! compile-time sizes, one of [`SUPPORTED_DIMS`].
+//! fixed sizes for the [`COMPILED_DIMS`], at run-time sizes for any other within
+//! [`crate::dims::LIMITS`].
 
 use std::fmt;
 use std::path::Path;
 
-use nalgebra::{DMatrix, SMatrix, SVector};
+use nalgebra::{Const, DMatrix, DefaultAllocator, Dim, Dyn, OMatrix, OVector, U1};
 use serde::{Deserialize, Serialize};
 
+use crate::dims::{Alloc, InputDim, sized};
 use crate::gains::{GainError, Gains, GainsTable};
 use crate::lqr::CareError;
 use crate::measurement::{Beacons, Bearing, Linear, Model, Range, Ratio};
@@ -23,46 +25,40 @@ mod validate;
 pub use validate::external_roles;
 
 /// The built-in scenarios, by name.
-pub const BUILTIN: [(&str, &str); 2] = [
+pub const BUILTIN: [(&str, &str); 4] = [
     ("holonomic", include_str!("../../scenarios/holonomic.toml")),
     ("consensus", include_str!("../../scenarios/consensus.toml")),
+    ("auv-range", include_str!("../../scenarios/auv-range.toml")),
+    (
+        "auv-range-3d",
+        include_str!("../../scenarios/auv-range-3d.toml"),
+    ),
 ];
 
-/// The one list of the `(n, p, m)` = (states, inputs, outputs) sizes compiled into obsloop: it
-/// generates [`SUPPORTED_DIMS`], the dispatch behind [`Scenario::with_dims`] and the gain check at
-/// each input count, so adding a size is one edit of the invocation below.
-macro_rules! supported_dims {
+/// The one list of the `(n, p, m)` = (states, inputs, outputs) sizes compiled in at fixed
+/// (`Const`) sizes, the fast path for the small built-in examples: it generates
+/// [`COMPILED_DIMS`] and the dispatch behind [`Scenario::with_dims`]. Every other size within
+/// [`crate::dims::LIMITS`] runs the same generic code at run-time (`Dyn`) sizes, so adding a size
+/// here is a speed decision only.
+macro_rules! compiled_dims {
     ($(($n:literal, $nu:literal, $m:literal)),+ $(,)?) => {
-        /// The `(n, p, m)` = (states, inputs, outputs) combinations compiled into obsloop. Hot
-        /// paths use fixed-size matrices, so each supported size is a separate instantiation.
-        pub const SUPPORTED_DIMS: [(usize, usize, usize); [$(($n, $nu, $m)),+].len()] =
+        /// The `(n, p, m)` combinations compiled in at fixed sizes (see [`crate::dims`]).
+        pub const COMPILED_DIMS: [(usize, usize, usize); [$(($n, $nu, $m)),+].len()] =
             [$(($n, $nu, $m)),+];
 
-        /// Runs `v` on `sc` at `sc`'s sizes, if they are compiled in.
+        /// Runs `v` on `sc`: at fixed sizes if they are compiled in, else at run-time sizes.
         fn dispatch<V: WithDims>(sc: &Scenario, v: V) -> Result<V::Output, ScenarioError> {
             match (sc.n(), sc.p(), sc.m()) {
-                $(($n, $nu, $m) => Ok(v.run(&SizedScenario::<$n, $nu, $m>::new(sc)?)),)+
-                (n, p, m) => Err(ScenarioError::field(
-                    "system",
-                    format!("(n, p, m) = ({n}, {p}, {m}) is not compiled in"),
-                )),
-            }
-        }
-
-        /// Validates `t` through [`Gains::from_table`] at `p` inputs, for every compiled-in `p`
-        /// (others are refused by the size check before this runs). `t`'s lengths must be `p`.
-        fn check_gains_at(t: &GainsTable, p: usize) -> Result<(), GainError> {
-            // Several sizes share an input count: later arms for it are unreachable.
-            #[allow(unreachable_patterns)]
-            match p {
-                $($nu => Gains::<$nu>::from_table(t).map(drop),)+
-                _ => Ok(()),
+                $(($n, $nu, $m) => Ok(v.run(&SizedScenario::<Const<$n>, Const<$nu>, Const<$m>>::new(
+                    sc, Const, Const, Const,
+                )?)),)+
+                (n, p, m) => Ok(v.run(&SizedScenario::new(sc, Dyn(n), Dyn(p), Dyn(m))?)),
             }
         }
     };
 }
 
-supported_dims!(
+compiled_dims!(
     (1, 1, 1),
     (2, 1, 1),
     (2, 2, 1),
@@ -74,6 +70,7 @@ supported_dims!(
     (4, 2, 1),
     (4, 2, 2),
     (4, 2, 3),
+    (6, 3, 2),
     (6, 3, 3),
 );
 
@@ -88,7 +85,7 @@ pub enum ScenarioError {
     #[error("{field}: {message}")]
     Field { field: String, message: String },
     #[error(
-        "unknown scenario `{0}`: give a built-in name (holonomic, consensus) or a path to a .toml file"
+        "unknown scenario `{0}`: give a built-in name (holonomic, consensus, auv-range, auv-range-3d) or a path to a .toml file"
     )]
     Unknown(String),
     #[error("cannot read {path}: {message}")]
@@ -208,8 +205,11 @@ impl Receding {
 pub struct EkfSettings {
     pub sample_period: f64,
     pub p0: DMatrix<f64>,
-    /// `x̂0 = x_hat0_scale · x0` (paper: 1.25).
+    /// `x̂0 = x_hat0_scale · x0 + x_hat0_offset` (paper: 1.25, no offset).
     pub x_hat0_scale: f64,
+    /// Added to the scaled `x0` (default zeros): an initial error off the ray through `x0`,
+    /// where a scale alone cannot put it.
+    pub x_hat0_offset: Vec<f64>,
     /// Spectral density `q` of white process noise, `Qc = q·I` (0: none).
     pub process_noise: f64,
 }
@@ -309,7 +309,7 @@ impl Scenario {
         self.noise_std.len()
     }
 
-    /// Runs `v` with this scenario's sizes fixed at compile time.
+    /// Runs `v` at this scenario's sizes (fixed at compile time when they are compiled in).
     pub fn with_dims<V: WithDims>(&self, v: V) -> Result<V::Output, ScenarioError> {
         dispatch(self, v)
     }
@@ -351,76 +351,95 @@ pub fn validate_rate(field: &str, rate_hz: f64) -> Result<(), ScenarioError> {
     }
 }
 
-/// The scenario at compile-time sizes: what every generic algorithm receives.
+/// The scenario at its sizes (`Const` or `Dyn`): what every generic algorithm receives.
 #[derive(Debug, Clone)]
-pub struct SizedScenario<const N: usize, const NU: usize, const M: usize> {
+pub struct SizedScenario<N: Dim, NU: Dim, M: Dim>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     pub name: String,
     pub lqr: Lqr<N, NU>,
     pub model: Model<N, M>,
-    pub noise_std: SVector<f64, M>,
+    pub noise_std: OVector<f64, M>,
     pub gains: Gains<NU>,
-    pub x0: SVector<f64, N>,
+    pub x0: OVector<f64, N>,
     pub cost: CostSettings,
     pub optimiser: OptimiserSettings,
     pub ekf: EkfSettings,
-    pub p0: SMatrix<f64, N, N>,
+    pub p0: OMatrix<f64, N, N>,
     pub runtime: RuntimeSettings,
 }
 
-impl<const N: usize, const NU: usize, const M: usize> SizedScenario<N, NU, M> {
+impl<const N: usize, const NU: usize, const M: usize> SizedScenario<Const<N>, Const<NU>, Const<M>> {
+    /// The scenario at these compile-time sizes (tests and benches name them).
+    ///
     /// # Panics
-    /// If the scenario's sizes are not `(N, NU, M)` (a dispatch bug).
-    pub fn new(sc: &Scenario) -> Result<Self, ScenarioError> {
+    /// If the scenario's sizes are not `(N, NU, M)`.
+    pub fn fixed(sc: &Scenario) -> Result<Self, ScenarioError> {
+        Self::new(sc, Const, Const, Const)
+    }
+}
+
+impl<N: Dim, NU: Dim, M: Dim> SizedScenario<N, NU, M>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+    /// # Panics
+    /// If the scenario's sizes are not `(n, p, m)` (a dispatch bug).
+    pub fn new(sc: &Scenario, n: N, p: NU, m: M) -> Result<Self, ScenarioError> {
         assert_eq!(
             (sc.n(), sc.p(), sc.m()),
-            (N, NU, M),
+            (n.value(), p.value(), m.value()),
             "SizedScenario::new: dimension dispatch mismatch"
         );
         let model = match &sc.measurement {
             MeasurementSpec::Ratio { num, den } => Model::Ratio(Ratio {
-                num: std::array::from_fn(|j| num[j]),
-                den: std::array::from_fn(|j| den[j]),
+                num: num.clone(),
+                den: den.clone(),
             }),
             MeasurementSpec::Bearing { beacons, dim } => Model::Bearing(Bearing(Beacons {
-                at: std::array::from_fn(|j| beacons[j]),
+                at: beacons.clone(),
                 dim: *dim,
             })),
             MeasurementSpec::Range { beacons, dim } => Model::Range(Range(Beacons {
-                at: std::array::from_fn(|j| beacons[j]),
+                at: beacons.clone(),
                 dim: *dim,
             })),
-            MeasurementSpec::Linear { c } => Model::Linear(Linear {
-                c: c.fixed_view::<M, N>(0, 0).into_owned(),
-            }),
+            MeasurementSpec::Linear { c } => Model::Linear(Linear { c: sized(c, m, n) }),
         };
         Ok(Self {
             name: sc.name.clone(),
-            lqr: Lqr::new(&sc.system)?,
+            lqr: Lqr::new(&sc.system, n, p)?,
             model,
-            noise_std: SVector::from_column_slice(&sc.noise_std),
-            gains: Gains::from_table(&sc.gains)?,
-            x0: SVector::from_column_slice(&sc.cost.x0),
+            noise_std: OVector::from_column_slice_generic(m, U1, &sc.noise_std),
+            gains: Gains::from_table_at(p, &sc.gains)?,
+            x0: OVector::from_column_slice_generic(n, U1, &sc.cost.x0),
             cost: sc.cost.clone(),
             optimiser: sc.optimiser.clone(),
             ekf: sc.ekf.clone(),
-            p0: sc.ekf.p0.fixed_view::<N, N>(0, 0).into_owned(),
+            p0: sized(&sc.ekf.p0, n, n),
             runtime: sc.runtime.clone(),
         })
     }
 
+    /// The number of states, inputs and outputs.
+    pub fn dims(&self) -> (N, NU, M) {
+        (self.lqr.n(), self.lqr.p(), self.noise_std.shape_generic().0)
+    }
+
     /// The optimiser's start as a validated gain set.
     pub fn start_gains(&self) -> Gains<NU> {
-        Gains::from_table(&self.optimiser.start).expect("validated at load")
+        Gains::from_table_at(self.lqr.p(), &self.optimiser.start).expect("validated at load")
     }
 }
 
-/// Generic code run at a scenario's compile-time sizes (see [`Scenario::with_dims`]).
+/// Generic code run at a scenario's sizes (see [`Scenario::with_dims`]): `Const` for the
+/// compiled-in ones, `Dyn` otherwise.
 pub trait WithDims {
     type Output;
-    fn run<const N: usize, const NU: usize, const M: usize>(
-        self,
-        s: &SizedScenario<N, NU, M>,
-    ) -> Self::Output;
+    fn run<N: Dim, NU: InputDim, M: Dim>(self, s: &SizedScenario<N, NU, M>) -> Self::Output
+    where
+        DefaultAllocator: Alloc<N, NU, M>;
 }
 
 #[cfg(test)]
@@ -481,21 +500,38 @@ mod tests {
     struct Sizes;
     impl WithDims for Sizes {
         type Output = (usize, usize, usize);
-        fn run<const N: usize, const NU: usize, const M: usize>(
-            self,
-            _: &SizedScenario<N, NU, M>,
-        ) -> Self::Output {
-            (N, NU, M)
+        fn run<N: Dim, NU: InputDim, M: Dim>(self, s: &SizedScenario<N, NU, M>) -> Self::Output
+        where
+            DefaultAllocator: Alloc<N, NU, M>,
+        {
+            let (n, p, m) = s.dims();
+            assert_eq!(
+                N::try_to_usize().is_some(),
+                COMPILED_DIMS.contains(&(n.value(), p.value(), m.value()))
+            );
+            (n.value(), p.value(), m.value())
         }
     }
 
     #[test]
-    fn every_supported_size_loads_and_dispatches_at_its_size() {
-        for (n, p, m) in SUPPORTED_DIMS {
+    fn every_size_loads_and_dispatches_at_its_size() {
+        let others = [(5, 2, 3), (5, 1, 1), (8, 3, 8), (50, 16, 50)];
+        for (n, p, m) in COMPILED_DIMS.into_iter().chain(others) {
             let sc = Scenario::from_toml(&toml_of_size(n, p, m), "size").unwrap();
             assert_eq!(sc.with_dims(Sizes).unwrap(), (n, p, m));
         }
-        let e = Scenario::from_toml(&toml_of_size(5, 1, 1), "size").unwrap_err();
-        assert!(e.to_string().starts_with("system: "), "{e}");
+    }
+
+    #[test]
+    fn a_size_over_a_limit_is_refused_naming_the_field_and_the_limit() {
+        for ((n, p, m), field) in [
+            ((51, 1, 1), "system.a: states n = 51"),
+            ((4, 17, 1), "system.b: inputs p = 17"),
+            ((4, 2, 51), "measurement: outputs m = 51"),
+        ] {
+            let e = Scenario::from_toml(&toml_of_size(n, p, m), "size").unwrap_err();
+            assert!(e.to_string().starts_with(field), "{e}");
+            assert!(e.to_string().contains("limit of"), "{e}");
+        }
     }
 }

@@ -134,6 +134,7 @@ pub(super) struct RawEkf {
     pub sample_period: Option<f64>,
     pub p0: Option<Vec<Vec<f64>>>,
     pub x_hat0_scale: Option<f64>,
+    pub x_hat0_offset: Option<Vec<f64>>,
     pub process_noise: Option<f64>,
 }
 

@@ -14,10 +14,9 @@ use crate::process::Process;
 
 use super::{
     CostSettings, EkfSettings, MeasurementSpec, OptimiserMode, OptimiserSettings, Receding,
-    RuntimeSettings, SUPPORTED_DIMS, Scenario, ScenarioError, WaitStrategy, check_gains_at,
-    validate_rate,
+    RuntimeSettings, Scenario, ScenarioError, WaitStrategy, validate_rate,
 };
-use crate::gains::{GAIN_NAMES, GainError, GainsTable};
+use crate::gains::{GAIN_NAMES, GainError, Gains, GainsTable};
 use crate::system::LinearSystem;
 
 pub(super) fn scenario(raw: RawScenario) -> Result<Scenario, ScenarioError> {
@@ -206,17 +205,13 @@ fn beacons(rows: &[Vec<f64>], m: usize, n: usize) -> Result<(Vec<[f64; 3]>, usiz
     Ok((out, dim))
 }
 
-/// `(n, p, m)` must be one of [`SUPPORTED_DIMS`].
+/// `(n, p, m)` must be within [`crate::dims::LIMITS`]; the error names the field that sets the
+/// size and the limit.
 fn supported(n: usize, p: usize, m: usize) -> Result<(), ScenarioError> {
-    if SUPPORTED_DIMS.contains(&(n, p, m)) {
-        return Ok(());
+    match crate::dims::exceeded(&crate::dims::LIMITS, n, p, m) {
+        None => Ok(()),
+        Some((field, message)) => Err(ScenarioError::field(field, message)),
     }
-    Err(ScenarioError::field(
-        "system",
-        format!(
-            "n = {n} states, p = {p} inputs, m = {m} outputs is not a size obsloop is built for; supported (n, p, m): {SUPPORTED_DIMS:?}"
-        ),
-    ))
 }
 
 /// `[gains]` (and `optimiser.start`): one value of each gain per input, each in its range.
@@ -233,7 +228,7 @@ fn gains(t: &GainsTable, p: usize) -> Result<(), ScenarioError> {
         }
     }
     // Validate through the one real validator, at whatever size `p` is.
-    check_gains_at(t, p)?;
+    Gains::from_table_at(nalgebra::Dyn(p), t)?;
     Ok(())
 }
 
@@ -376,10 +371,13 @@ fn ekf(e: &RawEkf, n: usize) -> Result<EkfSettings, ScenarioError> {
             format!("{x_hat0_scale} is not finite"),
         ));
     }
+    let x_hat0_offset = e.x_hat0_offset.clone().unwrap_or_else(|| vec![0.0; n]);
+    list("ekf.x_hat0_offset", &x_hat0_offset, n)?;
     Ok(EkfSettings {
         sample_period,
         p0,
         x_hat0_scale,
+        x_hat0_offset,
         process_noise: finite_nonneg("ekf.process_noise", e.process_noise.unwrap_or(0.0))?,
     })
 }

@@ -9,7 +9,9 @@
 
 use core::fmt::Write as _;
 
-use nalgebra::SVector;
+use nalgebra::{DefaultAllocator, Dim, OVector, U1};
+
+use crate::dims::{Alloc, InputDim};
 
 use crate::controller::Controller;
 use crate::gains::Gains;
@@ -26,13 +28,20 @@ use super::super::telemetry::Hist;
 /// Gain swaps remembered for the report (later ones are still applied, just not listed).
 pub const MAX_SWAPS: usize = 64;
 
-pub struct ControllerTask<const N: usize, const NU: usize> {
+pub struct ControllerTask<N: Dim, NU: InputDim>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     ctrl: Controller<N, NU>,
     version: u64,
     max_seen: u64,
     /// An accepted set not yet used: (version, its publish time).
     pending: Option<(u64, u64)>,
-    u: SVector<f64, NU>,
+    u: OVector<f64, NU>,
+    /// The estimate as received (allocated once).
+    x_hat: OVector<f64, N>,
+    /// A received gain set being validated (allocated once, so a swap allocates nothing).
+    candidate: Gains<NU>,
     /// Plant sample → control published (end to end through the chain), every control. Kept
     /// here rather than at the plant so it is measured whoever runs the plant.
     pub e2e: Hist,
@@ -43,14 +52,21 @@ pub struct ControllerTask<const N: usize, const NU: usize> {
     pub bad_estimates: u64,
 }
 
-impl<const N: usize, const NU: usize> ControllerTask<N, NU> {
+impl<N: Dim, NU: InputDim> ControllerTask<N, NU>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     pub fn new(ctrl: Controller<N, NU>) -> Self {
+        let (n, p) = (ctrl.lqr().n(), ctrl.lqr().p());
+        let candidate = ctrl.gains().clone();
         Self {
             ctrl,
             version: 0,
             max_seen: 0,
             pending: None,
-            u: SVector::zeros(),
+            u: OVector::zeros_generic(p, U1),
+            x_hat: OVector::zeros_generic(n, U1),
+            candidate,
             e2e: Hist::new("e2e"),
             swap: Hist::new("swap"),
             swaps: heapless::Vec::new(),
@@ -78,35 +94,39 @@ impl<const N: usize, const NU: usize> ControllerTask<N, NU> {
     }
 
     /// The set, validated; or why it is refused (no allocation either way).
+    /// Validates `msg` into `self.candidate`; `false` with the reason if it is refused.
     fn validate(
-        &self,
+        &mut self,
         msg: &GainsMsg,
         previous_max: u64,
         reason: &mut heapless::String<REASON_LEN>,
-    ) -> Option<Gains<NU>> {
+    ) -> bool {
         if msg.version <= previous_max {
             let _ = write!(
                 reason,
                 "version {} is not above {previous_max}, the highest seen",
                 msg.version
             );
-            return None;
+            return false;
         }
-        match msg.slices().map(Gains::<NU>::from_slices) {
-            Some(Ok(g)) => Some(g),
+        match msg.slices().map(|k| self.candidate.copy_from_slices(k)) {
+            Some(Ok(())) => true,
             Some(Err(e)) => {
                 let _ = write!(reason, "{e}");
-                None
+                false
             }
             None => {
                 let _ = write!(reason, "{} inputs is more than a message holds", msg.inputs);
-                None
+                false
             }
         }
     }
 }
 
-impl<const N: usize, const NU: usize> Task for ControllerTask<N, NU> {
+impl<N: Dim, NU: InputDim> Task for ControllerTask<N, NU>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     type Input = EstimateMsg;
     type Output = ControlMsg;
     const PROCESS: Process = Process::Controller;
@@ -115,10 +135,11 @@ impl<const N: usize, const NU: usize> Task for ControllerTask<N, NU> {
 
     #[inline]
     fn process(&mut self, est: &EstimateMsg, _at: &At, out: &mut ControlMsg) -> Emit {
-        match est.x_hat.get::<N>() {
+        if est.x_hat.get_into(&mut self.x_hat) {
             // Controller::step turns a non-finite estimate into zero control.
-            Some(x_hat) => self.ctrl.step(&x_hat, &mut self.u),
-            None => {
+            self.ctrl.step(&self.x_hat, &mut self.u);
+        } else {
+            {
                 self.bad_estimates += 1;
                 self.u.fill(0.0);
             }
@@ -134,13 +155,13 @@ impl<const N: usize, const NU: usize> Task for ControllerTask<N, NU> {
         let previous_max = self.max_seen;
         self.max_seen = self.max_seen.max(msg.version);
         match self.validate(msg, previous_max, &mut reason) {
-            Some(g) => {
-                self.ctrl.set_gains(g);
+            true => {
+                self.ctrl.copy_gains(&self.candidate);
                 self.version = msg.version;
                 self.pending = Some((msg.version, msg.t_pub_ns));
                 Some(self.status(msg.version, GainOutcome::Pending))
             }
-            None => {
+            false => {
                 self.rejected += 1;
                 eprintln!(
                     "obsloop-controller: gain set v{} rejected: {reason}",
@@ -181,7 +202,12 @@ impl<const N: usize, const NU: usize> Task for ControllerTask<N, NU> {
             gain_swaps: self.swaps.to_vec(),
             gains_rejected: self.rejected,
             gain_version_final: self.version,
-            gains_final: self.gains().as_array().iter().map(|r| r.to_vec()).collect(),
+            gains_final: self
+                .gains()
+                .as_array()
+                .iter()
+                .map(|r| r.as_slice().to_vec())
+                .collect(),
         })
     }
 }

@@ -3,7 +3,9 @@
 
 use std::path::Path;
 
-use nalgebra::SVector;
+use nalgebra::{DefaultAllocator, Dim, OVector};
+
+use crate::dims::{Alloc, InputDim};
 
 use crate::ekf::{Ekf, EkfInput, Estimate, ObservabilityIndex};
 use crate::stage::Stage;
@@ -17,11 +19,18 @@ use super::super::telemetry::{Series, decimation};
 /// Time-series row: seq, x̂ (MAX_DIM), σ (MAX_DIM).
 const ROW: usize = 1 + 2 * MAX_DIM;
 
-pub struct EkfTask<const N: usize, const NU: usize, const M: usize> {
+pub struct EkfTask<N: Dim, NU: InputDim, M: Dim>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     pub ekf: Ekf<N, NU, M>,
     est: Estimate<N, M>,
     /// The newest estimate: (seq, x̂).
-    last: Option<(u64, SVector<f64, N>)>,
+    /// The last estimate's tick and `x̂` (allocated once).
+    last: Option<u64>,
+    last_x: OVector<f64, N>,
+    /// The input as received (allocated once).
+    input: EkfInput<NU, M>,
     /// Every `decimation(ticks)`-th estimate, preallocated for the run.
     series: Series<ROW>,
     decim: u64,
@@ -30,12 +39,22 @@ pub struct EkfTask<const N: usize, const NU: usize, const M: usize> {
     index_every: u64,
 }
 
-impl<const N: usize, const NU: usize, const M: usize> EkfTask<N, NU, M> {
+impl<N: Dim, NU: InputDim, M: Dim> EkfTask<N, NU, M>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     pub fn new(ekf: Ekf<N, NU, M>, ticks: u64) -> Self {
         let decim = decimation(ticks);
+        let (n, p) = (
+            ekf.x_hat().shape_generic().0,
+            ekf.discrete().bd.shape_generic().1,
+        );
+        let m = ekf.innovation().shape_generic().0;
         Self {
-            est: Estimate::default(),
+            est: Estimate::zeros(n, m),
             last: None,
+            last_x: ekf.x_hat().clone(),
+            input: EkfInput::zeros(p, m),
             series: Series::with_capacity((ticks / decim + 2) as usize),
             decim,
             index_every: ((0.1 / ekf.discrete().period).floor() as u64).max(1),
@@ -51,33 +70,41 @@ impl<const N: usize, const NU: usize, const M: usize> EkfTask<N, NU, M> {
     /// The stage's input from a measurement message: a wrong-length or flagged reading is
     /// invalid (the update is skipped), a wrong-length control is taken as zero.
     #[inline]
-    pub fn input(m: &MeasurementMsg) -> EkfInput<NU, M> {
-        EkfInput {
-            seq: m.h.seq,
-            y: m.y.get::<M>().unwrap_or_else(SVector::zeros),
-            valid: m.h.flags & FLAG_INVALID == 0 && m.y.len as usize == M,
-            u: m.u_applied.get::<NU>().unwrap_or_else(SVector::zeros),
+    pub fn read_input(m: &MeasurementMsg, input: &mut EkfInput<NU, M>) {
+        input.seq = m.h.seq;
+        let y_ok = m.y.get_into(&mut input.y);
+        if !y_ok {
+            input.y.fill(0.0);
+        }
+        input.valid = m.h.flags & FLAG_INVALID == 0 && y_ok;
+        if !m.u_applied.get_into(&mut input.u) {
+            input.u.fill(0.0);
         }
     }
 
     /// Writes `ekf.csv`: seq, x̂, σ.
     pub fn write_series(&self, dir: &Path) -> std::io::Result<()> {
         let mut header = vec!["seq".to_string()];
-        header.extend((0..N).map(|i| format!("xhat{i}")));
-        header.extend((0..N).map(|i| format!("sigma{i}")));
+        let n = self.last_x.len();
+        header.extend((0..n).map(|i| format!("xhat{i}")));
+        header.extend((0..n).map(|i| format!("sigma{i}")));
         self.series
-            .write_csv(&dir.join("ekf.csv"), &header, 1 + 2 * N)
+            .write_csv(&dir.join("ekf.csv"), &header, 1 + 2 * n)
     }
 }
 
-impl<const N: usize, const NU: usize, const M: usize> Task for EkfTask<N, NU, M> {
+impl<N: Dim, NU: InputDim, M: Dim> Task for EkfTask<N, NU, M>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     type Input = MeasurementMsg;
     type Output = EstimateMsg;
     const PROCESS: Process = Process::Ekf;
 
     #[inline]
     fn process(&mut self, m: &MeasurementMsg, _at: &At, out: &mut EstimateMsg) -> Emit {
-        self.ekf.step(&Self::input(m), &mut self.est);
+        Self::read_input(m, &mut self.input);
+        self.ekf.step(&self.input, &mut self.est);
         out.x_hat.set(&self.est.x_hat);
         out.sigma.set(&self.est.sigma);
         if m.h.seq.is_multiple_of(self.index_every) {
@@ -85,12 +112,14 @@ impl<const N: usize, const NU: usize, const M: usize> Task for EkfTask<N, NU, M>
         }
         out.obs_lambda_min = self.index.lambda_min;
         out.obs_cond = self.index.cond;
-        self.last = Some((m.h.seq, self.est.x_hat));
+        self.last = Some(m.h.seq);
+        self.last_x.copy_from(&self.est.x_hat);
         if m.h.seq.is_multiple_of(self.decim) || m.h.is_last() {
             let mut row = [0.0; ROW];
             row[0] = m.h.seq as f64;
-            row[1..1 + N].copy_from_slice(self.est.x_hat.as_slice());
-            row[1 + N..1 + 2 * N].copy_from_slice(self.est.sigma.as_slice());
+            let n = self.last_x.len();
+            row[1..1 + n].copy_from_slice(self.est.x_hat.as_slice());
+            row[1 + n..1 + 2 * n].copy_from_slice(self.est.sigma.as_slice());
             self.series.push(row);
         }
         Emit::Publish
@@ -105,10 +134,10 @@ impl<const N: usize, const NU: usize, const M: usize> Task for EkfTask<N, NU, M>
             updates: self.ekf.update_count(),
             skipped_updates: self.ekf.skipped_count(),
             gap_predictions: self.ekf.gap_predictions(),
-            last_seq: self.last.map(|(s, _)| s),
+            last_seq: self.last,
             x_hat_final: self
                 .last
-                .map(|(_, x)| x.as_slice().to_vec())
+                .map(|_| self.last_x.as_slice().to_vec())
                 .unwrap_or_default(),
         })
     }

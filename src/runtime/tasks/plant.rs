@@ -8,7 +8,9 @@
 
 use std::path::Path;
 
-use nalgebra::SVector;
+use nalgebra::{DefaultAllocator, Dim, OVector, U1};
+
+use crate::dims::{Alloc, InputDim};
 
 use crate::plant::Plant;
 use crate::stage::Stage;
@@ -27,14 +29,19 @@ const TAIL: usize = 64;
 /// Gain-version changes listed in the report.
 const MAX_VERSION_CHANGES: usize = 64;
 
-pub struct PlantTask<const N: usize, const NU: usize> {
+pub struct PlantTask<N: Dim, NU: InputDim>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     plant: Plant<N, NU>,
     ticks: u64,
     period_ns: u64,
     t0_ns: Option<u64>,
-    x: SVector<f64, N>,
+    x: OVector<f64, N>,
     /// The newest applicable control and the tick it was computed for.
-    u: SVector<f64, NU>,
+    u: OVector<f64, NU>,
+    /// All zeros: the input of a stale tick.
+    zero_u: OVector<f64, NU>,
     applied_seq: Option<u64>,
     gain_version: u64,
     seen_version: u64,
@@ -51,16 +58,24 @@ pub struct PlantTask<const N: usize, const NU: usize> {
     decim: u64,
 }
 
-impl<const N: usize, const NU: usize> PlantTask<N, NU> {
+impl<N: Dim, NU: InputDim> PlantTask<N, NU>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     pub fn new(plant: Plant<N, NU>, ticks: u64, period_ns: u64) -> Self {
         let decim = decimation(ticks);
+        let (n, p) = (
+            plant.state().shape_generic().0,
+            plant.discrete().bd.shape_generic().1,
+        );
         Self {
             plant,
             ticks,
             period_ns,
             t0_ns: None,
-            x: SVector::zeros(),
-            u: SVector::zeros(),
+            x: OVector::zeros_generic(n, U1),
+            u: OVector::zeros_generic(p, U1),
+            zero_u: OVector::zeros_generic(p, U1),
             applied_seq: None,
             gain_version: 0,
             seen_version: 0,
@@ -77,24 +92,29 @@ impl<const N: usize, const NU: usize> PlantTask<N, NU> {
         }
     }
 
-    fn record(&mut self, k: u64, t_tick_ns: u64, u_applied: &SVector<f64, NU>) {
+    fn record(&mut self, k: u64, t_tick_ns: u64, stale: bool) {
+        let u_applied = if stale { &self.zero_u } else { &self.u };
+        let (n, p) = (self.x.len(), u_applied.len());
         let t0 = *self.t0_ns.get_or_insert(t_tick_ns - k * self.period_ns);
         let mut msg_x = [0.0; MAX_DIM];
-        msg_x[..N].copy_from_slice(self.x.as_slice());
+        msg_x[..n].copy_from_slice(self.x.as_slice());
         self.tail[(k as usize) % TAIL] = (k, msg_x);
         if k.is_multiple_of(self.decim) || k + 1 == self.ticks {
             let mut row = [0.0; ROW];
             row[0] = k as f64;
             row[1] = (t_tick_ns - t0) as f64 * 1e-9;
-            row[2..2 + N].copy_from_slice(self.x.as_slice());
-            row[2 + N..2 + N + NU].copy_from_slice(u_applied.as_slice());
-            row[2 + N + NU] = self.gain_version as f64;
+            row[2..2 + n].copy_from_slice(self.x.as_slice());
+            row[2 + n..2 + n + p].copy_from_slice(u_applied.as_slice());
+            row[2 + n + p] = self.gain_version as f64;
             self.series.push(row);
         }
     }
 }
 
-impl<const N: usize, const NU: usize> Task for PlantTask<N, NU> {
+impl<N: Dim, NU: InputDim> Task for PlantTask<N, NU>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
     type Input = ControlMsg;
     type Output = StateMsg;
     const PROCESS: Process = Process::Plant;
@@ -108,9 +128,8 @@ impl<const N: usize, const NU: usize> Task for PlantTask<N, NU> {
             if at.stale {
                 self.stale_controls += 1;
             } else {
-                if let Some(v) = c.u.get::<NU>() {
-                    self.u = v;
-                }
+                // A control of the wrong length leaves the last one in force.
+                c.u.get_into(&mut self.u);
                 self.applied_seq = Some(seq);
                 self.gain_version = c.gain_version;
             }
@@ -139,32 +158,33 @@ impl<const N: usize, const NU: usize> Task for PlantTask<N, NU> {
             self.deadline_misses += 1;
         }
         self.got = false;
-        let u_applied = if at.stale {
+        if at.stale {
             self.zero_input_ticks += 1;
-            SVector::zeros()
-        } else {
-            self.u
-        };
-        self.plant.step(&u_applied, &mut self.x);
+        }
+        let u_applied = if at.stale { &self.zero_u } else { &self.u };
+        self.plant.step(u_applied, &mut self.x);
         *out = StateMsg::for_tick(
             at.k,
             self.ticks,
             (at.t_tick_ns, now_ns(), self.period_ns),
             &self.x,
-            &u_applied,
+            u_applied,
         );
-        self.record(at.k, at.t_tick_ns, &u_applied);
+        self.record(at.k, at.t_tick_ns, at.stale);
         Emit::Publish
     }
 
     /// Writes `plant.csv`: seq, t, x, u, gain version.
     fn write_files(&self, dir: &Path) -> std::io::Result<()> {
         let mut header = vec!["seq".to_string(), "t_s".to_string()];
-        header.extend((0..N).map(|i| format!("x{i}")));
-        header.extend((0..NU).map(|i| format!("u{i}")));
+        header.extend((0..self.x.len()).map(|i| format!("x{i}")));
+        header.extend((0..self.u.len()).map(|i| format!("u{i}")));
         header.push("gain_version".into());
-        self.series
-            .write_csv(&dir.join("plant.csv"), &header, 3 + N + NU)
+        self.series.write_csv(
+            &dir.join("plant.csv"),
+            &header,
+            3 + self.x.len() + self.u.len(),
+        )
     }
 
     fn report(&self) -> Detail {
@@ -191,7 +211,7 @@ impl<const N: usize, const NU: usize> Task for PlantTask<N, NU> {
                 .filter(|(k, _)| *k != u64::MAX)
                 .map(|(k, v)| StateAt {
                     seq: *k,
-                    x: v[..N].to_vec(),
+                    x: v[..self.x.len()].to_vec(),
                 })
                 .collect(),
             interrupted: super::super::signal::stop_requested(),

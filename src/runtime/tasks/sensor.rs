@@ -1,5 +1,8 @@
 //! The sensor stage: `y_k = h(x_k) + v_k` on every plant state, the applied control forwarded.
 
+use nalgebra::{DefaultAllocator, Dim, OVector, U1};
+
+use crate::dims::Alloc;
 use crate::sensor::{Reading, Sensor};
 use crate::stage::Stage;
 
@@ -8,21 +11,34 @@ use super::super::msg::{FLAG_INVALID, MeasurementMsg, StateMsg};
 use super::super::report::{Detail, SensorReport};
 use super::super::runner::{At, Emit, Task};
 
-pub struct SensorTask<const N: usize, const M: usize> {
+pub struct SensorTask<N: Dim, M: Dim>
+where
+    DefaultAllocator: Alloc<N, U1, M>,
+{
     pub sensor: Sensor<N, M>,
     reading: Reading<M>,
+    /// The state as received (allocated once).
+    x: OVector<f64, N>,
 }
 
-impl<const N: usize, const M: usize> SensorTask<N, M> {
-    pub fn new(sensor: Sensor<N, M>) -> Self {
+impl<N: Dim, M: Dim> SensorTask<N, M>
+where
+    DefaultAllocator: Alloc<N, U1, M>,
+{
+    /// The task for `n` states; every buffer is allocated here.
+    pub fn new(sensor: Sensor<N, M>, n: N) -> Self {
         Self {
+            reading: Reading::zeros(sensor.noise_std().shape_generic().0),
+            x: OVector::zeros_generic(n, U1),
             sensor,
-            reading: Reading::default(),
         }
     }
 }
 
-impl<const N: usize, const M: usize> Task for SensorTask<N, M> {
+impl<N: Dim, M: Dim> Task for SensorTask<N, M>
+where
+    DefaultAllocator: Alloc<N, U1, M>,
+{
     type Input = StateMsg;
     type Output = MeasurementMsg;
     const PROCESS: Process = Process::Sensor;
@@ -31,15 +47,15 @@ impl<const N: usize, const M: usize> Task for SensorTask<N, M> {
     #[inline]
     fn process(&mut self, m: &StateMsg, _at: &At, out: &mut MeasurementMsg) -> Emit {
         out.u_applied = m.u_applied;
-        match m.x.get::<N>() {
-            Some(x) => {
-                self.sensor.step(&x, &mut self.reading);
+        match m.x.get_into(&mut self.x) {
+            true => {
+                self.sensor.step(&self.x, &mut self.reading);
                 out.y.set(&self.reading.y);
                 if !self.reading.valid {
                     out.h.flags |= FLAG_INVALID;
                 }
             }
-            None => out.h.flags |= FLAG_INVALID,
+            false => out.h.flags |= FLAG_INVALID,
         }
         Emit::Publish
     }

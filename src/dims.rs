@@ -1,0 +1,184 @@
+//! System sizes: the one place that says how large a scenario may be, and the nalgebra
+//! dimension plumbing that lets every formula be written once for compile-time sizes
+//! (`Const<k>`, the small built-in examples) and run-time sizes (`Dyn`, everything else).
+//!
+//! Generic code takes `N: Dim` (states), `P: Dim` (inputs), `M: Dim` (outputs) and asks for
+//! `DefaultAllocator: Alloc<N, P, M>`, the single bound that bundles every matrix shape the
+//! mathematics uses (supertraits of a where-clause are elaborated, so one line suffices).
+
+use nalgebra::allocator::Allocator;
+use nalgebra::{Const, DMatrix, DefaultAllocator, Dim, Dyn, OMatrix, U1, U4};
+
+use crate::real::{Dual, Real};
+
+/// Most states `n` a scenario may have in `evaluate`, `optimise`, `simulate`, `reproduce` and
+/// `gains push` (the CARE and the cost integration are tested to this size).
+pub const MAX_STATES: usize = 50;
+/// Most inputs `p` (every command). Also the width of the dual numbers at run-time sizes.
+pub const MAX_INPUTS: usize = 16;
+/// Most outputs `m` in the offline commands.
+pub const MAX_OUTPUTS: usize = 50;
+/// Most states, inputs and outputs in `obsloop run`: the fixed capacity of the message payloads
+/// (`runtime::msg::MAX_DIM`).
+pub const MAX_RUN_DIM: usize = 8;
+/// Most states in `obsloop run`.
+pub const MAX_RUN_STATES: usize = MAX_RUN_DIM;
+/// Most outputs in `obsloop run`.
+pub const MAX_RUN_OUTPUTS: usize = MAX_RUN_DIM;
+
+/// One size limit: the field it bounds, its value, and where it applies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limit {
+    pub what: &'static str,
+    /// The scenario field whose shape sets this size.
+    pub field: &'static str,
+    pub max: usize,
+}
+
+/// The limits of the offline commands, as `(n, p, m)`.
+pub const LIMITS: [Limit; 3] = [
+    Limit {
+        what: "states n",
+        field: "system.a",
+        max: MAX_STATES,
+    },
+    Limit {
+        what: "inputs p",
+        field: "system.b",
+        max: MAX_INPUTS,
+    },
+    Limit {
+        what: "outputs m",
+        field: "measurement",
+        max: MAX_OUTPUTS,
+    },
+];
+
+/// The limits of `obsloop run`, as `(n, p, m)`.
+pub const RUN_LIMITS: [Limit; 3] = [
+    Limit {
+        what: "states n",
+        field: "system.a",
+        max: MAX_RUN_STATES,
+    },
+    Limit {
+        what: "inputs p",
+        field: "system.b",
+        max: MAX_RUN_DIM,
+    },
+    Limit {
+        what: "outputs m",
+        field: "measurement",
+        max: MAX_RUN_OUTPUTS,
+    },
+];
+
+/// The first of `limits` that `(n, p, m)` exceeds: the field that sets that size, and a message
+/// naming the limit.
+pub fn exceeded(
+    limits: &[Limit; 3],
+    n: usize,
+    p: usize,
+    m: usize,
+) -> Option<(&'static str, String)> {
+    limits
+        .iter()
+        .zip([n, p, m])
+        .find(|(l, v)| *v > l.max)
+        .map(|(l, v)| {
+            (
+                l.field,
+                format!("{} = {v} exceeds obsloop's limit of {}", l.what, l.max),
+            )
+        })
+}
+
+/// Every matrix and vector shape the mathematics allocates, for states `N`, inputs `P` and
+/// outputs `M`. A blanket impl makes `DefaultAllocator` satisfy it at every size.
+pub trait Alloc<N: Dim, P: Dim, M: Dim>:
+    Allocator<N, N>
+    + Allocator<N, P>
+    + Allocator<P, N>
+    + Allocator<P, P>
+    + Allocator<M, N>
+    + Allocator<N, M>
+    + Allocator<M, M>
+    + Allocator<N>
+    + Allocator<P>
+    + Allocator<M>
+    + Allocator<U1, N>
+    + Allocator<U1, P>
+    + Allocator<U1, M>
+    + Allocator<U4, P>
+{
+}
+
+impl<N: Dim, P: Dim, M: Dim> Alloc<N, P, M> for DefaultAllocator where
+    DefaultAllocator: Allocator<N, N>
+        + Allocator<N, P>
+        + Allocator<P, N>
+        + Allocator<P, P>
+        + Allocator<M, N>
+        + Allocator<N, M>
+        + Allocator<M, M>
+        + Allocator<N>
+        + Allocator<P>
+        + Allocator<M>
+        + Allocator<U1, N>
+        + Allocator<U1, P>
+        + Allocator<U1, M>
+        + Allocator<U4, P>
+{
+}
+
+/// The `R × C` matrix of a dynamically sized one (validated to that shape at load).
+pub fn sized<R: Dim, C: Dim>(m: &DMatrix<f64>, r: R, c: C) -> OMatrix<f64, R, C>
+where
+    DefaultAllocator: Allocator<R, C>,
+{
+    assert_eq!(
+        (m.nrows(), m.ncols()),
+        (r.value(), c.value()),
+        "dims::sized: dimension dispatch mismatch"
+    );
+    OMatrix::from_column_slice_generic(r, c, m.as_slice())
+}
+
+/// The dual number of eq. `XK_0_dot` for `P` inputs: one infinitesimal per gain `k_{j,i}`.
+/// At compile-time sizes it is exactly `4·P` wide; at run-time sizes it has room for
+/// [`MAX_INPUTS`] inputs, and the columns past `p` stay zero.
+pub trait InputDim: Dim {
+    type Dual: GainDual;
+}
+
+impl<const P: usize> InputDim for Const<P> {
+    type Dual = Dual<4, P>;
+}
+
+impl InputDim for Dyn {
+    type Dual = Dual<4, MAX_INPUTS>;
+}
+
+/// A dual number whose infinitesimals are indexed by gain `(j, i)` (`k_{j+1}` of input `i`).
+pub trait GainDual: Real {
+    /// The value `re` with infinitesimal parts `eps(j, i)` for `i < p` (the others zero).
+    fn from_parts(re: f64, eps: impl Fn(usize, usize) -> f64, p: usize) -> Self;
+    /// The infinitesimal part of gain `(j, i)`.
+    fn eps(&self, j: usize, i: usize) -> f64;
+}
+
+impl<const B: usize> GainDual for Dual<4, B> {
+    #[inline]
+    fn from_parts(re: f64, eps: impl Fn(usize, usize) -> f64, p: usize) -> Self {
+        Dual {
+            re,
+            eps: std::array::from_fn(|j| {
+                std::array::from_fn(|i| if i < p { eps(j, i) } else { 0.0 })
+            }),
+        }
+    }
+    #[inline]
+    fn eps(&self, j: usize, i: usize) -> f64 {
+        self.eps[j][i]
+    }
+}
