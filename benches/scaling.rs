@@ -57,7 +57,7 @@ fn case(n: usize) -> Case {
         a[(2 * i, 2 * (i + 1) % n)] = 0.1;
         b[(2 * i + 1, i)] = 1.0;
     }
-    if n % 2 == 1 {
+    if !n.is_multiple_of(2) {
         b[(n - 1, p - 1)] = 1.0;
     }
     let sys = LinearSystem {
@@ -120,8 +120,10 @@ fn row(n: usize, budget: Duration) -> [f64; 5] {
         tick += 1;
         input.seq = tick;
         input.valid = true;
-        input.y.fill(if tick % 2 == 0 { 1.0 } else { 0.9 });
-        input.u.fill(if tick % 2 == 0 { 0.1 } else { -0.1 });
+        input.y.fill(if tick.is_multiple_of(2) { 1.0 } else { 0.9 });
+        input
+            .u
+            .fill(if tick.is_multiple_of(2) { 0.1 } else { -0.1 });
         ekf.step(&input, &mut est);
         black_box(&est);
     });

@@ -247,7 +247,8 @@ where
         for k in 0..j {
             d -= a[(j, k)] * a[(j, k)];
         }
-        if !(d > 0.0) {
+        // Also false for a NaN pivot.
+        if d.is_nan() || d <= 0.0 {
             return false;
         }
         let l = d.sqrt();

@@ -54,7 +54,7 @@ fn a_replan_is_warm_started_and_never_worse_than_its_start() {
     // Warm start: the first search starts from the gains in force (inside the box here).
     assert_eq!(p.starts[0].start, flat(&in_force));
     // The result is a valid gain set inside the [optimiser] box.
-    let g = Gains::from_rows(p.gains.as_array().clone()).unwrap();
+    let g = Gains::from_rows(*p.gains.as_array()).unwrap();
     for (row, [lo, hi]) in g.as_array().iter().zip(s.optimiser.bounds) {
         assert!(row.iter().all(|v| (lo..=hi).contains(v)), "{row:?}");
     }

@@ -475,7 +475,7 @@ fn run_refuses_a_size_over_its_limit() {
          [measurement]\nkind = \"linear\"\nc = [[{c}]]\nnoise_std = [0.1]\n\
          [gains]\nk1 = [0.0]\nk2 = [1.0]\nk3 = [0.0]\nk4 = [0.0]\n\
          [cost]\nx0 = [{x0}]\neps = 0.01\ntf = 1.0\nalpha = 1.0\nw = 1.0\n",
-        a = eye(n).replace("-1.0", "-1.0"),
+        a = eye(n),
         b = b.join(", "),
         q = eye(n).replace("-1.0", "1.0"),
         c = c.join(", "),
