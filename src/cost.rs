@@ -82,9 +82,11 @@ pub fn output_differences<T: Real, N: Dim, M: Dim>(
 where
     DefaultAllocator: Alloc<N, U1, M>,
 {
-    pert.map(|[plus, minus]| {
-        let mut d = model.h(&plus);
-        model.difference_in_place(&mut d, &model.h(&minus));
+    // By reference: copying each pair of (dual) trajectories costs as much as evaluating `h`.
+    OVector::from_fn_generic(pert.shape_generic().0, U1, |i, _| {
+        let [plus, minus] = &pert[i];
+        let mut d = model.h(plus);
+        model.difference_in_place(&mut d, &model.h(minus));
         d
     })
 }
@@ -183,35 +185,31 @@ where
         std::iter::once(&self.x).chain(self.pert.iter().flatten())
     }
 
-    fn vectors_mut(&mut self) -> impl Iterator<Item = &mut OVector<T, N>> {
-        std::iter::once(&mut self.x).chain(self.pert.iter_mut().flatten())
-    }
-
     /// Applies `f` to each of the `2n + 1` states.
     pub fn map(&self, mut f: impl FnMut(&OVector<T, N>) -> OVector<T, N>) -> Self {
-        let mut out = self.clone();
-        for (o, v) in out.vectors_mut().zip(self.vectors()) {
-            *o = f(v);
+        // Built in place rather than cloned and overwritten: no copy of the whole state.
+        Self {
+            x: f(&self.x),
+            pert: OVector::from_fn_generic(self.pert.shape_generic().0, U1, |i, _| {
+                [f(&self.pert[i][0]), f(&self.pert[i][1])]
+            }),
         }
-        out
     }
 
     /// Reads the `n` states' trajectories from `y[0..len(n)]` with `conv` turning each stored
     /// real into a `T` (`conv(index, value)`, so dual numbers can attach their sensitivities).
     pub fn read(n: N, y: &[f64], mut conv: impl FnMut(usize, f64) -> T) -> Self {
-        let zero = OVector::from_element_generic(n, U1, T::zero());
-        let mut out = Self {
-            pert: OVector::from_element_generic(n, U1, [zero.clone(), zero.clone()]),
-            x: zero,
+        let nn = n.value();
+        // Vector `v` in storage order: `x`, then `x^{+i}`, `x^{−i}` for each `i`.
+        let mut vector = |v: usize| {
+            OVector::from_fn_generic(n, U1, |d, _| {
+                let idx = v * nn + d;
+                conv(idx, y[idx])
+            })
         };
-        let n = n.value();
-        for (v, vec) in out.vectors_mut().enumerate() {
-            for d in 0..n {
-                let idx = v * n + d;
-                vec[d] = conv(idx, y[idx]);
-            }
-        }
-        out
+        let x = vector(0);
+        let pert = OVector::from_fn_generic(n, U1, |i, _| [vector(1 + 2 * i), vector(2 + 2 * i)]);
+        Self { x, pert }
     }
 
     /// Writes each real through `put(index, value)`.
