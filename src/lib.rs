@@ -12,6 +12,7 @@ pub mod alloc_count;
 pub mod bridge;
 pub mod controller;
 pub mod cost;
+pub mod dims;
 pub mod ekf;
 pub mod error;
 pub mod fault;
