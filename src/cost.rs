@@ -675,7 +675,11 @@ where
     }
     let eig = DMatrix::from_column_slice(nn, nn, sym.as_slice()).symmetric_eigen();
     let delta = REGULARISATION * tr.max(1.0);
-    let mu: Vec<f64> = eig.eigenvalues.iter().map(|l| (l + delta).max(delta)).collect();
+    let mu: Vec<f64> = eig
+        .eigenvalues
+        .iter()
+        .map(|l| (l + delta).max(delta))
+        .collect();
     let (phi, dfdmu) = log_power_mean(objective, &mu);
     // Φ = Σ_i ∂φ/∂μ_i v_i v_iᵀ, plus ∂φ/∂δ·∂δ/∂tr W·I since δ follows tr W.
     let ddelta = if tr > 1.0 { REGULARISATION } else { 0.0 };
@@ -706,7 +710,10 @@ fn log_power_mean(objective: Objective, mu: &[f64]) -> (f64, Vec<f64>) {
         Objective::MinEig => {
             // ln m_q = ln μ_min − ln(Σ (μ_min/μ_i)^q)/q, each term ≤ 1: no overflow.
             let lmin = mu.iter().map(|m| m.ln()).fold(f64::INFINITY, f64::min);
-            let e: Vec<f64> = mu.iter().map(|m| (-MIN_EIG_POWER * (m.ln() - lmin)).exp()).collect();
+            let e: Vec<f64> = mu
+                .iter()
+                .map(|m| (-MIN_EIG_POWER * (m.ln() - lmin)).exp())
+                .collect();
             let s: f64 = e.iter().sum();
             let d = e.iter().zip(mu).map(|(e, m)| e / (s * m)).collect();
             (lmin - s.ln() / MIN_EIG_POWER, d)

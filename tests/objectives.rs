@@ -250,7 +250,10 @@ fn optimise(
 }
 
 /// Every measure of `g` on holonomic at the scenario's weights.
-fn report(s: &SizedScenario<2, 2, 1>, g: &Gains<2>) -> obsloop::cost::ObjectiveReport {
+fn report(
+    s: &SizedScenario<Const<2>, Const<2>, Const<1>>,
+    g: &Gains<Const<2>>,
+) -> obsloop::cost::ObjectiveReport {
     objective_report(
         &s.lqr,
         &s.model,
@@ -322,7 +325,7 @@ fn log_objectives_lift_lambda_min_and_cut_the_estimate_error_against_trace() {
     // 10× the trace optimum's λ_min(W) and at least 5× lower EKF error (control on the estimate,
     // `obsloop reproduce`'s seed).
     let s = sized::<2, 2, 1>(&Scenario::load("holonomic").unwrap());
-    let measure = |g: &Gains<2>| (report(&s, g).gramian.min_eig, ekf_error(&s, *g, &[1]));
+    let measure = |g: &Gains<Const<2>>| (report(&s, g).gramian.min_eig, ekf_error(&s, *g, &[1]));
     let (lam_trace, err_trace) = measure(&optimise(&s, Objective::Trace));
     for o in [Objective::MinEig, Objective::LogDet] {
         let (lam, err) = measure(&optimise(&s, o));
