@@ -4,7 +4,8 @@
 //! m = ⌊n/2⌋ (at least 1) linear outputs. Prints a table and the observed growth exponent
 //! `d log t / d log n` between successive sizes.
 //!
-//! `cargo bench --bench scaling` (about a minute; `-- --quick` stops at n = 16).
+//! `cargo bench --bench scaling` (a few minutes; `-- --quick` stops at n = 16, `-- --all` also
+//! runs the optimisation at n = 32, which takes much longer).
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -94,7 +95,7 @@ fn weights() -> CostWeights {
     }
 }
 
-fn row(n: usize, budget: Duration) -> [f64; 5] {
+fn row(n: usize, budget: Duration, optimise: bool) -> [f64; 5] {
     let c = case(n);
     let (p, m) = (c.sys.p(), c.model_outputs());
     let k = &c.gains;
@@ -138,6 +139,9 @@ fn row(n: usize, budget: Duration) -> [f64; 5] {
         black_box(sens.evaluate(&g).unwrap().j());
     });
 
+    if !optimise {
+        return [t_u, t_ekf, t_j, t_grad, f64::NAN];
+    }
     let mut settings = Scenario::load("holonomic").unwrap().optimiser;
     settings.start = g.to_table();
     settings.restarts = 0;
@@ -172,7 +176,9 @@ impl Outputs for Case {
 }
 
 fn fmt(t: f64) -> String {
-    if t < 1e-6 {
+    if t.is_nan() {
+        "—".into()
+    } else if t < 1e-6 {
         format!("{:.0} ns", t * 1e9)
     } else if t < 1e-3 {
         format!("{:.1} µs", t * 1e6)
@@ -185,6 +191,7 @@ fn fmt(t: f64) -> String {
 
 fn main() {
     let quick = std::env::args().any(|a| a == "--quick");
+    let all = std::env::args().any(|a| a == "--all");
     let sizes: &[usize] = if quick {
         &[2, 4, 8, 16]
     } else {
@@ -195,7 +202,8 @@ fn main() {
     println!("| n | p | m | {} |", names.join(" | "));
     println!("|---|---|---|{}", "---|".repeat(names.len()));
     for &n in sizes {
-        let r = row(n, Duration::from_millis(300));
+        // The optimisation at n = 32 takes many minutes at run-time sizes: only with `--all`.
+        let r = row(n, Duration::from_millis(300), n <= 16 || all);
         let cells: Vec<String> = r.iter().map(|t| fmt(*t)).collect();
         println!(
             "| {n} | {} | {} | {} |",
