@@ -18,11 +18,17 @@ pub const MAX_STATES: usize = 50;
 pub const MAX_INPUTS: usize = 16;
 /// Most outputs `m` in the offline commands.
 pub const MAX_OUTPUTS: usize = 50;
-/// Most states, inputs and outputs in `obsloop run`: the fixed capacity of the message payloads
-/// (`runtime::msg::MAX_DIM`).
-pub const MAX_RUN_DIM: usize = 8;
+/// Most states and outputs in `obsloop run`: the fixed capacity of the message payloads
+/// (`runtime::msg::MAX_DIM`; raised from 8 with contract v2).
+pub const MAX_RUN_DIM: usize = 32;
 /// Most states in `obsloop run`.
 pub const MAX_RUN_STATES: usize = MAX_RUN_DIM;
+/// Most inputs in `obsloop run`: the optimiser process runs the offline synthesis.
+pub const MAX_RUN_INPUTS: usize = if MAX_INPUTS < MAX_RUN_DIM {
+    MAX_INPUTS
+} else {
+    MAX_RUN_DIM
+};
 /// Most outputs in `obsloop run`.
 pub const MAX_RUN_OUTPUTS: usize = MAX_RUN_DIM;
 
@@ -64,7 +70,7 @@ pub const RUN_LIMITS: [Limit; 3] = [
     Limit {
         what: "inputs p",
         field: "system.b",
-        max: MAX_RUN_DIM,
+        max: MAX_RUN_INPUTS,
     },
     Limit {
         what: "outputs m",

@@ -189,12 +189,8 @@ fn a_foreign_payload_type_and_a_second_publisher_are_refused_by_name() {
     let e = open_topic::<_, StateMsg>(&node, &id, Topic::State)
         .unwrap_err()
         .to_string();
-    for part in [
-        name.as_str(),
-        "obsloop::v1::StateMsg",
-        "200 bytes",
-        "contract v1",
-    ] {
+    let size = format!("{} bytes", size_of::<StateMsg>());
+    for part in [name.as_str(), "obsloop::v2::StateMsg", &size, "contract v2"] {
         assert!(e.contains(part), "`{part}` missing from: {e}");
     }
     drop(_foreign);

@@ -48,15 +48,19 @@ fn value() -> impl Strategy<Value = f64> {
 
 fn message() -> impl Strategy<Value = GainsMsg> {
     (
-        prop_oneof![6 => Just(2u32), 1 => 0u32..12],
-        prop::array::uniform4(prop::array::uniform8(value())),
+        prop_oneof![6 => Just(2u32), 1 => 0u32..40],
+        // A flat vector, not nested arrays: 4 × MAX_DIM strategies as arrays overflow the stack.
+        prop::collection::vec(value(), 4 * MAX_DIM),
     )
-        .prop_map(|(inputs, k)| GainsMsg {
+        .prop_map(|(inputs, flat)| GainsMsg {
             version: 1,
             t_pub_ns: 0,
             inputs,
             _pad: 0,
-            k,
+            k: std::array::from_fn(|j| {
+                let m = MAX_DIM;
+                std::array::from_fn(|i| flat[j * m + i])
+            }),
         })
 }
 

@@ -5,7 +5,7 @@
 //!
 //! The layouts are read from the Rust types themselves (`size_of`, `align_of`, `offset_of!`), so
 //! the contract cannot drift from what the processes send. The contract version is part of
-//! every payload's iceoryx2 type name (`obsloop::v1::StateMsg`): iceoryx2 refuses to connect two
+//! every payload's iceoryx2 type name (`obsloop::v2::StateMsg`): iceoryx2 refuses to connect two
 //! sides whose type names differ, so a process built for another version cannot join a run.
 
 use serde::Serialize;
@@ -21,10 +21,9 @@ use super::topics::{Qos, Topic, resource_prefix};
 pub use super::msg::CONTRACT_VERSION;
 
 /// [`fingerprint`] of the layouts of [`CONTRACT_VERSION`]: a test fails when a layout changes
-/// and the version does not. v1 gained two payloads (`LatencyStats`, `TelemetryMsg`) without a
-/// bump: no existing layout changed, so a process built against the earlier v1 still connects
-/// to every topic it knows.
-pub const LAYOUT_FINGERPRINT: u64 = 0xa216_8d83_115a_8d18;
+/// and the version does not. v2: every vector holds 32 values (was 8), for `obsloop run` at up to
+/// 32 states and outputs.
+pub const LAYOUT_FINGERPRINT: u64 = 0xdd62_a2d1_b9ee_0879;
 
 /// The iceoryx2 release both sides must run (its shared-memory layout is not stable across
 /// releases).

@@ -13,7 +13,7 @@ use super::topics::TransportError;
 /// The message contract's version: bumped whenever a payload's layout changes (it is in every
 /// type name, `super::contract`), and stamped on
 /// every recording (`super::record`) so old recordings are refused, not misread.
-pub const CONTRACT_VERSION: u32 = 1;
+pub const CONTRACT_VERSION: u32 = 2;
 
 /// A payload whose bytes are all it is: `#[repr(C)]`, no implicit padding (every gap is an
 /// explicit `_pad` field), only integers, floats and arrays of them. Any byte pattern of its size
@@ -56,7 +56,7 @@ pub const FLAG_INVALID: u32 = 2;
 /// A fixed-capacity vector of `f64` (the used length plus `MAX_DIM` slots).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v1::Values")]
+#[type_name("obsloop::v2::Values")]
 pub struct Values {
     pub len: u32,
     pub _pad: u32,
@@ -130,7 +130,7 @@ impl Values {
 /// What every loop message starts with.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v1::Header")]
+#[type_name("obsloop::v2::Header")]
 pub struct Header {
     /// The plant tick this message belongs to.
     pub seq: u64,
@@ -188,7 +188,7 @@ impl StateMsg {
 /// Plant → sensor: the true state `x_k` and the control applied over `[t_{k−1}, t_k]`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v1::StateMsg")]
+#[type_name("obsloop::v2::StateMsg")]
 pub struct StateMsg {
     pub h: Header,
     pub x: Values,
@@ -198,7 +198,7 @@ pub struct StateMsg {
 /// Sensor → EKF: `y_k = h(x_k) + v_k` (`FLAG_INVALID` if unmeasurable) and the forwarded control.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v1::MeasurementMsg")]
+#[type_name("obsloop::v2::MeasurementMsg")]
 pub struct MeasurementMsg {
     pub h: Header,
     pub y: Values,
@@ -209,7 +209,7 @@ pub struct MeasurementMsg {
 /// refreshed at 10 Hz or every tick below it, held in between).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v1::EstimateMsg")]
+#[type_name("obsloop::v2::EstimateMsg")]
 pub struct EstimateMsg {
     pub h: Header,
     pub x_hat: Values,
@@ -223,7 +223,7 @@ pub struct EstimateMsg {
 /// Controller → plant: `u_k`, and which gain set computed it.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v1::ControlMsg")]
+#[type_name("obsloop::v2::ControlMsg")]
 pub struct ControlMsg {
     pub h: Header,
     pub u: Values,
@@ -233,7 +233,7 @@ pub struct ControlMsg {
 /// A versioned gain set, not yet validated: `k[j][i]` is `k_{j+1}` of input `i < inputs`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v1::GainsMsg")]
+#[type_name("obsloop::v2::GainsMsg")]
 pub struct GainsMsg {
     /// Must exceed every version the controller has seen, or the set is refused.
     pub version: u64,
@@ -292,7 +292,7 @@ impl GainsMsg {
 /// [`super::gain_status::STATUS_KEY`] of `gain_status`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v1::GainStatusMsg")]
+#[type_name("obsloop::v2::GainStatusMsg")]
 pub struct GainStatusMsg {
     /// The version in use.
     pub active_version: u64,
@@ -375,7 +375,7 @@ pub const TELEMETRY_LAST: u32 = 1;
 /// Latency percentiles of one histogram (ns; all 0 while it is empty).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v1::LatencyStats")]
+#[type_name("obsloop::v2::LatencyStats")]
 pub struct LatencyStats {
     pub count: u64,
     pub p50_ns: u64,
@@ -388,7 +388,7 @@ pub struct LatencyStats {
 /// process does not know stay at their defaults: zero counts, empty vectors, NaN indices.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v1::TelemetryMsg")]
+#[type_name("obsloop::v2::TelemetryMsg")]
 pub struct TelemetryMsg {
     /// The sender: `Process::index` (plant 0, sensor 1, ekf 2, controller 3, optimiser 4,
     /// recorder 5).

@@ -469,7 +469,10 @@ mod tests {
         assert_eq!(size_of::<MeasurementMsg>(), header + 2 * values);
         assert_eq!(size_of::<EstimateMsg>(), header + 2 * values + 2 * 8);
         assert_eq!(size_of::<ControlMsg>(), header + values + 8);
-        assert_eq!(size_of::<GainsMsg>(), 8 + 8 + 4 + 4 + 4 * 8 * 8);
+        assert_eq!(
+            size_of::<GainsMsg>(),
+            8 + 8 + 4 + 4 + 4 * 8 * super::super::msg::MAX_DIM
+        );
         let status = 3 * 8 + 2 * 4 + 2 * 8 + super::super::msg::REASON_LEN;
         assert_eq!(size_of::<GainStatusMsg>(), status);
     }
@@ -519,7 +522,7 @@ mod tests {
         w.flush();
         let e = read::<ControlMsg>(&path).unwrap_err().to_string();
         assert!(
-            e.contains("control.bin") && e.contains("obsloop::v1::StateMsg"),
+            e.contains("control.bin") && e.contains("obsloop::v2::StateMsg"),
             "{e}"
         );
         std::fs::write(&path, b"not a record").unwrap();
