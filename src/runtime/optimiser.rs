@@ -70,6 +70,29 @@ where
     }
 }
 
+/// Runs `work`, ending the process (exit 0) if a stop is requested meanwhile: the synthesis
+/// cannot be interrupted, it may outlast the run (minutes at n = 32), and nothing is published
+/// before it ends, so there is nothing to lose.
+fn exit_on_stop_while<T>(work: impl FnOnce() -> T) -> T {
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    let done = Arc::new(AtomicBool::new(false));
+    let flag = done.clone();
+    let watcher = std::thread::spawn(move || {
+        while !flag.load(Ordering::Relaxed) {
+            if stop_requested() {
+                eprintln!("obsloop-optimiser: stopped while optimising; nothing was published");
+                std::process::exit(0);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+    });
+    let out = work();
+    done.store(true, Ordering::Relaxed);
+    let _ = watcher.join();
+    out
+}
+
 /// The next free version: one above the highest the controller has seen (its board is up once
 /// the loop runs). `None` on a stop request.
 fn next_version(
@@ -124,7 +147,7 @@ where
     announce_ready(&s.out, Process::Optimiser, Default::default())
         .map_err(|e| Error::Failed(format!("write ready file: {e}")))?;
     let t_start = now_ns();
-    let (gains, source, margin) = optimise(f);
+    let (gains, source, margin) = exit_on_stop_while(|| optimise(f));
     let compute_ms = (now_ns() - t_start) as f64 * 1e-6;
     sleep_until_ns(t_start + (s.gain_delay_s() * 1e9) as u64);
     if stop_requested() {
