@@ -51,7 +51,8 @@ pub fn main(a: Args) -> Result<(), CliError> {
 /// `top --zenoh`: the same board, fed by the bridge's telemetry instead of shared memory.
 #[cfg(feature = "zenoh")]
 mod remote {
-    use std::sync::atomic::AtomicBool;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::time::{Duration, Instant};
 
     use obsloop::bridge::session::{ZenohArgs, open};
     use obsloop::bridge::wire::{decode_telemetry, telemetry_key};
@@ -61,6 +62,9 @@ mod remote {
 
     use super::{CliError, Interrupt, show};
 
+    /// No telemetry for this long, after some, ends the remote view (10 Hz per process).
+    const SILENT_END: Duration = Duration::from_secs(2);
+
     pub fn watch(run_id: &str, z: &ZenohArgs) -> Result<(), CliError> {
         let session = open(z)?;
         let sub = session
@@ -68,15 +72,22 @@ mod remote {
             .with(RingChannel::new(256))
             .wait()
             .map_err(|e| CliError::Failed(format!("zenoh subscriber: {e}")))?;
+        let done = AtomicBool::new(false);
+        let mut last = None;
         let mut poll = |b: &mut Board| {
             while let Ok(Some(s)) = sub.try_recv() {
                 if let Some(t) = decode_telemetry(&s.payload().to_bytes()) {
                     b.ingest(t);
+                    last = Some(Instant::now());
                 }
+            }
+            // The bridge stops with the run, possibly before the plant's last sample: silence
+            // after samples means the run is over (there are no publishers to count from here).
+            if last.is_some_and(|t: Instant| t.elapsed() >= SILENT_END) {
+                done.store(true, Ordering::Relaxed);
             }
             Ok(())
         };
-        let done = AtomicBool::new(false);
         show(
             &mut Board::detached(),
             &mut poll,

@@ -4,7 +4,8 @@
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-/// A detached tmux session of its own (own server socket), killed on drop.
+/// A detached tmux session of its own (own server socket), killed on drop: 120×60, tall enough
+/// that a run's summary with a list of faults still shows its first line.
 pub struct Tmux {
     socket: String,
 }
@@ -20,7 +21,7 @@ impl Tmux {
                 "-x",
                 "120",
                 "-y",
-                "20",
+                "60",
                 command,
             ])
             .status()
