@@ -43,7 +43,7 @@ use obsloop::sim::Stages;
 use obsloop::stage::Stage;
 use serde_json::{Value, json};
 
-use obsloop::runtime::clock::{now_ns, spin_until_ns, wait_until_ns};
+use obsloop::runtime::clock::{Pacer, now_ns, spin_until_ns};
 use obsloop::runtime::telemetry::Hist;
 
 const ROLE: &str = "OBSLOOP_BENCH_ROLE";
@@ -540,14 +540,40 @@ fn bytes<T: Copy>(v: &T) -> &[u8] {
     unsafe { std::slice::from_raw_parts(v as *const T as *const u8, size_of::<T>()) }
 }
 
-fn from_bytes<T: Copy + Default>(b: &[u8]) -> Option<T> {
-    (b.len() == size_of::<T>()).then(|| {
-        let mut v = T::default();
-        // SAFETY: sizes match, `T` is plain data written by `bytes` of the same type.
-        unsafe { std::ptr::copy_nonoverlapping(b.as_ptr(), &mut v as *mut T as *mut u8, b.len()) };
-        v
-    })
+/// The message in a datagram; a datagram of another size is a bench bug (a truncating buffer,
+/// a message type that changed), so it stops the bench rather than stalling the pipeline.
+fn from_bytes<T: Copy + Default>(b: &[u8]) -> T {
+    assert_eq!(
+        b.len(),
+        size_of::<T>(),
+        "loop bench: a {}-byte datagram where {} bytes were expected",
+        b.len(),
+        size_of::<T>()
+    );
+    let mut v = T::default();
+    // SAFETY: sizes match, `T` is plain data written by `bytes` of the same type.
+    unsafe { std::ptr::copy_nonoverlapping(b.as_ptr(), &mut v as *mut T as *mut u8, b.len()) };
+    v
 }
+
+/// Room for the largest message a UDS stage receives (the payloads grew with contract v2; a
+/// shorter buffer truncates every datagram and the pipeline never moves).
+const UDS_BUF: usize = {
+    let sizes = [
+        size_of::<StateMsg>(),
+        size_of::<MeasurementMsg>(),
+        size_of::<EstimateMsg>(),
+        size_of::<ControlMsg>(),
+    ];
+    let (mut i, mut max) = (0, 0);
+    while i < sizes.len() {
+        if sizes[i] > max {
+            max = sizes[i];
+        }
+        i += 1;
+    }
+    max
+};
 
 fn sock(dir: &Path, name: &str) -> PathBuf {
     dir.join(format!("{name}.sock"))
@@ -616,23 +642,24 @@ impl WithDims for UdsPlant {
         let sensor = sock(&self.dir, "sensor");
         let mut e2e = Hist::new("e2e");
         let mut wake = Hist::new("wake");
-        let (mut misses, mut buf) = (0u64, [0u8; 512]);
+        let (mut misses, mut buf) = (0u64, [0u8; UDS_BUF]);
         let mut x = OVector::zeros_generic(nd, U1);
         let mut u = OVector::zeros_generic(pd, U1);
         let t0 = now_ns() + 50_000_000;
+        // Paced exactly as the iceoryx2 pipeline's plant is.
+        let mut pacer = Pacer::new();
         for k in 0..ticks {
             let tk = t0 + k * period;
-            wait_until_ns(tk, lead);
+            pacer.wait_until(tk, lead, period);
             wake.record_between(tk, now_ns());
             let mut got = false;
             while let Ok(n) = self.sock.recv(&mut buf) {
-                if let Some(c) = from_bytes::<ControlMsg>(&buf[..n]) {
-                    e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
-                    if c.h.seq < k {
-                        c.u.get_into(&mut u);
-                    }
-                    got |= c.h.seq + 1 == k;
+                let c = from_bytes::<ControlMsg>(&buf[..n]);
+                e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
+                if c.h.seq < k {
+                    c.u.get_into(&mut u);
                 }
+                got |= c.h.seq + 1 == k;
             }
             if k > 0 && !got {
                 misses += 1;
@@ -644,9 +671,8 @@ impl WithDims for UdsPlant {
         }
         spin_until_ns(now_ns() + 20_000_000);
         while let Ok(n) = self.sock.recv(&mut buf) {
-            if let Some(c) = from_bytes::<ControlMsg>(&buf[..n]) {
-                e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
-            }
+            let c = from_bytes::<ControlMsg>(&buf[..n]);
+            e2e.record_between(c.h.t_sample_ns, c.h.t_pub_ns);
         }
         json!({"e2e": e2e.summary_json(), "wake": wake.summary_json(), "deadline_misses": misses, "miss_rate": misses as f64 / (ticks.max(2) - 1) as f64})
     }
@@ -687,15 +713,13 @@ impl WithDims for UdsStage {
         let mut input = obsloop::ekf::EkfInput::zeros(pd, md);
         let mut x = OVector::zeros_generic(nd, U1);
         let mut u = OVector::zeros_generic(pd, U1);
-        let mut buf = [0u8; 512];
+        let mut buf = [0u8; UDS_BUF];
         loop {
             let Ok(n) = s.recv(&mut buf) else { return };
             let now = now_ns;
             let last = match me {
                 "sensor" => {
-                    let Some(m) = from_bytes::<StateMsg>(&buf[..n]) else {
-                        continue;
-                    };
+                    let m = from_bytes::<StateMsg>(&buf[..n]);
                     if !m.x.get_into(&mut x) {
                         x.fill(0.0);
                     }
@@ -712,9 +736,7 @@ impl WithDims for UdsStage {
                     m.h.is_last()
                 }
                 "ekf" => {
-                    let Some(m) = from_bytes::<MeasurementMsg>(&buf[..n]) else {
-                        continue;
-                    };
+                    let m = from_bytes::<MeasurementMsg>(&buf[..n]);
                     input.seq = m.h.seq;
                     input.valid = true;
                     if !m.y.get_into(&mut input.y) {
@@ -735,9 +757,7 @@ impl WithDims for UdsStage {
                     m.h.is_last()
                 }
                 _ => {
-                    let Some(m) = from_bytes::<EstimateMsg>(&buf[..n]) else {
-                        continue;
-                    };
+                    let m = from_bytes::<EstimateMsg>(&buf[..n]);
                     if !m.x_hat.get_into(&mut x) {
                         x.fill(0.0);
                     }

@@ -8,8 +8,9 @@
 //! has already published and gone back to sleep.
 //!
 //! `event` puts all four on the last core (a same-core wake-up is several times cheaper than a
-//! cross-core one on a host whose idle cores halt), priorities falling along the data path. Five or more cores: one stage per core on
-//! cores 1–4, core 0 left to the launcher, the optimiser and the OS.
+//! cross-core one on a host whose idle cores halt), priorities rising along the data path.
+//! Five or more cores: one stage per core on cores 1–4, core 0 left to the launcher, the
+//! optimiser and the OS.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -41,7 +42,7 @@ pub fn placement(role: Process, wait: WaitStrategy, cores: usize) -> Placement {
     match wait {
         WaitStrategy::Event => Placement {
             core: cores.saturating_sub(1),
-            priority: 80 - 10 * i as i32,
+            priority: event_priority(role),
             second_on_core: false,
         },
         WaitStrategy::Spin | WaitStrategy::Hybrid => {
@@ -58,6 +59,17 @@ pub fn placement(role: Process, wait: WaitStrategy, cores: usize) -> Placement {
                 second_on_core: second,
             }
         }
+    }
+}
+
+/// `event`'s priorities on one core, rising along the data path (plant 50 … controller 80): a
+/// stage's wake-up of the next one preempts it on the spot, at the return from the wake, so
+/// the sample goes down the chain before any stage goes back to sleep. (Falling priorities made
+/// each stage wait for its upstream to finish going to sleep, timer set-up included.)
+fn event_priority(role: Process) -> i32 {
+    match role {
+        Process::Optimiser | Process::Recorder => 40,
+        stage => 50 + 10 * stage.index() as i32,
     }
 }
 

@@ -28,7 +28,7 @@ use crate::error::Error;
 use crate::fault::Watchdog;
 use crate::scenario::WaitStrategy;
 
-use super::clock::{now_ns, sleep_until_ns, wait_until_ns};
+use super::clock::{Pacer, now_ns, sleep_until_ns, spin_until_ns};
 use super::gain_status::StatusBoard;
 use super::msg::{ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, Header};
 use super::msg::{MeasurementMsg, StateMsg, TelemetryMsg};
@@ -192,6 +192,8 @@ pub struct Runner<'s, T: Task> {
     placement: Placement,
     /// The live telemetry topic.
     pub tele: Telemetry,
+    /// A live sample due (its tick and time), sent at the stage's next idle moment.
+    tele_due: Option<(u64, u64)>,
 }
 
 impl<'s, T: Task> Runner<'s, T> {
@@ -257,6 +259,7 @@ impl<'s, T: Task> Runner<'s, T> {
             finished: false,
             last: Header::default(),
             placement,
+            tele_due: None,
         })
     }
 
@@ -293,6 +296,10 @@ impl<'s, T: Task> Runner<'s, T> {
     /// A downstream stage: wait, drain, repeat until the last tick has passed through.
     fn run_downstream(&mut self) -> Result<End, Error> {
         while !self.finished {
+            if let Trigger::Input(w) = &mut self.trigger {
+                w.sleep_until_due();
+            }
+            self.flush_telemetry();
             let outcome = match &mut self.trigger {
                 Trigger::Input(w) => w.wait(|| self.sub.has_samples().unwrap_or(false)),
                 Trigger::Clock { .. } => unreachable!("a source has no input waiter"),
@@ -392,10 +399,21 @@ impl<'s, T: Task> Runner<'s, T> {
                 w.saw(&h);
             }
             if self.tele.due(h.seq) {
-                self.send_telemetry(h.seq, self.last.t_pub_ns, false);
+                self.tele_due = Some((h.seq, self.last.t_pub_ns));
             }
         }
         Ok(())
+    }
+
+    /// Sends the live sample due, if any. Called when the stage waits for its next input or
+    /// tick, not right after its output: the sample's percentiles take microseconds, which
+    /// right after the output would delay the core-mate that runs only once this stage sleeps
+    /// (the hybrid layout), at every telemetry tick.
+    #[inline]
+    fn flush_telemetry(&mut self) {
+        if let Some((tick, now)) = self.tele_due.take() {
+            self.send_telemetry(tick, now, false);
+        }
     }
 
     /// The live sample for plant tick `tick`, the runner's part then the task's.
@@ -471,15 +489,16 @@ impl<'s, T: Task> Runner<'s, T> {
             ticks: Some(self.s.ticks),
             ..Ready::default()
         })?;
-        let mut end = End::LastTick;
-        let mut ticks_done = 0;
+        let (mut end, mut ticks_done, mut pacer) = (End::LastTick, 0, Pacer::new());
         for k in 0..self.s.ticks {
             if stop_requested() {
                 end = End::Stop;
                 break;
             }
             let tk = t0 + k * period;
-            wait_until_ns(tk, lead_ns);
+            pacer.sleep_until(tk.saturating_sub(lead_ns), period);
+            self.flush_telemetry();
+            spin_until_ns(tk);
             self.source_tick(k, tk)?;
             ticks_done = k + 1;
         }
@@ -513,7 +532,7 @@ impl<'s, T: Task> Runner<'s, T> {
         }
         self.rss.see(k);
         if self.tele.due(k) {
-            self.send_telemetry(k, now_ns(), false);
+            self.tele_due = Some((k, now_ns()));
         }
         Ok(())
     }

@@ -16,7 +16,7 @@ use crate::error::Error;
 use crate::scenario::WaitStrategy;
 
 use super::Process;
-use super::clock::{now_ns, sleep_until_ns};
+use super::clock::{Pacer, now_ns, sleep_until_ns};
 use super::msg::Header;
 use super::placement::{GUARD_NS, leads_ns, num_cores, placement, realtime};
 use super::settings::Settings;
@@ -27,6 +27,20 @@ use super::wake::Wake;
 /// Give up on an upstream that never starts after this long, unless told otherwise
 /// (`--connect-timeout`, [`Waiter::silent_after`]).
 pub const SILENT_BEFORE_FIRST_NS: u64 = 30_000_000_000;
+
+/// The `event` strategy's futex timeout: how often a stage with no input wakes to check for an
+/// idle slot (staleness, the run's end).
+///
+/// Longer than a period, on purpose: a wake-up cancels the timeout's timer, and when that timer
+/// is the core's earliest the kernel reprograms the timer hardware on the spot, several
+/// microseconds on this kind of VM, on the data path. The plant's next tick is always less
+/// than a period away, so a timeout beyond it is never the earliest when a sample arrives.
+pub fn event_timeout_ns(period_ns: u64) -> u64 {
+    period_ns.saturating_mul(2).max(EVENT_TIMEOUT_MIN_NS)
+}
+
+/// The shortest `event` futex timeout (see [`event_timeout_ns`]).
+pub const EVENT_TIMEOUT_MIN_NS: u64 = 20_000_000;
 
 pub enum Mode {
     Event(Wake),
@@ -51,6 +65,7 @@ pub struct Waiter {
     /// With no input by then, upstream never started.
     silent_at_ns: u64,
     seen_any: bool,
+    pacer: Pacer,
 }
 
 /// What a wait with no input yet ends with, if anything: a stop request, silence before the
@@ -101,6 +116,7 @@ impl Waiter {
             period_ns,
             silent_at_ns: now_ns().saturating_add(SILENT_BEFORE_FIRST_NS),
             seen_any: false,
+            pacer: Pacer::new(),
         }
     }
 
@@ -112,6 +128,19 @@ impl Waiter {
         }
         self.next_tick_ns = Some(h.t_tick_ns + self.period_ns);
         self.seen_any = true;
+    }
+
+    /// `hybrid`: sleeps until the lead before the next input is due (if that is ahead), so the
+    /// caller can use the moment before polling; [`Waiter::wait`] then only polls. The other
+    /// strategies have no such moment and return at once.
+    #[inline]
+    pub fn sleep_until_due(&mut self) {
+        if let (&Mode::Hybrid { lead_ns, offset_ns }, Some(t)) = (&self.mode, self.next_tick_ns) {
+            let wake = (t + offset_ns).saturating_sub(lead_ns);
+            if now_ns() < wake {
+                self.pacer.sleep_until(wake, self.period_ns);
+            }
+        }
     }
 
     /// Returns when `ready()` holds, on a termination request, when a tick slot passed without
@@ -137,7 +166,7 @@ impl Waiter {
                 }
             },
             Mode::Event(wake) => {
-                let timeout_ns = self.period_ns.min(10_000_000);
+                let timeout_ns = event_timeout_ns(self.period_ns);
                 loop {
                     // The counter is read before the last check, so a sample published after
                     // the check moves it on and the futex refuses to sleep: no lost wake-up.
@@ -169,7 +198,7 @@ impl Waiter {
                 };
                 let wake = (t + offset_ns).saturating_sub(lead_ns);
                 if now_ns() < wake {
-                    sleep_until_ns(wake);
+                    self.pacer.sleep_until(wake, self.period_ns);
                 }
                 let give_up = t + offset_ns + self.period_ns / 4;
                 loop {

@@ -32,7 +32,7 @@ pub struct Args {
     /// Print the JSON summary instead of the table.
     #[arg(long)]
     pub json: bool,
-    /// Pin each process to its layout core (default for hybrid and spin).
+    /// Pin each process to its layout core (the default).
     #[arg(long, conflicts_with = "no_pin")]
     pub pin: bool,
     #[arg(long)]
@@ -119,7 +119,9 @@ impl Plan {
         };
         let mut run = a.run.clone();
         run.wait = Some(wait);
-        let pin = !a.no_pin && (a.pin || wait != WaitStrategy::Event);
+        // Every strategy pins: `event`'s stages share one core, where a wake-up is a direct
+        // hand-over instead of a cross-core interrupt to a halted core.
+        let pin = !a.no_pin;
         // A FIFO spinner would starve its core-mate, so spin never defaults to it; event's
         // futex wake-ups are several times faster with cores kept out of deep idle.
         let rt = !a.no_rt && (a.rt || wait != WaitStrategy::Spin);
