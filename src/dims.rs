@@ -151,22 +151,52 @@ where
 }
 
 /// The dual number of eq. `XK_0_dot` for `P` inputs: one infinitesimal per gain `k_{j,i}`.
-/// At compile-time sizes it is exactly `4·P` wide; at run-time sizes it has room for
-/// [`MAX_INPUTS`] inputs, and the columns past `p` stay zero.
+///
+/// At compile-time sizes it is exactly `4·P` wide. At run-time sizes the width is picked per
+/// call from `p`: the narrowest of [`DUAL_WIDTHS`] inputs with room for it, so at most half of
+/// the infinitesimals are padding (one fixed width of [`MAX_INPUTS`] made the gradient of a
+/// 4-input system do four times the work it needs).
 pub trait InputDim: Dim {
-    type Dual: GainDual;
+    /// Runs `f` with the dual number for `p` inputs of this dimension.
+    fn with_gain_dual<F: WithGainDual>(p: usize, f: F) -> F::Output;
 }
 
+/// A computation generic over the dual number type (a closure generic over a type, which Rust
+/// has no syntax for): see [`InputDim::with_gain_dual`].
+pub trait WithGainDual {
+    type Output;
+    fn run<D: GainDual>(self) -> Self::Output;
+}
+
+/// The input counts run-time sizes have a dual number for (up to [`MAX_INPUTS`]).
+pub const DUAL_WIDTHS: [usize; 5] = [1, 2, 4, 8, 16];
+const _: () = assert!(DUAL_WIDTHS[DUAL_WIDTHS.len() - 1] == MAX_INPUTS);
+
 impl<const P: usize> InputDim for Const<P> {
-    type Dual = Dual<4, P>;
+    #[inline]
+    fn with_gain_dual<F: WithGainDual>(_p: usize, f: F) -> F::Output {
+        f.run::<Dual<4, P>>()
+    }
 }
 
 impl InputDim for Dyn {
-    type Dual = Dual<4, MAX_INPUTS>;
+    #[inline]
+    fn with_gain_dual<F: WithGainDual>(p: usize, f: F) -> F::Output {
+        match p {
+            0 | 1 => f.run::<Dual<4, 1>>(),
+            2 => f.run::<Dual<4, 2>>(),
+            3 | 4 => f.run::<Dual<4, 4>>(),
+            5..=8 => f.run::<Dual<4, 8>>(),
+            9..=MAX_INPUTS => f.run::<Dual<4, MAX_INPUTS>>(),
+            _ => panic!("dims: p = {p} inputs exceeds MAX_INPUTS = {MAX_INPUTS} (checked at load)"),
+        }
+    }
 }
 
 /// A dual number whose infinitesimals are indexed by gain `(j, i)` (`k_{j+1}` of input `i`).
 pub trait GainDual: Real {
+    /// How many inputs' gains it has infinitesimals for.
+    const INPUTS: usize;
     /// The value `re` with infinitesimal parts `eps(j, i)` for `i < p` (the others zero).
     fn from_parts(re: f64, eps: impl Fn(usize, usize) -> f64, p: usize) -> Self;
     /// The infinitesimal part of gain `(j, i)`.
@@ -174,6 +204,7 @@ pub trait GainDual: Real {
 }
 
 impl<const B: usize> GainDual for Dual<4, B> {
+    const INPUTS: usize = B;
     #[inline]
     fn from_parts(re: f64, eps: impl Fn(usize, usize) -> f64, p: usize) -> Self {
         Dual {
@@ -186,5 +217,29 @@ impl<const B: usize> GainDual for Dual<4, B> {
     #[inline]
     fn eps(&self, j: usize, i: usize) -> f64 {
         self.eps[j][i]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    struct Width;
+    impl WithGainDual for Width {
+        type Output = usize;
+        fn run<D: GainDual>(self) -> usize {
+            D::INPUTS
+        }
+    }
+
+    #[test]
+    fn run_time_sizes_get_the_narrowest_dual_with_room_for_every_input() {
+        for p in 1..=MAX_INPUTS {
+            let w = Dyn::with_gain_dual(p, Width);
+            let narrowest = DUAL_WIDTHS.into_iter().find(|&w| w >= p).unwrap();
+            assert_eq!(w, narrowest, "p = {p}");
+            assert!(w < 2 * p, "p = {p}: width {w} is mostly padding");
+        }
+        assert_eq!(Const::<3>::with_gain_dual(3, Width), 3);
     }
 }

@@ -5,7 +5,8 @@
 //! Jacobians by hand, the right-hand side evaluates [`crate::cost::aug_state_eq`] — the very
 //! formulas [`crate::cost::CostEvaluator`] integrates, built on the loop's own
 //! [`crate::controller::tv_opt_ctrl`] — in dual numbers `Dual<4, P>` (one infinitesimal per
-//! gain `k_{j,i}`). Each stored real of `x̄` is seeded with its sensitivity row and each gain is
+//! gain `k_{j,i}`; at run-time sizes the narrowest width with room for `p`, see
+//! [`crate::dims::InputDim`]). Each stored real of `x̄` is seeded with its sensitivity row and each gain is
 //! an independent variable, so the value part of the result is `H` and the infinitesimal part
 //! is exactly `∂H/∂x̄·X_k + ∂H/∂k`. The last row of `X_k` at `t_f` is `∂J/∂k`.
 //!
@@ -24,11 +25,10 @@ use crate::cost::{
     CostWeights, Evaluation, MarginMonitor, Objective, Trajectories, aug_state_eq,
     discounted_gram_integrand, emp_obs_gram_integrand, objective_phi,
 };
-use crate::dims::{Alloc, GainDual, InputDim};
+use crate::dims::{Alloc, GainDual, InputDim, WithGainDual};
 use crate::gains::{GainRows, Gains};
 use crate::measurement::Measurement;
-use crate::ode::{Integrator, OdeError, OdeSystem, Scheme, Tolerances};
-use crate::real::Real;
+use crate::ode::{Integrator, OdeError, OdeSystem, Scheme, Stats, Tolerances};
 use crate::scenario::SizedScenario;
 use crate::system::Lqr;
 
@@ -97,18 +97,19 @@ fn put_eps<D: GainDual>(dy: &mut [f64], at: usize, d: &D, p: usize) {
 }
 
 /// Eq. `XK_0_dot` together with eqs. `AugStateEq` and `EmpObsGram`.
-struct SensOde<'a, N: Dim, NU: InputDim, M: Dim, H>
+struct SensOde<'a, N: Dim, NU: InputDim, M: Dim, H, D: GainDual>
 where
     DefaultAllocator: Alloc<N, NU, M>,
 {
     lqr: &'a Lqr<N, NU>,
     model: &'a H,
-    k: GainRows<NU::Dual, NU>,
+    k: GainRows<D, NU>,
     w: CostWeights,
     outputs: PhantomData<fn() -> M>,
 }
 
-impl<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>> OdeSystem for SensOde<'_, N, NU, M, H>
+impl<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>, D: GainDual> OdeSystem
+    for SensOde<'_, N, NU, M, H, D>
 where
     DefaultAllocator: Alloc<N, NU, M>,
 {
@@ -117,8 +118,7 @@ where
         let (n, p) = (self.lqr.n(), self.lqr.p().value());
         let (traj, sens, wa) = layout(n.value(), p);
         let width = 4 * p;
-        let s =
-            Trajectories::<NU::Dual, N>::read(n, y, |idx, v| dual_at(v, y, sens + idx * width, p));
+        let s = Trajectories::<D, N>::read(n, y, |idx, v| dual_at(v, y, sens + idx * width, p));
         let (ds, g) = aug_state_eq(self.lqr, self.model, &self.k, &self.w, t, &s);
         ds.write(|idx, d| {
             dy[idx] = d.re();
@@ -197,28 +197,16 @@ where
             self.integrator = Integrator::new(Scheme::Dop853, len);
             self.y = vec![0.0; len];
         }
-        let y = &mut self.y[..];
-        y.fill(0.0);
-        Trajectories::initial(&self.x0, self.weights.eps).write(|i, v| y[i] = v);
-        let mut sys = SensOde {
-            lqr: self.lqr,
-            model: self.model,
-            k: std::array::from_fn(|j| {
-                k[j].map_with_location(|i, _, v| {
-                    NU::Dual::from_parts(v, |a, b| f64::from(u8::from((a, b) == (j, i))), p)
-                })
-            }),
-            w: self.weights,
-            outputs: PhantomData,
-        };
-        let (lqr, model, weights) = (self.lqr, self.model, self.weights);
         let mut margin = MarginMonitor::new();
-        let stats = self
-            .integrator
-            .integrate(&mut sys, 0.0, weights.tf, y, self.tol, |t, y| {
-                margin.observe(lqr, model, k, &weights, t, y);
-                ControlFlow::Continue(())
-            })?;
+        let stats = NU::with_gain_dual(
+            p,
+            Integrate {
+                ev: self,
+                k,
+                margin: &mut margin,
+            },
+        )?;
+        let (weights, y) = (self.weights, &self.y[..]);
         let discounted = (len > base).then_some(base..base + nn * nn);
         let eps_at = |at: usize| -> GainRows<f64, NU> {
             std::array::from_fn(|j| k[j].map_with_location(|i, _, _| y[at + j * p + i]))
@@ -253,6 +241,54 @@ where
             ),
             dj_dk,
         })
+    }
+}
+
+/// One integration of eqs. `AugStateEq`, `EmpObsGram` and `XK_0_dot` from `x̄(0)`, with the
+/// gains as the independent variables of the dual number `D`.
+struct Integrate<'e, 'a, N: Dim, NU: Dim, M: Dim, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+    ev: &'e mut SensitivityEvaluator<'a, N, NU, M, H>,
+    k: &'e GainRows<f64, NU>,
+    margin: &'e mut MarginMonitor,
+}
+
+impl<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>> WithGainDual
+    for Integrate<'_, '_, N, NU, M, H>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+    type Output = Result<Stats, OdeError>;
+
+    fn run<D: GainDual>(self) -> Self::Output {
+        let ev = self.ev;
+        let (p, k) = (ev.lqr.p().value(), self.k);
+        assert!(
+            p <= D::INPUTS,
+            "sensitivity: a dual number too narrow for p = {p}"
+        );
+        let y = &mut ev.y[..];
+        y.fill(0.0);
+        Trajectories::initial(&ev.x0, ev.weights.eps).write(|i, v| y[i] = v);
+        let mut sys = SensOde {
+            lqr: ev.lqr,
+            model: ev.model,
+            k: std::array::from_fn(|j| {
+                k[j].map_with_location(|i, _, v| {
+                    D::from_parts(v, |a, b| f64::from(u8::from((a, b) == (j, i))), p)
+                })
+            }),
+            w: ev.weights,
+            outputs: PhantomData,
+        };
+        let (lqr, model, weights, margin) = (ev.lqr, ev.model, ev.weights, self.margin);
+        ev.integrator
+            .integrate(&mut sys, 0.0, weights.tf, y, ev.tol, |t, y| {
+                margin.observe(lqr, model, k, &weights, t, y);
+                ControlFlow::Continue(())
+            })
     }
 }
 
