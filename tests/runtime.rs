@@ -42,24 +42,17 @@ fn check_common(s: &Value, id: &str) {
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }
 
-#[test]
-fn loop_runs_swaps_gains_and_converges() {
-    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
-    let id = run_id("loop");
-    let dir = out_dir(&id);
+/// `obsloop run --json --run-id id --out dir` with `args`: asserts it succeeded and passes
+/// [`check_common`], and returns its summary.
+fn run_ok<I, A>(id: &str, dir: &Path, args: I) -> Value
+where
+    I: IntoIterator<Item = A>,
+    A: AsRef<std::ffi::OsStr>,
+{
     let out = obsloop()
-        .args([
-            "run",
-            "--duration",
-            "2",
-            "--gain-delay",
-            "0.5",
-            "--json",
-            "--run-id",
-            &id,
-            "--out",
-        ])
-        .arg(&dir)
+        .args(["run", "--json", "--run-id", id, "--out"])
+        .arg(dir)
+        .args(args)
         .output()
         .unwrap();
     assert!(
@@ -68,7 +61,16 @@ fn loop_runs_swaps_gains_and_converges() {
         String::from_utf8_lossy(&out.stderr)
     );
     let s = parse(&out);
-    check_common(&s, &id);
+    check_common(&s, id);
+    s
+}
+
+#[test]
+fn loop_runs_swaps_gains_and_converges() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("loop");
+    let dir = out_dir(&id);
+    let s = run_ok(&id, &dir, ["--duration", "2", "--gain-delay", "0.5"]);
     assert_eq!(s["ticks"], 2000);
     assert_eq!(s["wait"], "hybrid");
 
@@ -230,29 +232,16 @@ fn receding_scenario(dir: &Path, period: f64) -> std::path::PathBuf {
 /// `obsloop run` of [`receding_scenario`] for `duration` s: its summary, checked as every run.
 fn run_receding(id: &str, dir: &Path, period: f64, duration: &str) -> Value {
     let scenario = receding_scenario(dir, period);
-    let out = obsloop()
-        .args([
-            "run",
-            "--duration",
-            duration,
-            "--gain-delay",
-            "0.3",
-            "--json",
-        ])
-        .arg("--scenario")
-        .arg(&scenario)
-        .args(["--run-id", id, "--out"])
-        .arg(dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "obsloop run failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let s = parse(&out);
-    check_common(&s, id);
-    s
+    let scenario = scenario.to_str().unwrap();
+    let args = [
+        "--duration",
+        duration,
+        "--gain-delay",
+        "0.3",
+        "--scenario",
+        scenario,
+    ];
+    run_ok(id, dir, args)
 }
 
 #[test]
@@ -395,28 +384,7 @@ fn a_run_time_size_runs_end_to_end() {
     let id = run_id("dyn");
     let dir = out_dir(&id);
     let scenario = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/linear-5-2-2.toml");
-    let out = obsloop()
-        .args([
-            "run",
-            "--scenario",
-            scenario,
-            "--duration",
-            "4",
-            "--json",
-            "--run-id",
-            &id,
-        ])
-        .arg("--out")
-        .arg(&dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "obsloop run failed:\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let s = parse(&out);
-    check_common(&s, &id);
+    let s = run_ok(&id, &dir, ["--scenario", scenario, "--duration", "4"]);
     assert_eq!(s["ticks"], 800);
     assert_eq!(
         s["gain_version_final"], 1,

@@ -35,6 +35,9 @@ pub const POLL: Duration = Duration::from_millis(5);
 
 /// For how long after handing on a gain set the status board is read every poll.
 const VERDICT_WATCH_NS: u64 = 1_000_000_000;
+/// How long, at most, the bridge keeps forwarding telemetry after the run's last estimate: the
+/// plant's last sample comes after it, and a remote `top` shows the plant ended only from that.
+const TELEMETRY_DRAIN_NS: u64 = 1_000_000_000;
 
 #[derive(Debug, Clone)]
 pub struct BridgeOptions {
@@ -113,6 +116,7 @@ pub fn run(session: &Session, opts: &BridgeOptions) -> Result<BridgeReport, Erro
             break "duration";
         }
         if state.step(&mut local, &out, &gains_in, opts)? {
+            state.drain_telemetry(&mut local, &out)?;
             break "the run ended";
         }
         // Sleep until the next poll, but wake for a gain set: it goes on at once.
@@ -163,6 +167,8 @@ struct Poll {
     next_estimate_ns: u64,
     estimate_every_ns: u64,
     last_live_check_ns: u64,
+    /// The plant's last telemetry sample has gone out.
+    plant_done: bool,
 }
 
 impl Poll {
@@ -185,6 +191,7 @@ impl Poll {
             next_estimate_ns: 0,
             estimate_every_ns: (1e9 / rate) as u64,
             last_live_check_ns: now_ns(),
+            plant_done: false,
         }
     }
 
@@ -198,8 +205,19 @@ impl Poll {
     ) -> Result<bool, Error> {
         let now = now_ns();
         let last = self.forward_estimates(local, out, now);
-        let mut sent = 0;
+        self.forward_telemetry(local, out)?;
+        while let Ok(Some(sample)) = gains_in.try_recv() {
+            self.admit(local, out, &sample.payload().to_bytes(), now);
+        }
+        self.forward_status(local, out, opts, now);
+        Ok(last || self.run_gone(opts, now))
+    }
+
+    /// Forwards every telemetry sample queued.
+    fn forward_telemetry(&mut self, local: &mut Local, out: &Out) -> Result<(), Error> {
+        let (mut sent, mut plant_done) = (0, false);
         local.telemetry.poll_with(|t| {
+            plant_done |= t.process as usize == Process::Plant.index() && t.is_last();
             if let Some(z) = out.telemetry.get(t.process as usize) {
                 sent += 1;
                 if z.put(encode_telemetry(t)).wait().is_err() {
@@ -208,11 +226,21 @@ impl Poll {
             }
         })?;
         self.report.telemetry_sent += sent;
-        while let Ok(Some(sample)) = gains_in.try_recv() {
-            self.admit(local, out, &sample.payload().to_bytes(), now);
+        self.plant_done |= plant_done;
+        Ok(())
+    }
+
+    /// After the run's last estimate: telemetry until the plant's last sample has gone out (or
+    /// [`TELEMETRY_DRAIN_NS`] passed, should the plant have died).
+    fn drain_telemetry(&mut self, local: &mut Local, out: &Out) -> Result<(), Error> {
+        let until = now_ns() + TELEMETRY_DRAIN_NS;
+        loop {
+            self.forward_telemetry(local, out)?;
+            if self.plant_done || now_ns() >= until || signal::stop_requested() {
+                return Ok(());
+            }
+            std::thread::sleep(POLL);
         }
-        self.forward_status(local, out, opts, now);
-        Ok(last || self.run_gone(opts, now))
     }
 
     /// Drains the estimate queue; sends the newest when one is due. `true` on the run's last.

@@ -152,6 +152,9 @@ pub enum Seen {
     Refusals(Refusal),
 }
 
+/// Takes the next sample of one subscriber, as what it is.
+type Decode = fn(&Sub) -> Option<Seen>;
+
 /// Calls `each` for every sample the bridge sends out, until `each` returns `false`, `until`
 /// passes or a signal arrives.
 pub fn watch(
@@ -160,27 +163,28 @@ pub fn watch(
     until: Option<Instant>,
     mut each: impl FnMut(Seen) -> bool,
 ) -> Result<(), Error> {
-    let est = subscribe(session, RemoteTopic::Estimate.key(run_id))?;
-    let status = subscribe(session, RemoteTopic::GainStatus.key(run_id))?;
-    let refusals = subscribe(session, RemoteTopic::Refusals.key(run_id))?;
+    let feeds: [(Sub, Decode); 3] = [
+        (
+            subscribe(session, RemoteTopic::Estimate.key(run_id))?,
+            |s| next(s).map(Seen::Estimate),
+        ),
+        (
+            subscribe(session, RemoteTopic::GainStatus.key(run_id))?,
+            |s| next(s).map(Seen::GainStatus),
+        ),
+        (
+            subscribe(session, RemoteTopic::Refusals.key(run_id))?,
+            |s| next(s).map(Seen::Refusals),
+        ),
+    ];
     loop {
         let mut any = false;
-        while let Some(e) = next(&est) {
-            any = true;
-            if !each(Seen::Estimate(e)) {
-                return Ok(());
-            }
-        }
-        while let Some(s) = next(&status) {
-            any = true;
-            if !each(Seen::GainStatus(s)) {
-                return Ok(());
-            }
-        }
-        while let Some(r) = next(&refusals) {
-            any = true;
-            if !each(Seen::Refusals(r)) {
-                return Ok(());
+        for (sub, decode) in &feeds {
+            while let Some(seen) = decode(sub) {
+                any = true;
+                if !each(seen) {
+                    return Ok(());
+                }
             }
         }
         if until.is_some_and(|u| Instant::now() >= u) || crate::runtime::signal::stop_requested() {

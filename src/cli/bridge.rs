@@ -11,6 +11,7 @@ use obsloop::bridge::session::{ZenohArgs, open};
 use obsloop::runtime::{node, signal, topics};
 
 use super::CliError;
+use super::gains::{Verdict, verdict_line};
 
 #[derive(Debug, clap::Args)]
 pub struct BridgeArgs {
@@ -184,20 +185,19 @@ impl RemotePushArgs {
             timeout: Duration::from_secs_f64(timeout_s),
         };
         let v = push(&session, &p)?;
-        if v.status.outcome != "in_effect" {
-            return Err(CliError::Input(format!(
-                "gain set v{} rejected by the controller: {}",
-                v.version, v.status.reason
-            )));
-        }
-        println!(
-            "gain set v{} took effect at tick {} ({:.1} µs after publication; verdict back over \
-             Zenoh after {:.1} ms)",
-            v.version,
-            v.status.tick,
-            v.status.latency_ns as f64 / 1000.0,
+        let judged = if v.status.outcome == "in_effect" {
+            Verdict::InEffect {
+                tick: v.status.tick,
+                latency_ns: v.status.latency_ns,
+            }
+        } else {
+            Verdict::Refused(&v.status.reason)
+        };
+        let via = format!(
+            "; verdict back over Zenoh after {:.1} ms",
             v.round_trip_s * 1e3
         );
+        println!("{}", verdict_line(v.version, judged, &via)?);
         Ok(())
     }
 }

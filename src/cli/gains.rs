@@ -126,6 +126,26 @@ fn require_live(run_id: &str) -> Result<(), CliError> {
     }
 }
 
+/// The controller's verdict on a gain set.
+pub(super) enum Verdict<'a> {
+    InEffect { tick: u64, latency_ns: u64 },
+    Refused(&'a str),
+}
+
+/// What `gains push` reports, locally or over Zenoh (`via` adds how the verdict came back):
+/// the line to print, or the controller's refusal (exit 2).
+pub(super) fn verdict_line(version: u64, v: Verdict<'_>, via: &str) -> Result<String, CliError> {
+    match v {
+        Verdict::InEffect { tick, latency_ns } => Ok(format!(
+            "gain set v{version} took effect at tick {tick} ({:.1} µs after publication{via})",
+            latency_ns as f64 / 1000.0
+        )),
+        Verdict::Refused(reason) => Err(CliError::Input(format!(
+            "gain set v{version} rejected by the controller: {reason}"
+        ))),
+    }
+}
+
 /// Polls the gain status board until the controller has judged `version` or `timeout` seconds
 /// have passed; prints the tick it took effect at.
 fn await_verdict(
@@ -141,20 +161,15 @@ fn await_verdict(
             continue;
         };
         if s.version == version && s.outcome() != Some(GainOutcome::Pending) {
-            if s.outcome() == Some(GainOutcome::InEffect) {
-                println!(
-                    "gain set v{} took effect at tick {} ({:.1} µs after publication)",
-                    s.version,
-                    s.tick,
-                    s.latency_ns as f64 / 1000.0
-                );
-                return Ok(());
-            }
-            return Err(CliError::Input(format!(
-                "gain set v{} rejected by the controller: {}",
-                s.version,
-                s.reason()
-            )));
+            let judged = match s.outcome() {
+                Some(GainOutcome::InEffect) => Verdict::InEffect {
+                    tick: s.tick,
+                    latency_ns: s.latency_ns,
+                },
+                _ => Verdict::Refused(s.reason()),
+            };
+            println!("{}", verdict_line(s.version, judged, "")?);
+            return Ok(());
         }
         std::thread::sleep(Duration::from_millis(5));
     }

@@ -98,7 +98,8 @@ impl Pacer {
             return sleep_until_ns(t_ns);
         }
         let (next, period) = self.armed;
-        let on_phase = period == period_ns && t_ns >= next && (t_ns - next).is_multiple_of(period_ns);
+        let on_phase =
+            period == period_ns && t_ns >= next && (t_ns - next).is_multiple_of(period_ns);
         if !on_phase && !self.arm(fd, t_ns, period_ns) {
             return sleep_until_ns(t_ns);
         }
