@@ -201,6 +201,11 @@ pub trait GainDual: Real {
     fn from_parts(re: f64, eps: impl Fn(usize, usize) -> f64, p: usize) -> Self;
     /// The infinitesimal part of gain `(j, i)`.
     fn eps(&self, j: usize, i: usize) -> f64;
+    /// The value `re` with the infinitesimals stored as `rows` (`4·p` reals: gain `k_{j+1}` of
+    /// the `p` inputs, row by row), the others zero.
+    fn from_rows(re: f64, rows: &[f64], p: usize) -> Self;
+    /// Stores the infinitesimals as `rows` (the layout of [`GainDual::from_rows`]).
+    fn write_rows(&self, rows: &mut [f64], p: usize);
 }
 
 impl<const B: usize> GainDual for Dual<4, B> {
@@ -217,6 +222,20 @@ impl<const B: usize> GainDual for Dual<4, B> {
     #[inline]
     fn eps(&self, j: usize, i: usize) -> f64 {
         self.eps[j][i]
+    }
+    #[inline]
+    fn from_rows(re: f64, rows: &[f64], p: usize) -> Self {
+        let mut eps = [[0.0; B]; 4];
+        for (e, r) in eps.iter_mut().zip(rows.chunks_exact(p)) {
+            e[..p].copy_from_slice(r);
+        }
+        Dual { re, eps }
+    }
+    #[inline]
+    fn write_rows(&self, rows: &mut [f64], p: usize) {
+        for (r, e) in rows.chunks_exact_mut(p).zip(&self.eps) {
+            r.copy_from_slice(&e[..p]);
+        }
     }
 }
 

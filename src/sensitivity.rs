@@ -83,17 +83,13 @@ const fn state_len(n: usize, p: usize, objective: Objective) -> usize {
 /// A stored real `v` with its sensitivity row `y[at..at + 4p]` as a dual number.
 #[inline]
 fn dual_at<D: GainDual>(v: f64, y: &[f64], at: usize, p: usize) -> D {
-    D::from_parts(v, |j, i| y[at + j * p + i], p)
+    D::from_rows(v, &y[at..at + 4 * p], p)
 }
 
 /// Stores the sensitivity row of `d` at `dy[at..at + 4p]`.
 #[inline]
 fn put_eps<D: GainDual>(dy: &mut [f64], at: usize, d: &D, p: usize) {
-    for j in 0..4 {
-        for i in 0..p {
-            dy[at + j * p + i] = d.eps(j, i);
-        }
-    }
+    d.write_rows(&mut dy[at..at + 4 * p], p);
 }
 
 /// Eq. `XK_0_dot` together with eqs. `AugStateEq` and `EmpObsGram`.

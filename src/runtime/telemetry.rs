@@ -90,6 +90,12 @@ pub const WINDOW_NS: u64 = 1_000_000_000;
 /// Telemetry samples per second, per process.
 pub const TELEMETRY_HZ: u64 = 10;
 
+/// Significant digits of the live windows. Two, not the reports' three: a window is reset every
+/// second and its percentiles read ten times a second on the loop thread, and at three digits
+/// its 27,000 counters made that reset a 200 KB memset, at times hundreds of microseconds (the
+/// hybrid stage doing it before its input then missed its slot); at two, a tenth of that.
+const WINDOW_SIGFIGS: u8 = 2;
+
 /// A histogram of the second now filling beside the figures of the last complete one: the live
 /// view's "last second" (the second filling, until the first has completed).
 pub struct Window {
@@ -107,7 +113,8 @@ impl Default for Window {
 impl Window {
     pub fn new() -> Self {
         Self {
-            h: Histogram::new_with_bounds(1, MAX_NS, 3).expect("static bounds are valid"),
+            h: Histogram::new_with_bounds(1, MAX_NS, WINDOW_SIGFIGS)
+                .expect("static bounds are valid"),
             started_ns: None,
             last: None,
         }
