@@ -48,7 +48,10 @@ where
 /// At `x = 0` the formula is `0·S(0)` with `S(0)` undefined (`k2/0`); the limit is 0 because
 /// `BᵀPx → 0` while `S` stays bounded by `k1`, so the origin returns 0 rather than NaN.
 /// `R⁻¹BᵀPx` is computed as `Kx` (`K = R⁻¹BᵀP`), so each `u_i` needs no intermediate vector.
-#[inline]
+// `always`, here and in the two below: in dual numbers, inside the sensitivity right-hand side,
+// plain `inline` left them outlined, every dual passed and returned through memory
+// (`benches/optimiser.rs`: J+gradient holonomic).
+#[inline(always)]
 pub fn tv_opt_ctrl_into<T: Real, N: Dim, NU: Dim>(
     lqr: &Lqr<N, NU>,
     k: &GainRows<T, NU>,
@@ -74,7 +77,7 @@ pub fn tv_opt_ctrl_into<T: Real, N: Dim, NU: Dim>(
 }
 
 /// Eq. `TV_opt_ctrl` as a new vector (see [`tv_opt_ctrl_into`]).
-#[inline]
+#[inline(always)]
 pub fn tv_opt_ctrl<T: Real, N: Dim, NU: Dim>(
     lqr: &Lqr<N, NU>,
     k: &GainRows<T, NU>,
@@ -89,7 +92,7 @@ where
 }
 
 /// The closed-loop vector field `ẋ = (A − B(R⁻¹ + S(x))BᵀP) x` (constraint of eq. `ModCost`).
-#[inline]
+#[inline(always)]
 pub fn closed_loop<T: Real, N: Dim, NU: Dim>(
     lqr: &Lqr<N, NU>,
     k: &GainRows<T, NU>,

@@ -185,17 +185,6 @@ where
         std::iter::once(&self.x).chain(self.pert.iter().flatten())
     }
 
-    /// Applies `f` to each of the `2n + 1` states.
-    pub fn map(&self, mut f: impl FnMut(&OVector<T, N>) -> OVector<T, N>) -> Self {
-        // Built in place rather than cloned and overwritten: no copy of the whole state.
-        Self {
-            x: f(&self.x),
-            pert: OVector::from_fn_generic(self.pert.shape_generic().0, U1, |i, _| {
-                [f(&self.pert[i][0]), f(&self.pert[i][1])]
-            }),
-        }
-    }
-
     /// Reads the `n` states' trajectories from `y[0..len(n)]` with `conv` turning each stored
     /// real into a `T` (`conv(index, value)`, so dual numbers can attach their sensitivities).
     pub fn read(n: N, y: &[f64], mut conv: impl FnMut(usize, f64) -> T) -> Self {
@@ -224,8 +213,11 @@ where
 }
 
 /// Eq. `AugStateEq`: `dx̄/dt = H(t, x̄, k)` — every trajectory under its own closed loop
-/// `ẋ = (A − B(R⁻¹ + S(x))BᵀP)x`, and `ẋ_{n+1} = Γ` (eq. `NewVar`). Returns `(d/dt of the
-/// trajectories, Γ)`.
+/// `ẋ = (A − B(R⁻¹ + S(x))BᵀP)x`, and `ẋ_{n+1} = Γ` (eq. `NewVar`). Writes d/dt of the
+/// trajectories through `put(index, value)`, in the storage order of [`Trajectories::write`],
+/// and returns `Γ`. (Written out rather than returned as a new `Trajectories`: at compile-time
+/// sizes, building that struct and then copying it out was a visible part of the sensitivity
+/// right-hand side.)
 #[inline]
 pub fn aug_state_eq<T: Real, N: Dim, NU: Dim, M: Dim>(
     lqr: &Lqr<N, NU>,
@@ -234,12 +226,18 @@ pub fn aug_state_eq<T: Real, N: Dim, NU: Dim, M: Dim>(
     w: &CostWeights,
     t: f64,
     s: &Trajectories<T, N>,
-) -> (Trajectories<T, N>, T)
+    mut put: impl FnMut(usize, T),
+) -> T
 where
     DefaultAllocator: Alloc<N, NU, M>,
 {
-    let ds = s.map(|x| closed_loop(lqr, k, x));
-    (ds, gamma(lqr, model, k, w, t, &s.x, &s.pert))
+    let n = s.x.len();
+    for (v, x) in s.vectors().enumerate() {
+        for (d, e) in closed_loop(lqr, k, x).iter().enumerate() {
+            put(v * n + d, *e);
+        }
+    }
+    gamma(lqr, model, k, w, t, &s.x, &s.pert)
 }
 
 /// The empirical observability Gramian (eq. `EmpObsGram`) and the measures the literature uses.
@@ -473,8 +471,9 @@ where
         let n = self.lqr.n();
         let (traj, cost, end) = layout(n.value());
         let s = Trajectories::<f64, N>::read(n, y, |_, v| v);
-        let (ds, g) = aug_state_eq(self.lqr, self.model, self.k, &self.w, t, &s);
-        ds.write(|i, v| dy[i] = v);
+        let g = aug_state_eq(self.lqr, self.model, self.k, &self.w, t, &s, |i, v| {
+            dy[i] = v
+        });
         dy[traj] = g;
         let gram = emp_obs_gram_integrand(self.model, self.w.eps, &s.pert);
         dy[cost..end].copy_from_slice(gram.as_slice());

@@ -226,15 +226,28 @@ impl<const B: usize> GainDual for Dual<4, B> {
     #[inline]
     fn from_rows(re: f64, rows: &[f64], p: usize) -> Self {
         let mut eps = [[0.0; B]; 4];
-        for (e, r) in eps.iter_mut().zip(rows.chunks_exact(p)) {
-            e[..p].copy_from_slice(r);
+        // `p == B` at compile-time sizes: fixed-length copies, not a memcpy call per row.
+        if p == B {
+            for (e, r) in eps.iter_mut().zip(rows.chunks_exact(B)) {
+                e.copy_from_slice(r);
+            }
+        } else {
+            for (e, r) in eps.iter_mut().zip(rows.chunks_exact(p)) {
+                e[..p].copy_from_slice(r);
+            }
         }
         Dual { re, eps }
     }
     #[inline]
     fn write_rows(&self, rows: &mut [f64], p: usize) {
-        for (r, e) in rows.chunks_exact_mut(p).zip(&self.eps) {
-            r.copy_from_slice(&e[..p]);
+        if p == B {
+            for (r, e) in rows.chunks_exact_mut(B).zip(&self.eps) {
+                r.copy_from_slice(e);
+            }
+        } else {
+            for (r, e) in rows.chunks_exact_mut(p).zip(&self.eps) {
+                r.copy_from_slice(&e[..p]);
+            }
         }
     }
 }

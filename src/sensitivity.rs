@@ -115,8 +115,7 @@ where
         let (traj, sens, wa) = layout(n.value(), p);
         let width = 4 * p;
         let s = Trajectories::<D, N>::read(n, y, |idx, v| dual_at(v, y, sens + idx * width, p));
-        let (ds, g) = aug_state_eq(self.lqr, self.model, &self.k, &self.w, t, &s);
-        ds.write(|idx, d| {
+        let g = aug_state_eq(self.lqr, self.model, &self.k, &self.w, t, &s, |idx, d| {
             dy[idx] = d.re();
             put_eps(dy, sens + idx * width, &d, p);
         });
