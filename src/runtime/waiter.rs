@@ -42,6 +42,10 @@ pub fn event_timeout_ns(period_ns: u64) -> u64 {
 /// The shortest `event` futex timeout (see [`event_timeout_ns`]).
 pub const EVENT_TIMEOUT_MIN_NS: u64 = 20_000_000;
 
+/// `hybrid`, after a slot passed empty: how often to look for its late input until the next
+/// slot's lead, rather than leave it queued for most of a period.
+pub const CATCH_UP_NS: u64 = 20_000;
+
 pub enum Mode {
     Event(Wake),
     Spin,
@@ -65,6 +69,8 @@ pub struct Waiter {
     /// With no input by then, upstream never started.
     silent_at_ns: u64,
     seen_any: bool,
+    /// `hybrid`: slots passed empty since the last input.
+    empty_slots: u32,
     pacer: Pacer,
 }
 
@@ -116,6 +122,7 @@ impl Waiter {
             period_ns,
             silent_at_ns: now_ns().saturating_add(SILENT_BEFORE_FIRST_NS),
             seen_any: false,
+            empty_slots: 0,
             pacer: Pacer::new(),
         }
     }
@@ -128,6 +135,15 @@ impl Waiter {
         }
         self.next_tick_ns = Some(h.t_tick_ns + self.period_ns);
         self.seen_any = true;
+        self.empty_slots = 0;
+    }
+
+    /// `hybrid`: the slot just passed empty and this is the first since an input, so the input
+    /// is late (a stalled upstream or host) rather than gone: look for it until the next lead.
+    /// Only for one slot, so a dead upstream costs no more than one slot of wake-ups.
+    #[inline]
+    fn catching_up(&self) -> bool {
+        self.empty_slots == 1
     }
 
     /// `hybrid`: sleeps until the lead before the next input is due (if that is ahead), so the
@@ -135,6 +151,9 @@ impl Waiter {
     /// strategies have no such moment and return at once.
     #[inline]
     pub fn sleep_until_due(&mut self) {
+        if self.catching_up() {
+            return;
+        }
         if let (&Mode::Hybrid { lead_ns, offset_ns }, Some(t)) = (&self.mode, self.next_tick_ns) {
             let wake = (t + offset_ns).saturating_sub(lead_ns);
             if now_ns() < wake {
@@ -197,7 +216,16 @@ impl Waiter {
                     }
                 };
                 let wake = (t + offset_ns).saturating_sub(lead_ns);
-                if now_ns() < wake {
+                if self.catching_up() {
+                    // Off the timerfd's phase on purpose: a timer set up per step is the cost
+                    // of a late slot only, and the periodic one stays armed for the next.
+                    while now_ns() < wake && !stop_requested() {
+                        sleep_until_ns((now_ns() + CATCH_UP_NS).min(wake));
+                        if ready() {
+                            return Outcome::Ready;
+                        }
+                    }
+                } else if now_ns() < wake {
                     self.pacer.sleep_until(wake, self.period_ns);
                 }
                 let give_up = t + offset_ns + self.period_ns / 4;
@@ -214,8 +242,68 @@ impl Waiter {
                 // skip the slots already gone rather than return Idle for each).
                 let behind = now_ns().saturating_sub(t) / self.period_ns;
                 self.next_tick_ns = Some(t + (behind.max(1)) * self.period_ns);
+                self.empty_slots = self.empty_slots.saturating_add(1);
                 done(silent_at, seen, true).unwrap_or(Outcome::Idle)
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const T: u64 = 200_000_000;
+    const LEAD: u64 = 1_000_000;
+
+    /// A hybrid waiter that has seen the input of the tick at `t0` (so expects the next at
+    /// `t0 + T`).
+    fn hybrid_after_input(t0: u64) -> Waiter {
+        let mut w = Waiter::new(
+            Mode::Hybrid {
+                lead_ns: LEAD,
+                offset_ns: 0,
+            },
+            T,
+        );
+        w.saw(&Header {
+            t_tick_ns: t0,
+            period_ns: T,
+            ..Header::default()
+        });
+        w
+    }
+
+    #[test]
+    fn hybrid_takes_a_late_input_in_the_slot_after_it_not_a_period_later() {
+        let t0 = now_ns();
+        let mut w = hybrid_after_input(t0);
+        assert_eq!(w.wait(|| false), Outcome::Idle, "slot t0 + T passed empty");
+        // The input of t0 + T turns up late, well before the next slot's lead.
+        let arrives = now_ns() + T / 10;
+        assert_eq!(w.wait(|| now_ns() >= arrives), Outcome::Ready);
+        let next_lead = t0 + 2 * T - LEAD;
+        assert!(
+            now_ns() < next_lead,
+            "a late input waited for the next slot's lead ({} ns early would have been in time)",
+            next_lead.saturating_sub(arrives)
+        );
+    }
+
+    #[test]
+    fn hybrid_catches_up_for_one_empty_slot_only() {
+        let t0 = now_ns();
+        let mut w = hybrid_after_input(t0);
+        assert_eq!(w.wait(|| false), Outcome::Idle);
+        assert_eq!(
+            w.wait(|| false),
+            Outcome::Idle,
+            "second empty slot: upstream is gone"
+        );
+        // After two empty slots the waiter sleeps to the lead again: an input arriving before
+        // it is seen only there, so a dead upstream costs no wake-ups between slots.
+        let arrives = now_ns() + T / 10;
+        assert_eq!(w.wait(|| now_ns() >= arrives), Outcome::Ready);
+        assert!(now_ns() >= t0 + 3 * T - LEAD);
     }
 }
