@@ -199,8 +199,6 @@ pub trait GainDual: Real {
     const INPUTS: usize;
     /// The value `re` with infinitesimal parts `eps(j, i)` for `i < p` (the others zero).
     fn from_parts(re: f64, eps: impl Fn(usize, usize) -> f64, p: usize) -> Self;
-    /// The infinitesimal part of gain `(j, i)`.
-    fn eps(&self, j: usize, i: usize) -> f64;
     /// The value `re` with the infinitesimals stored as `rows` (`4·p` reals: gain `k_{j+1}` of
     /// the `p` inputs, row by row), the others zero.
     fn from_rows(re: f64, rows: &[f64], p: usize) -> Self;
@@ -218,10 +216,6 @@ impl<const B: usize> GainDual for Dual<4, B> {
                 std::array::from_fn(|i| if i < p { eps(j, i) } else { 0.0 })
             }),
         }
-    }
-    #[inline]
-    fn eps(&self, j: usize, i: usize) -> f64 {
-        self.eps[j][i]
     }
     #[inline]
     fn from_rows(re: f64, rows: &[f64], p: usize) -> Self {

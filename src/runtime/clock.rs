@@ -17,10 +17,7 @@ pub fn now_ns() -> u64 {
 /// so lateness never accumulates). Returns early on a termination request.
 #[inline]
 pub fn sleep_until_ns(t_ns: u64) {
-    let ts = libc::timespec {
-        tv_sec: (t_ns / 1_000_000_000) as libc::time_t,
-        tv_nsec: (t_ns % 1_000_000_000) as libc::c_long,
-    };
+    let ts = timespec(t_ns);
     loop {
         // SAFETY: valid timespec, null remainder (unused with TIMER_ABSTIME).
         let r = unsafe {
@@ -34,6 +31,14 @@ pub fn sleep_until_ns(t_ns: u64) {
         if r != libc::EINTR || signal::stop_requested() {
             return;
         }
+    }
+}
+
+/// `ns` nanoseconds as a `timespec`.
+fn timespec(ns: u64) -> libc::timespec {
+    libc::timespec {
+        tv_sec: (ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (ns % 1_000_000_000) as libc::c_long,
     }
 }
 
@@ -114,13 +119,9 @@ impl Pacer {
 
     /// Arms the timer to expire at `t_ns` and every `period_ns` after.
     fn arm(&mut self, fd: i32, t_ns: u64, period_ns: u64) -> bool {
-        let ts = |ns: u64| libc::timespec {
-            tv_sec: (ns / 1_000_000_000) as libc::time_t,
-            tv_nsec: (ns % 1_000_000_000) as libc::c_long,
-        };
         let spec = libc::itimerspec {
-            it_interval: ts(period_ns),
-            it_value: ts(t_ns.max(1)),
+            it_interval: timespec(period_ns),
+            it_value: timespec(t_ns.max(1)),
         };
         // SAFETY: valid itimerspec, null old value.
         let ok = unsafe {

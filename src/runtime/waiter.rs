@@ -154,11 +154,22 @@ impl Waiter {
         if self.catching_up() {
             return;
         }
-        if let (&Mode::Hybrid { lead_ns, offset_ns }, Some(t)) = (&self.mode, self.next_tick_ns) {
-            let wake = (t + offset_ns).saturating_sub(lead_ns);
-            if now_ns() < wake {
-                self.pacer.sleep_until(wake, self.period_ns);
+        if let Some(wake) = self.hybrid_wake_ns()
+            && now_ns() < wake
+        {
+            self.pacer.sleep_until(wake, self.period_ns);
+        }
+    }
+
+    /// `hybrid`: when to stop sleeping for the next input (its tick, the layout's offset, less
+    /// the lead); `None` before the first input or under another strategy.
+    #[inline]
+    fn hybrid_wake_ns(&self) -> Option<u64> {
+        match (&self.mode, self.next_tick_ns) {
+            (&Mode::Hybrid { lead_ns, offset_ns }, Some(t)) => {
+                Some((t + offset_ns).saturating_sub(lead_ns))
             }
+            _ => None,
         }
     }
 
@@ -202,8 +213,8 @@ impl Waiter {
                     }
                 }
             }
-            &Mode::Hybrid { lead_ns, offset_ns } => {
-                let Some(t) = self.next_tick_ns else {
+            &Mode::Hybrid { offset_ns, .. } => {
+                let (Some(t), Some(wake)) = (self.next_tick_ns, self.hybrid_wake_ns()) else {
                     // Before the first input there is no schedule yet: poll gently.
                     loop {
                         sleep_until_ns(now_ns() + 50_000);
@@ -215,7 +226,6 @@ impl Waiter {
                         }
                     }
                 };
-                let wake = (t + offset_ns).saturating_sub(lead_ns);
                 if self.catching_up() {
                     // Off the timerfd's phase on purpose: a timer set up per step is the cost
                     // of a late slot only, and the periodic one stays armed for the next.
