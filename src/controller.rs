@@ -101,7 +101,19 @@ pub fn closed_loop<T: Real, N: Dim, NU: Dim>(
 where
     DefaultAllocator: LqrAlloc<N, NU> + Allocator<N> + Allocator<NU>,
 {
-    let u = tv_opt_ctrl(lqr, k, x);
+    plant_field(lqr, x, &tv_opt_ctrl(lqr, k, x))
+}
+
+/// The plant `ẋ = Ax + Bu` at a given control (with `u = u(x)`, [`closed_loop`]).
+#[inline(always)]
+pub fn plant_field<T: Real, N: Dim, NU: Dim>(
+    lqr: &Lqr<N, NU>,
+    x: &OVector<T, N>,
+    u: &OVector<T, NU>,
+) -> OVector<T, N>
+where
+    DefaultAllocator: LqrAlloc<N, NU> + Allocator<N> + Allocator<NU>,
+{
     let (n, p) = (x.len(), u.len());
     OVector::from_fn_generic(lqr.n(), U1, |i, _| {
         let mut d = T::zero();

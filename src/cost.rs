@@ -12,7 +12,7 @@ use std::ops::ControlFlow;
 use nalgebra::allocator::Allocator;
 use nalgebra::{DMatrix, DefaultAllocator, Dim, OMatrix, OVector, U1};
 
-use crate::controller::{closed_loop, tv_opt_ctrl};
+use crate::controller::{plant_field, tv_opt_ctrl};
 use crate::dims::Alloc;
 use crate::gains::{GainRows, Gains};
 use crate::measurement::Measurement;
@@ -114,24 +114,23 @@ where
 
 /// Eq. `Gamma`: `Γ = xᵀ(PB(R⁻¹ + 2S + SRS)BᵀP + Q)x − w·l2`.
 ///
-/// Evaluated as `l1(x, u(x)) − w·l2`: with `u = −(R⁻¹ + S)BᵀPx`, `uᵀRu = xᵀPB(R⁻¹ + 2S +
-/// SRS)BᵀPx`, so this is the paper's expression without forming the matrix (a test checks the
-/// identity).
+/// Evaluated as `l1(x, u) − w·l2` at `u = u(x)` (eq. `TV_opt_ctrl`, computed once by the caller,
+/// which also needs it for `ẋ`): with `u = −(R⁻¹ + S)BᵀPx`, `uᵀRu = xᵀPB(R⁻¹ + 2S + SRS)BᵀPx`,
+/// so this is the paper's expression without forming the matrix (a test checks the identity).
 #[inline]
 pub fn gamma<T: Real, N: Dim, NU: Dim, M: Dim>(
     lqr: &Lqr<N, NU>,
     model: &impl Measurement<N, M>,
-    k: &GainRows<T, NU>,
     w: &CostWeights,
     t: f64,
     x: &OVector<T, N>,
+    u: &OVector<T, NU>,
     pert: &Perturbed<T, N>,
 ) -> T
 where
     DefaultAllocator: Alloc<N, NU, M>,
 {
-    let u = tv_opt_ctrl(lqr, k, x);
-    l1(lqr, x, &u) - l2(model, w, t, pert) * w.w
+    l1(lqr, x, u) - l2(model, w, t, pert) * w.w
 }
 
 /// The perturbed trajectories `x^{±i}`: `pert[i][0]` = `x^{+i}`, `pert[i][1]` = `x^{−i}`.
@@ -185,6 +184,10 @@ where
         std::iter::once(&self.x).chain(self.pert.iter().flatten())
     }
 
+    fn vectors_mut(&mut self) -> impl Iterator<Item = &mut OVector<T, N>> {
+        std::iter::once(&mut self.x).chain(self.pert.iter_mut().flatten())
+    }
+
     /// Reads the `n` states' trajectories from `y[0..len(n)]` with `conv` turning each stored
     /// real into a `T` (`conv(index, value)`, so dual numbers can attach their sensitivities).
     pub fn read(n: N, y: &[f64], mut conv: impl FnMut(usize, f64) -> T) -> Self {
@@ -199,6 +202,20 @@ where
         let x = vector(0);
         let pert = OVector::from_fn_generic(n, U1, |i, _| [vector(1 + 2 * i), vector(2 + 2 * i)]);
         Self { x, pert }
+    }
+
+    /// [`Trajectories::read`] into `self`, overwriting every entry in storage order: a buffer
+    /// reused across calls. (For dual numbers, building new trajectories and copying them out
+    /// cost more than the arithmetic on them; for `f64`, `read` is the faster.)
+    #[inline]
+    pub fn read_into(&mut self, y: &[f64], mut conv: impl FnMut(usize, f64) -> T) {
+        let n = self.x.len();
+        for (v, vec) in self.vectors_mut().enumerate() {
+            for (d, e) in vec.iter_mut().enumerate() {
+                let idx = v * n + d;
+                *e = conv(idx, y[idx]);
+            }
+        }
     }
 
     /// Writes each real through `put(index, value)`.
@@ -232,12 +249,19 @@ where
     DefaultAllocator: Alloc<N, NU, M>,
 {
     let n = s.x.len();
+    // `x`'s control is also Γ's, so it is computed once. One call of `plant_field`, not one per
+    // case: a second call site left its vector construction outlined.
+    let u_x = tv_opt_ctrl(lqr, k, &s.x);
     for (v, x) in s.vectors().enumerate() {
-        for (d, e) in closed_loop(lqr, k, x).iter().enumerate() {
+        let u_v = (v > 0).then(|| tv_opt_ctrl(lqr, k, x));
+        for (d, e) in plant_field(lqr, x, u_v.as_ref().unwrap_or(&u_x))
+            .iter()
+            .enumerate()
+        {
             put(v * n + d, *e);
         }
     }
-    gamma(lqr, model, k, w, t, &s.x, &s.pert)
+    gamma(lqr, model, w, t, &s.x, &u_x, &s.pert)
 }
 
 /// The empirical observability Gramian (eq. `EmpObsGram`) and the measures the literature uses.
@@ -412,7 +436,7 @@ impl MarginMonitor {
     {
         let s = Trajectories::<f64, N>::read(lqr.n(), y, |_, v| v);
         let u = tv_opt_ctrl(lqr, k, &s.x);
-        let m = l1(lqr, &s.x, &u) - w.w * l2(model, w, t, &s.pert);
+        let m = gamma(lqr, model, w, t, &s.x, &u, &s.pert);
         if m < self.min {
             self.min = m;
             self.at = t;

@@ -11,8 +11,8 @@
 //! is exactly `∂H/∂x̄·X_k + ∂H/∂k`. The last row of `X_k` at `t_f` is `∂J/∂k`.
 //!
 //! The sensitivities share the integrator (DOP853) and its error control with the state, so the
-//! gradient is as accurate as `J`. The workspace is allocated once per evaluator; an evaluation
-//! allocates nothing.
+//! gradient is as accurate as `J`. The workspace is allocated once per evaluator and the dual
+//! trajectories once per evaluation (at compile-time sizes not at all); a step allocates nothing.
 
 use std::ops::ControlFlow;
 
@@ -101,6 +101,9 @@ where
     model: &'a H,
     k: GainRows<D, NU>,
     w: CostWeights,
+    /// The dual trajectories, refilled from the state at each right-hand side (one buffer for
+    /// the whole integration).
+    s: Trajectories<D, N>,
     outputs: PhantomData<fn() -> M>,
 }
 
@@ -114,8 +117,9 @@ where
         let (n, p) = (self.lqr.n(), self.lqr.p().value());
         let (traj, sens, wa) = layout(n.value(), p);
         let width = 4 * p;
-        let s = Trajectories::<D, N>::read(n, y, |idx, v| dual_at(v, y, sens + idx * width, p));
-        let g = aug_state_eq(self.lqr, self.model, &self.k, &self.w, t, &s, |idx, d| {
+        let s = &mut self.s;
+        s.read_into(y, |idx, v| dual_at(v, y, sens + idx * width, p));
+        let g = aug_state_eq(self.lqr, self.model, &self.k, &self.w, t, s, |idx, d| {
             dy[idx] = d.re();
             put_eps(dy, sens + idx * width, &d, p);
         });
@@ -276,6 +280,7 @@ where
                 })
             }),
             w: ev.weights,
+            s: Trajectories::initial(&ev.x0.map(D::from_f64), 0.0),
             outputs: PhantomData,
         };
         let (lqr, model, weights, margin) = (ev.lqr, ev.model, ev.weights, self.margin);
