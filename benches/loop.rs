@@ -8,9 +8,11 @@
 //!   way.
 //!
 //! Before them, when `cyclictest` (Debian `rt-tests`) is installed, it runs at each rate with the
-//! plant's period, priority and core for the same duration: the host's own wake-up floor, printed
-//! beside each pipeline's plant wake-up lateness and deadline-miss rate, so what the host costs
-//! can be told from what obsloop adds.
+//! plant's period and priority, one thread on each core, for the same duration: the host's own
+//! wake-up floor, printed beside each pipeline's plant wake-up lateness and deadline-miss rate,
+//! so what the host costs can be told from what obsloop adds. Each pipeline is held against the
+//! cores its stages run on, in periods: the fraction of the run's periods that those cores'
+//! late wake-ups (beyond half a period) cover.
 //!
 //! `cargo bench --bench loop -- [--duration S] [--rates 1000,10000] [--waits hybrid,event,spin]`
 //! (default 10 s per run; the deadline-miss target is stated over 60 s). Prints a table and
@@ -94,7 +96,7 @@ fn main() {
     }
 
     // The host's own floor first, at each rate: what any timer-woken process gets here.
-    let floors: Vec<(f64, Option<Floor>)> = rates
+    let floors: Vec<(f64, Option<Floors>)> = rates
         .iter()
         .map(|&rate| {
             eprintln!("loop bench: cyclictest at {rate} Hz for {duration} s (host floor)");
@@ -198,7 +200,7 @@ fn main() {
         "uds": uds.iter().map(|(r, u)| json!({"rate_hz": r, "result": u})).collect::<Vec<_>>(),
         "pipeline": pipe,
         "ratios": ratios,
-        "cyclictest": floors.iter().map(|(r, f)| json!({"rate_hz": r, "floor": f.as_ref().map(Floor::json)})).collect::<Vec<_>>(),
+        "cyclictest": floors.iter().map(|(r, f)| json!({"rate_hz": r, "cores": f.as_ref().map(Floors::json)})).collect::<Vec<_>>(),
     });
     let _ = std::fs::create_dir_all("runs");
     let path = PathBuf::from("runs").join(format!("bench-loop-{tag}.json"));
@@ -212,53 +214,118 @@ fn main() {
     }
 }
 
-/// The host's timer wake-up latency, from `cyclictest` (Debian `rt-tests`), µs.
+/// The host's timer wake-up latency on one core, from `cyclictest` (Debian `rt-tests`), µs.
 struct Floor {
     p50: f64,
     p99: f64,
     max: f64,
     /// Wake-ups later than half a period: a loop that needs its wake-up on time misses those.
     late_half_period: f64,
+    /// The periods those late wake-ups cover, as a fraction of the run's: a wake-up `L` late
+    /// passes the half-period mark of `⌊(L − T/2)/T⌋ + 1` periods. cyclictest counts one late
+    /// wake-up per stall (it skips the periods the stall overran), a fixed-rate loop misses every
+    /// period in it, so this is the figure to hold deadline misses against.
+    late_periods: f64,
 }
 
 impl Floor {
     fn json(&self) -> Value {
-        json!({"p50": self.p50, "p99": self.p99, "max": self.max, "late_half_period": self.late_half_period})
+        json!({"p50": self.p50, "p99": self.p99, "max": self.max,
+            "late_half_period": self.late_half_period, "late_periods": self.late_periods})
     }
 }
 
-/// Runs `cyclictest` with the plant's period, priority (FIFO 80) and core (0), for the same
-/// duration; `None` when it is not installed (the bench says so).
-fn cyclictest(rate: f64, duration: f64) -> Option<Floor> {
+/// The host's floor at one rate: cyclictest on every core at once.
+struct Floors {
+    cores: Vec<Floor>,
+}
+
+impl Floors {
+    /// What the cores `on` cost a pipeline that needs every one of them on time: the sum of
+    /// their late-period fractions (the union of their stalls, at most; stalls of different
+    /// cores rarely overlap here).
+    fn late_periods_on(&self, on: &[usize]) -> f64 {
+        on.iter()
+            .filter_map(|&c| self.cores.get(c))
+            .map(|f| f.late_periods)
+            .sum()
+    }
+
+    fn json(&self) -> Value {
+        json!(self.cores.iter().map(Floor::json).collect::<Vec<_>>())
+    }
+}
+
+/// The cores a pipeline's loop stages run on under `wait` (the runtime's own layout).
+fn cores_of(wait: &str) -> Vec<usize> {
+    let Ok(w) = <obsloop::scenario::WaitStrategy as clap::ValueEnum>::from_str(wait, false) else {
+        return Vec::new();
+    };
+    let cores = placement::num_cores();
+    let mut on: Vec<usize> = obsloop::process::Process::LOOP
+        .iter()
+        .map(|&p| placement::placement(p, w, cores).core)
+        .collect();
+    on.sort_unstable();
+    on.dedup();
+    on
+}
+
+/// Runs `cyclictest` with the plant's period and priority (FIFO 80), one thread pinned to each
+/// core, for the same duration; `None` when it is not installed (the bench says so).
+fn cyclictest(rate: f64, duration: f64) -> Option<Floors> {
     let period_us = (1e6 / rate).round() as u64;
+    let cores = placement::num_cores();
     let bins = 20_000;
     let out = Command::new("cyclictest")
-        .args(["-m", "-p80", "-a0", "-q"])
+        .args(["-m", "-p80", "-q"])
+        .arg(format!("-t{cores}"))
+        .arg(format!("-a0-{}", cores - 1))
         .arg(format!("-i{period_us}"))
         .arg(format!("-D{}", duration.ceil() as u64))
         .arg(format!("-h{bins}"))
         .output()
         .ok()?;
     let text = String::from_utf8_lossy(&out.stdout);
-    let mut counts = vec![0u64; bins];
-    let (mut overflows, mut max) = (0u64, 0.0);
+    let mut counts = vec![vec![0u64; bins]; cores];
+    let (mut overflows, mut max) = (vec![0u64; cores], vec![0.0; cores]);
+    let numbers =
+        |w: std::str::SplitWhitespace| -> Vec<f64> { w.filter_map(|v| v.parse().ok()).collect() };
     for line in text.lines() {
-        let mut w = line.split_whitespace();
-        match (w.next(), w.next(), w.next(), w.next()) {
-            (Some(b), Some(c), None, _) if !b.starts_with('#') => {
-                if let (Ok(b), Ok(c)) = (b.parse::<usize>(), c.parse::<u64>())
-                    && b < bins
-                {
-                    counts[b] = c;
+        if let Some(rest) = line.strip_prefix("# Max Latencies:") {
+            max = numbers(rest.split_whitespace());
+        } else if let Some(rest) = line.strip_prefix("# Histogram Overflows:") {
+            overflows = numbers(rest.split_whitespace())
+                .iter()
+                .map(|&v| v as u64)
+                .collect();
+        } else if !line.starts_with('#') {
+            let row = numbers(line.split_whitespace());
+            if let Some((&b, per_core)) = row.split_first()
+                && (b as usize) < bins
+            {
+                for (c, &n) in per_core.iter().enumerate().take(cores) {
+                    counts[c][b as usize] = n as u64;
                 }
             }
-            (Some("#"), Some("Max"), Some("Latencies:"), Some(v)) => max = v.parse().unwrap_or(0.0),
-            (Some("#"), Some("Histogram"), Some("Overflows:"), Some(v)) => {
-                overflows = v.parse().unwrap_or(0)
-            }
-            _ => {}
         }
     }
+    let floors: Vec<Floor> = (0..cores)
+        .filter_map(|c| {
+            floor(
+                &counts[c],
+                overflows.get(c).copied().unwrap_or(0),
+                max.get(c).copied().unwrap_or(0.0),
+                period_us,
+            )
+        })
+        .collect();
+    (floors.len() == cores).then_some(Floors { cores: floors })
+}
+
+/// One core's floor from its cyclictest histogram (1 µs bins; `overflows` past the last, each
+/// taken as late as `max`).
+fn floor(counts: &[u64], overflows: u64, max: f64, period_us: u64) -> Option<Floor> {
     let total = counts.iter().sum::<u64>() + overflows;
     if total == 0 {
         return None;
@@ -274,45 +341,62 @@ fn cyclictest(rate: f64, duration: f64) -> Option<Floor> {
         }
         max
     };
-    let half = (period_us / 2) as usize;
-    let late = counts[half.min(bins)..].iter().sum::<u64>() + overflows;
+    let (t, half) = (period_us as f64, (period_us / 2) as usize);
+    let periods = |late_us: f64| ((late_us - t / 2.0) / t).floor() + 1.0;
+    let late = counts[half.min(counts.len())..].iter().sum::<u64>() + overflows;
+    let late_periods = counts
+        .iter()
+        .enumerate()
+        .skip(half)
+        .map(|(b, &c)| c as f64 * periods(b as f64))
+        .sum::<f64>()
+        + overflows as f64 * periods(max);
     Some(Floor {
         p50: quantile(0.5),
         p99: quantile(0.99),
         max,
         late_half_period: late as f64 / total as f64,
+        late_periods: late_periods / total as f64,
     })
 }
 
-/// The host's floor beside each pipeline's deadline misses and plant wake-up lateness.
-fn print_floors(floors: &[(f64, Option<Floor>)], pipe: &[Value]) {
-    println!("\nhost floor (cyclictest, FIFO 80, core 0) beside the pipelines, µs");
+/// The host's floor beside each pipeline's deadline misses and plant wake-up lateness: each
+/// core's cyclictest, then each pipeline with the late periods of the cores it runs on.
+fn print_floors(floors: &[(f64, Option<Floors>)], pipe: &[Value]) {
+    println!("\nhost floor (cyclictest, FIFO 80, one thread per core) beside the pipelines, µs");
     println!(
-        "{:<28} {:>8} {:>8} {:>9} {:>14} {:>10}",
-        "setup", "wake p50", "wake p99", "wake max", "late > T/2 %", "miss %"
+        "{:<28} {:>8} {:>8} {:>9} {:>14} {:>14} {:>10}",
+        "setup", "wake p50", "wake p99", "wake max", "late > T/2 %", "late periods %", "miss %"
     );
     for (rate, f) in floors {
-        match f {
-            Some(f) => println!(
-                "{:<28} {:>8.1} {:>8.1} {:>9.1} {:>14.3} {:>10}",
-                format!("cyclictest {rate} Hz"),
-                f.p50,
-                f.p99,
-                f.max,
-                100.0 * f.late_half_period,
+        let Some(f) = f else {
+            println!("cyclictest {rate} Hz: not installed (apt-get install rt-tests)");
+            continue;
+        };
+        for (c, core) in f.cores.iter().enumerate() {
+            println!(
+                "{:<28} {:>8.1} {:>8.1} {:>9.1} {:>14.3} {:>14.3} {:>10}",
+                format!("cyclictest {rate} Hz core {c}"),
+                core.p50,
+                core.p99,
+                core.max,
+                100.0 * core.late_half_period,
+                100.0 * core.late_periods,
                 "-"
-            ),
-            None => println!("cyclictest {rate} Hz: not installed (apt-get install rt-tests)"),
+            );
         }
         for p in pipe.iter().filter(|p| p["rate_hz"].as_f64() == Some(*rate)) {
             let w = &p["latency_us"]["wake"];
+            let wait = p["wait"].as_str().unwrap_or("?");
+            let on = cores_of(wait);
             println!(
-                "{:<28} {:>8.1} {:>8.1} {:>9.1} {:>14} {:>10.3}",
-                format!("plant, {}", p["wait"].as_str().unwrap_or("?")),
+                "{:<28} {:>8.1} {:>8.1} {:>9.1} {:>14} {:>14.3} {:>10.3}",
+                format!("plant, {wait} (cores {on:?})"),
                 w["p50"].as_f64().unwrap_or(f64::NAN),
                 w["p99"].as_f64().unwrap_or(f64::NAN),
                 w["max"].as_f64().unwrap_or(f64::NAN),
                 "-",
+                100.0 * f.late_periods_on(&on),
                 100.0 * p["deadline_miss_rate"].as_f64().unwrap_or(f64::NAN)
             );
         }
