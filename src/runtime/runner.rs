@@ -19,10 +19,13 @@
 //! The runner allocates nothing per tick: ports are opened, buffers sized and histograms bounded
 //! before the first input (`tests/relay_alloc.rs`, `tests/controller_alloc.rs`).
 
+use std::mem::MaybeUninit;
+
 use iceoryx2::node::Node;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::{PortFactory, ZeroCopySend};
+use iceoryx2::sample_mut_uninit::SampleMutUninit;
 
 use crate::error::Error;
 use crate::fault::Watchdog;
@@ -194,6 +197,8 @@ pub struct Runner<'s, T: Task> {
     pub tele: Telemetry,
     /// A live sample due (its tick and time), sent at the stage's next idle moment.
     tele_due: Option<(u64, u64)>,
+    /// The next output's sample, loaned ahead ([`Runner::loan_next`]).
+    loaned: Option<SampleMutUninit<Ipc, MaybeUninit<T::Output>, ()>>,
 }
 
 impl<'s, T: Task> Runner<'s, T> {
@@ -260,6 +265,7 @@ impl<'s, T: Task> Runner<'s, T> {
             last: Header::default(),
             placement,
             tele_due: None,
+            loaned: None,
         })
     }
 
@@ -299,7 +305,7 @@ impl<'s, T: Task> Runner<'s, T> {
             if let Trigger::Input(w) = &mut self.trigger {
                 w.sleep_until_due();
             }
-            self.flush_telemetry();
+            self.idle_work();
             let outcome = match &mut self.trigger {
                 Trigger::Input(w) => w.wait(|| self.sub.has_samples().unwrap_or(false)),
                 Trigger::Clock { .. } => unreachable!("a source has no input waiter"),
@@ -405,10 +411,17 @@ impl<'s, T: Task> Runner<'s, T> {
         Ok(())
     }
 
-    /// Sends the live sample due, if any. Called when the stage waits for its next input or
-    /// tick, not right after its output: the sample's percentiles take microseconds, which
-    /// right after the output would delay the core-mate that runs only once this stage sleeps
-    /// (the hybrid layout), at every telemetry tick.
+    /// The stage's idle moment, when it waits for its next input or tick: the live sample due,
+    /// if any (and the first output's loan). Not right after its output: the sample's
+    /// percentiles take microseconds, which there would delay the core-mate that runs only once
+    /// this stage sleeps (the hybrid layout), at every telemetry tick.
+    #[inline]
+    fn idle_work(&mut self) {
+        self.flush_telemetry();
+        self.loan_next();
+    }
+
+    /// Sends the live sample due, if any.
     #[inline]
     fn flush_telemetry(&mut self) {
         if let Some((tick, now)) = self.tele_due.take() {
@@ -439,10 +452,12 @@ impl<'s, T: Task> Runner<'s, T> {
     /// Stamps the publish time, sends, notifies, and posts any outcome the task has for it.
     #[inline]
     fn publish(&mut self, mut out: T::Output) -> Result<(), Error> {
+        let sample = match self.loaned.take() {
+            Some(s) => s,
+            None => self.publ.loan_uninit().map_err(Error::failed("loan"))?,
+        };
         out.header_mut().t_pub_ns = now_ns();
-        self.publ
-            .loan_uninit()
-            .map_err(Error::failed("loan"))?
+        sample
             .write_payload(out)
             .send()
             .map_err(Error::failed("send"))?;
@@ -456,7 +471,24 @@ impl<'s, T: Task> Runner<'s, T> {
         {
             g.board.post(st);
         }
+        if self.placement.second_on_core {
+            self.loan_next();
+        }
         Ok(())
+    }
+
+    /// Loans the next output's sample ahead, off the data path: a loan first reclaims the
+    /// chunks the subscribers have returned, about a third of a stage's own time on the path.
+    /// Done when nothing on this core waits for the core: the second stage on a core right
+    /// after its output (its core-mate's next input is a period away), any other at its idle
+    /// moment (right after its output the core-mate runs, and under `event` the next stage
+    /// has preempted it at the wake-up, so its idle moment comes after the chain). A failed
+    /// loan is retried at the next output, where its error is reported.
+    #[inline]
+    fn loan_next(&mut self) {
+        if self.loaned.is_none() {
+            self.loaned = self.publ.loan_uninit().ok();
+        }
     }
 
     /// Takes every queued gain set (the tick boundary) and posts each outcome.
@@ -497,7 +529,7 @@ impl<'s, T: Task> Runner<'s, T> {
             }
             let tk = t0 + k * period;
             pacer.sleep_until(tk.saturating_sub(lead_ns), period);
-            self.flush_telemetry();
+            self.idle_work();
             spin_until_ns(tk);
             self.source_tick(k, tk)?;
             ticks_done = k + 1;
