@@ -289,18 +289,18 @@ fn cyclictest(rate: f64, duration: f64) -> Option<Floors> {
     let text = String::from_utf8_lossy(&out.stdout);
     let mut counts = vec![vec![0u64; bins]; cores];
     let (mut overflows, mut max) = (vec![0u64; cores], vec![0.0; cores]);
-    let numbers =
-        |w: std::str::SplitWhitespace| -> Vec<f64> { w.filter_map(|v| v.parse().ok()).collect() };
+    let numbers = |s: &str| -> Vec<f64> {
+        s.split_whitespace()
+            .filter_map(|v| v.parse().ok())
+            .collect()
+    };
     for line in text.lines() {
         if let Some(rest) = line.strip_prefix("# Max Latencies:") {
-            max = numbers(rest.split_whitespace());
+            max = numbers(rest);
         } else if let Some(rest) = line.strip_prefix("# Histogram Overflows:") {
-            overflows = numbers(rest.split_whitespace())
-                .iter()
-                .map(|&v| v as u64)
-                .collect();
+            overflows = numbers(rest).iter().map(|&v| v as u64).collect();
         } else if !line.starts_with('#') {
-            let row = numbers(line.split_whitespace());
+            let row = numbers(line);
             if let Some((&b, per_core)) = row.split_first()
                 && (b as usize) < bins
             {

@@ -48,7 +48,7 @@ where
 /// At `x = 0` the formula is `0·S(0)` with `S(0)` undefined (`k2/0`); the limit is 0 because
 /// `BᵀPx → 0` while `S` stays bounded by `k1`, so the origin returns 0 rather than NaN.
 /// `R⁻¹BᵀPx` is computed as `Kx` (`K = R⁻¹BᵀP`), so each `u_i` needs no intermediate vector.
-// `always`, here and in the two below: in dual numbers, inside the sensitivity right-hand side,
+// `always`, here and in the three below: in dual numbers, inside the sensitivity right-hand side,
 // plain `inline` left them outlined, every dual passed and returned through memory
 // (`benches/optimiser.rs`: J+gradient holonomic).
 #[inline(always)]

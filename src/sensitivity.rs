@@ -280,6 +280,7 @@ where
                 })
             }),
             w: ev.weights,
+            // Only the shape matters: the first right-hand side overwrites every entry.
             s: Trajectories::initial(&ev.x0.map(D::from_f64), 0.0),
             outputs: PhantomData,
         };

@@ -412,9 +412,10 @@ impl<'s, T: Task> Runner<'s, T> {
     }
 
     /// The stage's idle moment, when it waits for its next input or tick: the live sample due,
-    /// if any (and the first output's loan). Not right after its output: the sample's
-    /// percentiles take microseconds, which there would delay the core-mate that runs only once
-    /// this stage sleeps (the hybrid layout), at every telemetry tick.
+    /// if any, and the next output's loan unless it was made right after the last output
+    /// ([`Runner::loan_next`]). The live sample not right after the output: its percentiles
+    /// take microseconds, which there would delay the core-mate that runs only once this stage
+    /// sleeps (the hybrid layout), at every telemetry tick.
     #[inline]
     fn idle_work(&mut self) {
         self.flush_telemetry();
