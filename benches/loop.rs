@@ -38,6 +38,7 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, FLAG_LAST, MeasurementMsg, StateMsg};
+use obsloop::runtime::schedule::first_tick_ns;
 use obsloop::runtime::topics::{Topic, open_topic};
 use obsloop::runtime::{node, placement, shm, signal};
 use obsloop::scenario::{Scenario, SizedScenario, WithDims};
@@ -729,8 +730,8 @@ impl WithDims for UdsPlant {
         let (mut misses, mut buf) = (0u64, [0u8; UDS_BUF]);
         let mut x = OVector::zeros_generic(nd, U1);
         let mut u = OVector::zeros_generic(pd, U1);
-        let t0 = now_ns() + 50_000_000;
-        // Paced exactly as the iceoryx2 pipeline's plant is.
+        // Phased and paced exactly as the iceoryx2 pipeline's plant is.
+        let t0 = first_tick_ns(now_ns(), period, 50_000_000);
         let mut pacer = Pacer::new();
         for k in 0..ticks {
             let tk = t0 + k * period;

@@ -8,6 +8,7 @@ earlier tick and publishes the state.
 """
 
 import argparse
+import math
 
 import iceoryx2 as iox2
 
@@ -82,7 +83,9 @@ def main():
         sleep_until_ns(now_ns() + 1_000_000)
 
     x, u, applied = list(run["x0"]), [0.0] * p, None
-    t0 = (now_ns() + 20_000_000) // 1_000_000 * 1_000_000
+    # Tick 0 on the millisecond grid shifted by half of gcd(period, 1 ms), as obsloop's plant
+    # does (runtime::schedule::first_tick_ns): no tick meets the kernel's scheduler tick.
+    t0 = -(-(now_ns() + 20_000_000) // 1_000_000) * 1_000_000 + math.gcd(period, 1_000_000) // 2
     for k in range(ticks):
         tk = t0 + k * period
         sleep_until_ns(tk)

@@ -37,7 +37,7 @@ use super::msg::{ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, Header};
 use super::msg::{MeasurementMsg, StateMsg, TelemetryMsg};
 use super::placement::{Placement, leads_ns, place, realtime};
 use super::report::{Counters, Detail, End, ProcessReport, Ready};
-use super::schedule::Schedule;
+use super::schedule::{Schedule, first_tick_ns};
 use super::settings::Settings;
 use super::signal::stop_requested;
 use super::telemetry::{Hist, LoopRss, Telemetry, announce_ready, faults_of, stats, write_report};
@@ -407,15 +407,25 @@ impl<'s, T: Task> Runner<'s, T> {
             if self.tele.due(h.seq) {
                 self.tele_due = Some((h.seq, self.last.t_pub_ns));
             }
+            if self.placement.second_on_core {
+                self.idle_work();
+            }
         }
         Ok(())
     }
 
-    /// The stage's idle moment, when it waits for its next input or tick: the live sample due,
-    /// if any, and the next output's loan unless it was made right after the last output
-    /// ([`Runner::loan_next`]). The live sample not right after the output: its percentiles
-    /// take microseconds, which there would delay the core-mate that runs only once this stage
-    /// sleeps (the hybrid layout), at every telemetry tick.
+    /// The stage's idle moment, when nothing on its core waits for it: the live sample due, if
+    /// any, and the next output's loan ([`Runner::loan_next`]). Both take microseconds (the
+    /// sample's percentiles, the loan's reclaiming of returned chunks), so where that moment is
+    /// decides who pays for them:
+    /// - the second stage on a core (`hybrid`: EKF, controller): right after its output, when
+    ///   its core-mate sleeps until the next tick's lead. At its wake-up the core-mate spins at
+    ///   the higher priority, so work left for then would run the moment the core-mate hands
+    ///   the core over, on the data path (it was the controller's delay at every tenth of a
+    ///   second, over 10 µs);
+    /// - any other stage: when it waits for its next input or tick, before the spin. Right
+    ///   after its output its core-mate runs (`hybrid`) or, under `event`, the next stage has
+    ///   preempted it at the wake-up, so its waiting moment comes after the chain.
     #[inline]
     fn idle_work(&mut self) {
         self.flush_telemetry();
@@ -472,19 +482,13 @@ impl<'s, T: Task> Runner<'s, T> {
         {
             g.board.post(st);
         }
-        if self.placement.second_on_core {
-            self.loan_next();
-        }
         Ok(())
     }
 
-    /// Loans the next output's sample ahead, off the data path: a loan first reclaims the
-    /// chunks the subscribers have returned, about a third of a stage's own time on the path.
-    /// Done when nothing on this core waits for the core: the second stage on a core right
-    /// after its output (its core-mate's next input is a period away), any other at its idle
-    /// moment (right after its output the core-mate runs, and under `event` the next stage
-    /// has preempted it at the wake-up, so its idle moment comes after the chain). A failed
-    /// loan is retried at the next output, where its error is reported.
+    /// Loans the next output's sample ahead, at the idle moment ([`Runner::idle_work`]): a loan
+    /// first reclaims the chunks the subscribers have returned, about a third of a stage's own
+    /// time on the data path. A failed loan is retried at the next output, where its error is
+    /// reported.
     #[inline]
     fn loan_next(&mut self) {
         if self.loaned.is_none() {
@@ -515,7 +519,7 @@ impl<'s, T: Task> Runner<'s, T> {
             unreachable!("a source is clock-driven")
         };
         let period = self.s.period_ns;
-        let t0 = (now_ns() + 20_000_000) / 1_000_000 * 1_000_000;
+        let t0 = first_tick_ns(now_ns(), period, 20_000_000);
         self.announce(Ready {
             t0_ns: Some(t0),
             period_ns: Some(period),
