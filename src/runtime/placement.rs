@@ -2,8 +2,9 @@
 //!
 //! Two cores (anything below five): core 0 runs the plant then the EKF, core 1 the sensor then
 //! the controller. Under `hybrid` with SCHED_FIFO the first stage of a core has the higher
-//! priority, so the second one, woken at the same moment, stays runnable but off the CPU while
-//! the first spins and runs the instant it sleeps: at most one spinner per core. Without
+//! priority, so the second one, woken a little earlier ([`second_ahead_ns`]) and polling, is
+//! preempted when the first wakes, stays runnable but off the CPU while the first spins, and
+//! polls again the instant it sleeps: at most one spinner per core. Without
 //! SCHED_FIFO the second stage of a core wakes `GUARD_NS` after the tick instead, when the first
 //! has already published and gone back to sleep.
 //!
@@ -83,6 +84,31 @@ pub fn leads_ns(period_ns: u64) -> (u64, u64) {
     let stage = 150_000.min(period_ns / 4);
     (plant, stage)
 }
+
+/// How much earlier than its core-mate the second stage of a core wakes (`hybrid` under
+/// SCHED_FIFO): [`SECOND_AHEAD_NS`] when its poll window then still fits in a quarter period,
+/// else nothing.
+///
+/// Why: woken with its core-mate, the second stage first runs when the core-mate sleeps after
+/// its output, and only then returns from its own timer read, which re-arms the periodic
+/// timerfd: a microsecond here, on the data path (the controller's input comes 1–2 µs after
+/// the sensor's output). Woken well ahead, it is polling in user space when the core-mate's
+/// timer preempts it and polls again the instant it has the core back (controller p50
+/// 1.7–1.8 → 1.4 µs, README). Only well ahead: a core leaving idle takes tens of µs before it
+/// runs anyone, so 20 µs ahead the stage still first ran after its core-mate, and its re-arm,
+/// then the core's earliest timer, reprogrammed the timer hardware (about 8 µs on this VM);
+/// woken together, the re-arm lands behind the core-mate's, already programmed, for free.
+pub fn second_ahead_ns(period_ns: u64) -> u64 {
+    let (_, lead) = leads_ns(period_ns);
+    if lead + SECOND_AHEAD_NS <= period_ns / 4 {
+        SECOND_AHEAD_NS
+    } else {
+        0
+    }
+}
+
+/// See [`second_ahead_ns`].
+pub const SECOND_AHEAD_NS: u64 = 60_000;
 
 /// Whether this process ended up SCHED_FIFO.
 static REALTIME: AtomicBool = AtomicBool::new(false);

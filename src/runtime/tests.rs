@@ -1,6 +1,7 @@
 //! Unit tests of the message types, names and shared-memory listing.
 
 use super::msg::*;
+use super::placement::*;
 use super::shm::*;
 use super::topics::*;
 
@@ -59,4 +60,17 @@ fn gains_message_slices_and_reason_truncation() {
     let mut s = GainStatusMsg::default();
     s.set_reason(&"é".repeat(REASON_LEN));
     assert!(s.reason().len() <= REASON_LEN && s.reason().chars().all(|c| c == 'é'));
+}
+
+/// The second stage of a core wakes well ahead of its core-mate where its poll window still
+/// fits in a quarter period, and with it elsewhere (never a few µs ahead).
+#[test]
+fn second_stages_wake_well_ahead_or_not_at_all() {
+    assert_eq!(second_ahead_ns(1_000_000), SECOND_AHEAD_NS);
+    assert_eq!(second_ahead_ns(100_000), 0);
+    for period in (10_000..20_000_000).step_by(7_919) {
+        let ahead = second_ahead_ns(period);
+        assert!(ahead == 0 || ahead == SECOND_AHEAD_NS, "period {period}");
+        assert!(leads_ns(period).1 + ahead <= period / 4, "period {period}");
+    }
 }

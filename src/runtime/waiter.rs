@@ -18,7 +18,7 @@ use crate::scenario::WaitStrategy;
 use super::Process;
 use super::clock::{Pacer, now_ns, sleep_until_ns};
 use super::msg::Header;
-use super::placement::{GUARD_NS, leads_ns, num_cores, placement, realtime};
+use super::placement::{GUARD_NS, leads_ns, num_cores, placement, realtime, second_ahead_ns};
 use super::settings::Settings;
 use super::signal::stop_requested;
 use super::topics::Topic;
@@ -97,11 +97,11 @@ impl Waiter {
             WaitStrategy::Event => Mode::Event(Wake::open(s.run_id(), input)?),
             WaitStrategy::Hybrid => {
                 let (_, lead_ns) = leads_ns(s.period_ns);
-                // Without SCHED_FIFO the core-mate must not wake while the first stage spins.
-                let (lead_ns, offset_ns) = if p.second_on_core && !realtime() {
-                    (0, GUARD_NS)
-                } else {
-                    (lead_ns, 0)
+                let (lead_ns, offset_ns) = match (p.second_on_core, realtime()) {
+                    (false, _) => (lead_ns, 0),
+                    (true, true) => (lead_ns + second_ahead_ns(s.period_ns), 0),
+                    // Without SCHED_FIFO the core-mate must not wake while the first stage spins.
+                    (true, false) => (0, GUARD_NS),
                 };
                 Mode::Hybrid { lead_ns, offset_ns }
             }
