@@ -31,6 +31,7 @@ use super::report::{
     Detail, GainOutcomeReport, MAX_REPLAN_RECORDS, OptimiserReport, ProcessReport, RecedingReport,
     ReplanCounts, ReplanOutcome, ReplanRecord, SkipReason,
 };
+use super::schedule::OffTick;
 use super::settings::Settings;
 use super::signal::stop_requested;
 use super::telemetry::{TELEMETRY_HZ, Telemetry, announce_ready, rss_kib, write_report};
@@ -172,12 +173,15 @@ where
         ..TelemetryMsg::default()
     };
     let mut last_tele = 0;
+    let mut off = OffTick::new(&s.out);
     while !stop_requested() {
         if now_ns() - last_tele >= TELEMETRY_PERIOD_NS {
             last_tele = now_ns();
             tele.publish(sample, last_tele, false);
         }
-        if now_ns() - last_poll > 20_000_000 {
+        // Until the first set's outcome is known: opening the board is file-system work in
+        // the kernel, on the loop's cores.
+        if outcome.is_none() && now_ns() - last_poll > 20_000_000 {
             last_poll = now_ns();
             if let Ok(st) = read_gain_status(&node, s.run_id())
                 && st.version == version
@@ -197,7 +201,7 @@ where
         // A restarted controller's new subscriber gets the set from the topic's history,
         // which the publisher hands over when it next looks for new subscribers.
         let _ = publ.update_connections();
-        sleep_until_ns(now_ns() + 5_000_000);
+        off.sleep(5_000_000);
     }
     tele.publish(sample, now_ns(), true);
     let report = ProcessReport {

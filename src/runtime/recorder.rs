@@ -3,7 +3,8 @@
 //! (`super::record`).
 //!
 //! It is not a stage and stays off the hot path: it runs unpinned at normal priority (the
-//! stages preempt it), wakes every [`POLL_NS`] and drains each subscriber's queue, which holds
+//! stages preempt it), wakes every [`POLL_NS`] or a little more, half a period off the loop's
+//! ticks ([`super::schedule::OffTick`]), and drains each subscriber's queue, which holds
 //! [`super::topics::BUFFER`] samples (more than one poll period at the highest accepted rate).
 //! Memory is bounded by the subscribers' queues and one fixed write buffer per topic; a sample
 //! is copied into the buffer without allocating. A write error (a full disk) stops recording
@@ -19,7 +20,7 @@ use iceoryx2::port::subscriber::Subscriber;
 
 use crate::error::Error;
 
-use super::clock::{now_ns, sleep_until_ns};
+use super::clock::now_ns;
 use super::gain_status::read_gain_status;
 use super::msg::TelemetryMsg;
 use super::msg::{ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, MeasurementMsg, StateMsg};
@@ -29,6 +30,7 @@ use super::record::{
 };
 use super::report::{Detail, ProcessReport, RecorderReport};
 use super::runner::SeqCheck;
+use super::schedule::OffTick;
 use super::settings::Settings;
 use super::signal::stop_requested;
 use super::telemetry::{TELEMETRY_HZ, Telemetry, announce_ready, rss_kib, write_report};
@@ -269,6 +271,7 @@ pub fn run(s: &Settings) -> Result<(), Error> {
     let mut warned = false;
     let mut tele = Telemetry::open(&node, s.run_id(), Process::Recorder, POLL_NS)?;
     let mut polls = 0u64;
+    let mut off = OffTick::new(&s.out);
     while !ch.loop_over() && !stop_requested() {
         ch.drain(&node, s.run_id())?;
         polls += 1;
@@ -279,7 +282,7 @@ pub fn run(s: &Settings) -> Result<(), Error> {
             eprintln!("obsloop-recorder: warning: recording stopped ({e}); the loop goes on");
             warned = true;
         }
-        sleep_until_ns(now_ns() + POLL_NS);
+        off.sleep(POLL_NS);
     }
     ch.drain(&node, s.run_id())?;
     ch.flush();

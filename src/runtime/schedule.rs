@@ -1,11 +1,14 @@
 //! Where a stage is on the plant's tick grid, learned from the first message it receives, and
 //! how its loop ended.
 
+use std::path::{Path, PathBuf};
+
 use crate::fault::TickClock;
 
 use super::msg::Header;
 
-use super::clock::now_ns;
+use super::clock::{now_ns, sleep_until_ns};
+use super::telemetry::plant_clock;
 
 /// A stage whose upstream went quiet stops this long after the run's last tick was due.
 pub const END_GRACE_NS: u64 = 1_000_000_000;
@@ -26,6 +29,59 @@ pub fn first_tick_ns(now_ns: u64, period_ns: u64, start_in_ns: u64) -> u64 {
     let grid = KERNEL_TICK_GRID_NS;
     let g = gcd(period_ns, grid);
     (now_ns + start_in_ns).div_ceil(grid) * grid + g / 2
+}
+
+/// The periodic wake-ups of the processes beside the loop (the optimiser, the recorder, the
+/// launcher): each half a period off the plant's ticks once the plant's ready file gives the
+/// grid ([`off_tick_ns`]).
+///
+/// Why: at normal priority they cannot take a core from a stage, but what a wake-up does in the
+/// kernel (leaving idle, arming its next timer, which reprograms the timer hardware, about 8 µs
+/// here) holds the core meanwhile. On free-running polls some met the ticks: a perf trace of a
+/// recorded 1 kHz run had the optimiser switched in during a stage's window 45 times a second.
+pub struct OffTick {
+    dir: PathBuf,
+    grid: Option<TickClock>,
+    /// Until the grid is known: when to look at the ready file again.
+    next_look_ns: u64,
+}
+
+/// How often an [`OffTick`] looks for the plant's ready file until it has the grid.
+const LOOK_EVERY_NS: u64 = 50_000_000;
+
+impl OffTick {
+    /// For the run whose directory is `dir`.
+    pub fn new(dir: &Path) -> Self {
+        Self {
+            dir: dir.to_path_buf(),
+            grid: None,
+            next_look_ns: 0,
+        }
+    }
+
+    /// When to wake next: `interval_ns` or more from now, off the ticks once the grid is known.
+    pub fn next_ns(&mut self, interval_ns: u64) -> u64 {
+        let now = now_ns();
+        if self.grid.is_none() && now >= self.next_look_ns {
+            self.grid = plant_clock(&self.dir);
+            self.next_look_ns = now + LOOK_EVERY_NS;
+        }
+        off_tick_ns(now, interval_ns, self.grid)
+    }
+
+    /// Sleeps until [`OffTick::next_ns`].
+    pub fn sleep(&mut self, interval_ns: u64) {
+        sleep_until_ns(self.next_ns(interval_ns));
+    }
+}
+
+/// The first time `interval_ns` or more after `now_ns` that lies half a period after a tick of
+/// `grid` (no later than a period after that), or just `now_ns + interval_ns` without a grid.
+pub fn off_tick_ns(now_ns: u64, interval_ns: u64, grid: Option<TickClock>) -> u64 {
+    let t = now_ns + interval_ns;
+    let Some(c) = grid else { return t };
+    let mid = c.time_of(c.tick_at(t)) + c.period_ns / 2;
+    if mid >= t { mid } else { mid + c.period_ns }
 }
 
 fn gcd(mut a: u64, mut b: u64) -> u64 {
@@ -109,6 +165,21 @@ mod tests {
                     "period {period}: tick {k} is {dist} ns from the grid, under {}",
                     g / 2
                 );
+            }
+        }
+    }
+
+    /// Wake-ups come `interval` or more from now, within a period of that, and with a grid
+    /// exactly half a period off a tick.
+    #[test]
+    fn off_tick_wake_ups_fall_half_a_period_after_a_tick() {
+        assert_eq!(off_tick_ns(5, 7, None), 12);
+        for period in [1_000_000, 100_000, 10_000_000, 30_000_000, 333_333] {
+            let grid = TickClock::from_tick(7, 123_456_789 + 7 * period, period);
+            for now in (200_000_000..260_000_000).step_by(1_234_567) {
+                let t = off_tick_ns(now, 10_000_000, grid);
+                assert!(t >= now + 10_000_000 && t < now + 10_000_000 + period);
+                assert_eq!((t - 123_456_789) % period, period / 2, "{period} {now}");
             }
         }
     }

@@ -16,6 +16,7 @@ use iceoryx2::node::Node;
 use iceoryx2::port::publisher::Publisher;
 
 use crate::error::Error;
+use crate::fault::TickClock;
 
 use super::msg::{LatencyStats, TELEMETRY_LAST, TelemetryMsg};
 use super::report::{LatencySummary, ProcessReport, Ready, StageFault};
@@ -356,6 +357,24 @@ pub fn append_ready(dir: &Path, name: Process, ready: &Ready) -> std::io::Result
         .append(true)
         .open(dir.join(format!("{}.ready", name.name())))?;
     writeln!(f, "{line}")
+}
+
+/// The lines of `<dir>/<name>.ready`, one per started instance.
+pub fn ready_lines(dir: &Path, p: Process) -> Vec<Ready> {
+    std::fs::read_to_string(dir.join(format!("{}.ready", p.name())))
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str(l).ok())
+        .collect()
+}
+
+/// The plant's tick grid, from the first line of its ready file (written before tick 0).
+pub fn plant_clock(dir: &Path) -> Option<TickClock> {
+    let first = ready_lines(dir, Process::Plant).into_iter().next()?;
+    Some(TickClock {
+        t0_ns: first.t0_ns?,
+        period_ns: first.period_ns.filter(|&p| p > 0)?,
+    })
 }
 
 /// A watchdog's fault log as report entries (`detail`: the watched input).

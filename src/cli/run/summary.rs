@@ -9,8 +9,9 @@ use obsloop::fault::{FaultKind, TickClock};
 use obsloop::runtime::Process;
 use obsloop::runtime::report::{
     ControllerReport, Detail, EkfReport, LatencySummary, Memory, PlantReport, ProcessEnd,
-    ProcessReport, Ready, RecedingReport, RecorderReport, Recovery, RunFault, RunSummary,
+    ProcessReport, RecedingReport, RecorderReport, Recovery, RunFault, RunSummary,
 };
+use obsloop::runtime::telemetry::{plant_clock, ready_lines};
 
 use super::{CliError, Plan};
 
@@ -39,24 +40,6 @@ const HISTOGRAMS: [(&str, Process); 6] = [
 fn read_report(dir: &Path, p: Process) -> Option<ProcessReport> {
     let text = std::fs::read_to_string(dir.join(format!("{}.json", p.name()))).ok()?;
     serde_json::from_str(&text).ok()
-}
-
-/// The lines of `<dir>/<name>.ready`, one per started instance.
-pub fn ready_lines(dir: &Path, p: Process) -> Vec<Ready> {
-    std::fs::read_to_string(dir.join(format!("{}.ready", p.name())))
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| serde_json::from_str(l).ok())
-        .collect()
-}
-
-/// The plant's tick grid, from the first line of its ready file (written before tick 0).
-pub fn plant_clock(dir: &Path) -> Option<TickClock> {
-    let first = ready_lines(dir, Process::Plant).into_iter().next()?;
-    Some(TickClock {
-        t0_ns: first.t0_ns?,
-        period_ns: first.period_ns.filter(|&p| p > 0)?,
-    })
 }
 
 /// Removes what an earlier run left in the same directory (reports, ready files), so this

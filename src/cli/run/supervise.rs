@@ -13,9 +13,11 @@ use std::time::{Duration, Instant};
 use iceoryx2::config::Config;
 use obsloop::fault::FaultKind;
 use obsloop::runtime::report::{ProcessEnd, RunSummary};
+use obsloop::runtime::schedule::OffTick;
+use obsloop::runtime::telemetry::plant_clock;
 use obsloop::runtime::{Process, clock, shm, signal, topics};
 
-use super::summary::{LauncherFault, plant_clock, summarise};
+use super::summary::{LauncherFault, summarise};
 use super::{CliError, Plan, external, service_binary, write_run_info};
 
 /// The processes' stderr under `--live`, in the run directory.
@@ -328,8 +330,10 @@ impl Supervisor {
                 self.plan.s.duration_s + 45.0 + self.plan.s.args.connect_timeout,
             );
         let mut last_external = Instant::now();
+        let mut off = OffTick::new(&self.plan.s.out);
         while self.procs.iter().any(|p| p.exit.is_none()) {
-            if let Ok((i, pid, st, t_ns)) = self.rx.recv_timeout(Duration::from_millis(10))
+            let timeout = off.next_ns(10_000_000).saturating_sub(clock::now_ns());
+            if let Ok((i, pid, st, t_ns)) = self.rx.recv_timeout(Duration::from_nanos(timeout))
                 && pid == self.procs[i].pid
             {
                 let st = st.unwrap_or_else(|_| ExitStatus::from_raw(1 << 8));
