@@ -86,29 +86,31 @@ fn loop_runs_swaps_gains_and_converges() {
     assert_eq!(changes[0]["tick"].as_u64(), Some(swap_tick));
 
     // Earlier controls carry v0, later ones v1, and the version never goes back. A tick after
-    // the swap may still apply v0 only when the v1 control missed its deadline (the plant
-    // holds the previous control), so without misses the change comes at the very next tick.
+    // the swap may still apply v0 only when its v1 control missed its deadline (the plant
+    // holds the previous control), so each such row is a missed tick of its own: without
+    // misses the change comes at the very next tick.
     let (h, rows) = csv(&dir);
     let (seq, gv) = (col(&h, "seq"), col(&h, "gain_version"));
     assert!(rows.len() > 100);
     let misses = s["deadline_misses"].as_u64().unwrap();
-    let mut seen_v1 = false;
+    let (mut seen_v1, mut held_v0) = (false, 0u64);
     for r in &rows {
         let (k, v) = (r[seq] as u64, r[gv]);
         if k <= swap_tick {
             assert_eq!(v, 0.0, "row at seq {k}, before the swap, carries v{v}");
         } else if v == 0.0 {
             assert!(!seen_v1, "row at seq {k} went back to v0 after v1");
-            assert!(
-                misses > 0,
-                "row at seq {k} carries v0 with no deadline missed"
-            );
+            held_v0 += 1;
         } else {
             assert_eq!(v, 1.0, "row at seq {k} carries v{v}");
             seen_v1 = true;
         }
     }
     assert!(seen_v1, "no row carries v1");
+    assert!(
+        held_v0 <= misses,
+        "{held_v0} rows after the swap carry v0, more than the {misses} deadlines missed"
+    );
 
     // The estimate converges: the final error is a small fraction of the initial one.
     let (x0, x1, e0, e1) = (

@@ -21,10 +21,10 @@ pub const KERNEL_TICK_GRID_NS: u64 = 1_000_000;
 /// shifted by half of `g = gcd(period, 1 ms)`.
 ///
 /// Why: every plant tick `t0 + kT` is then `≡ g/2 (mod g)`, at least `g/2` from every kernel
-/// tick (those are multiples of `g`'s multiples), and so is each stage's spin just before it.
+/// tick (those are multiples of 1 ms, so of `g`), and so is each stage's spin just before it.
 /// On the plain millisecond grid every fourth tick at 1 kHz (`HZ` 250) met the kernel's tick
 /// interrupt, which holds a core for tens of microseconds on this kind of VM: the plant's
-/// wake-up lateness p90 was over 20 µs, and 0.1 µs with the shift (README, "Measured here").
+/// wake-up lateness p90 was over 20 µs, and 0.1 µs with the shift (README, "Wait strategies").
 pub fn first_tick_ns(now_ns: u64, period_ns: u64, start_in_ns: u64) -> u64 {
     let grid = KERNEL_TICK_GRID_NS;
     let g = gcd(period_ns, grid);
