@@ -1,4 +1,5 @@
-//! System sizes: the one place that says how large a scenario may be, and the nalgebra
+//! System sizes and time spans: the one place that says how large a scenario may be and how
+//! long any duration, timeout or delay may be ([`MAX_SECONDS`]), and the nalgebra
 //! dimension plumbing that lets every formula be written once for compile-time sizes
 //! (`Const<k>`, the small built-in examples) and run-time sizes (`Dyn`, everything else).
 //!
@@ -97,6 +98,32 @@ pub fn exceeded(
                 format!("{} = {v} exceeds obsloop's limit of {}", l.what, l.max),
             )
         })
+}
+
+/// The longest duration, timeout or delay any option or scenario field may name, in seconds
+/// (one day): `--duration`, `runtime.duration_s`, `--gain-delay`, `--connect-timeout`,
+/// `gains push --timeout`, `watch`/`bridge --duration`, `top --wait`. Far below where seconds
+/// stop fitting a monotonic clock in nanoseconds (u64 ns wraps after 584 years), so every
+/// deadline computed from one is exact.
+pub const MAX_SECONDS: f64 = 86_400.0;
+
+/// `v` as a span of seconds in `[0, MAX_SECONDS]` (`0` only with `allow_zero`), or what is wrong
+/// with it, naming the value and the bound (the caller names the field).
+pub fn check_seconds(v: f64, allow_zero: bool) -> Result<f64, String> {
+    let low_ok = v > 0.0 || (allow_zero && v == 0.0);
+    if v.is_finite() && low_ok && v <= MAX_SECONDS {
+        return Ok(v);
+    }
+    let low = if allow_zero { ">=" } else { ">" };
+    // As typed, for the values a bound is about (`1e308`, not 309 digits).
+    let got = if v.abs() >= 1e9 && v.is_finite() {
+        format!("{v:e}")
+    } else {
+        v.to_string()
+    };
+    Err(format!(
+        "must be a number of seconds {low} 0 and at most {MAX_SECONDS} (one day), got {got}"
+    ))
 }
 
 /// Every matrix and vector shape the mathematics allocates, for states `N`, inputs `P` and
@@ -267,5 +294,25 @@ mod tests {
             assert!(w < 2 * p, "p = {p}: width {w} is mostly padding");
         }
         assert_eq!(Const::<3>::with_gain_dual(3, Width), 3);
+    }
+
+    #[test]
+    fn seconds_above_the_bound_or_not_finite_are_refused_naming_value_and_bound() {
+        assert_eq!(check_seconds(MAX_SECONDS, false), Ok(MAX_SECONDS));
+        assert_eq!(check_seconds(0.0, true), Ok(0.0));
+        for (v, zero, shown) in [
+            (1e308, false, "got 1e308"),
+            (1e19, true, "got 1e19"),
+            (86_400.5, true, "got 86400.5"),
+            (f64::INFINITY, true, "got inf"),
+            (f64::NAN, true, "got NaN"),
+        ] {
+            let e = check_seconds(v, zero).unwrap_err();
+            assert!(e.ends_with(shown) && e.contains("at most 86400"), "{e}");
+        }
+        assert!(check_seconds(0.0, false).is_err());
+        assert!(check_seconds(-1.0, true).is_err());
+        // The bound in nanoseconds, added to any monotonic reading of a century, still fits.
+        assert!((MAX_SECONDS * 1e9) as u64 <= u64::MAX - 100 * 365 * 86_400 * 1_000_000_000);
     }
 }

@@ -59,7 +59,7 @@ impl WithDims for Body {
         // Event: the runner also bumps the control topic's wake counter after each control.
         let args = LoopArgs {
             wait: Some(WaitStrategy::Event),
-            duration: Some(1e6),
+            duration: Some(obsloop::dims::MAX_SECONDS),
             out: Some(std::env::temp_dir().join(&id)),
             ..LoopArgs::for_scenario("holonomic")
         };

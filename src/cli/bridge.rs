@@ -8,6 +8,7 @@ use obsloop::bridge::auth::PeerKeys;
 use obsloop::bridge::relay::{BridgeOptions, run};
 use obsloop::bridge::remote::{Push, Seen, push, watch};
 use obsloop::bridge::session::{ZenohArgs, open};
+use obsloop::runtime::settings::seconds;
 use obsloop::runtime::{node, signal, topics};
 
 use super::CliError;
@@ -121,12 +122,8 @@ pub(crate) fn check_zenoh(z: &ZenohArgs) -> Result<(), CliError> {
 }
 
 fn check_duration(d: Option<f64>) -> Result<(), CliError> {
-    match d {
-        Some(s) if !(s.is_finite() && s > 0.0) => Err(CliError::Input(format!(
-            "--duration: must be > 0 seconds, got {s}"
-        ))),
-        _ => Ok(()),
-    }
+    d.map(|s| seconds("--duration", s, false)).transpose()?;
+    Ok(())
 }
 
 /// How `gains push --zenoh` and `optimise --push` reach a run on another host.

@@ -8,6 +8,7 @@ use iceoryx2::prelude::Node;
 use obsloop::gains::GainsTable;
 use obsloop::runtime::gain_status::read_gain_status;
 use obsloop::runtime::msg::{GainOutcome, GainsMsg};
+use obsloop::runtime::settings::seconds;
 use obsloop::runtime::topics::{self, Topic, open_topic};
 use obsloop::runtime::{Ipc, clock, node, shm};
 use serde::Deserialize;
@@ -34,7 +35,8 @@ pub struct PushArgs {
     /// A TOML file with a `[gains]` table.
     pub file: PathBuf,
     /// Version to publish (default: one above the highest the controller has seen). A version
-    /// that is not above it is refused by the controller.
+    /// that is not above it is refused by the controller; 2^64 − 1, which no later set could
+    /// exceed, is refused here.
     #[arg(long)]
     pub version: Option<u64>,
     /// Seconds to wait for the controller's verdict.
@@ -59,10 +61,13 @@ pub fn main(args: Args) -> Result<(), CliError> {
 
 fn push(a: PushArgs) -> Result<(), CliError> {
     topics::validate_run_id(&a.run_id)?;
-    if !(a.timeout.is_finite() && a.timeout >= 0.0) {
+    seconds("--timeout", a.timeout, true)?;
+    if a.version == Some(u64::MAX) {
         return Err(CliError::Input(format!(
-            "--timeout: must be >= 0 seconds, got {}",
-            a.timeout
+            "--version: {} can never be exceeded, so every later gain set would be refused; \
+             give at most {}",
+            u64::MAX,
+            u64::MAX - 1
         )));
     }
     let mut msg = read_gains(&a.file)?;
@@ -82,7 +87,16 @@ fn push(a: PushArgs) -> Result<(), CliError> {
         .create()
         .map_err(CliError::failed("gains publisher"))?;
     // The status board says which versions are taken.
-    msg.version = a.version.unwrap_or(status.max_seen_version + 1);
+    msg.version = match a.version {
+        Some(v) => v,
+        None => status.max_seen_version.checked_add(1).ok_or_else(|| {
+            CliError::Failed(format!(
+                "run `{}` has seen version {}, which no gain set can exceed",
+                a.run_id,
+                u64::MAX
+            ))
+        })?,
+    };
     msg.t_pub_ns = clock::now_ns();
     publ.send_copy(msg)
         .map_err(CliError::failed("send gains"))?;

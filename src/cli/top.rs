@@ -32,12 +32,7 @@ const REFRESH: Duration = Duration::from_millis(200);
 
 pub fn main(a: Args) -> Result<(), CliError> {
     topics::validate_run_id(&a.run_id)?;
-    if !(a.wait.is_finite() && a.wait >= 0.0) {
-        return Err(CliError::Input(format!(
-            "--wait: must be a finite number of seconds >= 0, got {}",
-            a.wait
-        )));
-    }
+    obsloop::runtime::settings::seconds("--wait", a.wait, true)?;
     #[cfg(feature = "zenoh")]
     if a.zenoh.is_set() {
         signal::install();

@@ -426,10 +426,16 @@ impl<'s, T: Task> Runner<'s, T> {
     /// - any other stage: when it waits for its next input or tick, before the spin. Right
     ///   after its output its core-mate runs (`hybrid`) or, under `event`, the next stage has
     ///   preempted it at the wake-up, so its waiting moment comes after the chain.
+    ///
+    /// A stage that takes gain sets also takes them here, before it polls for its input: a
+    /// new publisher on `gains` (each `gains push`) is connected by the first receive after it
+    /// appears, which opens and maps its data segment, too slow for the data path.
     #[inline]
     fn idle_work(&mut self) {
         self.flush_telemetry();
         self.loan_next();
+        // A receive failure recurs, and is reported, at the tick boundary.
+        let _ = self.take_gains();
     }
 
     /// Sends the live sample due, if any.

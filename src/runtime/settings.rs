@@ -103,16 +103,11 @@ pub struct Settings {
     pub record: bool,
 }
 
-fn positive_seconds(field: &str, v: Option<f64>, allow_zero: bool) -> Result<(), Error> {
-    match v {
-        Some(d) if !(d.is_finite() && (d > 0.0 || (allow_zero && d == 0.0))) => {
-            Err(Error::Input(format!(
-                "{field}: must be a finite number of seconds {} 0, got {d}",
-                if allow_zero { ">=" } else { ">" }
-            )))
-        }
-        _ => Ok(()),
-    }
+/// `v` for the option `field` as a span of seconds within [`crate::dims::MAX_SECONDS`] (what
+/// every duration, timeout and delay of the runtime and the CLI is checked with); bad input
+/// names the field and the value.
+pub fn seconds(field: &str, v: f64, allow_zero: bool) -> Result<f64, Error> {
+    crate::dims::check_seconds(v, allow_zero).map_err(|e| Error::Input(format!("{field}: {e}")))
 }
 
 impl Settings {
@@ -128,9 +123,13 @@ impl Settings {
         }
         let rate_hz = args.rate_hz.unwrap_or(scenario.runtime.rate_hz);
         validate_rate("--rate-hz", rate_hz).map_err(|e| Error::Input(e.to_string()))?;
-        positive_seconds("--duration", args.duration, false)?;
-        positive_seconds("--gain-delay", args.gain_delay, true)?;
-        positive_seconds("--connect-timeout", Some(args.connect_timeout), false)?;
+        for (field, v, allow_zero) in [
+            ("--duration", args.duration, false),
+            ("--gain-delay", args.gain_delay, true),
+            ("--connect-timeout", Some(args.connect_timeout), false),
+        ] {
+            v.map(|v| seconds(field, v, allow_zero)).transpose()?;
+        }
         let duration_s = args.duration.unwrap_or(scenario.runtime.duration_s);
         let wait = args.wait.unwrap_or(scenario.runtime.wait);
         let out = args

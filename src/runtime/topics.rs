@@ -28,7 +28,9 @@ pub const MAX_RUN_ID_LEN: usize = 48;
 
 #[derive(Debug, thiserror::Error)]
 pub enum TransportError {
-    #[error("run id `{0}` must be 1..={MAX_RUN_ID_LEN} characters of [A-Za-z0-9_-]")]
+    #[error(
+        "run id `{0}` must be 1..={MAX_RUN_ID_LEN} characters of [A-Za-z0-9_-], starting with a letter or digit"
+    )]
     RunId(String),
     #[error("a message carries at most {MAX_DIM} values, got {0}")]
     TooLong(usize),
@@ -45,7 +47,8 @@ pub(crate) fn ipc<E: Debug>(what: impl Into<String>) -> impl FnOnce(E) -> Transp
 
 /// Checks a run id: it names services and shared-memory files.
 pub fn validate_run_id(run_id: &str) -> Result<(), TransportError> {
-    let ok = !run_id.is_empty()
+    // A leading `-` would read as a flag on every service's command line.
+    let ok = run_id.bytes().next().is_some_and(|b| b.is_ascii_alphanumeric())
         && run_id.len() <= MAX_RUN_ID_LEN
         && run_id
             .bytes()
@@ -161,9 +164,13 @@ impl Topic {
     pub fn qos(self) -> Qos {
         match self {
             // The latest set stays for late joiners; the optimiser, `gains push` and a
-            // restarted optimiser may publish.
+            // restarted optimiser may publish. A short queue: every subscriber maps each new
+            // publisher's whole data segment (and under mlockall faults it in), which with the
+            // loop's queue was 18 MB and stalled the controller ~25 ms per `gains push`.
             Self::Gains => Qos {
                 history: 1,
+                subscriber_max_buffer_size: GAINS_BUFFER,
+                subscriber_max_borrowed_samples: 1,
                 max_publishers: 4,
                 ..Qos::LOOP
             },
@@ -179,6 +186,10 @@ impl Topic {
         }
     }
 }
+
+/// How many gain sets a subscriber queues: the controller takes them every tick, so this
+/// only has to outlast a burst of publishers during one of the VM's stalls.
+pub const GAINS_BUFFER: usize = 16;
 
 /// How many telemetry samples a reader queues (over a second at the publishing rate).
 pub const TELEMETRY_BUFFER: usize = 16;

@@ -395,7 +395,8 @@ fn runtime(rt: &RawRuntime) -> Result<RuntimeSettings, ScenarioError> {
     }
     Ok(RuntimeSettings {
         rate_hz,
-        duration_s: finite_positive("runtime.duration_s", rt.duration_s.unwrap_or(10.0))?,
+        duration_s: crate::dims::check_seconds(rt.duration_s.unwrap_or(10.0), false)
+            .map_err(|e| ScenarioError::field("runtime.duration_s", e))?,
         stale_after,
         wait: rt.wait.unwrap_or(WaitStrategy::Hybrid),
         external: external_roles(

@@ -485,8 +485,20 @@ impl Supervisor {
     }
 }
 
+/// A run id with a live node is another run's: refused before anything of that run (its ready
+/// files, its summary, its shared memory) is touched.
+fn refuse_live_run(run_id: &str) -> Result<(), CliError> {
+    if shm::any_node_alive(&topics::config(run_id)?) {
+        return Err(CliError::Input(format!(
+            "--run-id {run_id}: a run with this id is live on this machine; give another id"
+        )));
+    }
+    Ok(())
+}
+
 /// Runs the loop and returns its summary (also written to `<run dir>/summary.json`).
 pub fn launch(plan: &Plan) -> Result<RunSummary, CliError> {
+    refuse_live_run(&plan.s.run_id)?;
     let mut plan = plan.clone();
     let _latency_hold = prepare_host(&mut plan);
     let cleared = shm::clear_crashed_runs();
