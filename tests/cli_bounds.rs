@@ -56,8 +56,15 @@ fn loop_spans_above_the_bound_are_refused_naming_option_and_value() {
             args.extend(["--duration", d]);
         }
         let out = run_args(&id, &dir, &args);
-        assert_refused(&out, &[flag, value, "at most 86400"], &format!("{flag} {value}"));
-        assert!(common::shm_entries(&id).is_empty(), "{flag}: shared memory left");
+        assert_refused(
+            &out,
+            &[flag, value, "at most 86400"],
+            &format!("{flag} {value}"),
+        );
+        assert!(
+            common::shm_entries(&id).is_empty(),
+            "{flag}: shared memory left"
+        );
     }
 }
 
@@ -165,7 +172,11 @@ fn a_second_run_with_a_live_runs_id_leaves_the_live_run_alone() {
     assert!(before.contains(&"plant.ready".to_string()), "{before:?}");
     let second = run_args(&id, &dir, &["--duration", "0.5"]);
     assert_refused(&second, &[&id, "live"], "second run");
-    assert_eq!(ready_files(&dir), before, "the second run touched the ready files");
+    assert_eq!(
+        ready_files(&dir),
+        before,
+        "the second run touched the ready files"
+    );
     assert!(
         !dir.join("summary.json").exists(),
         "the second run wrote a summary into the live run's directory"

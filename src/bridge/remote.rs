@@ -12,6 +12,7 @@ use zenoh::{Session, Wait};
 
 use crate::error::Error;
 use crate::runtime::clock::now_ns;
+use crate::runtime::gain_status::next_version;
 
 use super::auth::sign;
 use super::wire::{GainSetBody, Refusal, RemoteEstimate, RemoteStatus, RemoteTopic, SignedGains};
@@ -72,7 +73,10 @@ pub fn push(session: &Session, p: &Push) -> Result<Verdict, Error> {
     // The bridge's heartbeat says which versions are taken, and that the link is up.
     let first: RemoteStatus =
         wait_for(&status, start, p.timeout, |_| true).ok_or_else(|| pending("gain status"))?;
-    let version = p.version.unwrap_or(first.max_seen_version + 1);
+    let version = match p.version {
+        Some(v) => v,
+        None => next_version(p.run_id, first.max_seen_version)?,
+    };
     let body = GainSetBody {
         run_id: p.run_id.into(),
         version,

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::Node;
 use obsloop::gains::GainsTable;
-use obsloop::runtime::gain_status::read_gain_status;
+use obsloop::runtime::gain_status::{next_version, read_gain_status};
 use obsloop::runtime::msg::{GainOutcome, GainsMsg};
 use obsloop::runtime::settings::seconds;
 use obsloop::runtime::topics::{self, Topic, open_topic};
@@ -89,13 +89,7 @@ fn push(a: PushArgs) -> Result<(), CliError> {
     // The status board says which versions are taken.
     msg.version = match a.version {
         Some(v) => v,
-        None => status.max_seen_version.checked_add(1).ok_or_else(|| {
-            CliError::Failed(format!(
-                "run `{}` has seen version {}, which no gain set can exceed",
-                a.run_id,
-                u64::MAX
-            ))
-        })?,
+        None => next_version(&a.run_id, status.max_seen_version)?,
     };
     msg.t_pub_ns = clock::now_ns();
     publ.send_copy(msg)

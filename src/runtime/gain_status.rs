@@ -18,6 +18,16 @@ use super::topics::{Topic, TransportError, ipc, service_name};
 /// The key of the one entry on the `gain_status` blackboard.
 pub const STATUS_KEY: u64 = 0;
 
+/// The version a push takes by default: one above `max_seen`, the highest the run's
+/// controller has seen. Past `u64::MAX` there is none (`gains push --version` refuses it).
+pub fn next_version(run_id: &str, max_seen: u64) -> Result<u64, Error> {
+    max_seen.checked_add(1).ok_or_else(|| {
+        Error::Failed(format!(
+            "run `{run_id}` has seen gain version {max_seen}, which no gain set can exceed"
+        ))
+    })
+}
+
 /// Creates the `gain_status` blackboard (the controller does, once per run).
 pub fn create_gain_status<S: Service>(
     node: &Node<S>,

@@ -33,7 +33,15 @@ fn runs_are_found_by_their_prefix_and_fresh_ones_spared() {
 fn run_ids_are_checked() {
     assert!(validate_run_id("t-123_a").is_ok());
     // Flag-like ids (`-rp` reached every service's command line as a flag).
-    for bad in ["", "a/b", "a b", "-rp", "--x", "_a", &"x".repeat(MAX_RUN_ID_LEN + 1)] {
+    for bad in [
+        "",
+        "a/b",
+        "a b",
+        "-rp",
+        "--x",
+        "_a",
+        &"x".repeat(MAX_RUN_ID_LEN + 1),
+    ] {
         assert!(validate_run_id(bad).is_err(), "{bad:?}");
     }
 }

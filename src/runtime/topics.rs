@@ -48,7 +48,10 @@ pub(crate) fn ipc<E: Debug>(what: impl Into<String>) -> impl FnOnce(E) -> Transp
 /// Checks a run id: it names services and shared-memory files.
 pub fn validate_run_id(run_id: &str) -> Result<(), TransportError> {
     // A leading `-` would read as a flag on every service's command line.
-    let ok = run_id.bytes().next().is_some_and(|b| b.is_ascii_alphanumeric())
+    let ok = run_id
+        .bytes()
+        .next()
+        .is_some_and(|b| b.is_ascii_alphanumeric())
         && run_id.len() <= MAX_RUN_ID_LEN
         && run_id
             .bytes()
