@@ -40,7 +40,10 @@ use core::fmt;
 use nalgebra::allocator::Allocator;
 use nalgebra::{DefaultAllocator, Dim, OMatrix, OVector, U1};
 
+use crate::dims::{Alloc, InputDim};
+use crate::gains::Gains;
 use crate::plant::zoh;
+use crate::scenario::{OptimiserSettings, Scenario, ScenarioError, SizedScenario, WithDims};
 use crate::system::{Lqr, LqrAlloc};
 
 /// Squarings [`is_schur_stable`] tries before calling a matrix unstable (`m` up to `2^64`):
@@ -115,7 +118,7 @@ impl fmt::Display for AdmissionError {
             ),
             Self::Joint { mask, rate_hz } => {
                 write!(f, "gains.k1 of inputs")?;
-                for i in (0..64).filter(|i| mask >> i & 1 == 1) {
+                for i in (0..64).filter(|i| (mask >> i) & 1 == 1) {
                     write!(f, " {i}")?;
                 }
                 write!(
@@ -295,13 +298,63 @@ where
                 .iter()
                 .copied()
                 .enumerate()
-                .filter(|(i, _)| *i < 64 && mask >> i & 1 == 1);
+                .filter(|(i, _)| *i < 64 && (mask >> i) & 1 == 1);
             if !self.stable_at(s) {
                 return Err(AdmissionError::Joint { mask, rate_hz });
             }
         }
         Ok(())
     }
+}
+
+/// A scenario's bounds at one rate and the verdict on a gain set, as `evaluate`, `optimise` and
+/// `run` report them.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RateBounds {
+    pub rate_hz: f64,
+    /// Per input, the largest `k1_i` that keeps the loop stable ([`Admission::bound`]).
+    pub k1_max: Vec<f64>,
+    /// Why the gain set is refused at this rate (`None`: admitted).
+    pub refused: Option<String>,
+}
+
+impl RateBounds {
+    /// `s`'s loop at `rate_hz` (finite, > 0) and the verdict on `gains`.
+    pub fn of<N: Dim, NU: InputDim, M: Dim>(
+        s: &SizedScenario<N, NU, M>,
+        rate_hz: f64,
+        gains: &Gains<NU>,
+    ) -> (Self, Admission<N, NU>)
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
+        let mut a = Admission::new(&s.lqr, 1.0 / rate_hz);
+        let refused = a
+            .check(gains.as_array()[0].as_slice())
+            .err()
+            .map(|e| e.to_string());
+        let rb = Self {
+            rate_hz,
+            k1_max: a.bound().as_slice().to_vec(),
+            refused,
+        };
+        (rb, a)
+    }
+}
+
+/// [`RateBounds::of`] a scenario's own gains (`[gains]`) at `rate_hz`.
+pub fn scenario_bounds(sc: &Scenario, rate_hz: f64) -> Result<RateBounds, ScenarioError> {
+    struct AtRate(f64);
+    impl WithDims for AtRate {
+        type Output = RateBounds;
+        fn run<N: Dim, NU: InputDim, M: Dim>(self, s: &SizedScenario<N, NU, M>) -> RateBounds
+        where
+            DefaultAllocator: Alloc<N, NU, M>,
+        {
+            RateBounds::of(s, self.0, &s.gains).0
+        }
+    }
+    sc.with_dims(AtRate(rate_hz))
 }
 
 /// Every subset of the bits of `set`, as masks (Gosper-free: `sub = (sub − 1) & set`).
@@ -314,16 +367,32 @@ fn subsets(set: u64) -> impl Iterator<Item = u64> {
     })
 }
 
-/// Clips an `[optimiser]` box's `k1` range (`bounds[0]`) to the smallest per-input bound, so a
-/// synthesis never proposes a set the rule refuses on its own bounds (a joint refusal remains
-/// possible on a coupled system and is the controller's to make).
-pub fn clip_k1_box<NU: Dim>(bounds: &mut [[f64; 2]; 4], bound: &OVector<f64, NU>)
+/// Clips the `[optimiser]` box's `k1` range, and its start's `k1`, to the smallest per-input
+/// bound of `bound`, so a synthesis never proposes a set the rule refuses on its own bounds (a
+/// joint refusal remains possible on a coupled system, and is the controller's to make).
+pub fn clip_optimiser_box<NU: Dim>(o: &mut OptimiserSettings, bound: &OVector<f64, NU>)
 where
     DefaultAllocator: Allocator<NU>,
 {
     let cap = bound.iter().copied().fold(f64::INFINITY, f64::min);
-    let [lo, hi] = &mut bounds[0];
+    let [lo, hi] = &mut o.bounds[0];
     *hi = hi.min(cap).max(*lo);
+    let hi = *hi;
+    o.start.k1.iter_mut().for_each(|k| *k = k.min(hi));
+}
+
+/// `s` with its optimiser box clipped for a loop at `rate_hz` ([`clip_optimiser_box`]).
+pub fn clipped_to_rate<N: Dim, NU: InputDim, M: Dim>(
+    s: &SizedScenario<N, NU, M>,
+    rate_hz: f64,
+) -> SizedScenario<N, NU, M>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+    let mut out = s.clone();
+    let a = Admission::new(&s.lqr, 1.0 / rate_hz);
+    clip_optimiser_box(&mut out.optimiser, a.bound());
+    out
 }
 
 #[cfg(test)]

@@ -4,12 +4,13 @@
 use nalgebra::{Dim, Matrix, RawStorage};
 use serde_json::{Value, json};
 
+use obsloop::admission::RateBounds;
 use obsloop::controller::tv_opt_ctrl;
 use obsloop::cost::{
     CostWeights, Evaluation, Measures, Objective, ObjectiveReport, objective_report,
     scenario_evaluator,
 };
-use obsloop::scenario::{Scenario, SizedScenario, WithDims};
+use obsloop::scenario::{Scenario, SizedScenario, WithDims, validate_rate};
 use obsloop::sensitivity::gradient;
 
 use super::{CliError, print_json};
@@ -25,6 +26,40 @@ pub struct Args {
     /// Observability objective of `J` (default: the scenario's `cost.objective`, else `trace`).
     #[arg(long, value_enum)]
     pub objective: Option<Objective>,
+    /// Loop rate whose sampled-data bound on `k1` is reported (default: the scenario's
+    /// `[runtime] rate_hz`, as `obsloop run` uses).
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
+}
+
+/// `--rate-hz` of `evaluate` and `optimise`, or the scenario's `[runtime] rate_hz` (the rate
+/// `obsloop run` defaults to), checked as `run` checks it.
+pub fn rate_hz(arg: Option<f64>, sc: &Scenario) -> Result<f64, CliError> {
+    let r = arg.unwrap_or(sc.runtime.rate_hz);
+    validate_rate("--rate-hz", r).map_err(|e| CliError::Input(e.to_string()))?;
+    Ok(r)
+}
+
+/// The sampled-data bound as JSON: `rate_hz`, `k1_max` per input, `refused` (null: admitted).
+pub fn bound_json(rb: &RateBounds) -> Value {
+    json!({ "rate_hz": rb.rate_hz, "k1_max": rb.k1_max, "refused": rb.refused })
+}
+
+/// The `sampled_bound` block of [`bound_json`] as text.
+pub fn print_bound(v: &Value) {
+    let k1_max: Vec<String> = v["k1_max"]
+        .as_array()
+        .map(|a| a.iter().map(|b| format!("{:.6e}", b.as_f64().unwrap_or(f64::NAN))).collect())
+        .unwrap_or_default();
+    println!(
+        "{:<22} [{}] at {} Hz",
+        "k1_max",
+        k1_max.join(", "),
+        v["rate_hz"].as_f64().unwrap_or(f64::NAN)
+    );
+    if let Some(reason) = v["refused"].as_str() {
+        println!("  refused at this rate: {reason}");
+    }
 }
 
 fn finite_or_null(v: f64) -> Value {
@@ -61,7 +96,7 @@ pub fn rows<R: Dim, C: Dim, S: RawStorage<f64, R, C>>(m: &Matrix<f64, R, C, S>) 
     )
 }
 
-struct Evaluate(Option<Objective>);
+struct Evaluate(Option<Objective>, f64);
 
 impl WithDims for Evaluate {
     type Output = Result<Value, CliError>;
@@ -94,6 +129,7 @@ impl WithDims for Evaluate {
             .map_err(|e| CliError::Failed(format!("sensitivity integration failed: {e}")))?;
         let d = &grad.dj_dk;
         let g = &ev.gramian;
+        let (bound, _) = RateBounds::of(s, self.1, &s.gains);
         Ok(json!({
             "scenario": s.name,
             "n": s.lqr.a.nrows(), "p_inputs": s.lqr.b.ncols(), "m": s.noise_std.len(),
@@ -112,6 +148,7 @@ impl WithDims for Evaluate {
                 "matrix": rows(&g.matrix),
             },
             "gradient": { "k1": d[0].as_slice(), "k2": d[1].as_slice(), "k3": d[2].as_slice(), "k4": d[3].as_slice() },
+            "sampled_bound": bound_json(&bound),
             "theorem1_margin": ev.theorem1_margin,
             "theorem1_margin_t": ev.theorem1_margin_t,
             "theorem1_violated": ev.theorem1_violated(),
@@ -123,7 +160,8 @@ impl WithDims for Evaluate {
 
 pub fn main(args: Args) -> Result<(), CliError> {
     let sc = Scenario::load(&args.scenario)?;
-    let out = sc.with_dims(Evaluate(args.objective))??;
+    let rate = rate_hz(args.rate_hz, &sc)?;
+    let out = sc.with_dims(Evaluate(args.objective, rate))??;
     if args.json {
         print_json(&out);
     } else {
@@ -145,6 +183,7 @@ fn print_table(v: &Value) {
     for k in ["trace", "min_eig", "det", "cond", "matrix"] {
         line(&format!("gramian.{k}"), &v["gramian"][k]);
     }
+    print_bound(&v["sampled_bound"]);
     line("theorem1_margin", &v["theorem1_margin"]);
     if v["theorem1_violated"].as_bool() == Some(true) {
         println!(

@@ -15,7 +15,8 @@ use obsloop::optimiser::{
 };
 use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 
-use super::evaluate::{objective_report_json, print_measures};
+use super::evaluate::{bound_json, objective_report_json, print_bound, print_measures, rate_hz};
+use obsloop::admission::RateBounds;
 use super::{CliError, print_json};
 use obsloop::cost::objective_report;
 
@@ -47,6 +48,10 @@ pub struct Args {
     /// `trace`, the paper's).
     #[arg(long, value_enum)]
     pub objective: Option<Objective>,
+    /// Loop rate whose sampled-data bound clips the `k1` box and is reported (default: the
+    /// scenario's `[runtime] rate_hz`, as `obsloop run` uses).
+    #[arg(long)]
+    pub rate_hz: Option<f64>,
     /// Push the result to run RUN_ID on another host, through its `obsloop bridge` (with
     /// `--zenoh`, `--peer`, `--key-file`).
     #[cfg(feature = "zenoh")]
@@ -59,6 +64,7 @@ pub struct Args {
 
 struct Optimise<'a> {
     args: &'a Args,
+    rate_hz: f64,
 }
 
 fn gramian_json<N: nalgebra::Dim>(g: &Gramian<N>) -> Value
@@ -128,7 +134,8 @@ impl WithDims for Optimise<'_> {
     where
         nalgebra::DefaultAllocator: obsloop::dims::Alloc<N, NU, M>,
     {
-        let mut s = f.clone();
+        // The box within the loop's sampled-data bound: no result the run would refuse.
+        let mut s = obsloop::admission::clipped_to_rate(f, self.rate_hz);
         if let Some(o) = self.args.objective {
             s.cost.objective = o;
         }
@@ -191,10 +198,11 @@ impl WithDims for Optimise<'_> {
                 .map_err(|e| CliError::Failed(format!("integration failed: {e}")))
         };
         let (m_opt, m_lqr) = (all(&r.gains)?, all(&obsloop::gains::Gains::lqr(s.lqr.p()))?);
-        Ok((
-            report(&s, &r, [&m_opt, &m_lqr], elapsed),
-            r.gains.to_table(),
-        ))
+        let mut v = report(&s, &r, [&m_opt, &m_lqr], elapsed);
+        let (bound, _) = RateBounds::of(&s, self.rate_hz, &r.gains);
+        v["sampled_bound"] = bound_json(&bound);
+        v["k1_box"] = json!(s.optimiser.bounds[0]);
+        Ok((v, r.gains.to_table()))
     }
 }
 
@@ -259,7 +267,11 @@ pub fn main(args: Args) -> Result<(), CliError> {
         None => {}
     }
     let sc = Scenario::load(&args.scenario)?;
-    let (out, gains) = sc.with_dims(Optimise { args: &args })??;
+    let rate_hz = rate_hz(args.rate_hz, &sc)?;
+    let (out, gains) = sc.with_dims(Optimise {
+        args: &args,
+        rate_hz,
+    })??;
     if let Some(p) = &args.out {
         write_gains(p, &gains, &out)?;
     }
@@ -326,6 +338,7 @@ fn print_table(v: &Value, out: Option<&Path>) {
         num(&v["w_initial"]),
         v["weight_halvings"]
     );
+    print_bound(&v["sampled_bound"]);
     if v["theorem1_ok"].as_bool() == Some(false) {
         println!(
             "  warning: l1 - w*l2 < 0 on the horizon even after lowering w: Theorem 1's condition fails"

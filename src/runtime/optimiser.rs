@@ -135,6 +135,9 @@ where
     DefaultAllocator: Alloc<N, NU, M>,
 {
     let started = std::time::SystemTime::now();
+    // Every set it proposes (the first and each replan) within the loop's sampled-data bound.
+    let clipped = crate::admission::clipped_to_rate(f, s.rate_hz);
+    let f = &clipped;
     let node = super::node::create(s.run_id(), Process::Optimiser.name())?;
     let publ = open_topic::<_, GainsMsg>(&node, s.run_id(), Topic::Gains)?
         .publisher_builder()

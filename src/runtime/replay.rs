@@ -262,7 +262,7 @@ impl WithDims for Exact<'_> {
             first: None,
         };
         replay_ekf(rec, EkfTask::new(st.ekf, rec.meta.ticks), &mut out);
-        replay_controller(rec, ControllerTask::new(st.controller), &mut out)?;
+        replay_controller(rec, ControllerTask::new(st.controller, rec.meta.period_ns), &mut out)?;
         Ok(out)
     }
 }
@@ -393,7 +393,7 @@ impl WithDims for WhatIfRun<'_> {
         let WhatIfRun(rec, gains) = self;
         let st = stages_at(f, rec.meta.seed, rec.meta.period_ns);
         let mut ekf = EkfTask::new(st.ekf, rec.meta.ticks);
-        let mut ctl = ControllerTask::new(st.controller);
+        let mut ctl = ControllerTask::new(st.controller, rec.meta.period_ns);
         let set = GainsMsg {
             version: 1,
             ..*gains

@@ -58,7 +58,7 @@ impl WithDims for Dispatch<'_> {
             Process::Plant => run_stage(s, PlantTask::new(st.plant, s.ticks, s.period_ns)),
             Process::Sensor => run_stage(s, SensorTask::new(st.sensor, n)),
             Process::Ekf => run_stage(s, EkfTask::new(st.ekf, s.ticks)),
-            Process::Controller => run_stage(s, ControllerTask::new(st.controller)),
+            Process::Controller => run_stage(s, ControllerTask::new(st.controller, s.period_ns)),
             Process::Optimiser | Process::Recorder => unreachable!("handled above"),
         }
     }

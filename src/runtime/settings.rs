@@ -128,6 +128,9 @@ impl Settings {
         }
         let rate_hz = args.rate_hz.unwrap_or(scenario.runtime.rate_hz);
         validate_rate("--rate-hz", rate_hz).map_err(|e| Error::Input(e.to_string()))?;
+        if let Some(reason) = crate::admission::scenario_bounds(&scenario, rate_hz)?.refused {
+            return Err(Error::Input(format!("scenario: {reason}")));
+        }
         positive_seconds("--duration", args.duration, false)?;
         positive_seconds("--gain-delay", args.gain_delay, true)?;
         positive_seconds("--connect-timeout", Some(args.connect_timeout), false)?;

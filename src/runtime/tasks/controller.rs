@@ -2,8 +2,9 @@
 //! tick boundaries.
 //!
 //! A gain set is refused (reason on stderr and in `gain_status`, counted, last good gains kept)
-//! if its version does not exceed every version seen before, or if `Gains::from_slices` rejects
-//! it; an accepted one is swapped in O(1), with no lock and no allocation, and is in effect from
+//! if its version does not exceed every version seen before, if `Gains::from_slices` rejects
+//! it, or if it could destabilise the loop at its period (`admission::Admission::check`, whose
+//! bounds are computed once in `new`); an accepted one is swapped in O(1), with no lock and no allocation, and is in effect from
 //! the next control computed. An estimate already stale on arrival gets no control (the runner
 //! drops it); the plant then holds zero input by itself.
 
@@ -13,6 +14,7 @@ use nalgebra::{DefaultAllocator, Dim, OVector, U1};
 
 use crate::dims::{Alloc, InputDim};
 
+use crate::admission::Admission;
 use crate::controller::Controller;
 use crate::gains::Gains;
 use crate::stage::Stage;
@@ -42,6 +44,8 @@ where
     x_hat: OVector<f64, N>,
     /// A received gain set being validated (allocated once, so a swap allocates nothing).
     candidate: Gains<NU>,
+    /// The sampled-data bound at the loop's period, with its workspace.
+    admission: Admission<N, NU>,
     /// Plant sample → control published (end to end through the chain), every control. Kept
     /// here rather than at the plant so it is measured whoever runs the plant.
     pub e2e: Hist,
@@ -60,10 +64,13 @@ impl<N: Dim, NU: InputDim> ControllerTask<N, NU>
 where
     DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
 {
-    pub fn new(ctrl: Controller<N, NU>) -> Self {
+    /// The task for a loop of period `period_ns` (the admission bounds are computed here).
+    pub fn new(ctrl: Controller<N, NU>, period_ns: u64) -> Self {
         let (n, p) = (ctrl.lqr().n(), ctrl.lqr().p());
         let candidate = ctrl.gains().clone();
+        let admission = Admission::new(ctrl.lqr(), period_ns as f64 * 1e-9);
         Self {
+            admission,
             ctrl,
             version: 0,
             max_seen: 0,
@@ -116,7 +123,13 @@ where
             return false;
         }
         match msg.slices().map(|k| self.candidate.copy_from_slices(k)) {
-            Some(Ok(())) => true,
+            Some(Ok(())) => match self.admission.check(self.candidate.as_array()[0].as_slice()) {
+                Ok(()) => true,
+                Err(e) => {
+                    let _ = write!(reason, "{e}");
+                    false
+                }
+            },
             Some(Err(e)) => {
                 let _ = write!(reason, "{e}");
                 false
