@@ -190,7 +190,17 @@ fn a_foreign_payload_type_and_a_second_publisher_are_refused_by_name() {
         .unwrap_err()
         .to_string();
     let size = format!("{} bytes", size_of::<StateMsg>());
-    for part in [name.as_str(), "obsloop::v2::StateMsg", &size, "contract v2"] {
+    let foreign = format!(
+        "holds `{}` (8 bytes, alignment 8)",
+        core::any::type_name::<u64>()
+    );
+    for part in [
+        name.as_str(),
+        "obsloop::v2::StateMsg",
+        &size,
+        "contract v2",
+        &foreign,
+    ] {
         assert!(e.contains(part), "`{part}` missing from: {e}");
     }
     drop(_foreign);
@@ -461,6 +471,42 @@ fn an_external_plant_that_never_connects_times_out_cleanly() {
     assert_eq!(out.status.code(), Some(1), "{stderr}");
     assert!(stderr.contains("did not connect within 1 s"), "{stderr}");
     assert!(stderr.contains(&Topic::State.service_name(&id)), "{stderr}");
+    // What an outside side with another payload type would have been refused against.
+    let held = format!(
+        "which holds `obsloop::v2::StateMsg` ({} bytes, alignment 8)",
+        size_of::<StateMsg>()
+    );
+    assert!(stderr.contains(&held), "{stderr}");
+    let left = shm_entries(&id);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
+
+#[test]
+fn the_launcher_creates_the_wake_file_between_two_outside_stages() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("wakes");
+    let dir = out_dir(&id);
+    let extra = [
+        "--wait",
+        "event",
+        "--duration",
+        "1",
+        "--connect-timeout",
+        "2",
+    ];
+    let mut run = run_external(&id, &dir, "plant,sensor", &extra);
+    // While the launcher waits for the outside plant and sensor, before it gives up.
+    let wakes = Topic::LOOP.map(|t| obsloop::runtime::wake::path(&id, t));
+    let mut seen = [false; 4];
+    while run.try_wait().unwrap().is_none() && !seen.iter().all(|&s| s) {
+        for (s, w) in seen.iter_mut().zip(&wakes) {
+            *s |= w.exists();
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let out = finish(run, "obsloop run");
+    assert_eq!(seen, [true; 4], "wake files {wakes:?}");
+    assert_eq!(out.status.code(), Some(1), "nobody connected");
     let left = shm_entries(&id);
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }

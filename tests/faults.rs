@@ -12,6 +12,9 @@ use std::sync::Mutex;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
+use obsloop::runtime::msg::StateMsg;
+use obsloop::runtime::record::{self, RECORD_DIR, topic_path};
+use obsloop::runtime::topics::Topic;
 use serde_json::Value;
 
 use common::{col, csv, obsloop, out_dir, run_id, shm_entries};
@@ -839,6 +842,48 @@ fn a_crashed_run_leaves_nothing_that_stops_the_next() {
     for p in s["processes"].as_array().unwrap() {
         assert_eq!(p["exit_code"], 0, "{p}");
     }
+    let left = shm_entries(&id);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
+
+#[test]
+fn a_killed_recorder_is_restarted_and_appends_marking_the_gap() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("kill-recorder");
+    let dir = out_dir(&id);
+    let mut run = start_run(&id, &dir, "3", &["--restart", "--record"]);
+    let (t0, _) = plant_clock(&mut run, &dir);
+    let killed = pid_of(&wait_ready(&mut run, &dir, "recorder", 1)[0]);
+    sleep_until_ns(t0 + 1_500_000_000);
+    run.expect_running("the kill");
+    send_signal(killed, libc::SIGKILL);
+    let done = run.finish();
+    let s = done.json();
+    assert_eq!(s["ticks"], 3000, "ticks {}", s["ticks"]);
+    assert_eq!(restarts(&s, "recorder"), 1, "{}", s["restarts"]);
+    let rec = &s["record"];
+    assert_eq!(
+        (&rec["complete"], &rec["gaps"]),
+        (&Value::Bool(false), &Value::from(1))
+    );
+
+    // Both instances' samples are in the file, the first from tick 0, a marker between.
+    let path = topic_path(&dir.join(RECORD_DIR), Topic::State);
+    let r = record::read::<StateMsg>(&path).unwrap();
+    let seqs: Vec<u64> = r.samples.iter().map(|(_, m)| m.h.seq).collect();
+    assert_eq!((seqs.first(), seqs.last()), (Some(&0), Some(&2999)));
+    assert_eq!(r.gaps.len(), 1, "gap markers in state.bin");
+    let (before, after) = (seqs[r.gaps[0] - 1], seqs[r.gaps[0]]);
+    assert!(before < after, "ticks {before} then {after} across the gap");
+    assert_eq!(rec["samples"]["state"], seqs.len() as u64);
+
+    let out = obsloop().arg("replay").arg(&dir).output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    let named = format!(
+        "state.bin is not whole: the recorder restarted: nothing recorded between tick {before} and tick {after}"
+    );
+    assert!(stderr.contains(&named), "{stderr}");
     let left = shm_entries(&id);
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }

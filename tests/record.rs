@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::process::Output;
 use std::sync::OnceLock;
 
-use obsloop::runtime::msg::MeasurementMsg;
+use obsloop::runtime::msg::{ControlMsg, MeasurementMsg};
 use obsloop::runtime::record::{self, HEADER_LEN, RECORD_DIR, topic_path};
 use obsloop::runtime::topics::Topic;
 use serde_json::Value;
@@ -180,6 +180,51 @@ fn a_damaged_recording_is_refused_naming_the_file() {
         text(&out).1.contains("no recording here"),
         "{}",
         text(&out).1
+    );
+}
+
+/// Replays `dir`: exit code and stderr.
+fn replay_of(dir: &Path) -> (Option<i32>, String) {
+    let out = obsloop().arg("replay").arg(dir).output().unwrap();
+    (out.status.code(), text(&out).1)
+}
+
+#[test]
+fn a_cut_or_duplicated_control_record_is_refused_naming_the_tick() {
+    let run = recorded();
+    let dir = copy_of(run, "cut");
+    let path = topic_path(&dir.join(RECORD_DIR), Topic::Control);
+    let recording = record::read::<ControlMsg>(&path).unwrap();
+    let size = recording.header.record_size as usize;
+    let n = recording.samples.len();
+    let bytes = std::fs::read(&path).unwrap();
+
+    // Cut at a record boundary: the last record gone.
+    std::fs::write(&path, &bytes[..bytes.len() - size]).unwrap();
+    let last = recording.samples[n - 2].1.h.seq;
+    let (code, stderr) = replay_of(&dir);
+    assert_eq!(code, Some(1), "{stderr}");
+    let cut = format!(
+        "control.bin is not whole: cut: {} of the {n} samples",
+        n - 1
+    );
+    assert!(stderr.contains(&cut), "{stderr}");
+    assert!(
+        stderr.contains(&format!("its last sample is tick {last}")),
+        "{stderr}"
+    );
+
+    // A record written twice.
+    let i = n / 2;
+    let at = HEADER_LEN + (i + 1) * size;
+    let dup = [&bytes[..at], &bytes[at - size..at], &bytes[at..]].concat();
+    std::fs::write(&path, dup).unwrap();
+    let tick = recording.samples[i].1.h.seq;
+    let (code, stderr) = replay_of(&dir);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(
+        stderr.contains(&format!("tick {tick} is recorded twice")),
+        "{stderr}"
     );
 }
 

@@ -1,5 +1,5 @@
 //! The recorder's write path allocates nothing per sample: 10,000 records pushed through a
-//! topic's writer (several full-buffer writes to the file among them), counted by the counting
+//! topic's writer (several full-buffer writes to the file among them) and the file closed, counted by the counting
 //! global allocator.
 
 use obsloop::runtime::msg::{ControlMsg, Values};
@@ -23,9 +23,9 @@ fn pushing_records_allocates_nothing() {
             c.h.seq = k;
             w.push(k, &c);
         }
-        w.flush();
+        w.close();
     });
-    assert_eq!((w.records, w.error.as_deref()), (10_000, None));
+    assert_eq!((w.written, w.error.as_deref()), (10_000, None));
     let len = std::fs::metadata(&path).unwrap().len() as usize;
     assert_eq!(
         len,

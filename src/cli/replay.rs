@@ -1,6 +1,8 @@
 //! `obsloop replay RUN_DIR [--gains FILE]`: a recorded run's EKF and controller inputs through
 //! the same stage code again, every output compared bit for bit (`obsloop::runtime::replay`);
-//! or, with `--gains`, the recorded measurements under another gain set (a what-if).
+//! or, with `--gains`, the recorded measurements under another gain set (a what-if). A
+//! recording that is not whole (cut, duplicated, a gap from a restarted recorder, never closed)
+//! is refused for the bit-for-bit replay (exit 1), each file's reason naming its tick.
 
 use std::path::PathBuf;
 
@@ -20,13 +22,19 @@ pub struct Args {
 
 pub fn main(a: Args) -> Result<(), CliError> {
     let rec = Recorded::load(&a.run_dir)?;
-    for (topic, bytes) in &rec.truncated {
-        eprintln!(
-            "obsloop replay: warning: {}.bin ends in a partial record ({bytes} bytes, dropped)",
-            topic.as_str()
-        );
+    for (topic, why) in &rec.incomplete {
+        eprintln!("obsloop replay: {}.bin is not whole: {why}", topic.as_str());
     }
     match &a.gains {
+        None if !rec.incomplete.is_empty() => Err(CliError::Failed(format!(
+            "the recording in {} is not whole ({}), so it cannot be replayed bit for bit",
+            a.run_dir.display(),
+            rec.incomplete
+                .iter()
+                .map(|(t, _)| t.as_str())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ))),
         Some(file) => {
             let gains = super::gains::read_gains(file)?;
             print_what_if(&a, &what_if(&rec, &gains)?);

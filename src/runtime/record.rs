@@ -4,15 +4,22 @@
 //! A file is a [`FileHeader`] ([`HEADER_LEN`] bytes, little-endian fields) followed by
 //! fixed-size records: the receive time (CLOCK_MONOTONIC ns, `u64`) and the payload's raw bytes
 //! (the [`Plain`] message as it travelled, native byte order). Fixed sizes make a record's
-//! offset a multiplication, and a write cut short (a full disk) leaves at most one partial
-//! record at the end, which the reader drops and counts.
+//! offset a multiplication.
+//!
+//! The header says whether the file is whole: the recorder rewrites it in place when it closes
+//! the file (no new disk space needed, so this works on a full disk too) with the count of
+//! records in it and of samples it could not write. A restarted recorder appends to the files
+//! of the instance before it, after a gap marker record ([`GAP_MARK`] as its receive time).
+//! [`Recording::not_whole`] turns all of this into the reason a recording cannot be trusted
+//! whole, naming the tick.
 //!
 //! Beside the files, `meta.json` ([`RecordMeta`]) and `scenario.toml` (the text the run
 //! loaded) say how to rebuild the run's stages exactly.
 
 use std::fs::File;
-use std::io::Write;
+use std::io::{Read, Seek, SeekFrom, Write};
 use std::marker::PhantomData;
+use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -29,11 +36,15 @@ use super::topics::Topic;
 pub const MAGIC: [u8; 8] = *b"OBSLREC\0";
 /// This module's layout of a file (header and records); the payloads have their own
 /// [`CONTRACT_VERSION`].
-pub const FORMAT_VERSION: u32 = 1;
+/// 2: the header's closing fields and the gap marker.
+pub const FORMAT_VERSION: u32 = 2;
 /// Bytes of the payload type name field (zero-padded).
 pub const TYPE_NAME_LEN: usize = 64;
 /// Bytes of the file header.
-pub const HEADER_LEN: usize = 8 + 4 * 4 + 8 + 8 + TYPE_NAME_LEN;
+pub const HEADER_LEN: usize = 8 + 4 * 4 + 8 + 8 + 2 * 4 + 2 * 8 + TYPE_NAME_LEN;
+/// The receive time of a gap marker: a record (zero payload) that a restarted recorder writes
+/// before its first sample; what the killed instance had not yet written is missing there.
+pub const GAP_MARK: u64 = u64::MAX;
 /// The recorder's write buffer per topic: records go to the file one buffer at a time.
 pub const WRITE_BUFFER: usize = 64 * 1024;
 /// The recording's directory inside a run directory.
@@ -59,6 +70,15 @@ pub struct FileHeader {
     /// [`crate::scenario::text_hash`] of the scenario the run loaded.
     pub scenario_hash: u64,
     pub period_ns: u64,
+    /// 1 once the recorder closed the file; 0 while it is being written (or was, when the
+    /// recorder was killed).
+    pub closed: u32,
+    /// Gap markers in the file (recorder restarts).
+    pub gaps: u32,
+    /// Samples in the file, gap markers not counted (set on closing).
+    pub records: u64,
+    /// Samples received but never written (a write error), set on closing.
+    pub unwritten: u64,
     pub type_name: [u8; TYPE_NAME_LEN],
 }
 
@@ -76,8 +96,23 @@ impl FileHeader {
             record_size: (8 + size_of::<T>()) as u32,
             scenario_hash,
             period_ns,
+            closed: 0,
+            gaps: 0,
+            records: 0,
+            unwritten: 0,
             type_name: name,
         }
+    }
+
+    /// Both describe files of the same stream (payload, contract, scenario and period): the
+    /// closing fields may differ.
+    pub fn same_stream(&self, other: &Self) -> bool {
+        let key = |h: &Self| {
+            let mut h = *h;
+            (h.closed, h.gaps, h.records, h.unwritten) = (0, 0, 0, 0);
+            h
+        };
+        key(self) == key(other)
     }
 
     pub fn type_name(&self) -> &str {
@@ -94,7 +129,11 @@ impl FileHeader {
         b[20..24].copy_from_slice(&self.record_size.to_le_bytes());
         b[24..32].copy_from_slice(&self.scenario_hash.to_le_bytes());
         b[32..40].copy_from_slice(&self.period_ns.to_le_bytes());
-        b[40..].copy_from_slice(&self.type_name);
+        b[40..44].copy_from_slice(&self.closed.to_le_bytes());
+        b[44..48].copy_from_slice(&self.gaps.to_le_bytes());
+        b[48..56].copy_from_slice(&self.records.to_le_bytes());
+        b[56..64].copy_from_slice(&self.unwritten.to_le_bytes());
+        b[64..].copy_from_slice(&self.type_name);
         b
     }
 
@@ -106,7 +145,7 @@ impl FileHeader {
         let u32_at = |i: usize| u32::from_le_bytes(b[i..i + 4].try_into().unwrap_or_default());
         let u64_at = |i: usize| u64::from_le_bytes(b[i..i + 8].try_into().unwrap_or_default());
         let mut type_name = [0u8; TYPE_NAME_LEN];
-        type_name.copy_from_slice(&b[40..HEADER_LEN]);
+        type_name.copy_from_slice(&b[64..HEADER_LEN]);
         Some(Self {
             format_version: u32_at(8),
             contract_version: u32_at(12),
@@ -114,6 +153,10 @@ impl FileHeader {
             record_size: u32_at(20),
             scenario_hash: u64_at(24),
             period_ns: u64_at(32),
+            closed: u32_at(40),
+            gaps: u32_at(44),
+            records: u64_at(48),
+            unwritten: u64_at(56),
             type_name,
         })
     }
@@ -135,28 +178,62 @@ pub(crate) fn from_bytes<T: Plain>(b: &[u8]) -> T {
 
 /// Appends records of one topic to its file through a fixed buffer: pushing never allocates,
 /// and the file is written one full buffer at a time. The first write error stops the writer
-/// for good (it is kept in [`Writer::error`]); pushes after it only count.
+/// for good (it is kept in [`Writer::error`]); pushes after it only count. [`Writer::close`]
+/// writes the counts into the header.
 pub struct Writer<T: Plain> {
     file: Option<File>,
     buf: Box<[u8]>,
     len: usize,
     path: PathBuf,
-    /// Records handed to the writer while it was healthy.
+    header: FileHeader,
+    /// Bytes in the file (header and whole records).
+    end: u64,
+    /// Samples never written by the instances before this one (from an appended file).
+    unwritten_before: u64,
+    /// Samples handed to the writer while it was healthy (with those already in an appended
+    /// file).
     pub records: u64,
-    /// Records pushed after the writer stopped.
+    /// Samples in the file.
+    pub written: u64,
+    /// Samples pushed after the writer stopped.
     pub dropped: u64,
     pub error: Option<String>,
     _t: PhantomData<T>,
 }
 
+/// Writes as much of `bytes` as the file takes: the bytes written, and the error that stopped
+/// it.
+fn write_counted(f: &mut File, bytes: &[u8]) -> (usize, Option<std::io::Error>) {
+    let mut done = 0;
+    while done < bytes.len() {
+        match f.write(&bytes[done..]) {
+            Ok(0) => return (done, Some(std::io::ErrorKind::WriteZero.into())),
+            Ok(k) => done += k,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return (done, Some(e)),
+        }
+    }
+    (done, None)
+}
+
+/// A record that is a gap marker.
+fn is_gap(record: &[u8]) -> bool {
+    record[..8] == GAP_MARK.to_ne_bytes()
+}
+
 impl<T: Plain> Writer<T> {
-    /// Creates `path` and writes its header; a failure leaves the writer stopped, not an error
-    /// (recording is never allowed to stop the loop).
+    /// Creates `path` and writes its header; or, when `path` already holds records of this
+    /// stream, appends to it after a gap marker (a restarted recorder: the launcher clears the
+    /// recording at a run's start, so an existing file is this run's). A failure leaves the
+    /// writer stopped, not an error (recording is never allowed to stop the loop).
     pub fn create(path: &Path, header: &FileHeader) -> Self {
+        if let Some(w) = Self::append(path, header) {
+            return w;
+        }
         match File::create(path) {
             Ok(f) => Self::on_file(f, path, header),
             Err(e) => {
-                let mut w = Self::on_file_opt(None, path);
+                let mut w = Self::on_file_opt(None, path, header);
                 w.error = Some(format!("create {}: {e}", path.display()));
                 w
             }
@@ -165,23 +242,57 @@ impl<T: Plain> Writer<T> {
 
     /// A writer on an open file (tests use `/dev/full`).
     pub fn on_file(file: File, path: &Path, header: &FileHeader) -> Self {
-        let mut w = Self::on_file_opt(Some(file), path);
+        let mut w = Self::on_file_opt(Some(file), path, header);
         w.write_out(&header.encode());
         w
     }
 
-    fn on_file_opt(file: Option<File>, path: &Path) -> Self {
+    fn on_file_opt(file: Option<File>, path: &Path, header: &FileHeader) -> Self {
         let record = 8 + size_of::<T>();
         Self {
             file,
             buf: vec![0u8; WRITE_BUFFER.max(record) / record * record].into_boxed_slice(),
             len: 0,
             path: path.to_path_buf(),
+            header: *header,
+            end: 0,
+            unwritten_before: 0,
             records: 0,
+            written: 0,
             dropped: 0,
             error: None,
             _t: PhantomData,
         }
+    }
+
+    /// Continues `path` if it holds records of `header`'s stream: a partial record the killed
+    /// instance left at the end is cut off (its sample is in the gap), a gap marker follows the
+    /// whole records, and the header is marked open again. `None` if `path` holds no such file.
+    fn append(path: &Path, header: &FileHeader) -> Option<Self> {
+        let mut f = File::options().read(true).write(true).open(path).ok()?;
+        let mut data = Vec::new();
+        f.read_to_end(&mut data).ok()?;
+        let old = FileHeader::decode(&data).filter(|h| h.same_stream(header))?;
+        let record = 8 + size_of::<T>();
+        let body = data[HEADER_LEN..].chunks_exact(record);
+        let whole = body.len();
+        let marks = body.filter(|r| is_gap(r)).count();
+        let end = (HEADER_LEN + whole * record) as u64;
+        let cut = f.set_len(end).and_then(|()| f.seek(SeekFrom::Start(end)));
+        let mut w = Self::on_file_opt(Some(f), path, header);
+        (w.end, w.unwritten_before) = (end, old.unwritten);
+        w.records = (whole - marks) as u64;
+        w.written = w.records;
+        w.header.gaps = marks as u32 + 1;
+        if let Err(e) = cut {
+            w.stop(e);
+            return Some(w);
+        }
+        let mut mark = vec![0u8; record];
+        mark[..8].copy_from_slice(&GAP_MARK.to_ne_bytes());
+        w.write_out(&mark);
+        w.write_header();
+        Some(w)
     }
 
     /// Appends one record (receive time, payload).
@@ -206,26 +317,63 @@ impl<T: Plain> Writer<T> {
         self.records += 1;
     }
 
-    /// Writes the buffered records to the file.
+    /// Writes the buffered records to the file. A write cut short is cut back to the last whole
+    /// record, so the file always ends on a record boundary.
     pub fn flush(&mut self) {
         let len = std::mem::take(&mut self.len);
-        let Some(f) = &mut self.file else { return };
-        if let Err(e) = f.write_all(&self.buf[..len]) {
+        let record = 8 + size_of::<T>();
+        let Some(f) = self.file.as_mut().filter(|_| self.error.is_none()) else {
+            return;
+        };
+        let (done, err) = write_counted(f, &self.buf[..len]);
+        self.written += (done / record) as u64;
+        self.end += (done - done % record) as u64;
+        if let Some(e) = err {
+            if done % record != 0 {
+                let _ = f.set_len(self.end);
+            }
+            self.stop(e);
+        }
+    }
+
+    /// Flushes, then rewrites the header in place (no new disk space) as closed, with the
+    /// samples in the file and those never written.
+    pub fn close(&mut self) {
+        self.flush();
+        self.header.closed = 1;
+        self.header.records = self.written;
+        self.header.unwritten = self.unwritten_before + self.records - self.written + self.dropped;
+        self.write_header();
+    }
+
+    fn write_header(&mut self) {
+        let Some(f) = &self.file else { return };
+        if let Err(e) = f.write_all_at(&self.header.encode(), 0) {
             self.stop(e);
         }
     }
 
     fn write_out(&mut self, bytes: &[u8]) {
-        if let Some(f) = &mut self.file
-            && let Err(e) = f.write_all(bytes)
-        {
+        let Some(f) = self.file.as_mut().filter(|_| self.error.is_none()) else {
+            return;
+        };
+        let (done, err) = write_counted(f, bytes);
+        self.end += done as u64;
+        if let Some(e) = err {
             self.stop(e);
         }
     }
 
+    /// Recorder restarts marked in the file.
+    pub fn gaps(&self) -> u64 {
+        u64::from(self.header.gaps)
+    }
+
+    /// Keeps the first error; the file stays open so that [`Writer::close`] can still mark it.
     fn stop(&mut self, e: std::io::Error) {
-        self.error = Some(format!("write {}: {e}", self.path.display()));
-        self.file = None;
+        if self.error.is_none() {
+            self.error = Some(format!("write {}: {e}", self.path.display()));
+        }
     }
 }
 
@@ -233,9 +381,11 @@ impl<T: Plain> Writer<T> {
 #[derive(Debug, Clone)]
 pub struct Recording<T> {
     pub header: FileHeader,
-    /// `(receive time ns, payload)`, in the order received.
+    /// `(receive time ns, payload)`, in the order received, gap markers left out.
     pub samples: Vec<(u64, T)>,
-    /// Bytes of a partial last record (a write cut short), dropped.
+    /// Where gap markers stood: each is the index in `samples` of the first sample after one.
+    pub gaps: Vec<usize>,
+    /// Bytes of a partial last record, dropped.
     pub truncated_bytes: usize,
 }
 
@@ -272,18 +422,90 @@ pub fn read<T: Plain>(path: &Path) -> Result<Recording<T>, Error> {
     }
     let record = header.record_size as usize;
     let body = &data[HEADER_LEN..];
-    let samples = body
-        .chunks_exact(record)
-        .map(|r| {
-            let t = u64::from_ne_bytes(r[..8].try_into().unwrap_or_default());
-            (t, from_bytes::<T>(&r[8..]))
-        })
-        .collect();
+    let (mut samples, mut gaps) = (Vec::new(), Vec::new());
+    for r in body.chunks_exact(record) {
+        if is_gap(r) {
+            gaps.push(samples.len());
+            continue;
+        }
+        let t = u64::from_ne_bytes(r[..8].try_into().unwrap_or_default());
+        samples.push((t, from_bytes::<T>(&r[8..])));
+    }
     Ok(Recording {
         header,
         samples,
+        gaps,
         truncated_bytes: body.len() % record,
     })
+}
+
+impl<T: Payload> Recording<T> {
+    /// The key ([`Payload::KEY`]) of sample `i`.
+    fn key_at(&self, i: usize) -> String {
+        format!("{} {}", T::KEY, self.samples[i].1.key())
+    }
+
+    fn last(&self) -> String {
+        match self.samples.len() {
+            0 => "no sample in it".into(),
+            n => format!("its last sample is {}", self.key_at(n - 1)),
+        }
+    }
+
+    /// Why these records are not the whole stream the recorder received, naming the tick (or
+    /// gain version) where they stop being so; `None` when they are.
+    pub fn not_whole(&self) -> Option<String> {
+        let h = &self.header;
+        let n = self.samples.len() as u64;
+        if h.closed != 1 {
+            let why = "the recorder never closed it (killed, or stopped before its end)";
+            return Some(format!("{why}: {}", self.last()));
+        }
+        if let Some(&i) = self.gaps.first() {
+            let before = i
+                .checked_sub(1)
+                .map_or("its start".into(), |b| self.key_at(b));
+            let after = self
+                .samples
+                .get(i)
+                .map_or("its end".into(), |_| self.key_at(i));
+            return Some(format!(
+                "the recorder restarted: nothing recorded between {before} and {after} \
+                 ({} restart(s))",
+                self.gaps.len()
+            ));
+        }
+        if n != h.records {
+            let s = &self.samples;
+            let w = h.records;
+            return Some(
+                match (1..s.len()).find(|&i| s[i].1.key() <= s[i - 1].1.key()) {
+                    Some(i) => format!(
+                        "{n} samples, the recorder wrote {w}: {} is recorded twice or out of order",
+                        self.key_at(i)
+                    ),
+                    None if n < w => {
+                        format!("cut: {n} of the {w} samples written, {}", self.last())
+                    }
+                    None => format!(
+                        "{n} samples, the recorder wrote {w}: extra after {}",
+                        self.last()
+                    ),
+                },
+            );
+        }
+        if h.unwritten > 0 {
+            return Some(format!(
+                "truncated: {} samples never written (a write error, e.g. a full disk), {}",
+                h.unwritten,
+                self.last()
+            ));
+        }
+        (self.truncated_bytes > 0).then(|| {
+            let b = self.truncated_bytes;
+            format!("{b} bytes of a partial record at its end, {}", self.last())
+        })
+    }
 }
 
 /// `record/meta.json`: what the recorder knew of the run when it started.
@@ -315,6 +537,12 @@ pub trait Payload: Plain {
     /// The loop header, for the loop's four payloads.
     fn header(&self) -> Option<&Header> {
         None
+    }
+    /// What [`Payload::key`] is, to name a sample in a message.
+    const KEY: &'static str = "tick";
+    /// What orders a topic's samples: the loop's tick (its header's `seq`).
+    fn key(&self) -> u64 {
+        self.header().map_or(0, |h| h.seq)
     }
     fn columns(d: Dims) -> Vec<String>;
     fn cells(&self, d: Dims, out: &mut Vec<String>);
@@ -399,6 +627,10 @@ loop_payload!(ControlMsg, Topic::Control, [(u, "u", p)], gain_version);
 
 impl Payload for GainsMsg {
     const TOPIC: Topic = Topic::Gains;
+    const KEY: &'static str = "version";
+    fn key(&self) -> u64 {
+        self.version
+    }
     fn columns(d: Dims) -> Vec<String> {
         let mut c: Vec<String> = ["version", "t_pub_ns", "inputs"].map(String::from).into();
         for j in 1..=4 {
@@ -416,6 +648,9 @@ impl Payload for GainsMsg {
 
 impl Payload for GainStatusMsg {
     const TOPIC: Topic = Topic::GainStatus;
+    fn key(&self) -> u64 {
+        self.tick
+    }
     fn columns(_: Dims) -> Vec<String> {
         [
             "active_version",
@@ -546,6 +781,104 @@ mod tests {
         assert!(e.contains("/dev/full"), "{e}");
         assert_eq!(w.records + w.dropped, 10_000);
         assert!(w.dropped > 0);
+        assert_eq!(w.written, 0);
+    }
+
+    fn control(seq: u64) -> ControlMsg {
+        let mut c = ControlMsg::default();
+        c.h.seq = seq;
+        c
+    }
+
+    /// A fresh file at `tmp(name)` with `seqs`, flushed and (if `close`) closed.
+    fn written(name: &str, seqs: std::ops::Range<u64>, close: bool) -> PathBuf {
+        let path = tmp(name);
+        let _ = std::fs::remove_file(&path);
+        let mut w = Writer::<ControlMsg>::create(&path, &FileHeader::of::<ControlMsg>(3, 1));
+        for k in seqs {
+            w.push(k, &control(k));
+        }
+        if close {
+            w.close();
+        } else {
+            w.flush();
+        }
+        path
+    }
+
+    fn not_whole(path: &Path) -> Option<String> {
+        read::<ControlMsg>(path).unwrap().not_whole()
+    }
+
+    #[test]
+    fn a_closed_file_is_whole_and_a_cut_or_duplicated_record_is_named_by_tick() {
+        let path = written("whole", 0..10, true);
+        let r = read::<ControlMsg>(&path).unwrap();
+        assert_eq!(
+            (r.header.closed, r.header.records, r.header.unwritten),
+            (1, 10, 0)
+        );
+        assert_eq!(r.not_whole(), None);
+        let record = 8 + size_of::<ControlMsg>();
+        let bytes = std::fs::read(&path).unwrap();
+
+        std::fs::write(&path, &bytes[..bytes.len() - record]).unwrap();
+        let e = not_whole(&path).expect("a cut file is not whole");
+        assert!(
+            e.contains("cut: 9 of the 10") && e.contains("tick 8"),
+            "{e}"
+        );
+
+        let fifth = &bytes[HEADER_LEN + 5 * record..HEADER_LEN + 6 * record];
+        let dup = [
+            &bytes[..HEADER_LEN + 6 * record],
+            fifth,
+            &bytes[HEADER_LEN + 6 * record..],
+        ];
+        std::fs::write(&path, dup.concat()).unwrap();
+        let e = not_whole(&path).expect("a duplicated record is refused");
+        assert!(e.contains("tick 5 is recorded twice"), "{e}");
+
+        std::fs::write(&path, [&bytes[..], &[0u8; 5]].concat()).unwrap();
+        let e = not_whole(&path).expect("a partial tail is refused");
+        assert!(
+            e.contains("5 bytes of a partial record") && e.contains("tick 9"),
+            "{e}"
+        );
+
+        let open = written("open", 0..4, false);
+        let e = not_whole(&open).expect("a file never closed");
+        assert!(e.contains("never closed") && e.contains("tick 3"), "{e}");
+    }
+
+    #[test]
+    fn a_second_writer_appends_after_a_gap_marker_and_never_truncates() {
+        // The first instance is killed: flushed, never closed, a partial record at the end.
+        let path = written("append", 0..5, false);
+        let mut f = File::options().append(true).open(&path).unwrap();
+        f.write_all(&[7; 11]).unwrap();
+        let mut w = Writer::<ControlMsg>::create(&path, &FileHeader::of::<ControlMsg>(3, 1));
+        assert_eq!((w.records, w.written), (5, 5));
+        for k in 8..12 {
+            w.push(k, &control(k));
+        }
+        w.close();
+        assert_eq!(w.error, None);
+        let r = read::<ControlMsg>(&path).unwrap();
+        let seqs: Vec<u64> = r.samples.iter().map(|(_, c)| c.h.seq).collect();
+        assert_eq!(seqs, [0, 1, 2, 3, 4, 8, 9, 10, 11]);
+        assert_eq!((r.gaps.clone(), r.truncated_bytes), (vec![5], 0));
+        assert_eq!(
+            (r.header.closed, r.header.gaps, r.header.records),
+            (1, 1, 9)
+        );
+        let e = r.not_whole().expect("a gap is not whole");
+        assert!(e.contains("between tick 4 and tick 8"), "{e}");
+
+        // Another stream at the same path is not appended to.
+        let mut w = Writer::<ControlMsg>::create(&path, &FileHeader::of::<ControlMsg>(4, 1));
+        w.close();
+        assert_eq!(read::<ControlMsg>(&path).unwrap().samples.len(), 0);
     }
 
     #[test]

@@ -9,6 +9,9 @@
 //! Memory is bounded by the subscribers' queues and one fixed write buffer per topic; a sample
 //! is copied into the buffer without allocating. A write error (a full disk) stops recording
 //! with a warning, and the recorder keeps draining until the run ends, so the loop never notices.
+//! At its end it closes each file (`super::record`: the header gets its counts). A restarted
+//! recorder (`--restart`) appends to the files after a gap marker; its report then says the
+//! recording is not complete.
 //! The `gain_status` blackboard is read (open, read, close, as every reader of it does, so a
 //! restarted controller can recreate it) in the polls after each gain set, when its entry can
 //! change, and recorded when it did.
@@ -178,13 +181,29 @@ impl Channels {
         self.state.last && self.measurement.last && self.estimate.last && self.control.last
     }
 
-    fn flush(&mut self) {
-        self.state.out.flush();
-        self.measurement.out.flush();
-        self.estimate.out.flush();
-        self.control.out.flush();
-        self.gains.out.flush();
-        self.status.flush();
+    /// Flushes and closes every file (its header then says it is whole).
+    fn close(&mut self) {
+        self.state.out.close();
+        self.measurement.out.close();
+        self.estimate.out.close();
+        self.control.out.close();
+        self.gains.out.close();
+        self.status.close();
+    }
+
+    /// Recorder restarts marked in the files (the same in each: every file is appended to).
+    fn gaps(&self) -> u64 {
+        [
+            self.state.out.gaps(),
+            self.measurement.out.gaps(),
+            self.estimate.out.gaps(),
+            self.control.out.gaps(),
+            self.gains.out.gaps(),
+            self.status.gaps(),
+        ]
+        .into_iter()
+        .max()
+        .unwrap_or(0)
     }
 
     /// The first write error of any file.
@@ -210,26 +229,29 @@ impl Channels {
             samples.insert(t.as_str().to_string(), records);
             seq_gaps.insert(t.as_str().to_string(), gaps);
         };
-        put(Topic::State, self.state.out.records, self.state.seq.lost);
+        put(Topic::State, self.state.out.written, self.state.seq.lost);
         let m = &self.measurement;
-        put(Topic::Measurement, m.out.records, m.seq.lost);
+        put(Topic::Measurement, m.out.written, m.seq.lost);
         put(
             Topic::Estimate,
-            self.estimate.out.records,
+            self.estimate.out.written,
             self.estimate.seq.lost,
         );
         put(
             Topic::Control,
-            self.control.out.records,
+            self.control.out.written,
             self.control.seq.lost,
         );
-        put(Topic::Gains, self.gains.out.records, 0);
-        put(Topic::GainStatus, self.status.records, 0);
+        put(Topic::Gains, self.gains.out.written, 0);
+        put(Topic::GainStatus, self.status.written, 0);
+        let (error, gaps) = (self.error(), self.gaps());
         RecorderReport {
             dir,
             samples,
             seq_gaps,
-            error: self.error(),
+            complete: error.is_none() && gaps == 0,
+            gaps,
+            error,
         }
     }
 }
@@ -261,7 +283,10 @@ pub fn run(s: &Settings) -> Result<(), Error> {
     let node = super::node::create(s.run_id(), Process::Recorder.name())?;
     let text = crate::scenario::source_text(&s.args.scenario)?;
     let hash = crate::scenario::text_hash(&text);
-    if let Err(e) = write_meta(s, &text, hash) {
+    // A restarted recorder keeps the first one's metadata (rewriting it could lose it on a full
+    // disk) and appends to its files.
+    let restarted = s.out.join(RECORD_DIR).join(META_FILE).exists();
+    if !restarted && let Err(e) = write_meta(s, &text, hash) {
         eprintln!("obsloop-recorder: warning: cannot write the recording's metadata: {e}");
     }
     let mut ch = Channels::open(&node, s, hash)?;
@@ -285,7 +310,7 @@ pub fn run(s: &Settings) -> Result<(), Error> {
         off.sleep(POLL_NS);
     }
     ch.drain(&node, s.run_id())?;
-    ch.flush();
+    ch.close();
     tele.publish(ch.telemetry(), now_ns(), true);
     let dir = s.out.join(RECORD_DIR).display().to_string();
     let report = ProcessReport {

@@ -41,8 +41,8 @@ pub struct Recorded {
     pub controls: Vec<(u64, ControlMsg)>,
     pub gains: Vec<(u64, GainsMsg)>,
     pub statuses: Vec<(u64, GainStatusMsg)>,
-    /// Topics whose file ended in a partial record (a write cut short), with its bytes.
-    pub truncated: Vec<(Topic, usize)>,
+    /// Topics whose file is not whole ([`record::Recording::not_whole`]), with the reason.
+    pub incomplete: Vec<(Topic, String)>,
 }
 
 fn input_error(path: &Path, what: impl std::fmt::Display) -> Error {
@@ -73,8 +73,8 @@ impl Recorded {
             ));
         }
         let scenario = Scenario::from_toml(&text, &sc_path.display().to_string())?;
-        let mut truncated = Vec::new();
-        let t = &mut truncated;
+        let mut incomplete = Vec::new();
+        let t = &mut incomplete;
         Ok(Self {
             states: topic_file(&dir, &meta, t)?,
             measurements: topic_file(&dir, &meta, t)?,
@@ -82,7 +82,7 @@ impl Recorded {
             controls: topic_file(&dir, &meta, t)?,
             gains: topic_file(&dir, &meta, t)?,
             statuses: topic_file(&dir, &meta, t)?,
-            truncated,
+            incomplete,
             run_dir: run_dir.to_path_buf(),
             meta,
             scenario,
@@ -115,7 +115,7 @@ impl Recorded {
 fn topic_file<T: Payload>(
     dir: &Path,
     meta: &RecordMeta,
-    truncated: &mut Vec<(Topic, usize)>,
+    incomplete: &mut Vec<(Topic, String)>,
 ) -> Result<Vec<(u64, T)>, Error> {
     let topic = T::TOPIC;
     let path = topic_path(dir, topic);
@@ -126,8 +126,8 @@ fn topic_file<T: Payload>(
             "recorded under another scenario or period than meta.json says",
         ));
     }
-    if r.truncated_bytes > 0 {
-        truncated.push((topic, r.truncated_bytes));
+    if let Some(why) = r.not_whole() {
+        incomplete.push((topic, why));
     }
     Ok(r.samples)
 }

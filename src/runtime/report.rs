@@ -254,6 +254,14 @@ pub struct RecorderReport {
     pub dir: String,
     pub samples: BTreeMap<String, u64>,
     pub seq_gaps: BTreeMap<String, u64>,
+    /// Every sample the recorder received is in the files, with no gap: no write error and no
+    /// recorder restart. A run whose recording is not complete lost data.
+    #[serde(default)]
+    pub complete: bool,
+    /// Recorder restarts, each a gap in every file.
+    #[serde(default)]
+    pub gaps: u64,
+    /// The first write error.
     pub error: Option<String>,
 }
 

@@ -237,16 +237,40 @@ pub fn open_topic<S: Service, T: Debug + ZeroCopySend>(
         .max_subscribers(q.max_subscribers)
         .max_nodes(q.max_nodes)
         .open_or_create()
-        .map_err(|e| open_error::<T>(&name, e))
+        .map_err(|e| open_error::<S, T>(node, &name, e))
+}
+
+/// The payload type the existing service `name` holds, as `` `type` (N bytes, alignment A) ``;
+/// `None` if there is no such service or its static config cannot be read.
+pub fn held_payload<S: Service>(node: &Node<S>, name: &str) -> Option<String> {
+    use iceoryx2::service::messaging_pattern::MessagingPattern;
+    use iceoryx2::service::static_config::messaging_pattern::MessagingPattern as Held;
+    let name = service_name(name).ok()?;
+    let details = S::details(&name, node.config(), MessagingPattern::PublishSubscribe).ok()??;
+    let Held::PublishSubscribe(c) = details.static_details.messaging_pattern() else {
+        return None;
+    };
+    let p = &c.message_type_details().payload;
+    Some(format!(
+        "`{}` ({} bytes, alignment {})",
+        p.type_name(),
+        p.size(),
+        p.alignment()
+    ))
 }
 
 /// An open failure, in one line; a payload that differs from the contract's names both sides.
-fn open_error<T: ZeroCopySend>(name: &str, e: PublishSubscribeOpenOrCreateError) -> TransportError {
+fn open_error<S: Service, T: ZeroCopySend>(
+    node: &Node<S>,
+    name: &str,
+    e: PublishSubscribeOpenOrCreateError,
+) -> TransportError {
     use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenError as Open;
     let message = match e {
         PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(Open::IncompatibleTypes) => {
+            let held = held_payload(node, name).unwrap_or_else(|| "another payload type".into());
             format!(
-                "its payload type differs from this side's `{}` ({} bytes, alignment {}, contract v{}): \
+                "it holds {held}, this side's is `{}` ({} bytes, alignment {}, contract v{}): \
                  regenerate the other side's types with `obsloop schema`",
                 super::msg::type_name::<T>(),
                 size_of::<T>(),

@@ -30,6 +30,15 @@ pub fn path(run_id: &str, topic: Topic) -> std::path::PathBuf {
     ))
 }
 
+/// Creates every loop topic's counter of run `run_id` (the launcher, before any stage starts):
+/// a topic between two outside stages has no obsloop process to create it.
+pub fn create_all(run_id: &str) -> Result<(), Error> {
+    for t in Topic::LOOP {
+        Wake::open(run_id, t)?;
+    }
+    Ok(())
+}
+
 /// A topic's wake counter, mapped into this process.
 pub struct Wake {
     word: *const AtomicU32,

@@ -17,7 +17,7 @@ use obsloop::runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
 use obsloop::runtime::report::{Detail, PlantReport, ProcessReport, Ready, StateAt};
 use obsloop::runtime::runner::Stamped;
 use obsloop::runtime::telemetry::append_ready;
-use obsloop::runtime::topics::{Topic, open_topic};
+use obsloop::runtime::topics::{Topic, held_payload, open_topic};
 use obsloop::runtime::{Ipc, Process, clock, contract::CONTRACT_VERSION, node, signal};
 
 use super::{CliError, Plan};
@@ -167,10 +167,13 @@ impl ExternalWatch {
                     .filter(|r| !r.seen)
                     .map(|r| {
                         let t = r.role.output().map(|t| t.service_name(&plan.s.run_id));
+                        let t = t.unwrap_or_default();
+                        let held = held_payload(&self._node, &t).unwrap_or_default();
                         format!(
-                            "{} (nothing publishes on {})",
+                            "{} (nothing publishes on {t}, which holds {held}: iceoryx2 refuses \
+                             an outside side whose payload type, size or alignment differs \
+                             with IncompatibleTypes; compare with `obsloop schema`)",
                             r.role,
-                            t.unwrap_or_default()
                         )
                     })
                     .collect();

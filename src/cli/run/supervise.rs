@@ -505,6 +505,7 @@ pub fn launch(plan: &Plan) -> Result<RunSummary, CliError> {
     if !sup.plan.external.is_empty() {
         write_run_info(&sup.plan)?;
         sup.external = Some(external::ExternalWatch::open(&sup.plan)?);
+        obsloop::runtime::wake::create_all(&sup.plan.s.run_id)?;
     }
     sup.start_all()?;
     sup.connect_external()?;

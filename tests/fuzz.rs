@@ -1,0 +1,278 @@
+//! Fuzzing the outside boundary: this test takes the plant's place (`--external plant`) and
+//! publishes adversarial states (random raw bytes, wrong `Values.len`, NaN, ±inf, huge values,
+//! random flags, random sequence numbers), and beside them random gain sets on `gains`, one per
+//! tick of a short recorded run. No obsloop process may panic, no non-finite control may be
+//! published, and the garbage must show in the summary's counts. Seeded, so a failure repeats;
+//! no timing thresholds.
+
+mod common;
+
+use std::path::Path;
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+use obsloop::rng::SplitMix64;
+use obsloop::runtime::clock::now_ns;
+use obsloop::runtime::msg::{
+    ControlMsg, EstimateMsg, FLAG_LAST, GainsMsg, MAX_DIM, MeasurementMsg, StateMsg, Values,
+};
+use obsloop::runtime::record::{self, RECORD_DIR, topic_path};
+use obsloop::runtime::report::RunInfo;
+use obsloop::runtime::topics::{Topic, open_topic, publisher};
+use obsloop::runtime::wake::Wake;
+use serde_json::Value;
+
+use common::{obsloop, out_dir, run_id, shm_entries};
+
+/// How long the run may take before the test gives up on it (it is a 2 s loop).
+const RUN_LIMIT: Duration = Duration::from_secs(90);
+
+/// Any bit pattern as a `T` (every payload is plain old data: any bytes are a valid value).
+fn raw<T: Copy + Default>(rng: &mut SplitMix64) -> T {
+    let mut v = T::default();
+    // SAFETY: `T` is a `#[repr(C)]` payload of integers and floats only (`Plain`).
+    let bytes =
+        unsafe { core::slice::from_raw_parts_mut((&mut v as *mut T).cast::<u8>(), size_of::<T>()) };
+    for b in bytes {
+        *b = rng.next_u64() as u8;
+    }
+    v
+}
+
+/// A value a careless or hostile outside process might send.
+fn nasty(rng: &mut SplitMix64) -> f64 {
+    match rng.next_u64() % 8 {
+        0 => f64::NAN,
+        1 => f64::INFINITY,
+        2 => f64::NEG_INFINITY,
+        3 => f64::MAX,
+        4 => -1e300,
+        5 => f64::MIN_POSITIVE / 2.0,
+        6 => f64::from_bits(rng.next_u64()),
+        _ => rng.uniform(-1.0, 1.0),
+    }
+}
+
+/// A vector of `n` entries, or of a wrong length (0, too long, past the capacity, any).
+fn vector(rng: &mut SplitMix64, n: usize) -> Values {
+    let mut v = Values::default();
+    for x in &mut v.v {
+        *x = nasty(rng);
+    }
+    v.len = match rng.next_u64() % 6 {
+        0 => 0,
+        1 => n as u32 + 1,
+        2 => MAX_DIM as u32 + 1,
+        3 => rng.next_u64() as u32,
+        _ => n as u32,
+    };
+    v
+}
+
+/// Tick `k`'s state, mangled: raw bytes, or a header near the truth with garbage beside it.
+fn state(rng: &mut SplitMix64, k: u64, t_tick: u64, period: u64, n: usize, p: usize) -> StateMsg {
+    if rng.next_u64() % 5 == 0 {
+        let mut m: StateMsg = raw(rng);
+        m.h.flags &= !FLAG_LAST;
+        return m;
+    }
+    let mut m = StateMsg::default();
+    m.h.seq = match rng.next_u64() % 10 {
+        0 => rng.next_u64(),
+        1 => k.saturating_sub(rng.next_u64() % 50),
+        2 => k + rng.next_u64() % 50,
+        _ => k,
+    };
+    (m.h.t_tick_ns, m.h.period_ns) = (t_tick, period);
+    m.h.t_sample_ns = now_ns();
+    m.h.flags = (rng.next_u64() as u32) & !FLAG_LAST;
+    m.x = vector(rng, n);
+    m.u_applied = vector(rng, p);
+    m.h.t_pub_ns = now_ns();
+    m
+}
+
+/// A random gain set: raw bytes, or `p` inputs of nasty gains, under a random version.
+fn gains(rng: &mut SplitMix64, p: usize) -> GainsMsg {
+    if rng.next_u64() % 4 == 0 {
+        return raw(rng);
+    }
+    let mut g = GainsMsg {
+        version: rng.next_u64() % 2000,
+        t_pub_ns: now_ns(),
+        inputs: if rng.next_u64() % 4 == 0 {
+            rng.next_u64() as u32
+        } else {
+            p as u32
+        },
+        ..GainsMsg::default()
+    };
+    for row in &mut g.k {
+        for x in row.iter_mut() {
+            *x = if rng.next_u64() % 3 == 0 {
+                nasty(rng)
+            } else {
+                rng.uniform(0.0, 2.0)
+            };
+        }
+    }
+    g
+}
+
+fn sleep_until_ns(t: u64) {
+    let now = now_ns();
+    if t > now {
+        std::thread::sleep(Duration::from_nanos(t - now));
+    }
+}
+
+/// Waits for `<dir>/run.json` (written before the launcher waits for the outside plant).
+fn run_info(run: &mut Child, dir: &Path) -> RunInfo {
+    let start = Instant::now();
+    loop {
+        if let Ok(t) = std::fs::read_to_string(dir.join("run.json"))
+            && let Ok(info) = serde_json::from_str(&t)
+        {
+            return info;
+        }
+        assert!(run.try_wait().unwrap().is_none(), "obsloop run ended early");
+        assert!(start.elapsed() < RUN_LIMIT, "no run.json in {dir:?}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Plays the plant: waits until the chain listens, then publishes one mangled state and one
+/// random gain set per tick, and a clean last state. Returns the gain sets sent.
+fn fuzz_plant(run: &mut Child, dir: &Path, id: &str, seed: u64) -> Vec<GainsMsg> {
+    let info = run_info(run, dir);
+    let (n, p) = (info.x0.len(), info.b[0].len());
+    let node = obsloop::runtime::node::create(id, "fuzz-plant").unwrap();
+    let state_f = open_topic::<_, StateMsg>(&node, id, Topic::State).unwrap();
+    let gains_f = open_topic::<_, GainsMsg>(&node, id, Topic::Gains).unwrap();
+    let measurement = open_topic::<_, MeasurementMsg>(&node, id, Topic::Measurement).unwrap();
+    let estimate = open_topic::<_, EstimateMsg>(&node, id, Topic::Estimate).unwrap();
+    let control = open_topic::<_, ControlMsg>(&node, id, Topic::Control).unwrap();
+    let states = publisher(&state_f, id, Topic::State).unwrap();
+    let sets = gains_f.publisher_builder().create().unwrap();
+    let wake = Wake::open(id, Topic::State).unwrap();
+    // The launcher's, the sensor's and the recorder's subscribers, and every stage's publisher.
+    let start = Instant::now();
+    while state_f.dynamic_config().number_of_subscribers() < 3
+        || measurement.dynamic_config().number_of_publishers() < 1
+        || estimate.dynamic_config().number_of_publishers() < 1
+        || control.dynamic_config().number_of_publishers() < 1
+    {
+        assert!(run.try_wait().unwrap().is_none(), "obsloop run ended early");
+        assert!(start.elapsed() < RUN_LIMIT, "the chain never came up");
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mut rng = SplitMix64(seed);
+    let mut sent = Vec::new();
+    let t0 = now_ns() + 20_000_000;
+    for k in 0..info.ticks {
+        let t = t0 + k * info.period_ns;
+        sleep_until_ns(t);
+        let mut m = state(&mut rng, k, t, info.period_ns, n, p);
+        if k + 1 == info.ticks {
+            m = StateMsg::default();
+            (m.h.seq, m.h.t_tick_ns, m.h.period_ns) = (k, t, info.period_ns);
+            m.h.flags = FLAG_LAST;
+            m.x = Values::from_slice(&info.x0).unwrap();
+        }
+        states.send_copy(m).unwrap();
+        wake.notify();
+        let g = gains(&mut rng, p);
+        sets.send_copy(g).unwrap();
+        sent.push(g);
+    }
+    std::thread::sleep(Duration::from_millis(50));
+    sent
+}
+
+fn finish(mut run: Child) -> (Option<i32>, String, String) {
+    let start = Instant::now();
+    while run.try_wait().unwrap().is_none() {
+        if start.elapsed() > RUN_LIMIT {
+            let _ = run.kill();
+            panic!("obsloop run did not end within {RUN_LIMIT:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let out = run.wait_with_output().unwrap();
+    let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+    (out.status.code(), text(&out.stdout), text(&out.stderr))
+}
+
+#[test]
+fn garbage_from_an_outside_plant_and_random_gain_sets_never_reach_the_actuator() {
+    let id = run_id("fuzz-plant");
+    let dir = out_dir(&id);
+    let mut run = obsloop()
+        .args([
+            "run",
+            "--rate-hz",
+            "500",
+            "--duration",
+            "2",
+            "--record",
+            "--json",
+        ])
+        .args(["--external", "plant", "--run-id", &id, "--out"])
+        .arg(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let sent = fuzz_plant(&mut run, &dir, &id, 0x0b5_100b);
+    let (code, stdout, stderr) = finish(run);
+    assert!(
+        !stderr.contains("panicked"),
+        "a process panicked:\n{stderr}"
+    );
+    let s: Value = serde_json::from_str(&stdout)
+        .unwrap_or_else(|e| panic!("no summary ({e}), exit {code:?}:\n{stderr}"));
+    for p in s["processes"].as_array().unwrap() {
+        let c = p["exit_code"].as_i64();
+        assert!(
+            c.is_some() && c != Some(101),
+            "{}: exit {c:?}\n{stderr}",
+            p["name"]
+        );
+    }
+
+    // Every control obsloop published is finite and of the plant's width.
+    let controls = record::read::<ControlMsg>(&topic_path(&dir.join(RECORD_DIR), Topic::Control));
+    let controls = controls.unwrap().samples;
+    assert!(!controls.is_empty(), "no control published:\n{stderr}");
+    let info: RunInfo =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("run.json")).unwrap()).unwrap();
+    let p = info.b[0].len();
+    for (_, c) in &controls {
+        assert_eq!(c.u.len as usize, p, "tick {}: u.len", c.h.seq);
+        let u = c.u.as_slice();
+        assert!(
+            u.iter().all(|x| x.is_finite()),
+            "tick {}: u = {u:?}",
+            c.h.seq
+        );
+    }
+
+    // Every gain set that took effect was finite; the garbage was refused and counted.
+    for swap in s["gain_swaps"].as_array().unwrap() {
+        let v = swap["version"].as_u64().unwrap();
+        let Some(g) = sent.iter().find(|g| g.version == v) else {
+            continue; // the optimiser's own set
+        };
+        let used = g.k.iter().flat_map(|row| &row[..p]);
+        assert!(
+            used.clone().all(|x| x.is_finite()),
+            "v{v} applied: {:?}",
+            g.k
+        );
+    }
+    assert!(s["invalid_gains_rejected"].as_u64().unwrap() > 0, "{s}");
+    // Mangled states reach the EKF as unusable readings, each one skipped and counted.
+    assert!(s["ekf_skipped_updates"].as_u64().unwrap() > 0, "{s}");
+    let left = shm_entries(&id);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
