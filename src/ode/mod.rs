@@ -29,7 +29,8 @@
 //!
 //! Both use Hairer's step-size controller with Lund stabilisation, Hairer's automatic
 //! initial step, a step-count guard, and land exactly on `tf`. There is no dense output:
-//! the observer sees accepted step end points only.
+//! the observer sees accepted step end points only. [`adjoint`] differentiates the accepted
+//! steps in reverse (the discrete adjoint), from checkpoints of them.
 //!
 //! All work buffers live in [`Integrator`] and are sized in [`Integrator::new`];
 //! [`Integrator::integrate`] performs no heap allocation, so it can run inside loops that
@@ -57,6 +58,7 @@
 
 use std::ops::ControlFlow;
 
+pub mod adjoint;
 mod tableaux;
 
 use tableaux::{Row, dop853, dopri5};
