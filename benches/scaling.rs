@@ -1,11 +1,13 @@
 //! How the cost of each computation grows with the system size, all at run-time (`Dyn`) sizes:
-//! `u(x)`, one EKF step, one `J`, one `J` + gradient and one single-start optimisation (a fixed
-//! budget of `OPT_ITERATIONS` iterations) for n = 2, 4, 8, 16, 32 states, p = ⌈n/2⌉ inputs and
-//! m = ⌊n/2⌋ (at least 1) linear outputs. Prints a table and the observed growth exponent
-//! `d log t / d log n` between successive sizes.
+//! `u(x)`, one EKF step, one `J`, one `J` + gradient by the forward sensitivities and by the
+//! adjoint, and one single-start optimisation (a fixed budget of `OPT_ITERATIONS` iterations)
+//! with the forward gradient and with `gradient = "auto"`, for n = 2, 4, 8, 16, 24, 32, 48
+//! states, p = ⌈n/2⌉ inputs and m = ⌊n/2⌋ (at least 1) linear outputs. Prints a table and the
+//! observed growth exponent `d log t / d log n` between successive sizes.
 //!
-//! `cargo bench --bench scaling` (a few minutes; `-- --quick` stops at n = 16, `-- --all` also
-//! runs the optimisation at n = 32, which takes much longer).
+//! `cargo bench --bench scaling` (several minutes; `-- --quick` stops at n = 16, `-- --all` also
+//! runs the slow forward columns beyond their default sizes, `-- --json` also writes
+//! `runs/bench-scaling-<unix seconds>.json`).
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -21,7 +23,8 @@ use obsloop::optimiser::{SynthesisOptions, optimise_gains};
 use obsloop::plant::Discrete;
 use obsloop::rng::SplitMix64;
 use obsloop::scenario::Scenario;
-use obsloop::sensitivity::SensitivityEvaluator;
+use obsloop::sensitivity::{GradientMethod, SensitivityEvaluator};
+use serde_json::json;
 use obsloop::stage::Stage;
 use obsloop::system::{LinearSystem, Lqr};
 
@@ -95,7 +98,50 @@ fn weights() -> CostWeights {
     }
 }
 
-fn row(n: usize, budget: Duration, optimise: bool) -> [f64; 5] {
+/// The measured columns, in table order.
+const NAMES: [&str; 8] = [
+    "u(x)",
+    "EKF step",
+    "J",
+    "J+grad forward",
+    "J+grad adjoint",
+    "adjoint/J",
+    "optimisation forward",
+    "optimisation auto",
+];
+
+/// Which of the slow columns a size runs.
+#[derive(Clone, Copy)]
+struct Heavy {
+    forward_gradient: bool,
+    optimise_forward: bool,
+    optimise: bool,
+}
+
+/// Seconds of one single-start `OPT_ITERATIONS`-iteration optimisation from the case's gains.
+fn optimisation(c: &Case, gradient: GradientMethod) -> f64 {
+    let mut settings = Scenario::load("holonomic").unwrap().optimiser;
+    settings.start = Gains::from_rows(c.gains.clone()).unwrap().to_table();
+    settings.restarts = 0;
+    settings.max_iterations = OPT_ITERATIONS;
+    settings.gradient = gradient;
+    let opts = SynthesisOptions::default();
+    let t0 = Instant::now();
+    let syn = optimise_gains(
+        &c.lqr,
+        &c.model,
+        weights(),
+        c.x0.clone(),
+        &settings,
+        &opts,
+        &mut |_| {},
+    );
+    let t = t0.elapsed().as_secs_f64();
+    black_box(syn.map(|s| s.optimum.j).unwrap_or(f64::NAN));
+    t
+}
+
+fn row(n: usize, budget: Duration, heavy: Heavy) -> [f64; 8] {
     let c = case(n);
     let (p, m) = (c.sys.p(), c.model_outputs());
     let k = &c.gains;
@@ -135,31 +181,29 @@ fn row(n: usize, budget: Duration, optimise: bool) -> [f64; 5] {
         black_box(ev.evaluate(&g).unwrap().j);
     });
     let mut sens = SensitivityEvaluator::new(&c.lqr, &c.model, weights(), c.x0.clone());
-    let t_grad = time(budget, || {
-        black_box(sens.evaluate(&g).unwrap().j());
-    });
-
-    if !optimise {
-        return [t_u, t_ekf, t_j, t_grad, f64::NAN];
-    }
-    let mut settings = Scenario::load("holonomic").unwrap().optimiser;
-    settings.start = g.to_table();
-    settings.restarts = 0;
-    settings.max_iterations = OPT_ITERATIONS;
-    let opts = SynthesisOptions::default();
-    let t0 = Instant::now();
-    let syn = optimise_gains(
-        &c.lqr,
-        &c.model,
-        weights(),
-        c.x0.clone(),
-        &settings,
-        &opts,
-        &mut |_| {},
-    );
-    let t_opt = t0.elapsed().as_secs_f64();
-    black_box(syn.map(|s| s.optimum.j).unwrap_or(f64::NAN));
-    [t_u, t_ekf, t_j, t_grad, t_opt]
+    let mut grad = |method| {
+        sens.method = method;
+        time(budget, || {
+            black_box(sens.evaluate(&g).unwrap().j());
+        })
+    };
+    let t_fwd = if heavy.forward_gradient {
+        grad(GradientMethod::Forward)
+    } else {
+        f64::NAN
+    };
+    let t_adj = grad(GradientMethod::Adjoint);
+    let t_opt_fwd = if heavy.optimise_forward {
+        optimisation(&c, GradientMethod::Forward)
+    } else {
+        f64::NAN
+    };
+    let t_opt = if heavy.optimise {
+        optimisation(&c, GradientMethod::Auto)
+    } else {
+        f64::NAN
+    };
+    [t_u, t_ekf, t_j, t_fwd, t_adj, t_adj / t_j, t_opt_fwd, t_opt]
 }
 
 trait Outputs {
@@ -190,21 +234,30 @@ fn fmt(t: f64) -> String {
 }
 
 fn main() {
-    let quick = std::env::args().any(|a| a == "--quick");
-    let all = std::env::args().any(|a| a == "--all");
+    let arg = |a: &str| std::env::args().any(|x| x == a);
+    let (quick, all, json) = (arg("--quick"), arg("--all"), arg("--json"));
     let sizes: &[usize] = if quick {
         &[2, 4, 8, 16]
     } else {
-        &[2, 4, 8, 16, 32]
+        &[2, 4, 8, 16, 24, 32, 48]
     };
-    let names = ["u(x)", "EKF step", "J", "J+gradient", "optimisation"];
     let mut rows = Vec::new();
-    println!("| n | p | m | {} |", names.join(" | "));
-    println!("|---|---|---|{}", "---|".repeat(names.len()));
+    println!("| n | p | m | {} |", NAMES.join(" | "));
+    println!("|---|---|---|{}", "---|".repeat(NAMES.len()));
     for &n in sizes {
-        // The optimisation at n = 32 takes many minutes at run-time sizes: only with `--all`.
-        let r = row(n, Duration::from_millis(300), n <= 16 || all);
-        let cells: Vec<String> = r.iter().map(|t| fmt(*t)).collect();
+        // The forward sensitivities grow like n⁴ at p ∝ n: beyond n = 32 (and their
+        // optimisation beyond 16) only with `--all`.
+        let heavy = Heavy {
+            forward_gradient: n <= 32 || all,
+            optimise_forward: n <= 16 || all,
+            optimise: n <= 32 || all,
+        };
+        let r = row(n, Duration::from_millis(300), heavy);
+        let cells: Vec<String> = r
+            .iter()
+            .enumerate()
+            .map(|(i, t)| if i == 5 { format!("{t:.2}") } else { fmt(*t) })
+            .collect();
         println!(
             "| {n} | {} | {} | {} |",
             n.div_ceil(2),
@@ -214,14 +267,55 @@ fn main() {
         rows.push((n, r));
     }
     println!("\ngrowth exponent d log t / d log n between successive sizes:");
-    println!("| n | {} |", names.join(" | "));
-    println!("|---|{}", "---|".repeat(names.len()));
+    println!("| n | {} |", NAMES.join(" | "));
+    println!("|---|{}", "---|".repeat(NAMES.len()));
+    let mut exponents = Vec::new();
     for w in rows.windows(2) {
         let ((n0, a), (n1, b)) = (&w[0], &w[1]);
         let ratio = (*n1 as f64 / *n0 as f64).ln();
-        let e: Vec<String> = (0..names.len())
-            .map(|i| format!("{:.2}", (b[i] / a[i]).ln() / ratio))
-            .collect();
-        println!("| {n0}→{n1} | {} |", e.join(" | "));
+        let e: Vec<f64> = (0..NAMES.len()).map(|i| (b[i] / a[i]).ln() / ratio).collect();
+        let cells: Vec<String> = e.iter().map(|v| format!("{v:.2}")).collect();
+        println!("| {n0}→{n1} | {} |", cells.join(" | "));
+        exponents.push((*n0, *n1, e));
+    }
+    if json {
+        write_json(&rows, &exponents);
+    }
+}
+
+/// `runs/bench-scaling-<unix seconds>.json`: every row in seconds (`null` where not run) and
+/// the growth exponents.
+fn write_json(rows: &[(usize, [f64; 8])], exponents: &[(usize, usize, Vec<f64>)]) {
+    let num = |v: f64| if v.is_finite() { json!(v) } else { json!(null) };
+    let obj = |vals: &[f64]| -> serde_json::Map<String, serde_json::Value> {
+        NAMES.iter().zip(vals).map(|(k, v)| (k.to_string(), num(*v))).collect()
+    };
+    let report = json!({
+        "units": "seconds per call (adjoint/J: a ratio)",
+        "case": "chain of double integrators, p = ceil(n/2), m = max(floor(n/2), 1) linear outputs",
+        "optimisation_iterations": OPT_ITERATIONS,
+        "threads": std::thread::available_parallelism().map_or(1, |n| n.get()),
+        "rows": rows.iter().map(|(n, r)| {
+            let mut o = obj(r);
+            o.insert("n".into(), json!(n));
+            o.insert("p".into(), json!(n.div_ceil(2)));
+            o.insert("m".into(), json!((n / 2).max(1)));
+            o
+        }).collect::<Vec<_>>(),
+        "growth_exponents": exponents.iter().map(|(a, b, e)| {
+            let mut o = obj(e);
+            o.insert("from_n".into(), json!(a));
+            o.insert("to_n".into(), json!(b));
+            o
+        }).collect::<Vec<_>>(),
+    });
+    let secs = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let _ = std::fs::create_dir_all("runs");
+    let path = std::path::PathBuf::from("runs").join(format!("bench-scaling-{secs}.json"));
+    match std::fs::write(&path, serde_json::to_string_pretty(&report).unwrap_or_default()) {
+        Ok(()) => println!("\nwritten to {}", path.display()),
+        Err(e) => eprintln!("could not write {}: {e}", path.display()),
     }
 }

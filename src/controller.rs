@@ -11,7 +11,7 @@ use crate::system::{Lqr, LqrAlloc};
 
 /// `S_ii(x) = k1_i · exp(−k2_i/‖x‖) · sin²(k3_i‖x‖ + k4_i)` for one input `i`, given `‖x‖ > 0`.
 #[inline]
-fn s_ii<T: Real, NU: Dim>(k: &GainRows<T, NU>, i: usize, norm: T) -> T
+pub(crate) fn s_ii<T: Real, NU: Dim>(k: &GainRows<T, NU>, i: usize, norm: T) -> T
 where
     DefaultAllocator: Allocator<NU>,
 {

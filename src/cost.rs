@@ -559,6 +559,17 @@ where
 
     /// `J`, the Gramian and the Theorem 1 margin for gain set `gains`.
     pub fn evaluate(&mut self, gains: &Gains<NU>) -> Result<Evaluation<N>, OdeError> {
+        self.evaluate_observed(gains.as_array(), |_, _| {})
+    }
+
+    /// [`CostEvaluator::evaluate`] for any real gains (see
+    /// [`crate::sensitivity::SensitivityEvaluator::evaluate_raw`]), showing `observe` the state
+    /// at the start and after every accepted step (the adjoint's checkpoints).
+    pub fn evaluate_observed(
+        &mut self,
+        k: &GainRows<f64, NU>,
+        mut observe: impl FnMut(f64, &[f64]),
+    ) -> Result<Evaluation<N>, OdeError> {
         let n = self.lqr.n();
         let (traj, cost, total) = layout(n.value());
         let len = state_len(n.value(), self.weights.objective);
@@ -569,7 +580,6 @@ where
         let y = &mut self.y[..];
         y.fill(0.0);
         Trajectories::initial(&self.x0, self.weights.eps).write(|i, v| y[i] = v);
-        let k = gains.as_array();
         let mut sys = AugOde {
             lqr: self.lqr,
             model: self.model,
@@ -583,6 +593,7 @@ where
             .integrator
             .integrate(&mut sys, 0.0, weights.tf, y, self.tol, |t, y| {
                 margin.observe(lqr, model, k, &weights, t, y);
+                observe(t, y);
                 ControlFlow::Continue(())
             })?;
         let discounted = (len > total).then_some(total..len);

@@ -7,6 +7,7 @@
 //! Each of the paper's equations is one named function; its doc comment carries the equation's
 //! label from the paper's source (`CARE`, `TV_opt_ctrl`, `EmpObsGram`, `Gamma`, `ModCost`, …).
 
+pub mod adjoint;
 pub mod alloc_count;
 #[cfg(feature = "zenoh")]
 pub mod bridge;

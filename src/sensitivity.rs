@@ -21,6 +21,7 @@ use std::marker::PhantomData;
 use nalgebra::allocator::Allocator;
 use nalgebra::{DefaultAllocator, Dim, OMatrix, OVector};
 
+use crate::adjoint::AdjointEvaluator;
 use crate::cost::{
     CostWeights, Evaluation, MarginMonitor, Objective, Trajectories, aug_state_eq,
     discounted_gram_integrand, emp_obs_gram_integrand, objective_phi,
@@ -140,6 +141,45 @@ where
     }
 }
 
+/// How [`SensitivityEvaluator`] computes `∂J/∂k` (`[optimiser] gradient`).
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Default,
+    clap::ValueEnum,
+    serde::Serialize,
+    serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
+pub enum GradientMethod {
+    /// The forward sensitivities of eq. `XK_0_dot` (`4p` directions of every state).
+    Forward,
+    /// The adjoint sweep of [`crate::adjoint`] (one adjoint of every state).
+    Adjoint,
+    /// Forward below [`ADJOINT_FROM_STATES`] states, adjoint from there.
+    #[default]
+    Auto,
+}
+
+/// Smallest `n` at which `auto` takes the adjoint: below it the forward sensitivities were the
+/// faster in `cargo bench --bench scaling` (README, "Scaling").
+pub const ADJOINT_FROM_STATES: usize = 4;
+
+impl GradientMethod {
+    /// `Forward` or `Adjoint` for `n` states.
+    pub fn resolve(self, n: usize) -> Self {
+        match self {
+            Self::Auto if n >= ADJOINT_FROM_STATES => Self::Adjoint,
+            Self::Auto => Self::Forward,
+            m => m,
+        }
+    }
+}
+
 /// Integrates `J`, `∂J/∂k`, the Gramian and the Theorem 1 margin for one gain set; reusable
 /// across evaluations (the integrator's workspace and the state are allocated once).
 pub struct SensitivityEvaluator<'a, N: Dim, NU: Dim, M: Dim, H>
@@ -151,8 +191,12 @@ where
     pub weights: CostWeights,
     pub x0: OVector<f64, N>,
     pub tol: Tolerances,
+    /// Forward sensitivities (the default, the paper's) or the adjoint sweep.
+    pub method: GradientMethod,
     integrator: Integrator,
     y: Vec<f64>,
+    /// The adjoint's workspace, made at its first use.
+    adjoint: Option<AdjointEvaluator<'a, N, NU, M, H>>,
     outputs: PhantomData<fn() -> M>,
 }
 
@@ -173,8 +217,10 @@ where
             weights,
             x0,
             tol: Tolerances::DEFAULT,
+            method: GradientMethod::Forward,
             integrator: Integrator::new(Scheme::Dop853, total),
             y: vec![0.0; total],
+            adjoint: None,
             outputs: PhantomData,
         }
     }
@@ -188,6 +234,28 @@ where
     /// validity bounds, and a finite-difference Hessian at `k1 = 0` or `k4 = π/2` needs points
     /// just beyond them. Never hand such gains to the loop.
     pub fn evaluate_raw(&mut self, k: &GainRows<f64, NU>) -> Result<Gradient<N, NU>, OdeError> {
+        match self.method.resolve(self.lqr.a.nrows()) {
+            GradientMethod::Adjoint => self.adjoint_raw(k),
+            _ => self.forward_raw(k),
+        }
+    }
+
+    /// [`SensitivityEvaluator::evaluate_raw`] by the adjoint sweep, at this evaluator's weights,
+    /// start and tolerances.
+    fn adjoint_raw(&mut self, k: &GainRows<f64, NU>) -> Result<Gradient<N, NU>, OdeError> {
+        let (lqr, model, w, x0) = (self.lqr, self.model, self.weights, &self.x0);
+        let ev = self
+            .adjoint
+            .get_or_insert_with(|| AdjointEvaluator::new(lqr, model, w, x0.clone()));
+        ev.cost.weights = self.weights;
+        ev.cost.x0.copy_from(&self.x0);
+        ev.cost.tol = self.tol;
+        let (evaluation, dj_dk) = ev.evaluate_raw(k)?;
+        Ok(Gradient { evaluation, dj_dk })
+    }
+
+    /// [`SensitivityEvaluator::evaluate_raw`] by the forward sensitivities of eq. `XK_0_dot`.
+    fn forward_raw(&mut self, k: &GainRows<f64, NU>) -> Result<Gradient<N, NU>, OdeError> {
         let (n, p) = (self.lqr.n(), self.lqr.p().value());
         let nn = n.value();
         let (traj, sens, base) = layout(nn, p);

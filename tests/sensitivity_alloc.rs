@@ -40,3 +40,27 @@ fn allocations_do_not_grow_with_the_number_of_steps() {
     );
     assert!(tight <= 8, "{tight} allocations per evaluation");
 }
+
+#[test]
+fn adjoint_allocations_do_not_grow_with_the_number_of_steps() {
+    let s: SizedScenario<Const<2>, Const<2>, Const<1>> =
+        SizedScenario::fixed(&Scenario::load("holonomic").unwrap()).unwrap();
+    let k = [[0.5, 0.1], [1.0, 1.0], [1.0, 1.0], [0.5, 0.5]];
+    let mut sens = scenario_sensitivity(&s);
+    sens.method = obsloop::sensitivity::GradientMethod::Adjoint;
+    // The checkpoints keep their capacity: once warm at the most steps, no step allocates.
+    sens.tol = Tolerances::TIGHT;
+    sens.evaluate_raw(&rows(k)).unwrap();
+    let mut count = |tol: Tolerances| {
+        sens.tol = tol;
+        let mut r = None;
+        let allocs =
+            obsloop::alloc_count::allocations_during(|| r = Some(sens.evaluate_raw(&rows(k))));
+        (allocs, r.unwrap().unwrap().evaluation.stats.steps)
+    };
+    let (loose, loose_steps) = count(Tolerances::new(1e-6, 1e-8));
+    let (tight, tight_steps) = count(Tolerances::TIGHT);
+    assert!(tight_steps > 2 * loose_steps, "{loose_steps} vs {tight_steps} steps");
+    assert_eq!(loose, tight, "allocations grow with the steps: {loose} vs {tight}");
+    assert!(tight <= 8, "{tight} allocations per evaluation");
+}

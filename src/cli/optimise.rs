@@ -43,6 +43,9 @@ pub struct Args {
     /// Seed of the perturbed starts.
     #[arg(long, default_value_t = SynthesisOptions::default().seed)]
     pub seed: u64,
+    /// Most threads the starts run on (default: every core). The gains do not depend on it.
+    #[arg(long)]
+    pub threads: Option<usize>,
     /// Observability objective to optimise (default: the scenario's `cost.objective`, else
     /// `trace`, the paper's).
     #[arg(long, value_enum)]
@@ -78,6 +81,7 @@ fn report<N: nalgebra::Dim, NU: obsloop::dims::InputDim, M: nalgebra::Dim>(
     r: &Synthesis<N, NU>,
     measures: [&ObjectiveReport; 2],
     elapsed: f64,
+    threads: usize,
 ) -> Value
 where
     nalgebra::DefaultAllocator: obsloop::dims::Alloc<N, NU, M>,
@@ -87,6 +91,7 @@ where
     json!({
         "scenario": s.name,
         "method": r.method.as_str(),
+        "threads": threads,
         "k": table_json(&r.gains.to_table()),
         "j": r.optimum.j,
         "j_lqr": r.lqr.j,
@@ -143,10 +148,15 @@ impl WithDims for Optimise<'_> {
             }
             s.optimiser.max_iterations = m;
         }
+        if self.args.threads == Some(0) {
+            return Err(CliError::Input("--threads: must be at least 1".into()));
+        }
+        let defaults = SynthesisOptions::default();
         let opts = SynthesisOptions {
             method: self.args.method,
             seed: self.args.seed,
-            ..SynthesisOptions::default()
+            threads: self.args.threads.unwrap_or(defaults.threads),
+            ..defaults
         };
         let bar = if self.args.json || !std::io::stderr().is_terminal() {
             ProgressBar::hidden()
@@ -192,7 +202,7 @@ impl WithDims for Optimise<'_> {
         };
         let (m_opt, m_lqr) = (all(&r.gains)?, all(&obsloop::gains::Gains::lqr(s.lqr.p()))?);
         Ok((
-            report(&s, &r, [&m_opt, &m_lqr], elapsed),
+            report(&s, &r, [&m_opt, &m_lqr], elapsed, opts.threads),
             r.gains.to_table(),
         ))
     }

@@ -57,6 +57,20 @@ where
         self.sens.lqr.b.ncols()
     }
 
+    /// A problem with the same settings and its own evaluator (one per thread of the
+    /// multistart).
+    fn fresh(&self) -> Self {
+        let e = &self.sens;
+        let mut sens = SensitivityEvaluator::new(e.lqr, e.model, e.weights, e.x0.clone());
+        sens.tol = e.tol;
+        sens.method = e.method;
+        Self {
+            sens,
+            bounds: self.bounds,
+            last: None,
+        }
+    }
+
     pub fn to_gains(&self, z: &[f64]) -> GainRows<f64, NU> {
         let p = self.inputs();
         std::array::from_fn(|j| {
@@ -167,6 +181,17 @@ pub struct SynthesisOptions {
     pub max_weight_halvings: usize,
     /// Relative step of the finite-difference Hessian (times each gain's box width).
     pub hessian_step: f64,
+    /// Most threads the starts run on (at least 1; `obsloop optimise --threads`). The result
+    /// does not depend on it.
+    pub threads: usize,
+    /// When set, every search stops at its best point so far once this instant has passed
+    /// ([`Termination::Deadline`]; a receding replan's period).
+    pub deadline: Option<std::time::Instant>,
+}
+
+/// The cores of this machine (the default of [`SynthesisOptions::threads`]).
+pub fn available_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
 impl Default for SynthesisOptions {
@@ -178,6 +203,8 @@ impl Default for SynthesisOptions {
             seed: 0x0b5e_4ab1_e5ee_d500,
             max_weight_halvings: 8,
             hessian_step: 1e-4,
+            threads: available_threads(),
+            deadline: None,
         }
     }
 }
@@ -336,6 +363,7 @@ where
     let start = checked_start(lqr.p(), settings)?;
     let mut sens = SensitivityEvaluator::new(lqr, model, weights, x0.clone());
     sens.tol = opts.tol;
+    sens.method = settings.gradient;
     let mut problem = GainProblem {
         sens,
         bounds: settings.bounds,
@@ -411,6 +439,7 @@ struct MultiStart {
     bounds: Bounds,
     solver: Options,
     method: SolverKind,
+    threads: usize,
     /// Solver iterations and gradient evaluations, summed over starts and rounds.
     iterations: usize,
     evaluations: usize,
@@ -473,17 +502,20 @@ impl MultiStart {
             bounds,
             solver: Options {
                 max_iterations: settings.max_iterations,
+                deadline: opts.deadline,
                 ..opts.solver
             },
             method: opts.method,
+            threads: opts.threads.max(1),
             iterations: 0,
             evaluations: 0,
             halvings: 0,
         }
     }
 
-    /// One weight round: a search from each candidate, the best result and every start's
-    /// outcome. A start whose own trajectory cannot be integrated is skipped, not fatal.
+    /// One weight round: a search from each candidate (on up to `threads` threads, each with its
+    /// own evaluator), the best result and every start's outcome, in start order whatever the
+    /// threads. A start whose own trajectory cannot be integrated is skipped, not fatal.
     fn round<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
         &mut self,
         problem: &mut GainProblem<'_, N, NU, M, H>,
@@ -494,25 +526,25 @@ impl MultiStart {
         DefaultAllocator: Alloc<N, NU, M>,
     {
         let w = problem.sens.weights.w;
+        let mut best_f = f64::INFINITY;
+        let mut report = |si: usize, it: &Iterate| {
+            best_f = best_f.min(it.f);
+            progress(&Progress {
+                round: self.halvings,
+                w,
+                start: si,
+                starts: candidates.len(),
+                iteration: it.iteration,
+                max_iterations: self.solver.max_iterations,
+                f: it.f,
+                best: best_f,
+            })
+        };
+        let results = self.searches(problem, candidates, &mut report);
         let mut best: Option<Minimum> = None;
         let mut outcomes = Vec::with_capacity(candidates.len());
-        for (si, z0) in candidates.iter().enumerate() {
-            let best_f = best.as_ref().map_or(f64::INFINITY, |b| b.f);
-            let mut report = |it: &Iterate| {
-                progress(&Progress {
-                    round: self.halvings,
-                    w,
-                    start: si,
-                    starts: candidates.len(),
-                    iteration: it.iteration,
-                    max_iterations: self.solver.max_iterations,
-                    f: it.f,
-                    best: best_f.min(it.f),
-                })
-            };
-            let Ok(m) = self.search(problem, z0, &mut report) else {
-                continue;
-            };
+        for (z0, m) in candidates.iter().zip(results) {
+            let Some(m) = m else { continue };
             self.iterations += m.iterations;
             self.evaluations += m.evaluations;
             outcomes.push(StartOutcome {
@@ -535,6 +567,56 @@ impl MultiStart {
         }
     }
 
+    /// The search from every candidate, in candidate order (`None` where it failed): on this
+    /// thread with `problem` if one thread is allowed, else on worker threads that take the
+    /// next start as they finish one, each with its own [`GainProblem::fresh`].
+    fn searches<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
+        &self,
+        problem: &mut GainProblem<'_, N, NU, M, H>,
+        candidates: &[Vec<f64>],
+        report: &mut dyn FnMut(usize, &Iterate),
+    ) -> Vec<Option<Minimum>>
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
+        let threads = self.threads.min(candidates.len());
+        if threads <= 1 {
+            return candidates
+                .iter()
+                .enumerate()
+                .map(|(si, z0)| self.search(problem, z0, &mut |it| report(si, it)).ok())
+                .collect();
+        }
+        let next = std::sync::atomic::AtomicUsize::new(0);
+        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Minimum, Iterate>)>();
+        let mut results = vec![None; candidates.len()];
+        std::thread::scope(|scope| {
+            for _ in 0..threads {
+                let (tx, next) = (tx.clone(), &next);
+                let mut own = ThreadProblem(problem.fresh());
+                scope.spawn(move || {
+                    let own = &mut own;
+                    loop {
+                        let si = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                        let Some(z0) = candidates.get(si) else { break };
+                        let mut on = |it: &Iterate| drop(tx.send((si, Err(*it))));
+                        if let Ok(m) = self.search(&mut own.0, z0, &mut on) {
+                            drop(tx.send((si, Ok(m))));
+                        }
+                    }
+                });
+            }
+            drop(tx);
+            for (si, msg) in rx {
+                match msg {
+                    Ok(m) => results[si] = Some(m),
+                    Err(it) => report(si, &it),
+                }
+            }
+        });
+        results
+    }
+
     /// One search from `z0` with the chosen solver.
     fn search<Pb: Problem>(
         &self,
@@ -549,6 +631,16 @@ impl MultiStart {
         }
     }
 }
+
+/// A worker's own problem, moved into its thread.
+struct ThreadProblem<T>(T);
+
+// SAFETY: a `GainProblem` holds shared references to the `Lqr` and the measurement, and owned
+// nalgebra storage. Every buffer `DefaultAllocator` makes is an `ArrayStorage` or a
+// `VecStorage` of `f64`, both `Send + Sync`; the compiler cannot see that through the generic
+// `Allocator::Buffer`. The measurement models are immutable data read through `&self`
+// (`Measurement`'s contract, documented there). Nothing in the worker outlives the scope.
+unsafe impl<T> Send for ThreadProblem<T> {}
 
 /// The error when no start could be integrated: the first start's own failure.
 fn every_start_failed<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(

@@ -36,6 +36,8 @@ where
     pub starts: Vec<StartOutcome>,
     pub iterations: usize,
     pub evaluations: usize,
+    /// A search reached `opts.deadline` and stopped at its best point so far.
+    pub cut_short: bool,
 }
 
 /// Whether `j_after` improves on `j_before` by more than `margin · |j_before|` (relative, so the
@@ -86,6 +88,7 @@ where
         .j;
     let mut sens = SensitivityEvaluator::new(&s.lqr, &s.model, weights, x_hat);
     sens.tol = opts.tol;
+    sens.method = s.optimiser.gradient;
     let mut problem = GainProblem {
         sens,
         bounds: s.optimiser.bounds,
@@ -105,6 +108,9 @@ where
         j_before,
         j_after,
         better: improves(j_before, j_after, r.margin),
+        cut_short: starts
+            .iter()
+            .any(|o| o.termination == super::solver::Termination::Deadline),
         starts,
         iterations: search.iterations,
         evaluations: search.evaluations,

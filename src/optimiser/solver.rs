@@ -70,6 +70,9 @@ pub struct Options {
     pub armijo: f64,
     /// Backtracking halvings before the line search gives up.
     pub max_backtracks: usize,
+    /// Stop at the best point so far after the first iteration that ends past this instant
+    /// (so a search overruns it by at most one iteration).
+    pub deadline: Option<std::time::Instant>,
 }
 
 impl Default for Options {
@@ -80,6 +83,7 @@ impl Default for Options {
             ftol: 1e-11,
             armijo: 1e-4,
             max_backtracks: 30,
+            deadline: None,
         }
     }
 }
@@ -94,6 +98,8 @@ pub enum Termination {
     /// No step along the arc gave sufficient decrease (`f` is flat at the noise level).
     LineSearch,
     MaxIterations,
+    /// [`Options::deadline`] passed: the best point so far, cut short.
+    Deadline,
 }
 
 impl Termination {
@@ -103,6 +109,7 @@ impl Termination {
             Self::NoProgress => "no further decrease",
             Self::LineSearch => "line search found no decrease",
             Self::MaxIterations => "iteration limit",
+            Self::Deadline => "cut short at its deadline",
         }
     }
 }
@@ -259,14 +266,21 @@ impl<'a, Pb: Problem> Search<'a, Pb> {
         (self.g.iter().map(|v| -v).collect(), s0)
     }
 
-    /// Reports iteration `it` after an accepted step; whether progress has stalled.
-    fn report(&self, it: usize, progress: &mut dyn FnMut(&Iterate)) -> bool {
+    /// Reports iteration `it` after an accepted step; why to stop now, if progress has stalled
+    /// or the deadline has passed.
+    fn report(&self, it: usize, progress: &mut dyn FnMut(&Iterate)) -> Option<Termination> {
         progress(&Iterate {
             iteration: it + 1,
             f: self.f,
             projected_gradient: self.pg(),
         });
-        self.stalls >= 3
+        if self.stalls >= 3 {
+            Some(Termination::NoProgress)
+        } else if self.opts.deadline.is_some_and(|d| std::time::Instant::now() >= d) {
+            Some(Termination::Deadline)
+        } else {
+            None
+        }
     }
 
     /// The result once every iteration has been used.
@@ -321,8 +335,8 @@ impl Solver for ProjectedGradient {
             let Some(step) = st.arc_search(&d, s0) else {
                 return Ok(st.finish(it, Termination::LineSearch));
             };
-            if st.report(it, progress) {
-                return Ok(st.finish(it + 1, Termination::NoProgress));
+            if let Some(t) = st.report(it, progress) {
+                return Ok(st.finish(it + 1, t));
             }
             // Barzilai–Borwein: sᵀs / sᵀy, a curvature-scaled trial step for the next search.
             let ss: f64 = step.s.iter().map(|v| v * v).sum();
@@ -449,8 +463,8 @@ impl Solver for ProjectedBfgs {
             };
             Self::update(&mut b, &step, first);
             first = false;
-            if st.report(it, progress) {
-                return Ok(st.finish(it + 1, Termination::NoProgress));
+            if let Some(t) = st.report(it, progress) {
+                return Ok(st.finish(it + 1, t));
             }
         }
         Ok(st.out_of_iterations())

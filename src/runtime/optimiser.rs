@@ -41,6 +41,18 @@ use super::{Ipc, Process};
 /// The optimiser's telemetry period (it has no ticks: one sample per period, `tick` 0).
 const TELEMETRY_PERIOD_NS: u64 = 1_000_000_000 / TELEMETRY_HZ;
 
+/// Synthesis settings beside the loop: one thread, so the stages keep the other cores.
+fn loop_side_options() -> SynthesisOptions {
+    SynthesisOptions {
+        threads: 1,
+        ..SynthesisOptions::default()
+    }
+}
+
+/// Share of the replan period the searches may use: the verdict's evaluation of the result and
+/// the publication follow them, and a search overruns its deadline by up to one iteration.
+const REPLAN_SEARCH_SHARE: f64 = 0.7;
+
 /// The gain set to publish: eq. `ModCost` minimised from the scenario's `[optimiser]` start and
 /// box. If the optimisation fails, the `[optimiser] start` gains are published instead and the
 /// reason is reported. The third value is the set's Theorem 1 margin (NaN for the fallback).
@@ -48,7 +60,7 @@ fn optimise<N: Dim, NU: InputDim, M: Dim>(f: &SizedScenario<N, NU, M>) -> (Gains
 where
     DefaultAllocator: Alloc<N, NU, M>,
 {
-    let opts = crate::optimiser::SynthesisOptions::default();
+    let opts = loop_side_options();
     match crate::optimiser::optimise_scenario(f, &opts, &mut |_| {}) {
         Ok(syn) => (
             syn.gains,
@@ -412,8 +424,31 @@ where
             .in_force
             .as_ref()
             .map_or_else(|| f.gains.clone(), |(_, g)| g.clone());
-        let result = replan(f, x_hat, &in_force, &self.r, &SynthesisOptions::default());
+        let period_ms = self.r.replan_period * 1e3;
+        let opts = SynthesisOptions {
+            deadline: Some(
+                std::time::Instant::now()
+                    + std::time::Duration::from_secs_f64(
+                        self.r.replan_period * REPLAN_SEARCH_SHARE,
+                    ),
+            ),
+            ..loop_side_options()
+        };
+        let result = replan(f, x_hat, &in_force, &self.r, &opts);
+        let cut_short = result.as_ref().is_ok_and(|p| p.cut_short);
+        let elapsed_ms = now_ns().saturating_sub(t0) as f64 * 1e-6;
         let (j_before, j_after, gains, outcome) = match result {
+            Ok(p) if elapsed_ms > period_ms => (
+                Some(p.j_before),
+                Some(p.j_after),
+                None,
+                ReplanOutcome::Failed {
+                    reason: format!(
+                        "finished after its period ({elapsed_ms:.0} ms > {period_ms:.0} ms): \
+                         not published"
+                    ),
+                },
+            ),
             Err(e) => (
                 None,
                 None,
@@ -440,6 +475,8 @@ where
             t_ns: t0,
             start_s: None,
             duration_ms: now_ns().saturating_sub(t0) as f64 * 1e-6,
+            period_ms,
+            cut_short,
             estimate_seq: Some(seq),
             j_before,
             j_after,
@@ -501,6 +538,8 @@ fn skipped(t_ns: u64, reason: SkipReason, estimate_seq: Option<u64>) -> ReplanRe
         t_ns,
         start_s: None,
         duration_ms: 0.0,
+        period_ms: 0.0,
+        cut_short: false,
         estimate_seq,
         j_before: None,
         j_after: None,

@@ -185,6 +185,13 @@ pub struct ReplanRecord {
     #[serde(default)]
     pub start_s: Option<f64>,
     pub duration_ms: f64,
+    /// The replan period it had to finish in (`duration_ms` against it: a replan over its
+    /// period is not published).
+    #[serde(default)]
+    pub period_ms: f64,
+    /// Its searches reached their deadline and stopped at their best point so far.
+    #[serde(default)]
+    pub cut_short: bool,
     /// The plant tick of the estimate it started from.
     pub estimate_seq: Option<u64>,
     /// `J` from that estimate over the horizon: of the gains in force, and of the replan's.

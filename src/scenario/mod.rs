@@ -157,6 +157,9 @@ pub struct OptimiserSettings {
     /// Additional starts beyond `start`, derived from it with broken symmetry.
     pub restarts: usize,
     pub max_iterations: usize,
+    /// How the gradient is computed (`gradient = "forward" | "adjoint" | "auto"`, default
+    /// `auto`: see [`crate::sensitivity::GradientMethod`]).
+    pub gradient: crate::sensitivity::GradientMethod,
     /// Whether the optimiser process plans once or re-plans from the live estimate.
     pub mode: OptimiserMode,
 }

@@ -105,6 +105,7 @@ pub(super) struct RawOptimiser {
     pub start: Option<GainsTable>,
     pub restarts: Option<usize>,
     pub max_iterations: Option<usize>,
+    pub gradient: Option<crate::sensitivity::GradientMethod>,
     #[serde(default, deserialize_with = "optimiser_mode")]
     pub mode: Option<ModeName>,
     pub replan_period: Option<f64>,

@@ -302,6 +302,7 @@ fn optimiser(o: &RawOptimiser, p: usize, tf: f64) -> Result<OptimiserSettings, S
         start,
         restarts: o.restarts.unwrap_or(3),
         max_iterations: o.max_iterations.unwrap_or(100),
+        gradient: o.gradient.unwrap_or_default(),
         mode: mode(o, tf)?,
     })
 }

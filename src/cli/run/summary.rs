@@ -410,6 +410,15 @@ fn print_gains_and_faults(s: &RunSummary) {
             c.skipped_non_finite,
             c.skipped_late
         );
+        for rec in r.replans.iter().filter(|rec| rec.period_ms > 0.0) {
+            println!(
+                "  replan at {:>7.2} s: {:>8.1} ms of its {:.0} ms period{}",
+                rec.start_s.unwrap_or(f64::NAN),
+                rec.duration_ms,
+                rec.period_ms,
+                if rec.cut_short { " (cut short)" } else { "" }
+            );
+        }
     }
     if s.invalid_gains_rejected > 0 {
         println!("gain sets rejected: {}", s.invalid_gains_rejected);

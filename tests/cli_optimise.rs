@@ -1,0 +1,68 @@
+//! `obsloop optimise` end to end: the parallel starts give the same gains on any number of
+//! threads, and bad `--threads` or `[optimiser] gradient` values exit 2 naming what is wrong.
+
+use std::process::Command;
+
+fn obsloop(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_obsloop"))
+        .args(args)
+        .output()
+        .expect("run obsloop")
+}
+
+fn optimise_json(extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["optimise", "--scenario", "holonomic", "--restarts", "3", "--json"];
+    args.extend_from_slice(extra);
+    let out = obsloop(&args);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn holonomic_with_three_restarts_gives_the_same_gains_on_one_and_two_threads() {
+    let one = optimise_json(&["--threads", "1"]);
+    let two = optimise_json(&["--threads", "2"]);
+    assert_eq!(one["threads"], 1);
+    assert_eq!(two["threads"], 2);
+    assert_eq!(one["starts"].as_array().unwrap().len(), 4);
+    // Bit for bit: every start is the same search on its own evaluator, and the best is chosen
+    // in start order.
+    for key in ["k", "j", "starts", "iterations", "evaluations", "gradient"] {
+        assert_eq!(one[key], two[key], "{key} differs between 1 and 2 threads");
+    }
+    eprintln!(
+        "holonomic, 3 restarts: {:.2} s on 1 thread, {:.2} s on 2",
+        one["elapsed_s"].as_f64().unwrap(),
+        two["elapsed_s"].as_f64().unwrap()
+    );
+}
+
+#[test]
+fn zero_threads_exits_2_naming_the_flag() {
+    let out = obsloop(&["optimise", "--scenario", "holonomic", "--threads", "0"]);
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--threads"));
+}
+
+#[test]
+fn unknown_gradient_method_exits_2_naming_the_field() {
+    let dir = std::env::temp_dir().join(format!("obsloop-cli-optimise-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("bad-gradient.toml");
+    let text = obsloop::scenario::source_text("holonomic").unwrap();
+    let text = if text.contains("[optimiser]") {
+        text.replace("[optimiser]", "[optimiser]\ngradient = \"sideways\"")
+    } else {
+        format!("{text}\n[optimiser]\ngradient = \"sideways\"\n")
+    };
+    std::fs::write(&path, text).unwrap();
+    let out = obsloop(&["optimise", "--scenario", path.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(err.contains("gradient") && err.contains("sideways"), "{err}");
+    std::fs::remove_dir_all(&dir).ok();
+}
