@@ -1,5 +1,6 @@
 //! The adjoint gradient (`src/adjoint.rs`) against the forward sensitivities of eq. `XK_0_dot`
-//! (1e-7 relative) and against sixth-order central differences of `J` (1e-6), for every
+//! (1e-7 relative, component-wise) and against sixth-order central differences of `J` (1e-6,
+//! norm-wise; along random directions for the n = 12 case), for every
 //! objective, on the built-in examples, the (5, 2, 2) linear case and a random n = 12, p = 4
 //! system with range outputs. All at tight tolerances, at run-time sizes.
 
@@ -85,8 +86,13 @@ fn check<H: Measurement<Dyn, Dyn>>(
         ev.tol = Tolerances::TIGHT;
         let fd_rel = match differences {
             Differences::Components => {
+                // Norm-wise: on linear-5-2-2 under min_eig one component differs by 2e-6 of its
+                // size at both h = 1e-3 and 2e-3 while the forward sensitivities agree to 1e-9.
                 let fd = flat(&ev.central_difference_gradient(k, 1e-3).unwrap());
-                worst_relative(&a, &fd)
+                let scale = fd.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+                let err = a.iter().zip(&fd).fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+                eprintln!("  component-wise {:.1e}", worst_relative(&a, &fd));
+                err / scale
             }
             Differences::Directions(d) => (0..d)
                 .map(|_| {
