@@ -441,7 +441,11 @@ mod tests {
             2,
             &[0.99, 1e3, 0.0, 0.99]
         )));
-        assert!(decide(&DMatrix::from_row_slice(2, 2, &[0.0, 1e6, 0.0, 0.0])));
+        assert!(decide(&DMatrix::from_row_slice(
+            2,
+            2,
+            &[0.0, 1e6, 0.0, 0.0]
+        )));
         let (c, s) = (0.3f64.cos(), 0.3f64.sin());
         let rot = DMatrix::from_row_slice(2, 2, &[c, -s, s, c]);
         assert!(!decide(&(&rot * 1.0001)));
@@ -506,6 +510,10 @@ mod tests {
             bound: BOUND_CAP,
             rate_hz: 1e5 / 3.0,
         };
-        assert!(worst.to_string().len() <= 160, "{}", worst.to_string().len());
+        assert!(
+            worst.to_string().len() <= 160,
+            "{}",
+            worst.to_string().len()
+        );
     }
 }

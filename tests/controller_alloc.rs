@@ -1,6 +1,7 @@
 //! The controller process's real per-tick path (the stage runner's `Runner::wake` with the
 //! `ControllerTask`: take a queued gain set, receive the estimate, compute, publish, post the
 //! outcome), run 10 000 times over iceoryx2 under a counting allocator after warm-up, including
+//! a set refused for exceeding the sampled-data bound (the joint admission check runs on every set),
 //! the ticks that swap in a new gain set and that refuse a stale one.
 //!
 //! Zero allocations, counted process-wide, including inside iceoryx2: its `ipc::Service` would
@@ -66,7 +67,7 @@ impl WithDims for Body {
         let s = Settings::resolve(args, id.clone(), false, false).unwrap();
         let node = node::create(&id, "alloc-test").unwrap();
         let ctrl = obsloop::controller::Controller::new(f.lqr.clone(), f.gains.clone());
-        let mut tick = Runner::new(&node, &s, ControllerTask::new(ctrl)).unwrap();
+        let mut tick = Runner::new(&node, &s, ControllerTask::new(ctrl, s.period_ns)).unwrap();
         let est_pub = open_topic::<_, EstimateMsg>(&node, &id, Topic::Estimate)
             .unwrap()
             .publisher_builder()
@@ -86,6 +87,9 @@ impl WithDims for Body {
         let k = start.as_array();
         let k = [0, 1, 2, 3].map(|j| k[j].as_slice());
         let set = |version| GainsMsg::from_lists(version, k).unwrap();
+        // Beyond the sampled-data bound at the run's 1 kHz (holonomic: 1999): refused.
+        let wild_k1 = vec![5000.0; pd.value()];
+        let wild = GainsMsg::from_lists(3, [&wild_k1, k[1], k[2], k[3]]).unwrap();
 
         let mut allocs_per_phase = Vec::new();
         let mut heavy = Vec::with_capacity(16);
@@ -104,6 +108,9 @@ impl WithDims for Body {
                 }
                 if phase == "measured" && i == 7000 {
                     gains_pub.send_copy(set(2)).unwrap(); // stale: refused
+                }
+                if phase == "measured" && i == 8000 {
+                    gains_pub.send_copy(wild).unwrap(); // over the bound: refused
                 }
                 let mut est = EstimateMsg {
                     h: Header {
@@ -185,7 +192,9 @@ impl WithDims for Body {
                 .collect::<Vec<_>>(),
             [(1, 100), (2, 5200)]
         );
-        assert_eq!(tick.task.rejected, 1);
+        // The stale set and the one over the bound; the version in force stays 2.
+        assert_eq!(tick.task.rejected, 2);
+        assert_eq!(tick.task.gain_version(), 2);
         assert_eq!(tick.seq.lost, 0);
         assert_eq!(
             allocs_per_phase[1],

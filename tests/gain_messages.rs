@@ -1,7 +1,8 @@
 //! Gain messages through the controller's validation (`GainsMsg::slices` → `Gains::from_slices`)
 //! and swap (`Controller::set_gains`): random and adversarial messages, none invalid accepted,
-//! every valid one applied; and the closed loop still converges after a burst of random valid
-//! swaps, as Proposition 1 promises.
+//! every valid one applied; the same through the controller task's `on_gains` at 1 kHz, where
+//! valid also means within the sampled-data bound (holonomic: `k1 < 2/T − 1`, in closed form);
+//! and the closed loop still converges after a burst of random valid swaps.
 
 use nalgebra::Const;
 use std::f64::consts::FRAC_PI_2;
@@ -12,7 +13,9 @@ use proptest::prelude::*;
 use obsloop::controller::Controller;
 use obsloop::gains::Gains;
 use obsloop::plant::Discrete;
-use obsloop::runtime::msg::{GainsMsg, MAX_DIM};
+use obsloop::runtime::msg::{GainOutcome, GainsMsg, MAX_DIM};
+use obsloop::runtime::runner::Task;
+use obsloop::runtime::tasks::ControllerTask;
 use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::stage::Stage;
 
@@ -46,11 +49,31 @@ fn value() -> impl Strategy<Value = f64> {
     ]
 }
 
+/// The loop's rate in the `on_gains` test, and holonomic's bound there: `Φ = diag(1 − T(1 + k1_i))`
+/// (A = 0, B = P = K = I, S = diag(k1) at worst) is stable iff `k1_i < 2/T − 1`.
+const RATE_HZ: f64 = 1000.0;
+const K1_MAX: f64 = 2.0 * RATE_HZ - 1.0;
+
+/// Values around holonomic's bound at [`RATE_HZ`] as well as [`value`]'s.
+fn value_near_bound() -> impl Strategy<Value = f64> {
+    prop_oneof![
+        4 => value(),
+        2 => 1900.0..2100.0f64,
+        1 => 0.0..1e6f64,
+        1 => Just(5000.0),
+        1 => Just(1e308),
+    ]
+}
+
 fn message() -> impl Strategy<Value = GainsMsg> {
+    message_of(value())
+}
+
+fn message_of(value: impl Strategy<Value = f64>) -> impl Strategy<Value = GainsMsg> {
     (
         prop_oneof![6 => Just(2u32), 1 => 0u32..40],
         // A flat vector, not nested arrays: 4 × MAX_DIM strategies as arrays overflow the stack.
-        prop::collection::vec(value(), 4 * MAX_DIM),
+        prop::collection::vec(value, 4 * MAX_DIM),
     )
         .prop_map(|(inputs, flat)| GainsMsg {
             version: 1,
@@ -86,6 +109,41 @@ proptest! {
             _ => {
                 prop_assert!(!is_valid(&msg, 2) || msg.inputs as usize > MAX_DIM, "refused a valid set: {msg:?}");
                 prop_assert_eq!(*ctrl.gains(), before);
+            }
+        }
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 100_000, ..ProptestConfig::default() })]
+    #[test]
+    fn the_controller_task_applies_exactly_the_valid_sets_within_the_bound(
+        msg in message_of(value_near_bound())
+    ) {
+        // At the bound itself the verdict is rounding's: leave the last ulps out.
+        prop_assume!((0..2).all(|i| (msg.k[0][i] - K1_MAX).abs() > 1e-6 * K1_MAX));
+        let s = holonomic();
+        let mut task = ControllerTask::new(Controller::new(s.lqr, Gains::LQR), 1_000_000);
+        let before = *task.gains();
+        let within = (0..2).all(|i| msg.k[0][i] < K1_MAX);
+        let valid = is_valid(&msg, 2) && within;
+        let st = task.on_gains(&msg).unwrap();
+        if valid {
+            prop_assert_eq!(st.outcome(), Some(GainOutcome::Pending), "{}", st.reason());
+            for j in 0..4 {
+                prop_assert_eq!(task.gains().as_array()[j].as_slice(), &msg.k[j][..2]);
+            }
+        } else {
+            prop_assert_eq!(st.outcome(), Some(GainOutcome::Rejected));
+            prop_assert_eq!(*task.gains(), before);
+            if is_valid(&msg, 2) {
+                let i = (0..2).find(|&i| msg.k[0][i] >= K1_MAX).unwrap();
+                let head = format!("gains.k1[{i}] = ");
+                prop_assert!(st.reason().starts_with(&head), "{}", st.reason());
+                prop_assert!(
+                    st.reason().contains("exceeds 1999.0, the largest that keeps this loop stable at 1000 Hz"),
+                    "{}", st.reason()
+                );
             }
         }
     }

@@ -142,29 +142,43 @@ fn loop_runs_swaps_gains_and_converges() {
     assert!(controller.contains("Tag=e2e"), "{controller}");
 }
 
+/// A 3 s holonomic run at 1 kHz whose optimiser publishes at 0.2 s, for pushes.
+fn spawn_push_target(id: &str, dir: &Path) -> std::process::Child {
+    obsloop()
+        .args([
+            "run",
+            "--duration",
+            "3",
+            "--rate-hz",
+            "1000",
+            "--gain-delay",
+            "0.2",
+        ])
+        .args(["--json", "--run-id", id, "--out"])
+        .arg(dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// `obsloop gains push --run-id id [extra] file`.
+fn push_gains(id: &str, file: &Path, extra: &[&str]) -> Output {
+    obsloop()
+        .args(["gains", "push", "--run-id", id])
+        .args(extra)
+        .arg(file)
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn pushed_gains_are_swapped_or_rejected_with_a_reason() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let id = run_id("push");
     let dir = out_dir(&id);
     std::fs::create_dir_all(&dir).unwrap();
-    let child = obsloop()
-        .args([
-            "run",
-            "--duration",
-            "3",
-            "--gain-delay",
-            "0.2",
-            "--json",
-            "--run-id",
-            &id,
-            "--out",
-        ])
-        .arg(&dir)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
+    let child = spawn_push_target(&id, &dir);
     let good = dir.join("good.toml");
     let bad = dir.join("bad.toml");
     std::fs::write(
@@ -178,14 +192,7 @@ fn pushed_gains_are_swapped_or_rejected_with_a_reason() {
     )
     .unwrap();
     // Wait until the optimiser's v1 is in (its status is on the topic), then push.
-    let push = |file: &Path, extra: &[&str]| {
-        obsloop()
-            .args(["gains", "push", "--run-id", &id])
-            .args(extra)
-            .arg(file)
-            .output()
-            .unwrap()
-    };
+    let push = |file: &Path, extra: &[&str]| push_gains(&id, file, extra);
     std::thread::sleep(std::time::Duration::from_millis(1200));
     let ok = push(&good, &[]);
     assert!(
@@ -226,6 +233,51 @@ fn pushed_gains_are_swapped_or_rejected_with_a_reason() {
     assert_eq!(versions, [1, 2]);
     assert_eq!(s["gains_rejected"], 2);
     assert_eq!(s["gain_version_final"], 2);
+}
+
+#[test]
+fn a_push_beyond_the_sampled_data_bound_is_refused_and_the_loop_converges() {
+    // k1 = 5000 with k2 = k3 = 0, k4 = π/2 is S ≡ 5000·I: one tick multiplies the state by
+    // 1 − T(1 + 5000) ≈ −4 at 1 kHz. Proposition 1 (continuous time) would accept it.
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("bound");
+    let dir = out_dir(&id);
+    std::fs::create_dir_all(&dir).unwrap();
+    let child = spawn_push_target(&id, &dir);
+    let wild = dir.join("wild.toml");
+    std::fs::write(
+        &wild,
+        "[gains]\nk1 = [5000.0, 5000.0]\nk2 = [0.0, 0.0]\nk3 = [0.0, 0.0]\nk4 = [1.5707963267948966, 1.5707963267948966]\n",
+    )
+    .unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1200));
+    let refused = push_gains(&id, &wild, &[]);
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert_eq!(refused.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains(
+            "gains.k1[0] = 5000 exceeds 1999.0, the largest that keeps this loop stable at 1000 Hz"
+        ),
+        "{err}"
+    );
+    let out = child.wait_with_output().unwrap();
+    assert!(
+        out.status.success(),
+        "obsloop run failed:\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let s = parse(&out);
+    check_common(&s, &id);
+    assert_eq!(s["gains_rejected"], 1);
+    let x: Vec<f64> = s["state_final"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_f64().unwrap())
+        .collect();
+    let norm = x.iter().map(|v| v * v).sum::<f64>().sqrt();
+    // The loop converged: from ‖x0‖ = 5.66, a tenth of it after 3 s (e^{-3} at the LQR rate).
+    assert!(norm < 0.566, "state_final {x:?}");
 }
 
 /// Holonomic with the optimiser in receding mode: replans every `period` s over a 3 s horizon.

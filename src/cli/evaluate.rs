@@ -49,7 +49,11 @@ pub fn bound_json(rb: &RateBounds) -> Value {
 pub fn print_bound(v: &Value) {
     let k1_max: Vec<String> = v["k1_max"]
         .as_array()
-        .map(|a| a.iter().map(|b| format!("{:.6e}", b.as_f64().unwrap_or(f64::NAN))).collect())
+        .map(|a| {
+            a.iter()
+                .map(|b| format!("{:.6e}", b.as_f64().unwrap_or(f64::NAN)))
+                .collect()
+        })
         .unwrap_or_default();
     println!(
         "{:<22} [{}] at {} Hz",

@@ -16,8 +16,8 @@ use obsloop::optimiser::{
 use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 
 use super::evaluate::{bound_json, objective_report_json, print_bound, print_measures, rate_hz};
-use obsloop::admission::RateBounds;
 use super::{CliError, print_json};
+use obsloop::admission::RateBounds;
 use obsloop::cost::objective_report;
 
 #[derive(Debug, clap::Args)]

@@ -262,7 +262,11 @@ impl WithDims for Exact<'_> {
             first: None,
         };
         replay_ekf(rec, EkfTask::new(st.ekf, rec.meta.ticks), &mut out);
-        replay_controller(rec, ControllerTask::new(st.controller, rec.meta.period_ns), &mut out)?;
+        replay_controller(
+            rec,
+            ControllerTask::new(st.controller, rec.meta.period_ns),
+            &mut out,
+        )?;
         Ok(out)
     }
 }

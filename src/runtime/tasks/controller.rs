@@ -123,7 +123,10 @@ where
             return false;
         }
         match msg.slices().map(|k| self.candidate.copy_from_slices(k)) {
-            Some(Ok(())) => match self.admission.check(self.candidate.as_array()[0].as_slice()) {
+            Some(Ok(())) => match self
+                .admission
+                .check(self.candidate.as_array()[0].as_slice())
+            {
                 Ok(()) => true,
                 Err(e) => {
                     let _ = write!(reason, "{e}");
