@@ -485,20 +485,35 @@ impl Supervisor {
     }
 }
 
-/// A run id with a live node is another run's: refused before anything of that run (its ready
-/// files, its summary, its shared memory) is touched.
-fn refuse_live_run(run_id: &str) -> Result<(), CliError> {
-    if shm::any_node_alive(&topics::config(run_id)?) {
-        return Err(CliError::Input(format!(
-            "--run-id {run_id}: a run with this id is live on this machine; give another id"
-        )));
+/// A run id that a live process of a run holds, one this run would start itself, is another
+/// run's: refused before anything of that run (its ready files, its summary, its shared
+/// memory) is touched. An outside process of the id may already be up (`--external`).
+fn refuse_live_run(plan: &Plan) -> Result<(), CliError> {
+    use iceoryx2::node::{Node, NodeState, NodeView};
+    use iceoryx2::prelude::CallbackProgression;
+    let ours: Vec<&str> = plan.started().iter().map(|p| p.name()).collect();
+    let mut live = None;
+    let _ = Node::<obsloop::runtime::Ipc>::list(&topics::config(&plan.s.run_id)?, |state| {
+        if let NodeState::Alive(view) = state
+            && let Some(d) = view.details()
+            && ours.contains(&d.name().as_str())
+        {
+            live = Some(d.name().as_str().to_string());
+        }
+        CallbackProgression::Continue
+    });
+    match live {
+        Some(name) => Err(CliError::Input(format!(
+            "--run-id {}: a run with this id is live on this machine (its {name}); give another id",
+            plan.s.run_id
+        ))),
+        None => Ok(()),
     }
-    Ok(())
 }
 
 /// Runs the loop and returns its summary (also written to `<run dir>/summary.json`).
 pub fn launch(plan: &Plan) -> Result<RunSummary, CliError> {
-    refuse_live_run(&plan.s.run_id)?;
+    refuse_live_run(plan)?;
     let mut plan = plan.clone();
     let _latency_hold = prepare_host(&mut plan);
     let cleared = shm::clear_crashed_runs();
