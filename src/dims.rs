@@ -313,6 +313,6 @@ mod tests {
         assert!(check_seconds(0.0, false).is_err());
         assert!(check_seconds(-1.0, true).is_err());
         // The bound in nanoseconds, added to any monotonic reading of a century, still fits.
-        assert!((MAX_SECONDS * 1e9) as u64 <= u64::MAX - 100 * 365 * 86_400 * 1_000_000_000);
+        const { assert!((MAX_SECONDS * 1e9) as u64 <= u64::MAX - 100 * 365 * 86_400 * 1_000_000_000) };
     }
 }
