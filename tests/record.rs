@@ -338,3 +338,52 @@ fn plot_writes_non_trivial_pngs() {
         assert!(bytes.len() > 20_000, "{name}: only {} bytes", bytes.len());
     }
 }
+
+#[test]
+fn a_recording_cut_by_a_full_disk_is_reported_truncated_by_replay() {
+    // A 2 MB tmpfs as `--out`: the recording fills it within the run.
+    let id = run_id("diskfull");
+    let mnt = out_dir(&id);
+    std::fs::create_dir_all(&mnt).unwrap();
+    let mounted = std::process::Command::new("mount")
+        .args(["-t", "tmpfs", "-o", "size=2m", "tmpfs"])
+        .arg(&mnt)
+        .status()
+        .is_ok_and(|s| s.success());
+    if !mounted {
+        eprintln!("skipped: cannot mount a tmpfs here (needs root)");
+        return;
+    }
+    let dir = mnt.join("run");
+    let run = obsloop()
+        .args([
+            "run",
+            "--record",
+            "--duration",
+            "3",
+            "--run-id",
+            &id,
+            "--out",
+        ])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let out = obsloop().arg("replay").arg(&dir).output().unwrap();
+    let _ = std::process::Command::new("umount").arg(&mnt).status();
+    // The launcher cannot clean up after a failed summary write on a full disk (issue 24 item
+    // 6, the summary's part): not what this test is about.
+    for name in shm_entries(&id) {
+        let _ = std::fs::remove_file(Path::new("/dev/shm").join(name));
+    }
+    let (_, stderr) = text(&out);
+    assert!(!run.status.success(), "the run filled its disk");
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("state.bin is not whole: truncated:")
+            && stderr.contains(
+                "never written (a write error, e.g. a full disk), its last sample is tick"
+            ),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("divergence"), "{stderr}");
+}
