@@ -308,12 +308,8 @@ fn fuzz_run(chaos: bool, gain_every: u64) -> Value {
         let Some(g) = sent.iter().find(|g| g.version == v) else {
             continue; // the optimiser's own set
         };
-        let used = g.k.iter().flat_map(|row| &row[..p]);
-        assert!(
-            used.clone().all(|x| x.is_finite()),
-            "v{v} applied: {:?}",
-            g.k
-        );
+        let mut used = g.k.iter().flat_map(|row| &row[..p]);
+        assert!(used.all(|x| x.is_finite()), "v{v} applied: {:?}", g.k);
     }
     // Mangled states reach the EKF as unusable readings, each one skipped and counted.
     assert!(s["ekf_skipped_updates"].as_u64().unwrap() > 0, "{s}");
