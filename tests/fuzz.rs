@@ -89,7 +89,7 @@ fn state(
     dims: (usize, usize),
 ) -> StateMsg {
     let ((t_tick, period), (n, p)) = (t, dims);
-    if rng.next_u64() % 5 == 0 {
+    if rng.next_u64().is_multiple_of(5) {
         let mut m: StateMsg = raw(rng);
         m.h.flags &= !FLAG_LAST;
         (m.h.seq, m.h.t_tick_ns, m.h.period_ns) = (seq(rng, k, chaos), t_tick, period);
@@ -108,13 +108,13 @@ fn state(
 
 /// A random gain set: raw bytes, or `p` inputs of nasty gains, under a random version.
 fn gains(rng: &mut SplitMix64, p: usize) -> GainsMsg {
-    if rng.next_u64() % 4 == 0 {
+    if rng.next_u64().is_multiple_of(4) {
         return raw(rng);
     }
     let mut g = GainsMsg {
         version: rng.next_u64() % 2000,
         t_pub_ns: now_ns(),
-        inputs: if rng.next_u64() % 4 == 0 {
+        inputs: if rng.next_u64().is_multiple_of(4) {
             rng.next_u64() as u32
         } else {
             p as u32
@@ -123,7 +123,7 @@ fn gains(rng: &mut SplitMix64, p: usize) -> GainsMsg {
     };
     for row in &mut g.k {
         for x in row.iter_mut() {
-            *x = if rng.next_u64() % 3 == 0 {
+            *x = if rng.next_u64().is_multiple_of(3) {
                 nasty(rng)
             } else {
                 rng.uniform(0.0, 2.0)
@@ -202,7 +202,7 @@ fn fuzz_plant(
         states.send_copy(m).unwrap();
         wake.notify();
         let g = gains(&mut rng, p);
-        if gain_every > 0 && k % gain_every == 0 {
+        if gain_every > 0 && k.is_multiple_of(gain_every) {
             sets.send_copy(g).unwrap();
             sent.push(g);
         }
