@@ -127,6 +127,94 @@ where
     })
 }
 
+/// `V(x) = xᵀPx`, the Lyapunov function of Proposition `addTerm` (the LQR cost-to-go, with `P`
+/// of eq. `CARE`). Allocation-free.
+#[inline]
+pub fn lqr_value<N: Dim, NU: Dim>(lqr: &Lqr<N, NU>, x: &OVector<f64, N>) -> f64
+where
+    DefaultAllocator: LqrAlloc<N, NU> + Allocator<N>,
+{
+    let n = x.len();
+    let mut v = 0.0;
+    for i in 0..n {
+        let mut row = 0.0;
+        for j in 0..n {
+            row += lqr.p[(i, j)] * x[j];
+        }
+        v += x[i] * row;
+    }
+    v
+}
+
+/// The controller's safety envelope: `V(x̂) ≤ ENVELOPE_MARGIN · V_start`.
+///
+/// Why this set: by Proposition `addTerm`, `V` never grows along the closed loop, so the true
+/// state stays in `V ≤ V(x0)`; an estimate well beyond it means the loop is no longer the one
+/// the proof covers (a gain set that destabilises the sampled loop, a wrong model, a bad
+/// estimate), and the LQR law of eq. `u_LQR` is the control with the least to go wrong.
+pub const ENVELOPE_MARGIN: f64 = 100.0;
+
+/// Where an estimate lies against the [`Envelope`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Region {
+    /// Inside: eq. `TV_opt_ctrl` with the gains in force.
+    #[default]
+    Inside,
+    /// Finite but outside: the LQR law of eq. `u_LQR`.
+    Outside,
+    /// Not finite (or an LQR control that is not): no control at all.
+    Hold,
+}
+
+/// `V(x) ≤ v_max` (see [`ENVELOPE_MARGIN`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Envelope {
+    pub v_max: f64,
+}
+
+impl Envelope {
+    /// No bound: every finite estimate is inside.
+    pub const NONE: Self = Self {
+        v_max: f64::INFINITY,
+    };
+
+    /// `margin · V_start` with `V_start` the largest of `V` over `starts` (the plant's `x0`
+    /// and the filter's `x̂0`), and at least `trace P` (the mean of `V` over a unit normal
+    /// state), so a run that starts at the origin still has room for its noise.
+    pub fn around<N: Dim, NU: Dim>(
+        lqr: &Lqr<N, NU>,
+        starts: &[&OVector<f64, N>],
+        margin: f64,
+    ) -> Self
+    where
+        DefaultAllocator: LqrAlloc<N, NU> + Allocator<N>,
+    {
+        let v_start = starts
+            .iter()
+            .map(|x| lqr_value(lqr, x))
+            .fold(lqr.p.trace(), f64::max);
+        Self {
+            v_max: margin * v_start,
+        }
+    }
+
+    /// Where `x` lies (a non-finite `x` is [`Region::Hold`]).
+    #[inline]
+    pub fn region<N: Dim, NU: Dim>(&self, lqr: &Lqr<N, NU>, x: &OVector<f64, N>) -> Region
+    where
+        DefaultAllocator: LqrAlloc<N, NU> + Allocator<N>,
+    {
+        let v = lqr_value(lqr, x);
+        if !v.is_finite() {
+            Region::Hold
+        } else if v > self.v_max {
+            Region::Outside
+        } else {
+            Region::Inside
+        }
+    }
+}
+
 /// The controller stage: estimate in, control out, with gains that can be swapped between ticks.
 #[derive(Debug, Clone)]
 pub struct Controller<N: Dim, NU: Dim>
@@ -135,14 +223,36 @@ where
 {
     lqr: Lqr<N, NU>,
     gains: Gains<NU>,
+    envelope: Envelope,
+    /// Where the last estimate lay.
+    region: Region,
 }
 
 impl<N: Dim, NU: Dim> Controller<N, NU>
 where
     DefaultAllocator: LqrAlloc<N, NU> + Allocator<N> + Allocator<NU>,
 {
+    /// Without an envelope ([`Envelope::NONE`]).
     pub fn new(lqr: Lqr<N, NU>, gains: Gains<NU>) -> Self {
-        Self { lqr, gains }
+        Self {
+            lqr,
+            gains,
+            envelope: Envelope::NONE,
+            region: Region::Inside,
+        }
+    }
+
+    pub fn with_envelope(self, envelope: Envelope) -> Self {
+        Self { envelope, ..self }
+    }
+
+    pub fn envelope(&self) -> Envelope {
+        self.envelope
+    }
+
+    /// Where the last estimate [`Stage::step`] took lay against the envelope.
+    pub fn region(&self) -> Region {
+        self.region
     }
 
     /// Allocation-free: a `Gains` is already validated, so a swap can never install a bad set.
@@ -179,20 +289,29 @@ where
     type Input = OVector<f64, N>;
     type Output = OVector<f64, NU>;
 
-    /// A non-finite estimate yields zero control, and a valid gain set whose `S(x)` overflows
-    /// (`k3·‖x‖` beyond `f64`, so `sin²` of infinity) the LQR law `u = −Kx̂` (`S = 0`, stable
-    /// by eq. `CARE`): the loop never actuates a NaN.
+    /// By the envelope ([`Controller::region`]): inside, eq. `TV_opt_ctrl`; outside, the LQR law
+    /// `u = −Kx̂` of eq. `u_LQR` (`S = 0`, stable by eq. `CARE`), as also when a valid gain
+    /// set's `S(x)` overflows (`k3·‖x‖` beyond `f64`, so `sin²` of infinity); a non-finite
+    /// estimate, or an LQR control that is not finite, is a hold: zero here, and the runtime
+    /// publishes nothing for it. The loop never actuates a NaN.
     #[inline]
     fn step(&mut self, x_hat: &OVector<f64, N>, u: &mut OVector<f64, NU>) {
-        if !x_hat.iter().all(|v| v.is_finite()) {
-            u.fill(0.0);
-            return;
+        self.region = self.envelope.region(&self.lqr, x_hat);
+        if self.region == Region::Inside {
+            tv_opt_ctrl_into(&self.lqr, self.gains.as_array(), x_hat, u);
+            if u.iter().all(|v| v.is_finite()) {
+                return;
+            }
         }
-        tv_opt_ctrl_into(&self.lqr, self.gains.as_array(), x_hat, u);
-        if !u.iter().all(|v| v.is_finite()) {
+        if self.region != Region::Hold {
             self.lqr.k.mul_to(x_hat, u);
             u.neg_mut();
+            if u.iter().all(|v| v.is_finite()) {
+                return;
+            }
+            self.region = Region::Hold;
         }
+        u.fill(0.0);
     }
 }
 

@@ -5,7 +5,8 @@
 //! plant's control, the sensor's state, the EKF's measurement, the controller's estimate. Ticks,
 //! not clock readings, so the rule means the same at every rate.
 
-/// What happened. `Death` and `Restart` are recorded by the launcher; the stages record the rest.
+/// What happened. `Death`, `Restart` and `Silent` are recorded by the launcher; the stages
+/// record the rest.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum FaultKind {
@@ -13,6 +14,16 @@ pub enum FaultKind {
     Restart,
     StaleInput,
     Recovery,
+    /// An outside stage kept its publisher but sent nothing for more than `stale_after`
+    /// periods while its input flowed: told to stop and then treated as dead.
+    Silent,
+    /// Inputs not finite or not of the run's sizes for more than `stale_after` periods in a row.
+    InvalidInput,
+    /// The estimate left the controller's safety envelope: the LQR law took over.
+    Envelope,
+    /// The estimate was not finite, or far outside the envelope: no control was published, so
+    /// the plant held its last control, then zero.
+    Hold,
 }
 
 impl FaultKind {
@@ -22,7 +33,19 @@ impl FaultKind {
             Self::Restart => "restart",
             Self::StaleInput => "stale_input",
             Self::Recovery => "recovery",
+            Self::Silent => "silent",
+            Self::InvalidInput => "invalid_input",
+            Self::Envelope => "envelope",
+            Self::Hold => "hold",
         }
+    }
+
+    /// Whether a fault of this kind fails the run by itself (README, "Failure behaviour").
+    pub fn fails_run(self) -> bool {
+        matches!(
+            self,
+            Self::Silent | Self::InvalidInput | Self::Envelope | Self::Hold
+        )
     }
 }
 
@@ -125,6 +148,60 @@ impl Watchdog {
     }
 }
 
+/// A bounded log of a stage's own faults (beside its input's [`Watchdog`]): pushing never
+/// allocates; what does not fit is counted.
+#[derive(Debug, Clone, Default)]
+pub struct FaultLog {
+    log: heapless::Vec<Fault, MAX_FAULTS>,
+    /// Faults that did not fit in the log.
+    pub unlisted: u64,
+}
+
+impl FaultLog {
+    #[inline]
+    pub fn push(&mut self, kind: FaultKind, tick: u64, t_ns: u64) {
+        if self.log.push(Fault { kind, tick, t_ns }).is_err() {
+            self.unlisted += 1;
+        }
+    }
+
+    pub fn faults(&self) -> &[Fault] {
+        &self.log
+    }
+}
+
+/// Counts a run of bad inputs: one fault once the run lasts more than `stale_after` inputs
+/// in a row, none again until a good input ends it.
+#[derive(Debug, Clone, Copy)]
+pub struct BadRun {
+    limit: u64,
+    run: u64,
+    /// Bad inputs in all.
+    pub total: u64,
+}
+
+impl BadRun {
+    pub fn new(stale_after: u32) -> Self {
+        Self {
+            limit: u64::from(stale_after.max(1)),
+            run: 0,
+            total: 0,
+        }
+    }
+
+    /// One input, good or bad: `true` exactly when this bad input makes the run too long.
+    #[inline]
+    pub fn see(&mut self, bad: bool) -> bool {
+        if !bad {
+            self.run = 0;
+            return false;
+        }
+        self.total += 1;
+        self.run += 1;
+        self.run == self.limit + 1
+    }
+}
+
 /// The plant's tick grid as seen from any message: tick `k` is due at `t0 + k·T`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct TickClock {
@@ -198,6 +275,20 @@ mod tests {
         assert_eq!(w.faults().len(), MAX_FAULTS);
         assert_eq!(w.unlisted, MAX_FAULTS as u64);
         assert_eq!(w.episodes, MAX_FAULTS as u64);
+    }
+
+    #[test]
+    fn a_bad_run_is_reported_once_past_stale_after() {
+        let mut r = BadRun::new(3);
+        let seen: Vec<bool> = [true, true, true, true, true, false, true, true, true, true]
+            .into_iter()
+            .map(|b| r.see(b))
+            .collect();
+        assert_eq!(
+            seen,
+            [false, false, false, true, false, false, false, false, false, true]
+        );
+        assert_eq!(r.total, 9);
     }
 
     #[test]

@@ -18,7 +18,7 @@ use nalgebra::{DefaultAllocator, Dim, OVector, U1};
 use crate::dims::Alloc;
 use serde::Serialize;
 
-use crate::controller::Controller;
+use crate::controller::{Controller, ENVELOPE_MARGIN, Envelope};
 use crate::ekf::{Ekf, EkfInput, Estimate};
 use crate::gains::Gains;
 use crate::plant::{Discrete, Plant};
@@ -84,11 +84,12 @@ where
         let offset =
             OVector::from_column_slice_generic(x0.shape_generic().0, U1, &s.ekf.x_hat0_offset);
         let x_hat0 = &x0 * s.ekf.x_hat0_scale + offset;
+        let envelope = Envelope::around(&s.lqr, &[&x0, &x_hat0], ENVELOPE_MARGIN);
         Self {
             plant: Plant::with_noise(disc.clone(), x0, seed.wrapping_add(PLANT_SEED_OFFSET)),
             sensor: Sensor::new(s.model.clone(), s.noise_std.clone(), seed),
             ekf: Ekf::new(s.model.clone(), disc, &s.noise_std, x_hat0, s.p0.clone()),
-            controller: Controller::new(s.lqr.clone(), gains),
+            controller: Controller::new(s.lqr.clone(), gains).with_envelope(envelope),
         }
     }
 }

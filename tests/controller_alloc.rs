@@ -1,7 +1,8 @@
 //! The controller process's real per-tick path (the stage runner's `Runner::wake` with the
 //! `ControllerTask`: take a queued gain set, receive the estimate, compute, publish, post the
 //! outcome), run 10 000 times over iceoryx2 under a counting allocator after warm-up, including
-//! the ticks that swap in a new gain set and that refuse a stale one.
+//! the ticks that swap in a new gain set and that refuse a stale one, and the safety envelope's
+//! paths (an estimate outside it gets the LQR law, a non-finite one no control).
 //!
 //! Zero allocations, counted process-wide, including inside iceoryx2: its `ipc::Service` would
 //! allocate one `Rc` per loaned sample, which `obsloop::runtime::Ipc` takes from a recycling
@@ -11,7 +12,9 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 
 use nalgebra::{DefaultAllocator, Dim, OVector, U1};
+use obsloop::controller::Envelope;
 use obsloop::dims::{Alloc, InputDim};
+use obsloop::fault::FaultKind;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, GainsMsg, Header};
 use obsloop::runtime::runner::Runner;
 use obsloop::runtime::settings::{LoopArgs, Settings};
@@ -65,7 +68,11 @@ impl WithDims for Body {
         };
         let s = Settings::resolve(args, id.clone(), false, false).unwrap();
         let node = node::create(&id, "alloc-test").unwrap();
-        let ctrl = obsloop::controller::Controller::new(f.lqr.clone(), f.gains.clone());
+        // An envelope every estimate of the main phases lies well inside (|x_i| ≤ 10).
+        let x_ref = OVector::<f64, N>::from_element_generic(nd, U1, 10.0);
+        let envelope = Envelope::around(&f.lqr, &[&x_ref], 1e6);
+        let ctrl = obsloop::controller::Controller::new(f.lqr.clone(), f.gains.clone())
+            .with_envelope(envelope);
         let mut tick = Runner::new(&node, &s, ControllerTask::new(ctrl)).unwrap();
         let est_pub = open_topic::<_, EstimateMsg>(&node, &id, Topic::Estimate)
             .unwrap()
@@ -187,6 +194,45 @@ impl WithDims for Body {
         );
         assert_eq!(tick.task.rejected, 1);
         assert_eq!(tick.seq.lost, 0);
+
+        // The envelope: far outside (the LQR law), not finite (nothing), inside again.
+        let far = OVector::<f64, N>::from_element_generic(nd, U1, 1e8);
+        let nan = OVector::<f64, N>::from_element_generic(nd, U1, f64::NAN);
+        let mut envelope_allocs = 0;
+        let mut published = Vec::new();
+        for (i, x) in [&far, &nan, &x_ref].into_iter().enumerate() {
+            let mut est = EstimateMsg {
+                h: Header {
+                    seq: 20_000 + i as u64,
+                    t_tick_ns: clock::now_ns(),
+                    t_pub_ns: 1,
+                    period_ns: 1_000_000,
+                    ..Header::default()
+                },
+                ..EstimateMsg::default()
+            };
+            est.x_hat.set(x);
+            est_pub.send_copy(est).unwrap();
+            let before = ALLOCS.load(Ordering::SeqCst);
+            COUNTING.store(true, Ordering::SeqCst);
+            published.push(tick.wake().unwrap());
+            COUNTING.store(false, Ordering::SeqCst);
+            envelope_allocs += ALLOCS.load(Ordering::SeqCst) - before;
+        }
+        assert_eq!(published, [1, 0, 1], "far: a control; NaN: none; inside: one");
+        let lqr_u = -(&f.lqr.k * &far);
+        let c = *ctl_sub.receive().unwrap().expect("the far control").payload();
+        assert_eq!(c.h.seq, 20_000);
+        let u = c.u.get(pd).unwrap();
+        assert!(
+            (&u - &lqr_u).amax() <= 1e-9 * lqr_u.amax(),
+            "outside the envelope the control is the LQR law: {u} against {lqr_u}"
+        );
+        assert_eq!(ctl_sub.receive().unwrap().map(|c| c.h.seq), Some(20_002));
+        let kinds: Vec<_> = tick.task.faults.faults().iter().map(|f| f.kind).collect();
+        assert_eq!(kinds, [FaultKind::Envelope, FaultKind::Hold]);
+        assert_eq!((tick.task.fallbacks, tick.task.holds), (1, 1));
+        assert_eq!(envelope_allocs, 0, "the envelope's paths allocated");
         assert_eq!(
             allocs_per_phase[1],
             ("measured", 0),

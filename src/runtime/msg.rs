@@ -125,6 +125,12 @@ impl Values {
     pub fn as_slice(&self) -> &[f64] {
         &self.v[..(self.len as usize).min(MAX_DIM)]
     }
+
+    /// Exactly `len` values, all finite: what a stage accepts from upstream.
+    #[inline]
+    pub fn finite_of_len(&self, len: usize) -> bool {
+        self.len as usize == len && len <= MAX_DIM && self.v[..len].iter().all(|v| v.is_finite())
+    }
 }
 
 /// What every loop message starts with.

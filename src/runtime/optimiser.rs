@@ -210,6 +210,7 @@ where
         histograms: Default::default(),
         counters: None,
         faults: Vec::new(),
+        faults_unlisted: 0,
         end: None,
         rss_start_kib: Some(rss_start_kib),
         rss_end_kib: Some(rss_kib()),

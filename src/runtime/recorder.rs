@@ -230,6 +230,8 @@ impl Channels {
             samples,
             seq_gaps,
             error: self.error(),
+            // The recording's integrity checks set this (issue 24, item 6).
+            lost: false,
         }
     }
 }
@@ -294,6 +296,7 @@ pub fn run(s: &Settings) -> Result<(), Error> {
         histograms: Default::default(),
         counters: None,
         faults: Vec::new(),
+        faults_unlisted: 0,
         end: None,
         rss_start_kib: Some(rss_start),
         rss_end_kib: Some(rss_kib()),

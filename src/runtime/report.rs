@@ -11,6 +11,29 @@ use crate::scenario::WaitStrategy;
 
 use super::Process;
 
+/// Reads a list of numbers in which a non-finite value was written as `null` (JSON has no NaN
+/// or infinity; serde_json writes them as `null`): each `null` comes back as NaN, so a report
+/// whose state blew up is still read whole, and counted by [`non_finite`].
+pub fn nan_for_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+    let v: Vec<Option<f64>> = Deserialize::deserialize(d)?;
+    Ok(v.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
+}
+
+/// [`nan_for_null`] for a list of lists.
+pub fn nan_for_null_rows<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> Result<Vec<Vec<f64>>, D::Error> {
+    let v: Vec<Vec<Option<f64>>> = Deserialize::deserialize(d)?;
+    Ok(v.into_iter()
+        .map(|r| r.into_iter().map(|x| x.unwrap_or(f64::NAN)).collect())
+        .collect())
+}
+
+/// How many of `v` are not finite (written as `null`).
+pub fn non_finite(v: &[f64]) -> u64 {
+    v.iter().filter(|x| !x.is_finite()).count() as u64
+}
+
 /// Percentiles of one latency histogram, in µs.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct LatencySummary {
@@ -52,6 +75,9 @@ pub struct Counters {
     /// Sequence numbers skipped: lost upstream samples.
     pub gaps: u64,
     pub out_of_order: u64,
+    /// Samples whose sequence number repeated the one before (also counted in `out_of_order`).
+    #[serde(default)]
+    pub duplicates: u64,
     /// Inputs already stale when they arrived.
     pub stale_inputs: u64,
     pub stale_episodes: u64,
@@ -75,6 +101,7 @@ pub struct Swap {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct StateAt {
     pub seq: u64,
+    #[serde(deserialize_with = "nan_for_null")]
     pub x: Vec<f64>,
 }
 
@@ -90,6 +117,10 @@ pub struct PlantReport {
     pub last_control_received: bool,
     pub gain_version_final: u64,
     pub gain_version_changes: Vec<VersionAt>,
+    /// Changes not listed in `gain_version_changes` (it holds the first ones).
+    #[serde(default)]
+    pub gain_version_changes_unlisted: u64,
+    #[serde(deserialize_with = "nan_for_null")]
     pub state_final: Vec<f64>,
     /// The last states, for the final estimate-error comparison.
     pub state_tail: Vec<StateAt>,
@@ -107,6 +138,7 @@ pub struct EkfReport {
     pub skipped_updates: u64,
     pub gap_predictions: u64,
     pub last_seq: Option<u64>,
+    #[serde(deserialize_with = "nan_for_null")]
     pub x_hat_final: Vec<f64>,
 }
 
@@ -114,10 +146,22 @@ pub struct EkfReport {
 pub struct ControllerReport {
     pub bad_estimates: u64,
     pub gain_swaps: Vec<Swap>,
+    /// Swaps not listed in `gain_swaps` (it holds the first ones).
+    #[serde(default)]
+    pub gain_swaps_unlisted: u64,
     pub gains_rejected: u64,
     pub gain_version_final: u64,
     /// `[k1, k2, k3, k4]`, one list per gain.
+    #[serde(deserialize_with = "nan_for_null_rows")]
     pub gains_final: Vec<Vec<f64>>,
+    /// Controls computed by the LQR law instead of the gain set's: the estimate was outside
+    /// the safety envelope (`crate::controller::Envelope`).
+    #[serde(default)]
+    pub envelope_fallbacks: u64,
+    /// Estimates given no control at all (non-finite, or far outside the envelope): the plant
+    /// holds its last control, then zero.
+    #[serde(default)]
+    pub envelope_holds: u64,
 }
 
 /// Whether the controller took the optimiser's set.
@@ -255,6 +299,10 @@ pub struct RecorderReport {
     pub samples: BTreeMap<String, u64>,
     pub seq_gaps: BTreeMap<String, u64>,
     pub error: Option<String>,
+    /// Set when samples the recording should hold are gone (a write error, a restart that
+    /// lost what came before): the run's verdict is `failed`.
+    #[serde(default)]
+    pub lost: bool,
 }
 
 /// What only one kind of process reports.
@@ -278,6 +326,9 @@ pub struct ProcessReport {
     /// Loop stages only.
     pub counters: Option<Counters>,
     pub faults: Vec<StageFault>,
+    /// Faults not listed in `faults` (each log keeps its first `fault::MAX_FAULTS`).
+    #[serde(default)]
+    pub faults_unlisted: u64,
     pub end: Option<End>,
     pub rss_start_kib: Option<u64>,
     pub rss_end_kib: Option<u64>,
@@ -337,10 +388,53 @@ pub struct ProcessEnd {
     pub restarts: u32,
 }
 
+/// What a run came to, worst last (README, "Failure behaviour").
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    #[default]
+    Ok,
+    /// It ran to the end and controlled the plant, but something was off: recovered faults,
+    /// deadline misses or skipped updates above the host's noise, sequence anomalies.
+    Degraded,
+    /// The loop did not do its job, or its record cannot be trusted: exit 1.
+    Failed,
+}
+
+impl Verdict {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Ok => "ok",
+            Self::Degraded => "degraded",
+            Self::Failed => "failed",
+        }
+    }
+}
+
+/// One reason for a run's verdict.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Reason {
+    pub verdict: Verdict,
+    pub reason: String,
+}
+
+/// What the stage receiving a loop topic saw of its sequence numbers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SeqCounts {
+    pub receiver: Process,
+    pub gaps: u64,
+    pub duplicates: u64,
+    pub out_of_order: u64,
+}
+
 /// `summary.json`, and what `obsloop run --json` prints.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunSummary {
     pub run_id: String,
+    /// `ok`, `degraded` or `failed`; `failed` exits 1.
+    pub verdict: Verdict,
+    /// Why, worst first.
+    pub reasons: Vec<Reason>,
     pub scenario: String,
     pub ticks: u64,
     pub rate_hz: f64,
@@ -359,6 +453,9 @@ pub struct RunSummary {
     /// `"<from>-><to>"`: published − received; `null` where an end died.
     pub lost_by_hop: BTreeMap<String, Option<u64>>,
     pub out_of_order_samples: u64,
+    /// Per loop topic (`state`, `measurement`, `estimate`, `control`), whoever published it.
+    #[serde(default)]
+    pub sequence: BTreeMap<String, SeqCounts>,
     pub lost_controls: Option<u64>,
     pub zero_input_ticks: u64,
     pub stale_estimates: u64,
@@ -368,16 +465,35 @@ pub struct RunSummary {
     #[serde(default)]
     pub ekf_skipped_updates: u64,
     pub gain_swaps: Vec<Swap>,
+    /// Swaps beyond those listed in `gain_swaps` ("and N more").
+    #[serde(default)]
+    pub gain_swaps_unlisted: u64,
     /// The same count as `invalid_gains_rejected`, under the name scripts read before it.
     pub gains_rejected: u64,
     pub invalid_gains_rejected: u64,
     pub gain_version_final: u64,
     pub gain_version_changes: Vec<VersionAt>,
+    #[serde(default)]
+    pub gain_version_changes_unlisted: u64,
     pub latency_us: BTreeMap<String, LatencySummary>,
     pub estimate_error_final: Option<f64>,
+    #[serde(deserialize_with = "nan_for_null")]
     pub estimate_final: Vec<f64>,
+    #[serde(deserialize_with = "nan_for_null")]
     pub state_final: Vec<f64>,
+    /// Values that were not finite in the processes' reports (each is `null` where it stands).
+    #[serde(default)]
+    pub non_finite_values: u64,
+    /// Controls by the LQR law (estimate outside the safety envelope) and estimates given no
+    /// control (`hold`).
+    #[serde(default)]
+    pub envelope_fallbacks: u64,
+    #[serde(default)]
+    pub envelope_holds: u64,
     pub faults: Vec<RunFault>,
+    /// Faults beyond those listed (each process lists its first ones).
+    #[serde(default)]
+    pub faults_unlisted: u64,
     pub restarts: BTreeMap<Process, u32>,
     pub recoveries: Vec<Recovery>,
     pub memory: Vec<Memory>,

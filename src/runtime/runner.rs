@@ -28,7 +28,7 @@ use iceoryx2::prelude::{PortFactory, ZeroCopySend};
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 
 use crate::error::Error;
-use crate::fault::Watchdog;
+use crate::fault::{BadRun, FaultKind, FaultLog, Watchdog};
 use crate::scenario::WaitStrategy;
 
 use super::clock::{Pacer, now_ns, sleep_until_ns, spin_until_ns};
@@ -62,12 +62,14 @@ macro_rules! stamped {
 }
 stamped!(StateMsg, MeasurementMsg, EstimateMsg, ControlMsg);
 
-/// Sequence bookkeeping of one input: gaps are lost samples, steps back are out of order.
+/// Sequence bookkeeping of one input: gaps are lost samples, steps back are out of order (a
+/// repeat of the sequence number just seen is also a duplicate).
 #[derive(Debug, Default, Clone, Copy)]
 pub struct SeqCheck {
     expected: Option<u64>,
     pub lost: u64,
     pub out_of_order: u64,
+    pub duplicates: u64,
     pub received: u64,
 }
 
@@ -76,7 +78,10 @@ impl SeqCheck {
     pub fn see(&mut self, seq: u64) {
         match self.expected {
             Some(e) if seq > e => self.lost += seq - e,
-            Some(e) if seq < e => self.out_of_order += 1,
+            Some(e) if seq < e => {
+                self.out_of_order += 1;
+                self.duplicates += u64::from(seq + 1 == e);
+            }
             _ => {}
         }
         self.expected = Some(seq.max(self.expected.unwrap_or(0)) + 1);
@@ -153,6 +158,18 @@ pub trait Task {
         Vec::new()
     }
 
+    /// Whether an input holds what the stage can use: finite values of the run's sizes. More
+    /// than `stale_after` invalid inputs in a row are an `invalid_input` fault, which fails the
+    /// run (whoever sent them).
+    fn valid(&self, _input: &Self::Input) -> bool {
+        true
+    }
+
+    /// The stage's own faults, beside its input's staleness, and what each means.
+    fn faults(&self) -> Option<(&FaultLog, &'static str)> {
+        None
+    }
+
     /// What the stage reports at the end. Runs once, after the loop: may allocate.
     fn report(&self) -> Detail;
 }
@@ -182,6 +199,9 @@ pub struct Runner<'s, T: Task> {
     trigger: Trigger,
     pub seq: SeqCheck,
     pub watch: Watchdog,
+    /// Runs of invalid inputs ([`Task::valid`]) and their faults.
+    pub invalid: BadRun,
+    invalid_log: FaultLog,
     schedule: Schedule,
     /// Input publish → output publish (forwarding stages); a source's wake-up lateness.
     pub delay: Hist,
@@ -256,6 +276,8 @@ impl<'s, T: Task> Runner<'s, T> {
             trigger,
             seq: SeqCheck::default(),
             watch: Watchdog::new(stale_after),
+            invalid: BadRun::new(stale_after),
+            invalid_log: FaultLog::default(),
             schedule: Schedule::new(s.ticks),
             delay: Hist::new(if T::SOURCE { "wake" } else { role.name() }),
             published: 0,
@@ -373,7 +395,14 @@ impl<'s, T: Task> Runner<'s, T> {
             Some(k) => (k, now_ns()),
             None => self.schedule.now().unwrap_or((h.seq, now_ns())),
         };
-        let stale = self.watch.is_stale(h.seq, k);
+        if self.invalid.see(!self.task.valid(msg)) {
+            self.invalid_log.push(FaultKind::InvalidInput, k, now);
+        }
+        // The input's tick by its sequence number or by when it was due, whichever is newer: a
+        // sequence that jumps back (an outside plant renumbering) does not make every later
+        // input look old.
+        let j = self.schedule.tick_of(&h).map_or(h.seq, |t| t.max(h.seq));
+        let stale = self.watch.is_stale(j, k);
         if stale {
             self.stale_inputs += 1;
             if T::DROP_STALE {
@@ -381,7 +410,7 @@ impl<'s, T: Task> Runner<'s, T> {
                 return Ok(());
             }
         } else {
-            self.watch.fresh(h.seq, k, now);
+            self.watch.fresh(j, k, now);
         }
         let at = At {
             k,
@@ -582,6 +611,18 @@ impl<'s, T: Task> Runner<'s, T> {
 
     fn report(&self, end: End) -> ProcessReport {
         let (rss_start_kib, rss_end_kib) = self.rss.kib();
+        let input = self.input.as_str();
+        let mut faults = faults_of(input, self.watch.faults());
+        faults.extend(faults_of(
+            &format!("{input}: not finite or not of the run's sizes"),
+            self.invalid_log.faults(),
+        ));
+        let mut faults_unlisted = self.watch.unlisted + self.invalid_log.unlisted;
+        if let Some((log, what)) = self.task.faults() {
+            faults.extend(faults_of(what, log.faults()));
+            faults_unlisted += log.unlisted;
+        }
+        faults.sort_by_key(|f| f.t_ns);
         ProcessReport {
             name: T::PROCESS,
             pid: std::process::id(),
@@ -591,10 +632,12 @@ impl<'s, T: Task> Runner<'s, T> {
                 published: self.published,
                 gaps: self.seq.lost,
                 out_of_order: self.seq.out_of_order,
+                duplicates: self.seq.duplicates,
                 stale_inputs: self.stale_inputs,
                 stale_episodes: self.watch.episodes,
             }),
-            faults: faults_of(self.input.as_str(), &self.watch),
+            faults,
+            faults_unlisted,
             end: Some(end),
             rss_start_kib,
             rss_end_kib,

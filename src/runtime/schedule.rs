@@ -121,6 +121,14 @@ impl Schedule {
         }
     }
 
+    /// The tick `h` was due at on the grid (its `t_tick_ns`, to the nearest tick); `None`
+    /// before the first message.
+    #[inline]
+    pub fn tick_of(&self, h: &Header) -> Option<u64> {
+        self.clock
+            .map(|c| c.tick_at(h.t_tick_ns.saturating_add(c.period_ns / 2)))
+    }
+
     /// The tick in progress now, and now (ns); `None` before the first message.
     #[inline]
     pub fn now(&self) -> Option<(u64, u64)> {

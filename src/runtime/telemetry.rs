@@ -378,14 +378,14 @@ pub fn plant_clock(dir: &Path) -> Option<TickClock> {
 }
 
 /// A watchdog's fault log as report entries (`detail`: the watched input).
-pub fn faults_of(input: &str, w: &crate::fault::Watchdog) -> Vec<StageFault> {
-    w.faults()
+pub fn faults_of(detail: &str, faults: &[crate::fault::Fault]) -> Vec<StageFault> {
+    faults
         .iter()
         .map(|f| StageFault {
             kind: f.kind,
             tick: f.tick,
             t_ns: f.t_ns,
-            detail: input.to_string(),
+            detail: detail.to_string(),
         })
         .collect()
 }

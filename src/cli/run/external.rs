@@ -13,6 +13,7 @@ use std::path::Path;
 use iceoryx2::node::Node;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::PortFactory;
+use obsloop::fault::FaultKind;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
 use obsloop::runtime::report::{Detail, PlantReport, ProcessReport, Ready, StateAt};
 use obsloop::runtime::runner::Stamped;
@@ -25,45 +26,96 @@ use super::{CliError, Plan};
 /// States kept for the final estimate-error comparison (as the built-in plant keeps).
 const TAIL: usize = 64;
 
-/// One external role's output topic, as the launcher watches it.
+/// What was published on a topic since the last look.
+#[derive(Debug, Clone, Copy, Default)]
+struct Drained {
+    any: bool,
+    /// The last tick was among it.
+    last: bool,
+}
+
+/// One external role's output topic (and its input), as the launcher watches it.
 struct Output {
     /// How many publishers it has.
     publishers: Box<dyn Fn() -> usize>,
-    /// Drains what was published since the last call; `true` if the last tick was among it.
-    /// (The plant's states are taken by [`ExternalWatch::take_states`] instead.)
-    drain: Box<dyn FnMut() -> bool>,
+    /// The processes that hold them.
+    publisher_pids: Box<dyn Fn() -> Vec<i32>>,
+    /// Drains what was published since the last call. (The plant's states are taken by
+    /// [`ExternalWatch::take_states`] instead.)
+    drain: Box<dyn FnMut() -> Drained>,
+    /// Drains the role's input: whether anything arrived (always, for the plant, a source).
+    fed: Box<dyn FnMut() -> bool>,
 }
 
-fn output<T: Stamped>(node: &Node<Ipc>, run_id: &str, topic: Topic) -> Result<Output, CliError> {
+/// A subscriber's drain, or nothing to drain.
+fn drainer<T: Stamped>(sub: Option<Subscriber<Ipc, T, ()>>) -> impl FnMut() -> Drained {
+    move || {
+        let mut d = Drained::default();
+        while let Some(Ok(Some(sample))) = sub.as_ref().map(|s| s.receive()) {
+            d.any = true;
+            d.last |= sample.payload().header().is_last();
+        }
+        d
+    }
+}
+
+fn output<T: Stamped, I: Stamped>(
+    node: &Node<Ipc>,
+    run_id: &str,
+    topic: Topic,
+    input: Option<Topic>,
+) -> Result<Output, CliError> {
     let f = open_topic::<_, T>(node, run_id, topic)?;
-    let sub = if topic == Topic::State {
-        None
-    } else {
-        Some(
-            f.subscriber_builder()
-                .create()
-                .map_err(CliError::failed("launcher subscriber"))?,
-        )
+    let subscribe = |on| -> Result<_, CliError> {
+        f.subscriber_builder()
+            .create()
+            .map_err(CliError::failed(on))
     };
+    let sub = (topic != Topic::State)
+        .then(|| subscribe("launcher subscriber"))
+        .transpose()?;
+    let fed = match input {
+        Some(t) => Some(
+            open_topic::<_, I>(node, run_id, t)?
+                .subscriber_builder()
+                .create()
+                .map_err(CliError::failed("launcher input subscriber"))?,
+        ),
+        None => None,
+    };
+    let mut fed_drain = drainer(fed);
+    let pids = f.clone();
     Ok(Output {
         publishers: Box::new(move || f.dynamic_config().number_of_publishers()),
-        drain: Box::new(move || {
-            let mut last = false;
-            while let Some(Ok(Some(sample))) = sub.as_ref().map(|s| s.receive()) {
-                last |= sample.payload().header().is_last();
-            }
-            last
+        publisher_pids: Box::new(move || {
+            let mut v = Vec::new();
+            pids.dynamic_config().list_publishers(|d| {
+                if let Ok(pid) = d.node_id.pid::<Ipc>() {
+                    v.push(pid.value());
+                }
+                iceoryx2::prelude::CallbackProgression::Continue
+            });
+            v
         }),
+        drain: Box::new(drainer(sub)),
+        fed: Box::new(move || input.is_none() || fed_drain().any),
     })
 }
 
-/// The watch on `role`'s output topic.
+/// The watch on `role`'s output topic and input.
 fn output_of(node: &Node<Ipc>, run_id: &str, role: Process) -> Result<Output, CliError> {
+    use Topic as T;
     match role {
-        Process::Plant => output::<StateMsg>(node, run_id, Topic::State),
-        Process::Sensor => output::<MeasurementMsg>(node, run_id, Topic::Measurement),
-        Process::Ekf => output::<EstimateMsg>(node, run_id, Topic::Estimate),
-        Process::Controller => output::<ControlMsg>(node, run_id, Topic::Control),
+        Process::Plant => output::<StateMsg, ControlMsg>(node, run_id, T::State, None),
+        Process::Sensor => {
+            output::<MeasurementMsg, StateMsg>(node, run_id, T::Measurement, Some(T::State))
+        }
+        Process::Ekf => {
+            output::<EstimateMsg, MeasurementMsg>(node, run_id, T::Estimate, Some(T::Measurement))
+        }
+        Process::Controller => {
+            output::<ControlMsg, EstimateMsg>(node, run_id, T::Control, Some(T::Estimate))
+        }
         Process::Optimiser | Process::Recorder => Err(CliError::Input(format!(
             "--external: the {role} is not a loop stage"
         ))),
@@ -101,12 +153,31 @@ struct Role {
     out: Output,
     seen: bool,
     finished: bool,
+    /// When the launcher last found something it published.
+    last_out_ns: Option<u64>,
+    /// Found silent (reported once; its end is then no death of its own).
+    silent: bool,
+}
+
+impl Role {
+    /// Silent: it has published, is not done, its publisher lives, and nothing came for more
+    /// than `after_ns` while its input kept coming (a source's always does).
+    fn silent_now(&self, now_ns: u64, fed: bool, after_ns: u64) -> bool {
+        !self.silent
+            && !self.finished
+            && fed
+            && self
+                .last_out_ns
+                .is_some_and(|t| now_ns.saturating_sub(t) > after_ns)
+    }
 }
 
 /// The launcher's view of the external roles.
 pub struct ExternalWatch {
     _node: Node<Ipc>,
     roles: Vec<Role>,
+    /// `stale_after` periods: a role silent for longer is `silent`.
+    silent_after_ns: u64,
     state: Option<Subscriber<Ipc, StateMsg, ()>>,
     first: Option<StateMsg>,
     tail: Vec<StateAt>,
@@ -126,6 +197,8 @@ impl ExternalWatch {
                     out: output_of(&node, run_id, role)?,
                     seen: false,
                     finished: false,
+                    last_out_ns: None,
+                    silent: false,
                 })
             })
             .collect::<Result<_, CliError>>()?;
@@ -139,9 +212,11 @@ impl ExternalWatch {
         } else {
             None
         };
+        let stale_after = u64::from(plan.s.scenario.runtime.stale_after.max(1));
         Ok(Self {
             _node: node,
             roles,
+            silent_after_ns: stale_after.saturating_mul(plan.s.period_ns),
             state,
             first: None,
             tail: Vec::with_capacity(TAIL),
@@ -185,28 +260,62 @@ impl ExternalWatch {
     }
 
     /// Takes what the external roles published since the last call. Returns the roles that
-    /// were present and are gone before their last tick (one that leaves after it has ended).
-    pub fn poll(&mut self) -> Vec<Process> {
-        let plant_done = self.take_states();
-        let mut gone = Vec::new();
+    /// were present and are gone before their last tick (`death`; one that leaves after it has
+    /// ended has finished), and those found `silent` ([`Role::silent_now`]).
+    pub fn poll(&mut self) -> Vec<(Process, FaultKind)> {
+        let now = clock::now_ns();
+        let states = self.take_states();
+        let mut found = Vec::new();
         for r in &mut self.roles {
-            r.finished |= (r.out.drain)() || (r.role == Process::Plant && plant_done);
+            let mut d = (r.out.drain)();
+            if r.role == Process::Plant {
+                d.any |= states.any;
+                d.last |= states.last;
+            }
+            r.finished |= d.last;
+            if d.any {
+                r.last_out_ns = Some(now);
+            }
+            let fed = (r.out.fed)();
             if (r.out.publishers)() > 0 {
                 r.seen = true;
+                if r.silent_now(now, fed, self.silent_after_ns) {
+                    r.silent = true;
+                    found.push((r.role, FaultKind::Silent));
+                }
             } else if r.seen {
                 r.seen = false;
-                if !r.finished {
-                    gone.push(r.role);
+                if !r.finished && !r.silent {
+                    found.push((r.role, FaultKind::Death));
                 }
             }
         }
-        gone
+        found
     }
 
-    /// An external plant's states: its first, its last and its tail. Returns whether the last
-    /// tick's state has arrived.
-    fn take_states(&mut self) -> bool {
+    /// Tells the processes that publish `role`'s output to stop (SIGTERM), never this one.
+    /// Returns their pids.
+    pub fn stop(&self, role: Process) -> Vec<i32> {
+        let me = std::process::id() as i32;
+        let pids: Vec<i32> = self
+            .roles
+            .iter()
+            .filter(|r| r.role == role)
+            .flat_map(|r| (r.out.publisher_pids)())
+            .filter(|&p| p > 1 && p != me)
+            .collect();
+        for &p in &pids {
+            // SAFETY: kill(2) on a pid the role's iceoryx2 node registered as its own.
+            unsafe { libc::kill(p, libc::SIGTERM) };
+        }
+        pids
+    }
+
+    /// An external plant's states: its first, its last and its tail.
+    fn take_states(&mut self) -> Drained {
+        let mut d = Drained::default();
         while let Some(Ok(Some(sample))) = self.state.as_ref().map(|s| s.receive()) {
+            d.any = true;
             let m = *sample.payload();
             self.first.get_or_insert(m);
             if self.tail.len() == TAIL {
@@ -218,7 +327,8 @@ impl ExternalWatch {
             });
             self.last = Some(m);
         }
-        self.last.is_some_and(|m| m.h.is_last())
+        d.last = self.last.is_some_and(|m| m.h.is_last());
+        d
     }
 
     /// What the launcher saw of an external plant, as the plant's report and ready line, so
@@ -244,6 +354,7 @@ impl ExternalWatch {
             histograms: Default::default(),
             counters: None,
             faults: Vec::new(),
+            faults_unlisted: 0,
             end: None,
             rss_start_kib: None,
             rss_end_kib: None,

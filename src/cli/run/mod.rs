@@ -8,12 +8,13 @@
 mod external;
 mod summary;
 mod supervise;
+mod verdict;
 
 use std::path::{Path, PathBuf};
 use std::time::SystemTime;
 
 use obsloop::runtime::Process;
-use obsloop::runtime::report::RunSummary;
+use obsloop::runtime::report::{RunSummary, Verdict};
 use obsloop::runtime::settings::{LoopArgs, Settings};
 use obsloop::scenario::WaitStrategy;
 
@@ -154,37 +155,22 @@ pub fn service_binary(p: Process) -> Result<PathBuf, CliError> {
     )))
 }
 
+/// Runs the loop, prints its summary and fails (exit 1) when its verdict is `failed`.
 pub fn main(args: Args) -> Result<(), CliError> {
     let plan = Plan::from_args(&args)?;
-    let summary: RunSummary = launch(&plan)?;
-    if args.json {
-        super::print_json(&summary);
-    } else {
-        print_table(&summary);
-    }
-    let mut failed: Vec<String> = summary
-        .processes
-        .iter()
-        .filter(|p| p.exit_code != Some(0))
-        .map(|p| {
-            let code = p.exit_code.map_or("null".into(), |c| c.to_string());
-            format!("{} ({code})", p.name)
-        })
-        .collect();
-    failed.extend(
-        summary
-            .faults
+    let show = |s: &RunSummary| match args.json {
+        true => super::print_json(s),
+        false => print_table(s),
+    };
+    let summary: RunSummary = launch(&plan, &show)?;
+    if summary.verdict == Verdict::Failed {
+        let why: Vec<&str> = summary
+            .reasons
             .iter()
-            .filter(|f| {
-                f.kind == obsloop::fault::FaultKind::Death && plan.external.contains(&f.process)
-            })
-            .map(|f| format!("external {} (gone)", f.process)),
-    );
-    if !failed.is_empty() {
-        return Err(CliError::Failed(format!(
-            "processes failed: {}",
-            failed.join(", ")
-        )));
+            .filter(|r| r.verdict == Verdict::Failed)
+            .map(|r| r.reason.as_str())
+            .collect();
+        return Err(CliError::Failed(format!("run failed: {}", why.join("; "))));
     }
     Ok(())
 }

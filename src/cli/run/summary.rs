@@ -9,11 +9,13 @@ use obsloop::fault::{FaultKind, TickClock};
 use obsloop::runtime::Process;
 use obsloop::runtime::report::{
     ControllerReport, Detail, EkfReport, LatencySummary, Memory, PlantReport, ProcessEnd,
-    ProcessReport, RecedingReport, RecorderReport, Recovery, RunFault, RunSummary,
+    ProcessReport, RecedingReport, RecorderReport, Recovery, RunFault, RunSummary, SeqCounts,
+    Verdict, non_finite,
 };
 use obsloop::runtime::telemetry::{plant_clock, ready_lines};
 
-use super::{CliError, Plan};
+use super::verdict::{Context, judge};
+use super::Plan;
 
 /// A fault the launcher saw itself (a death, a restart).
 #[derive(Debug, Clone)]
@@ -37,9 +39,18 @@ const HISTOGRAMS: [(&str, Process); 6] = [
     ("swap", Process::Controller),
 ];
 
-fn read_report(dir: &Path, p: Process) -> Option<ProcessReport> {
-    let text = std::fs::read_to_string(dir.join(format!("{}.json", p.name()))).ok()?;
-    serde_json::from_str(&text).ok()
+/// `p`'s report: `Ok(None)` if it wrote none (it died, or was never started); an error naming
+/// the file if it cannot be read, which fails the run rather than dropping the report.
+fn read_report(dir: &Path, p: Process) -> Result<Option<ProcessReport>, String> {
+    let path = dir.join(format!("{}.json", p.name()));
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(format!("{}: {e}", path.display())),
+    };
+    serde_json::from_str(&text)
+        .map(Some)
+        .map_err(|e| format!("{}: unreadable report: {e}", path.display()))
 }
 
 /// Removes what an earlier run left in the same directory (reports, ready files), so this
@@ -57,13 +68,54 @@ pub fn clear_previous(dir: &Path) {
 struct Reports(BTreeMap<Process, ProcessReport>);
 
 impl Reports {
-    fn read(dir: &Path) -> Self {
-        Self(
-            Process::ALL
-                .into_iter()
-                .filter_map(|p| Some((p, read_report(dir, p)?)))
-                .collect(),
-        )
+    /// The reports, and why any could not be read.
+    fn read(dir: &Path) -> (Self, Vec<String>) {
+        let (mut ok, mut problems) = (BTreeMap::new(), Vec::new());
+        for p in Process::ALL {
+            match read_report(dir, p) {
+                Ok(Some(r)) => {
+                    ok.insert(p, r);
+                }
+                Ok(None) => {}
+                Err(e) => problems.push(e),
+            }
+        }
+        (Self(ok), problems)
+    }
+
+    /// What each loop stage saw of its input topic's sequence numbers.
+    fn sequence(&self) -> BTreeMap<String, SeqCounts> {
+        Process::LOOP
+            .iter()
+            .filter_map(|&p| {
+                let c = self.0.get(&p)?.counters?;
+                let topic = p.input()?;
+                Some((
+                    topic.as_str().to_string(),
+                    SeqCounts {
+                        receiver: p,
+                        gaps: c.gaps,
+                        duplicates: c.duplicates,
+                        out_of_order: c.out_of_order,
+                    },
+                ))
+            })
+            .collect()
+    }
+
+    /// Values written as `null` (not finite) in the reports' states, estimate and gains.
+    fn non_finite_values(&self) -> u64 {
+        let plant = self.plant();
+        let tail: u64 = plant.state_tail.iter().map(|s| non_finite(&s.x)).sum();
+        let gains: u64 = self.controller().gains_final.iter().map(|g| non_finite(g)).sum();
+        non_finite(&plant.state_final) + tail + non_finite(&self.ekf().x_hat_final) + gains
+    }
+
+    /// The first of the plant's last states that is not finite.
+    fn first_non_finite_tick(&self) -> Option<u64> {
+        let plant = self.plant();
+        let tail = plant.state_tail.iter();
+        tail.filter(|s| non_finite(&s.x) > 0).map(|s| s.seq).min()
     }
 
     fn counter(&self, p: Process, f: impl Fn(&obsloop::runtime::report::Counters) -> u64) -> u64 {
@@ -139,6 +191,19 @@ impl Reports {
             (format!("{from}->{to}"), lost)
         })
         .collect()
+    }
+
+    /// Samples lost: per hop published − received where both ends counted, else the gaps the
+    /// receiving stage saw (its sender runs outside obsloop and counts nothing).
+    fn lost_samples(&self, lost_by_hop: &BTreeMap<String, Option<u64>>) -> u64 {
+        let hops = Process::LOOP
+            .iter()
+            .zip(Process::LOOP.iter().cycle().skip(1));
+        hops.map(|(&from, &to)| match lost_by_hop.get(&format!("{from}->{to}")) {
+            Some(Some(n)) => *n,
+            _ => self.counter(to, |c| c.gaps),
+        })
+        .sum()
     }
 
     /// Every fault of the run, sorted by time: the launcher's and each process's own.
@@ -234,9 +299,11 @@ pub fn summarise(
     processes: Vec<ProcessEnd>,
     launcher_faults: &[LauncherFault],
     interrupted: bool,
-) -> Result<RunSummary, CliError> {
+    setup: Option<&str>,
+) -> RunSummary {
     let s = &plan.s;
-    let reports = Reports::read(&s.out);
+    let (reports, mut problems) = Reports::read(&s.out);
+    problems.extend(setup.map(str::to_string));
     let plant = reports.plant();
     let controller = reports.controller();
     let died = |p: Process| launcher_faults.iter().any(|f| f.process == p);
@@ -246,8 +313,11 @@ pub fn summarise(
     let faults = reports.faults(launcher_faults, &tick_of);
     let ticks = plant.ticks;
     let misses = plant.deadline_misses;
-    Ok(RunSummary {
+    let ekf = reports.ekf();
+    let mut summary = RunSummary {
         run_id: s.run_id.clone(),
+        verdict: Verdict::Ok,
+        reasons: Vec::new(),
         scenario: s.args.scenario.clone(),
         ticks,
         rate_hz: s.rate_hz,
@@ -263,7 +333,8 @@ pub fn summarise(
             0.0
         },
         late_controls: plant.late_controls,
-        lost_samples: lost_by_hop.values().flatten().sum(),
+        lost_samples: reports.lost_samples(&lost_by_hop),
+        sequence: reports.sequence(),
         lost_controls: lost_by_hop.get("controller->plant").copied().flatten(),
         lost_by_hop,
         out_of_order_samples: Process::LOOP
@@ -272,16 +343,22 @@ pub fn summarise(
             .sum(),
         zero_input_ticks: plant.zero_input_ticks,
         stale_estimates: reports.counter(Process::Controller, |c| c.stale_inputs),
-        ekf_skipped_updates: reports.ekf().skipped_updates,
+        ekf_skipped_updates: ekf.skipped_updates,
         gain_swaps: controller.gain_swaps.clone(),
+        gain_swaps_unlisted: controller.gain_swaps_unlisted,
         gains_rejected: controller.gains_rejected,
         invalid_gains_rejected: controller.gains_rejected,
         gain_version_final: plant.gain_version_final,
         gain_version_changes: plant.gain_version_changes.clone(),
+        gain_version_changes_unlisted: plant.gain_version_changes_unlisted,
         latency_us: reports.latency(),
         estimate_error_final: reports.estimate_error_final(),
-        estimate_final: reports.ekf().x_hat_final,
+        estimate_final: ekf.x_hat_final.clone(),
         state_final: plant.state_final.clone(),
+        non_finite_values: reports.non_finite_values(),
+        envelope_fallbacks: controller.envelope_fallbacks,
+        envelope_holds: controller.envelope_holds,
+        faults_unlisted: reports.0.values().map(|r| r.faults_unlisted).sum(),
         recoveries: recoveries(&s.out, launcher_faults, &faults, &tick_of),
         faults,
         restarts: processes.iter().map(|p| (p.name, p.restarts)).collect(),
@@ -299,7 +376,15 @@ pub fn summarise(
         receding: reports.receding(clock),
         run_dir: s.out.display().to_string(),
         record: reports.recorder(),
-    })
+    };
+    let cx = Context {
+        x0: &s.scenario.cost.x0,
+        problems: &problems,
+        ekf_measurements: ekf.updates + ekf.skipped_updates,
+        first_non_finite_tick: reports.first_non_finite_tick(),
+    };
+    (summary.verdict, summary.reasons) = judge(&summary, &cx);
+    summary
 }
 
 /// `timeseries.csv`: the plant's rows joined with the EKF's on `seq`.
@@ -344,8 +429,18 @@ pub(super) fn merge_time_series(dir: &Path) -> std::io::Result<()> {
     std::fs::write(dir.join("timeseries.csv"), out)
 }
 
+/// The verdict and its reasons, on one line.
+pub fn verdict_line(s: &RunSummary) -> String {
+    let reasons: Vec<&str> = s.reasons.iter().map(|r| r.reason.as_str()).collect();
+    match reasons.is_empty() {
+        true => format!("verdict {}", s.verdict.as_str()),
+        false => format!("verdict {}: {}", s.verdict.as_str(), reasons.join("; ")),
+    }
+}
+
 /// The human-readable report.
 pub fn print_table(s: &RunSummary) {
+    println!("{}", verdict_line(s));
     println!(
         "obsloop run {}: {}, {} ticks at {} Hz, wait {}{}{}",
         s.run_id,
@@ -394,6 +489,9 @@ fn print_gains_and_faults(s: &RunSummary) {
             w.version, w.tick, w.latency_us
         );
     }
+    if s.gain_swaps_unlisted > 0 {
+        println!("gain swaps: and {} more", s.gain_swaps_unlisted);
+    }
     if let Some(r) = &s.receding {
         let c = &r.counts;
         println!(
@@ -432,6 +530,9 @@ fn print_gains_and_faults(s: &RunSummary) {
             "  ... {} more in summary.json",
             s.faults.len() - MAX_FAULT_LINES
         );
+    }
+    if s.faults_unlisted > 0 {
+        println!("  and {} more not listed anywhere", s.faults_unlisted);
     }
     if s.zero_input_ticks > 0 {
         println!(

@@ -195,6 +195,43 @@ impl Drop for KeepAwake {
     }
 }
 
+/// `summary.json`, its space taken at the start so that a full disk cannot lose it: a
+/// placeholder whose verdict is `failed` (what a launcher killed before the end leaves),
+/// padded to [`SUMMARY_RESERVE`] bytes, overwritten in place at the end.
+struct SummaryFile(std::fs::File);
+
+/// Bytes reserved for `summary.json`: above the largest summary its capped lists allow
+/// (each process's faults, the swaps, the replans), about 400 KB pretty-printed.
+const SUMMARY_RESERVE: usize = 1 << 20;
+
+impl SummaryFile {
+    fn reserve(dir: &std::path::Path, run_id: &str) -> std::io::Result<Self> {
+        use std::io::Write;
+        let mut f = std::fs::File::create(dir.join("summary.json"))?;
+        let placeholder = serde_json::json!({
+            "run_id": run_id,
+            "verdict": "failed",
+            "reasons": [{"verdict": "failed", "reason": "the launcher ended before writing the summary"}],
+        })
+        .to_string();
+        let mut buf = vec![b' '; SUMMARY_RESERVE.max(placeholder.len() + 1)];
+        buf[..placeholder.len()].copy_from_slice(placeholder.as_bytes());
+        let last = buf.len() - 1;
+        buf[last] = b'\n';
+        f.write_all(&buf)?;
+        f.sync_data()?;
+        Ok(Self(f))
+    }
+
+    /// Overwrites the placeholder with `text` and cuts the file to it.
+    fn write(self, text: &str) -> std::io::Result<()> {
+        use std::os::unix::fs::FileExt;
+        self.0.write_all_at(text.as_bytes(), 0)?;
+        self.0.set_len(text.len() as u64)?;
+        self.0.sync_data()
+    }
+}
+
 /// The launcher's view of a run in progress.
 struct Supervisor {
     plan: Plan,
@@ -236,6 +273,17 @@ impl Supervisor {
         for p in self.procs.iter().filter(|p| p.exit.is_none()) {
             send_signal(p.pid, sig);
         }
+    }
+
+    /// Opens the watch on the outside stages, starts every process and waits for the outside
+    /// ones to connect; on failure stops those already started.
+    fn start(&mut self) -> Result<(), CliError> {
+        if !self.plan.external.is_empty() {
+            write_run_info(&self.plan)?;
+            self.external = Some(external::ExternalWatch::open(&self.plan)?);
+        }
+        self.start_all()?;
+        self.connect_external()
     }
 
     /// Starts every process; on failure stops those already started.
@@ -299,23 +347,37 @@ impl Supervisor {
     }
 
     /// An external role stopped publishing: recorded as its death; the plant's ends the run.
+    /// One that went silent with its publisher alive is told to stop, then treated the same.
     fn watch_external(&mut self) {
         let Some(ext) = self.external.as_mut() else {
             return;
         };
-        for role in ext.poll() {
+        for (role, kind) in ext.poll() {
             let t_ns = clock::now_ns();
-            eprintln!(
-                "obsloop run: the external {role} is gone (no publisher on {}); obsloop cannot restart it",
-                role.output()
-                    .map(|t| t.service_name(&self.plan.s.run_id))
-                    .unwrap_or_default()
-            );
+            let service = role
+                .output()
+                .map(|t| t.service_name(&self.plan.s.run_id))
+                .unwrap_or_default();
+            let detail = if kind == FaultKind::Silent {
+                let pids = ext.stop(role);
+                eprintln!(
+                    "obsloop run: the external {role} went silent on {service} with its publisher alive; told pid(s) {pids:?} to stop"
+                );
+                format!(
+                    "published nothing for over {} periods (stale_after) with its publisher alive; told pid(s) {pids:?} to stop",
+                    self.plan.s.scenario.runtime.stale_after
+                )
+            } else {
+                eprintln!(
+                    "obsloop run: the external {role} is gone (no publisher on {service}); obsloop cannot restart it"
+                );
+                "external process gone".into()
+            };
             self.faults.push(LauncherFault {
                 process: role,
-                kind: FaultKind::Death,
+                kind,
                 t_ns,
-                detail: "external process gone".into(),
+                detail,
             });
             if role == Process::Plant && self.terminated_at.is_none() {
                 self.stop_without_plant();
@@ -485,8 +547,12 @@ impl Supervisor {
     }
 }
 
-/// Runs the loop and returns its summary (also written to `<run dir>/summary.json`).
-pub fn launch(plan: &Plan) -> Result<RunSummary, CliError> {
+/// Runs the loop and returns its summary: shown by `show` first (stdout needs no disk space),
+/// then written to `<run dir>/summary.json` into the space reserved at the start. Once the
+/// run directory is prepared, whatever goes wrong (an outside stage that never connects, a
+/// payload type that does not match, a process that cannot start) ends in a summary whose
+/// verdict says so.
+pub fn launch(plan: &Plan, show: &dyn Fn(&RunSummary)) -> Result<RunSummary, CliError> {
     let mut plan = plan.clone();
     let _latency_hold = prepare_host(&mut plan);
     let cleared = shm::clear_crashed_runs();
@@ -498,29 +564,31 @@ pub fn launch(plan: &Plan) -> Result<RunSummary, CliError> {
         );
     }
     super::summary::clear_previous(&plan.s.out);
+    let file = SummaryFile::reserve(&plan.s.out, &plan.s.run_id)
+        .map_err(|e| CliError::Failed(format!("reserve summary.json: {e}")))?;
     widen_affinity();
     let _awake = plan.keep_awake.then(KeepAwake::start);
     signal::install();
     let mut sup = Supervisor::new(plan)?;
-    if !sup.plan.external.is_empty() {
-        write_run_info(&sup.plan)?;
-        sup.external = Some(external::ExternalWatch::open(&sup.plan)?);
-    }
-    sup.start_all()?;
-    sup.connect_external()?;
-    let live = sup
-        .plan
-        .live
-        .then(|| crate::cli::top::Live::start(&sup.plan.s.run_id));
-    sup.watch();
-    if let Some(v) = live {
-        v.stop();
+    let setup = sup.start().err().map(|e| e.to_string());
+    if setup.is_none() {
+        let live = sup
+            .plan
+            .live
+            .then(|| crate::cli::top::Live::start(&sup.plan.s.run_id));
+        sup.watch();
+        if let Some(v) = live {
+            v.stop();
+        }
     }
     let plan = &sup.plan;
-    let summary = summarise(plan, sup.ends(), &sup.faults, signal::stop_requested())?;
+    let ends = sup.ends();
+    let summary = summarise(plan, ends, &sup.faults, signal::stop_requested(), setup.as_deref());
+    show(&summary);
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
-    std::fs::write(plan.s.out.join("summary.json"), text)
-        .map_err(|e| CliError::Failed(format!("write summary.json: {e}")))?;
+    if let Err(e) = file.write(&text) {
+        eprintln!("obsloop run: cannot write summary.json ({e}); the summary above is complete");
+    }
     shm::remove_run_segments(std::path::Path::new("/dev/shm"), &plan.s.run_id);
     // The time series is the built-in plant's, joined with the EKF's.
     if !plan.external.contains(&Process::Plant)

@@ -6,6 +6,12 @@
 //! it; an accepted one is swapped in O(1), with no lock and no allocation, and is in effect from
 //! the next control computed. An estimate already stale on arrival gets no control (the runner
 //! drops it); the plant then holds zero input by itself.
+//!
+//! The safety envelope (`crate::controller::Envelope`): an estimate outside it gets the LQR law,
+//! a non-finite one (or one of the wrong size) no control at all, so the plant holds its last
+//! control for up to `stale_after` ticks, then zero, by its one safe-action rule, rather than
+//! a control the controller would have to invent. Each episode is an `envelope` or `hold`
+//! fault at its first tick, and fails the run.
 
 use core::fmt::Write as _;
 
@@ -13,7 +19,8 @@ use nalgebra::{DefaultAllocator, Dim, OVector, U1};
 
 use crate::dims::{Alloc, InputDim};
 
-use crate::controller::Controller;
+use crate::controller::{Controller, Region};
+use crate::fault::{FaultKind, FaultLog};
 use crate::gains::Gains;
 use crate::stage::Stage;
 
@@ -52,8 +59,17 @@ where
     /// Gain publish → first control computed with it.
     pub swap: Hist,
     pub swaps: heapless::Vec<Swap, MAX_SWAPS>,
+    /// Swaps that did not fit in `swaps`.
+    pub swaps_unlisted: u64,
     pub rejected: u64,
+    /// Estimates not finite or of the wrong size.
     pub bad_estimates: u64,
+    /// Controls by the LQR law (estimate outside the envelope), and estimates given none.
+    pub fallbacks: u64,
+    pub holds: u64,
+    /// Where the previous estimate lay: a fault is logged when an episode begins.
+    region: Region,
+    pub faults: FaultLog,
 }
 
 impl<N: Dim, NU: InputDim> ControllerTask<N, NU>
@@ -76,8 +92,13 @@ where
             changed: (0, 0),
             swap: Hist::new("swap"),
             swaps: heapless::Vec::new(),
+            swaps_unlisted: 0,
             rejected: 0,
             bad_estimates: 0,
+            fallbacks: 0,
+            holds: 0,
+            region: Region::Inside,
+            faults: FaultLog::default(),
         }
     }
 
@@ -87,6 +108,28 @@ where
 
     pub fn gains(&self) -> &Gains<NU> {
         self.ctrl.gains()
+    }
+
+    /// Counts an estimate's region and logs the start of an episode outside the envelope.
+    #[inline]
+    fn enter(&mut self, region: Region, at: &At) {
+        let kind = match region {
+            Region::Inside => None,
+            Region::Outside => {
+                self.fallbacks += 1;
+                Some(FaultKind::Envelope)
+            }
+            Region::Hold => {
+                self.holds += 1;
+                Some(FaultKind::Hold)
+            }
+        };
+        if let Some(kind) = kind
+            && region != self.region
+        {
+            self.faults.push(kind, at.k, at.now_ns);
+        }
+        self.region = region;
     }
 
     fn status(&self, version: u64, outcome: GainOutcome) -> GainStatusMsg {
@@ -140,19 +183,33 @@ where
     const TAKES_GAINS: bool = true;
 
     #[inline]
-    fn process(&mut self, est: &EstimateMsg, _at: &At, out: &mut ControlMsg) -> Emit {
-        if est.x_hat.get_into(&mut self.x_hat) {
-            // Controller::step turns a non-finite estimate into zero control.
+    fn process(&mut self, est: &EstimateMsg, at: &At, out: &mut ControlMsg) -> Emit {
+        let region = if est.x_hat.get_into(&mut self.x_hat) {
             self.ctrl.step(&self.x_hat, &mut self.u);
+            self.ctrl.region()
         } else {
-            {
-                self.bad_estimates += 1;
-                self.u.fill(0.0);
-            }
+            Region::Hold
+        };
+        self.bad_estimates += u64::from(!self.valid(est));
+        self.enter(region, at);
+        if region == Region::Hold {
+            return Emit::Nothing;
         }
         out.gain_version = self.version;
         out.u.set(&self.u);
         Emit::Publish
+    }
+
+    #[inline]
+    fn valid(&self, est: &EstimateMsg) -> bool {
+        est.x_hat.finite_of_len(self.x_hat.len())
+    }
+
+    fn faults(&self) -> Option<(&FaultLog, &'static str)> {
+        Some((
+            &self.faults,
+            "estimate outside the safety envelope (envelope: LQR law; hold: no control)",
+        ))
     }
 
     #[inline]
@@ -190,11 +247,14 @@ where
         self.changed = (out.h.seq, out.h.t_pub_ns);
         let latency_ns = out.h.t_pub_ns.saturating_sub(t_pub);
         self.swap.record_ns(latency_ns);
-        let _ = self.swaps.push(Swap {
+        let swap = Swap {
             version,
             tick: out.h.seq,
             latency_us: latency_ns as f64 / 1000.0,
-        });
+        };
+        if self.swaps.push(swap).is_err() {
+            self.swaps_unlisted += 1;
+        }
         let mut st = self.status(version, GainOutcome::InEffect);
         st.tick = out.h.seq;
         st.latency_ns = latency_ns;
@@ -217,6 +277,9 @@ where
         Detail::Controller(ControllerReport {
             bad_estimates: self.bad_estimates,
             gain_swaps: self.swaps.to_vec(),
+            gain_swaps_unlisted: self.swaps_unlisted,
+            envelope_fallbacks: self.fallbacks,
+            envelope_holds: self.holds,
             gains_rejected: self.rejected,
             gain_version_final: self.version,
             gains_final: self

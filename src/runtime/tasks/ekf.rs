@@ -7,6 +7,7 @@ use nalgebra::{DefaultAllocator, Dim, OVector};
 
 use crate::dims::{Alloc, InputDim};
 
+use crate::fault::TickClock;
 use crate::ekf::{Ekf, EkfInput, Estimate, ObservabilityIndex};
 use crate::stage::Stage;
 
@@ -37,6 +38,9 @@ where
     /// The observability index, refreshed every `index_every` ticks (10 Hz).
     index: ObservabilityIndex,
     index_every: u64,
+    /// The plant's tick grid, from the first measurement: the filter counts ticks by when
+    /// they were due, not by their sequence numbers.
+    grid: Option<TickClock>,
 }
 
 impl<N: Dim, NU: InputDim, M: Dim> EkfTask<N, NU, M>
@@ -64,6 +68,22 @@ where
                 cond: f64::INFINITY,
             },
             ekf,
+            grid: None,
+        }
+    }
+
+    /// The tick `m` was due at: a sequence number that jumps (an outside plant renumbering)
+    /// makes the filter predict through no tick that did not pass. Its sequence number until
+    /// the grid is known or if the message has none.
+    #[inline]
+    fn due_tick(&mut self, m: &MeasurementMsg) -> u64 {
+        let h = &m.h;
+        if self.grid.is_none() {
+            self.grid = TickClock::from_tick(h.seq, h.t_tick_ns, h.period_ns);
+        }
+        match self.grid {
+            Some(c) if h.t_tick_ns > 0 => c.tick_at(h.t_tick_ns.saturating_add(c.period_ns / 2)),
+            _ => h.seq,
         }
     }
 
@@ -104,6 +124,7 @@ where
     #[inline]
     fn process(&mut self, m: &MeasurementMsg, _at: &At, out: &mut EstimateMsg) -> Emit {
         Self::read_input(m, &mut self.input);
+        self.input.seq = self.due_tick(m);
         self.ekf.step(&self.input, &mut self.est);
         out.x_hat.set(&self.est.x_hat);
         out.sigma.set(&self.est.sigma);
@@ -123,6 +144,14 @@ where
             self.series.push(row);
         }
         Emit::Publish
+    }
+
+    /// A reading the sensor flagged unmeasurable is valid input (the update is skipped as
+    /// designed); otherwise `y` and the control must be finite and of the run's sizes.
+    #[inline]
+    fn valid(&self, m: &MeasurementMsg) -> bool {
+        (m.h.flags & FLAG_INVALID != 0 || m.y.finite_of_len(self.input.y.len()))
+            && m.u_applied.finite_of_len(self.input.u.len())
     }
 
     /// `x̂`, `σ` of the tick just handled and the observability index in force.

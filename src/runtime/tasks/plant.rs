@@ -46,6 +46,7 @@ where
     gain_version: u64,
     seen_version: u64,
     version_changes: heapless::Vec<VersionAt, MAX_VERSION_CHANGES>,
+    version_changes_unlisted: u64,
     /// `u_{k−1}` arrived during tick `k`.
     got: bool,
     last_received: bool,
@@ -80,6 +81,7 @@ where
             gain_version: 0,
             seen_version: 0,
             version_changes: heapless::Vec::new(),
+            version_changes_unlisted: 0,
             got: false,
             last_received: false,
             deadline_misses: 0,
@@ -127,8 +129,8 @@ where
         if seq < k && self.applied_seq.is_none_or(|a| seq > a) {
             if at.stale {
                 self.stale_controls += 1;
-            } else {
-                // A control of the wrong length leaves the last one in force.
+            } else if self.valid(c) {
+                // A non-finite control or one of the wrong length leaves the last in force.
                 c.u.get_into(&mut self.u);
                 self.applied_seq = Some(seq);
                 self.gain_version = c.gain_version;
@@ -137,10 +139,13 @@ where
         // Version changes as received, in control order, applied or not.
         if c.gain_version != self.seen_version {
             self.seen_version = c.gain_version;
-            let _ = self.version_changes.push(VersionAt {
+            let change = VersionAt {
                 version: c.gain_version,
                 tick: seq,
-            });
+            };
+            if self.version_changes.push(change).is_err() {
+                self.version_changes_unlisted += 1;
+            }
         }
         if seq + 1 == k {
             self.got = true;
@@ -149,6 +154,12 @@ where
         }
         self.last_received |= seq + 1 == self.ticks;
         Emit::Nothing
+    }
+
+    /// A finite control of the run's size (any other leaves the last one in force).
+    #[inline]
+    fn valid(&self, c: &ControlMsg) -> bool {
+        c.u.finite_of_len(self.u.len())
     }
 
     /// Tick `k`: the held control (zero while the input is stale) over `[t_{k−1}, t_k]`, `x_k`.
@@ -214,6 +225,7 @@ where
             last_control_received: self.last_received,
             gain_version_final: self.gain_version,
             gain_version_changes: self.version_changes.to_vec(),
+            gain_version_changes_unlisted: self.version_changes_unlisted,
             state_final: self.x.as_slice().to_vec(),
             state_tail: self
                 .tail

@@ -43,6 +43,13 @@ where
     type Output = MeasurementMsg;
     const PROCESS: Process = Process::Sensor;
 
+    /// A finite state of the run's size and a finite applied control (its length is the
+    /// EKF's to check).
+    #[inline]
+    fn valid(&self, m: &StateMsg) -> bool {
+        m.x.finite_of_len(self.x.len()) && m.u_applied.as_slice().iter().all(|v| v.is_finite())
+    }
+
     /// `FLAG_INVALID` when unmeasurable, or when the state is not `N` long.
     #[inline]
     fn process(&mut self, m: &StateMsg, _at: &At, out: &mut MeasurementMsg) -> Emit {
