@@ -76,9 +76,7 @@ pub struct Watchdog {
     stale: bool,
     /// Stale episodes so far.
     pub episodes: u64,
-    log: heapless::Vec<Fault, MAX_FAULTS>,
-    /// Faults that did not fit in the log.
-    pub unlisted: u64,
+    pub log: FaultLog,
 }
 
 impl Watchdog {
@@ -88,8 +86,7 @@ impl Watchdog {
             newest: None,
             stale: false,
             episodes: 0,
-            log: heapless::Vec::new(),
-            unlisted: 0,
+            log: FaultLog::default(),
         }
     }
 
@@ -138,13 +135,11 @@ impl Watchdog {
     }
 
     fn push(&mut self, kind: FaultKind, tick: u64, t_ns: u64) {
-        if self.log.push(Fault { kind, tick, t_ns }).is_err() {
-            self.unlisted += 1;
-        }
+        self.log.push(kind, tick, t_ns);
     }
 
     pub fn faults(&self) -> &[Fault] {
-        &self.log
+        self.log.faults()
     }
 }
 
@@ -273,7 +268,7 @@ mod tests {
             w.fresh(k, k, 0);
         }
         assert_eq!(w.faults().len(), MAX_FAULTS);
-        assert_eq!(w.unlisted, MAX_FAULTS as u64);
+        assert_eq!(w.log.unlisted, MAX_FAULTS as u64);
         assert_eq!(w.episodes, MAX_FAULTS as u64);
     }
 

@@ -617,7 +617,7 @@ impl<'s, T: Task> Runner<'s, T> {
             &format!("{input}: not finite or not of the run's sizes"),
             self.invalid_log.faults(),
         ));
-        let mut faults_unlisted = self.watch.unlisted + self.invalid_log.unlisted;
+        let mut faults_unlisted = self.watch.log.unlisted + self.invalid_log.unlisted;
         if let Some((log, what)) = self.task.faults() {
             faults.extend(faults_of(what, log.faults()));
             faults_unlisted += log.unlisted;

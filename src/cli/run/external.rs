@@ -65,8 +65,8 @@ fn output<T: Stamped, I: Stamped>(
     topic: Topic,
     input: Option<Topic>,
 ) -> Result<Output, CliError> {
-    let f = open_topic::<_, T>(node, run_id, topic)?;
-    let subscribe = |on| -> Result<_, CliError> {
+    let f = std::rc::Rc::new(open_topic::<_, T>(node, run_id, topic)?);
+    let subscribe = |on: &'static str| -> Result<_, CliError> {
         f.subscriber_builder()
             .create()
             .map_err(CliError::failed(on))

@@ -352,14 +352,18 @@ impl Supervisor {
         let Some(ext) = self.external.as_mut() else {
             return;
         };
-        for (role, kind) in ext.poll() {
+        let found = ext.poll();
+        for (role, kind) in found {
             let t_ns = clock::now_ns();
             let service = role
                 .output()
                 .map(|t| t.service_name(&self.plan.s.run_id))
                 .unwrap_or_default();
             let detail = if kind == FaultKind::Silent {
-                let pids = ext.stop(role);
+                let pids = self
+                    .external
+                    .as_ref()
+                    .map_or(Vec::new(), |e| e.stop(role));
                 eprintln!(
                     "obsloop run: the external {role} went silent on {service} with its publisher alive; told pid(s) {pids:?} to stop"
                 );
