@@ -281,7 +281,9 @@ mod tests {
             .collect();
         assert_eq!(
             seen,
-            [false, false, false, true, false, false, false, false, false, true]
+            [
+                false, false, false, true, false, false, false, false, false, true
+            ]
         );
         assert_eq!(r.total, 9);
     }

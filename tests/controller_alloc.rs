@@ -219,9 +219,17 @@ impl WithDims for Body {
             COUNTING.store(false, Ordering::SeqCst);
             envelope_allocs += ALLOCS.load(Ordering::SeqCst) - before;
         }
-        assert_eq!(published, [1, 0, 1], "far: a control; NaN: none; inside: one");
+        assert_eq!(
+            published,
+            [1, 0, 1],
+            "far: a control; NaN: none; inside: one"
+        );
         let lqr_u = -(&f.lqr.k * &far);
-        let c = *ctl_sub.receive().unwrap().expect("the far control").payload();
+        let c = *ctl_sub
+            .receive()
+            .unwrap()
+            .expect("the far control")
+            .payload();
         assert_eq!(c.h.seq, 20_000);
         let u = c.u.get(pd).unwrap();
         assert!(

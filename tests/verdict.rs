@@ -9,8 +9,8 @@ use std::path::Path;
 use std::process::{Child, Command, Output, Stdio};
 use std::sync::Mutex;
 
-use nalgebra::{DMatrix, DVector};
 use iceoryx2::prelude::PortFactory;
+use nalgebra::{DMatrix, DVector};
 use obsloop::runtime::clock::{now_ns, sleep_until_ns};
 use obsloop::runtime::msg::{ControlMsg, FLAG_LAST, GainsMsg, MeasurementMsg, StateMsg};
 use obsloop::runtime::report::RunInfo;
@@ -38,10 +38,18 @@ fn reasons(s: &Value) -> String {
 /// `obsloop run` at 200 Hz for `duration` s with `extra` arguments, into `dir`.
 fn run(id: &str, dir: &Path, duration: &str, extra: &[&str]) -> Command {
     let mut c = obsloop();
-    c.args(["run", "--rate-hz", "200", "--duration", duration, "--run-id", id])
-        .args(extra)
-        .arg("--out")
-        .arg(dir);
+    c.args([
+        "run",
+        "--rate-hz",
+        "200",
+        "--duration",
+        duration,
+        "--run-id",
+        id,
+    ])
+    .args(extra)
+    .arg("--out")
+    .arg(dir);
     c
 }
 
@@ -67,7 +75,11 @@ fn a_plant_whose_state_goes_non_finite_fails_with_its_counts_kept() {
     assert_eq!(s["ticks"], 200, "{s}");
     assert!(s["non_finite_values"].as_u64().unwrap() > 0, "{s}");
     assert!(
-        s["state_final"].as_array().unwrap().iter().any(Value::is_null),
+        s["state_final"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(Value::is_null),
         "{}",
         s["state_final"]
     );
@@ -142,7 +154,11 @@ fn wait_for(path: &Path, child: &mut Child) {
     let t0 = std::time::Instant::now();
     while !path.exists() {
         assert!(child.try_wait().unwrap().is_none(), "the run ended early");
-        assert!(t0.elapsed().as_secs() < 30, "{} never appeared", path.display());
+        assert!(
+            t0.elapsed().as_secs() < 30,
+            "{} never appeared",
+            path.display()
+        );
         std::thread::sleep(std::time::Duration::from_millis(10));
     }
 }
@@ -208,7 +224,11 @@ fn an_outside_plant_sending_nan_fails_the_run_with_the_reason() {
     // Reported once the bad run outlasts stale_after (3) inputs: at the fourth NaN or later.
     let tick = bad[0]["tick"].as_u64().unwrap();
     assert!(tick >= FAULT_TICK + 3 && tick < 400, "{}", bad[0]);
-    assert!(reasons(&s).contains("sensor invalid_input"), "{}", reasons(&s));
+    assert!(
+        reasons(&s).contains("sensor invalid_input"),
+        "{}",
+        reasons(&s)
+    );
     assert!(s["ticks"].as_u64().unwrap() > FAULT_TICK, "{s}");
 }
 
@@ -220,7 +240,11 @@ fn an_outside_plant_that_keeps_its_publisher_but_goes_silent_is_stopped_and_fail
     assert_eq!(s["verdict"], "failed", "{}", reasons(&s));
     let silent = faults_of(&s, "plant", "silent");
     assert_eq!(silent.len(), 1, "{}", s["faults"]);
-    assert!(faults_of(&s, "plant", "death").is_empty(), "{}", s["faults"]);
+    assert!(
+        faults_of(&s, "plant", "death").is_empty(),
+        "{}",
+        s["faults"]
+    );
     use std::os::unix::process::ExitStatusExt;
     assert_eq!(
         plant.signal(),
@@ -292,7 +316,8 @@ fn fake_plant() {
     }
     let rows = |m: &[Vec<f64>]| DMatrix::from_fn(m.len(), m[0].len(), |i, j| m[i][j]);
     let (period, ticks) = (info.period_ns, info.ticks);
-    let disc = obsloop::plant::Discrete::new(&rows(&info.a), &rows(&info.b), 0.0, period as f64 * 1e-9);
+    let disc =
+        obsloop::plant::Discrete::new(&rows(&info.a), &rows(&info.b), 0.0, period as f64 * 1e-9);
     let mut x = DVector::from_vec(info.x0.clone());
     let mut u = DVector::zeros(info.b[0].len());
     let t0 = now_ns() + 20_000_000;

@@ -14,8 +14,8 @@ use obsloop::runtime::report::{
 };
 use obsloop::runtime::telemetry::{plant_clock, ready_lines};
 
-use super::verdict::{Context, judge};
 use super::Plan;
+use super::verdict::{Context, judge};
 
 /// A fault the launcher saw itself (a death, a restart).
 #[derive(Debug, Clone)]
@@ -107,7 +107,12 @@ impl Reports {
     fn non_finite_values(&self) -> u64 {
         let plant = self.plant();
         let tail: u64 = plant.state_tail.iter().map(|s| non_finite(&s.x)).sum();
-        let gains: u64 = self.controller().gains_final.iter().map(|g| non_finite(g)).sum();
+        let gains: u64 = self
+            .controller()
+            .gains_final
+            .iter()
+            .map(|g| non_finite(g))
+            .sum();
         non_finite(&plant.state_final) + tail + non_finite(&self.ekf().x_hat_final) + gains
     }
 
@@ -199,10 +204,12 @@ impl Reports {
         let hops = Process::LOOP
             .iter()
             .zip(Process::LOOP.iter().cycle().skip(1));
-        hops.map(|(&from, &to)| match lost_by_hop.get(&format!("{from}->{to}")) {
-            Some(Some(n)) => *n,
-            _ => self.counter(to, |c| c.gaps),
-        })
+        hops.map(
+            |(&from, &to)| match lost_by_hop.get(&format!("{from}->{to}")) {
+                Some(Some(n)) => *n,
+                _ => self.counter(to, |c| c.gaps),
+            },
+        )
         .sum()
     }
 

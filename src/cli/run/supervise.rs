@@ -360,10 +360,7 @@ impl Supervisor {
                 .map(|t| t.service_name(&self.plan.s.run_id))
                 .unwrap_or_default();
             let detail = if kind == FaultKind::Silent {
-                let pids = self
-                    .external
-                    .as_ref()
-                    .map_or(Vec::new(), |e| e.stop(role));
+                let pids = self.external.as_ref().map_or(Vec::new(), |e| e.stop(role));
                 eprintln!(
                     "obsloop run: the external {role} went silent on {service} with its publisher alive; told pid(s) {pids:?} to stop"
                 );
@@ -587,7 +584,13 @@ pub fn launch(plan: &Plan, show: &dyn Fn(&RunSummary)) -> Result<RunSummary, Cli
     }
     let plan = &sup.plan;
     let ends = sup.ends();
-    let summary = summarise(plan, ends, &sup.faults, signal::stop_requested(), setup.as_deref());
+    let summary = summarise(
+        plan,
+        ends,
+        &sup.faults,
+        signal::stop_requested(),
+        setup.as_deref(),
+    );
     show(&summary);
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
     if let Err(e) = file.write(&text) {

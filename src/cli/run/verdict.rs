@@ -133,11 +133,16 @@ fn deaths(s: &RunSummary, r: &mut Reasons) {
         if f.process == Process::Plant || s.external.contains(&f.process) {
             r.fail(format!("{} died at tick {tick} ({})", f.process, f.detail));
         } else if restarted {
-            r.degrade(format!("{} died at tick {tick} and was restarted", f.process));
+            r.degrade(format!(
+                "{} died at tick {tick} and was restarted",
+                f.process
+            ));
         }
     }
     for p in s.processes.iter().filter(|p| p.exit_code != Some(0)) {
-        let code = p.exit_code.map_or("a signal".into(), |c| format!("code {c}"));
+        let code = p
+            .exit_code
+            .map_or("a signal".into(), |c| format!("code {c}"));
         r.fail(format!("{} (pid {}) exited with {code}", p.name, p.pid));
     }
 }

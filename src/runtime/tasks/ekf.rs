@@ -7,8 +7,8 @@ use nalgebra::{DefaultAllocator, Dim, OVector};
 
 use crate::dims::{Alloc, InputDim};
 
-use crate::fault::TickClock;
 use crate::ekf::{Ekf, EkfInput, Estimate, ObservabilityIndex};
+use crate::fault::TickClock;
 use crate::stage::Stage;
 
 use super::super::Process;
