@@ -251,6 +251,7 @@ impl Channels {
             seq_gaps,
             complete: error.is_none() && gaps == 0,
             gaps,
+            lost: error.is_some(),
             error,
         }
     }
@@ -319,6 +320,7 @@ pub fn run(s: &Settings) -> Result<(), Error> {
         histograms: Default::default(),
         counters: None,
         faults: Vec::new(),
+        faults_unlisted: 0,
         end: None,
         rss_start_kib: Some(rss_start),
         rss_end_kib: Some(rss_kib()),
