@@ -24,9 +24,9 @@ use obsloop::plant::Discrete;
 use obsloop::rng::SplitMix64;
 use obsloop::scenario::Scenario;
 use obsloop::sensitivity::{GradientMethod, SensitivityEvaluator};
-use serde_json::json;
 use obsloop::stage::Stage;
 use obsloop::system::{LinearSystem, Lqr};
+use serde_json::json;
 
 /// Iterations of the single-start optimisation.
 const OPT_ITERATIONS: usize = 10;
@@ -273,7 +273,9 @@ fn main() {
     for w in rows.windows(2) {
         let ((n0, a), (n1, b)) = (&w[0], &w[1]);
         let ratio = (*n1 as f64 / *n0 as f64).ln();
-        let e: Vec<f64> = (0..NAMES.len()).map(|i| (b[i] / a[i]).ln() / ratio).collect();
+        let e: Vec<f64> = (0..NAMES.len())
+            .map(|i| (b[i] / a[i]).ln() / ratio)
+            .collect();
         let cells: Vec<String> = e.iter().map(|v| format!("{v:.2}")).collect();
         println!("| {n0}→{n1} | {} |", cells.join(" | "));
         exponents.push((*n0, *n1, e));
@@ -288,7 +290,11 @@ fn main() {
 fn write_json(rows: &[(usize, [f64; 8])], exponents: &[(usize, usize, Vec<f64>)]) {
     let num = |v: f64| if v.is_finite() { json!(v) } else { json!(null) };
     let obj = |vals: &[f64]| -> serde_json::Map<String, serde_json::Value> {
-        NAMES.iter().zip(vals).map(|(k, v)| (k.to_string(), num(*v))).collect()
+        NAMES
+            .iter()
+            .zip(vals)
+            .map(|(k, v)| (k.to_string(), num(*v)))
+            .collect()
     };
     let report = json!({
         "units": "seconds per call (adjoint/J: a ratio)",
@@ -314,7 +320,10 @@ fn write_json(rows: &[(usize, [f64; 8])], exponents: &[(usize, usize, Vec<f64>)]
         .map_or(0, |d| d.as_secs());
     let _ = std::fs::create_dir_all("runs");
     let path = std::path::PathBuf::from("runs").join(format!("bench-scaling-{secs}.json"));
-    match std::fs::write(&path, serde_json::to_string_pretty(&report).unwrap_or_default()) {
+    match std::fs::write(
+        &path,
+        serde_json::to_string_pretty(&report).unwrap_or_default(),
+    ) {
         Ok(()) => println!("\nwritten to {}", path.display()),
         Err(e) => eprintln!("could not write {}: {e}", path.display()),
     }

@@ -19,8 +19,8 @@ use nalgebra::allocator::Allocator;
 use nalgebra::{DefaultAllocator, Dim, OMatrix, OVector, U1};
 
 use crate::controller::{s_ii, tv_opt_ctrl_into};
-use crate::cost::{CostEvaluator, CostWeights, Evaluation, Objective, Trajectories, aug_state_eq};
 use crate::cost::objective_phi;
+use crate::cost::{CostEvaluator, CostWeights, Evaluation, Objective, Trajectories, aug_state_eq};
 use crate::dims::Alloc;
 use crate::gains::GainRows;
 use crate::measurement::Measurement;
@@ -36,9 +36,8 @@ fn s_ii_partials<NU: Dim>(k: &GainRows<f64, NU>, i: usize, r: f64) -> (f64, [f64
 where
     DefaultAllocator: Allocator<NU>,
 {
-    let ki: GainRows<Dual<1, 5>, U1> = std::array::from_fn(|j| {
-        nalgebra::Vector1::new(Dual::variable(k[j][i], 0, j))
-    });
+    let ki: GainRows<Dual<1, 5>, U1> =
+        std::array::from_fn(|j| nalgebra::Vector1::new(Dual::variable(k[j][i], 0, j)));
     let s = s_ii::<_, U1>(&ki, 0, Dual::variable(r, 0, 4));
     let e = s.eps[0];
     (s.re, [e[0], e[1], e[2], e[3]], e[4])
@@ -65,7 +64,11 @@ pub fn tv_opt_ctrl_vjp<N: Dim, NU: Dim>(
     let mut radial = 0.0;
     for (i, &ub) in ubar.iter().enumerate() {
         // u_i = −(v_i·S_ii(‖x‖) + (Kx)_i), v = BᵀPx.
-        let v: f64 = x.iter().enumerate().map(|(j, xj)| lqr.bt_p[(i, j)] * xj).sum();
+        let v: f64 = x
+            .iter()
+            .enumerate()
+            .map(|(j, xj)| lqr.bt_p[(i, j)] * xj)
+            .sum();
         let (s, ds_dk, ds_dr) = s_ii_partials(k, i, r);
         for (j, xb) in xbar.iter_mut().enumerate() {
             *xb -= ub * (s * lqr.bt_p[(i, j)] + lqr.k[(i, j)]);
@@ -111,7 +114,11 @@ pub fn l1_vjp<N: Dim, NU: Dim>(
 {
     let sym = |m: &dyn Fn(usize, usize) -> f64, v: &[f64], out: &mut [f64]| {
         for (i, o) in out.iter_mut().enumerate() {
-            *o += w * v.iter().enumerate().map(|(j, vj)| (m(i, j) + m(j, i)) * vj).sum::<f64>();
+            *o += w * v
+                .iter()
+                .enumerate()
+                .map(|(j, vj)| (m(i, j) + m(j, i)) * vj)
+                .sum::<f64>();
         }
     };
     sym(&|i, j| lqr.q[(i, j)], x, xbar);
@@ -194,9 +201,15 @@ where
 {
     fn rhs(&mut self, t: f64, y: &[f64], dy: &mut [f64]) {
         self.sc.traj.read_into(y, |_, v| v);
-        aug_state_eq(self.lqr, self.model, self.k, &self.w, t, &self.sc.traj, |i, v| {
-            dy[i] = v
-        });
+        aug_state_eq(
+            self.lqr,
+            self.model,
+            self.k,
+            &self.w,
+            t,
+            &self.sc.traj,
+            |i, v| dy[i] = v,
+        );
     }
 }
 

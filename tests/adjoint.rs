@@ -90,7 +90,10 @@ fn check<H: Measurement<Dyn, Dyn>>(
                 // size at both h = 1e-3 and 2e-3 while the forward sensitivities agree to 1e-9.
                 let fd = flat(&ev.central_difference_gradient(k, 1e-3).unwrap());
                 let scale = fd.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-                let err = a.iter().zip(&fd).fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
+                let err = a
+                    .iter()
+                    .zip(&fd)
+                    .fold(0.0f64, |m, (x, y)| m.max((x - y).abs()));
                 eprintln!("  component-wise {:.1e}", worst_relative(&a, &fd));
                 err / scale
             }
@@ -173,5 +176,13 @@ fn random_12_4_adjoint_matches_forward_and_differences() {
         objective: Objective::Trace,
     };
     let k = random_gains(&mut SplitMix64(6), p);
-    check("random-12-4", &lqr, &model, w, &x0, &k, Differences::Directions(3));
+    check(
+        "random-12-4",
+        &lqr,
+        &model,
+        w,
+        &x0,
+        &k,
+        Differences::Directions(3),
+    );
 }

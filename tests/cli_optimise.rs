@@ -11,7 +11,14 @@ fn obsloop(args: &[&str]) -> std::process::Output {
 }
 
 fn optimise_json(extra: &[&str]) -> serde_json::Value {
-    let mut args = vec!["optimise", "--scenario", "holonomic", "--restarts", "3", "--json"];
+    let mut args = vec![
+        "optimise",
+        "--scenario",
+        "holonomic",
+        "--restarts",
+        "3",
+        "--json",
+    ];
     args.extend_from_slice(extra);
     let out = obsloop(&args);
     assert!(
@@ -63,6 +70,9 @@ fn unknown_gradient_method_exits_2_naming_the_field() {
     let out = obsloop(&["optimise", "--scenario", path.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
-    assert!(err.contains("gradient") && err.contains("sideways"), "{err}");
+    assert!(
+        err.contains("gradient") && err.contains("sideways"),
+        "{err}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }

@@ -60,7 +60,13 @@ fn adjoint_allocations_do_not_grow_with_the_number_of_steps() {
     };
     let (loose, loose_steps) = count(Tolerances::new(1e-6, 1e-8));
     let (tight, tight_steps) = count(Tolerances::TIGHT);
-    assert!(tight_steps > 2 * loose_steps, "{loose_steps} vs {tight_steps} steps");
-    assert_eq!(loose, tight, "allocations grow with the steps: {loose} vs {tight}");
+    assert!(
+        tight_steps > 2 * loose_steps,
+        "{loose_steps} vs {tight_steps} steps"
+    );
+    assert_eq!(
+        loose, tight,
+        "allocations grow with the steps: {loose} vs {tight}"
+    );
     assert!(tight <= 8, "{tight} allocations per evaluation");
 }

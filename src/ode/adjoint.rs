@@ -19,22 +19,6 @@ use super::{OdeSystem, stage};
 /// Stages of a DOP853 step (without the FSAL evaluation).
 const STAGES: usize = 12;
 
-/// `A`'s rows as slices: `ROWS[i]` are the `(j, a_ij)` of stage `i`.
-const ROWS: [&[(usize, f64)]; STAGES] = [
-    &[],
-    &c::A2,
-    &c::A3,
-    &c::A4,
-    &c::A5,
-    &c::A6,
-    &c::A7,
-    &c::A8,
-    &c::A9,
-    &c::A10,
-    &c::A11,
-    &c::A12,
-];
-
 /// The vector-Jacobian products of a right-hand side `f(t, y; p)` and its running cost
 /// `L(t, y; p)`.
 pub trait AdjointSystem: OdeSystem {
@@ -117,7 +101,7 @@ impl Dop853Adjoint {
             for (l, x) in lam.iter_mut().zip(&self.xi) {
                 *l += x;
             }
-            for &(i, a) in ROWS[j] {
+            for &(i, a) in c::ROWS[j] {
                 for (l, x) in self.lams[i * n..(i + 1) * n].iter_mut().zip(&self.xi) {
                     *l += h * a * x;
                 }
@@ -203,6 +187,10 @@ mod tests {
             let mut g = f;
             (g(1.5 + 1e-3) - g(1.5 - 1e-3)) / 2e-3
         };
-        assert!((lam[0] - dy0).abs() <= 1e-8 * dy0.abs(), "{} vs {dy0}", lam[0]);
+        assert!(
+            (lam[0] - dy0).abs() <= 1e-8 * dy0.abs(),
+            "{} vs {dy0}",
+            lam[0]
+        );
     }
 }

@@ -97,6 +97,21 @@ pub(super) mod dop853 {
         (9, 1.23605671757943030647266201528e1),
         (10, 6.43392746015763530355970484046e-1),
     ];
+    /// `A`'s rows as slices, one per stage (`ROWS[i]`: the `(j, a_ij)` of stage `i`).
+    pub const ROWS: [&[(usize, f64)]; 12] = [
+        &[],
+        &A2,
+        &A3,
+        &A4,
+        &A5,
+        &A6,
+        &A7,
+        &A8,
+        &A9,
+        &A10,
+        &A11,
+        &A12,
+    ];
     /// 8th-order weights.
     pub const B: Row<8> = [
         (0, 5.42937341165687622380535766363e-2),

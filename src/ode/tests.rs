@@ -132,23 +132,7 @@ fn check_conditions(a: &[Vec<f64>], b: &[f64], max_order: usize, error_weights: 
 
 fn dop853_a() -> Vec<Vec<f64>> {
     use dop853 as c;
-    dense(
-        &[
-            &[],
-            &c::A2,
-            &c::A3,
-            &c::A4,
-            &c::A5,
-            &c::A6,
-            &c::A7,
-            &c::A8,
-            &c::A9,
-            &c::A10,
-            &c::A11,
-            &c::A12,
-        ],
-        12,
-    )
+    dense(&c::ROWS, 12)
 }
 
 fn dopri5_a() -> Vec<Vec<f64>> {

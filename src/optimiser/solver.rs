@@ -276,7 +276,11 @@ impl<'a, Pb: Problem> Search<'a, Pb> {
         });
         if self.stalls >= 3 {
             Some(Termination::NoProgress)
-        } else if self.opts.deadline.is_some_and(|d| std::time::Instant::now() >= d) {
+        } else if self
+            .opts
+            .deadline
+            .is_some_and(|d| std::time::Instant::now() >= d)
+        {
             Some(Termination::Deadline)
         } else {
             None
