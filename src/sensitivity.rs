@@ -165,8 +165,10 @@ pub enum GradientMethod {
     Auto,
 }
 
-/// Smallest `n` at which `auto` takes the adjoint: below it the forward sensitivities were the
-/// faster in `cargo bench --bench scaling` (README, "Scaling").
+/// Smallest `n` at which `auto` takes the adjoint: where the two cost the same in
+/// `cargo bench --bench scaling` (n = 4: 12.5 vs 12.6 ms; at n = 8 the adjoint is 1.8× faster,
+/// README "Scaling"). The built-in examples below it (holonomic, consensus) keep the paper's
+/// forward sensitivities at compile-time sizes.
 pub const ADJOINT_FROM_STATES: usize = 4;
 
 impl GradientMethod {
