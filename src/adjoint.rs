@@ -157,18 +157,18 @@ fn observability_vjp<N: Dim, NU: Dim, M: Dim, H: Measurement<N, M>>(
 {
     let n = phi.nrows();
     let at = |v: usize| v * n..(v + 1) * n;
-    for i in 0..n {
+    for (i, di) in sc.d.iter_mut().enumerate() {
         sc.x.copy_from_slice(&y[at(1 + 2 * i)]);
-        model.h_into(&sc.x, &mut sc.d[i]);
+        model.h_into(&sc.x, di);
         sc.x.copy_from_slice(&y[at(2 + 2 * i)]);
         model.h_into(&sc.x, &mut sc.hm);
-        model.difference_in_place(&mut sc.d[i], &sc.hm);
+        model.difference_in_place(di, &sc.hm);
     }
     for i in 0..n {
         // ∂L_obs/∂d_i = 2·scale·Σ_j Φ_ij d_j (Φ symmetric).
         sc.g.fill(0.0);
-        for j in 0..n {
-            sc.g.axpy(2.0 * scale * phi[(i, j)], &sc.d[j], 1.0);
+        for (j, dj) in sc.d.iter().enumerate() {
+            sc.g.axpy(2.0 * scale * phi[(i, j)], dj, 1.0);
         }
         for (v, sign) in [(1 + 2 * i, 1.0), (2 + 2 * i, -1.0)] {
             sc.x.copy_from_slice(&y[at(v)]);

@@ -175,7 +175,7 @@ mod tests {
         // ∂q/∂y0 by the linearity of y in y0: y = y0·e^{−pt} + particular.
         let dy0 = {
             let mut ig = Integrator::new(Scheme::Dop853, 2);
-            let f = |y0: f64| {
+            let mut f = |y0: f64| {
                 let mut y = [y0, 0.0];
                 let mut sys = Decay { p };
                 ig.integrate(&mut sys, 0.0, 4.0, &mut y, Tolerances::TIGHT, |_, _| {
@@ -184,8 +184,7 @@ mod tests {
                 .unwrap();
                 y[1]
             };
-            let mut g = f;
-            (g(1.5 + 1e-3) - g(1.5 - 1e-3)) / 2e-3
+            (f(1.5 + 1e-3) - f(1.5 - 1e-3)) / 2e-3
         };
         assert!(
             (lam[0] - dy0).abs() <= 1e-8 * dy0.abs(),
