@@ -18,6 +18,11 @@ pub const BEACON_MIN_DISTANCE: f64 = 1e-9;
 ///
 /// The `_into` methods write into a preallocated output (the sensor and the EKF call them every
 /// tick); the others are conveniences that return a new value.
+///
+/// Contract: a model is immutable data read through `&self` (no interior mutability), because
+/// the optimiser's parallel starts read one model from several threads. The built-in models
+/// are plain numbers; a `Sync` bound cannot say so for generic sizes, since nalgebra's
+/// `Allocator::Buffer` is not provably `Sync` through a generic `Dim`.
 pub trait Measurement<N: Dim, M: Dim>
 where
     DefaultAllocator: Allocator<N> + Allocator<M> + Allocator<M, N>,

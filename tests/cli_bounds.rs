@@ -163,13 +163,18 @@ fn a_second_run_with_a_live_runs_id_leaves_the_live_run_alone() {
         .stderr(Stdio::piped())
         .spawn()
         .unwrap();
-    // The plant's ready file is written when the whole chain is up and its ticks start.
+    // Every process of the live run has written its ready file (the plant's is not always
+    // the last: a stage may announce itself after the plant's ticks start).
+    let all = ["controller", "ekf", "optimiser", "plant", "sensor"].map(|p| format!("{p}.ready"));
     let since = Instant::now();
-    while !dir.join("plant.ready").exists() && since.elapsed() < Duration::from_secs(20) {
+    while ready_files(&dir) != all && since.elapsed() < Duration::from_secs(20) {
         std::thread::sleep(Duration::from_millis(20));
     }
     let before = ready_files(&dir);
-    assert!(before.contains(&"plant.ready".to_string()), "{before:?}");
+    assert_eq!(before, all, "the live run's ready files");
+    // The live run reserves its summary's space at its start (a placeholder it overwrites at
+    // its end): the second run must leave those bytes as they are.
+    let summary_before = std::fs::read(dir.join("summary.json")).ok();
     let second = run_args(&id, &dir, &["--duration", "0.5"]);
     assert_refused(&second, &[&id, "live"], "second run");
     assert_eq!(
@@ -177,8 +182,9 @@ fn a_second_run_with_a_live_runs_id_leaves_the_live_run_alone() {
         before,
         "the second run touched the ready files"
     );
-    assert!(
-        !dir.join("summary.json").exists(),
+    assert_eq!(
+        std::fs::read(dir.join("summary.json")).ok(),
+        summary_before,
         "the second run wrote a summary into the live run's directory"
     );
     let out = first.wait_with_output().unwrap();

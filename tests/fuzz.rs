@@ -288,7 +288,16 @@ fn fuzz_run(chaos: bool, gain_every: u64) -> Value {
     // Every control obsloop published is finite and of the plant's width.
     let controls = record::read::<ControlMsg>(&topic_path(&dir.join(RECORD_DIR), Topic::Control));
     let controls = controls.unwrap().samples;
-    assert!(!controls.is_empty(), "no control published:\n{stderr}");
+    if controls.is_empty() {
+        // Garbage can leave the EKF without a usable estimate from the start: the controller
+        // then holds (publishes nothing), and the run must say so and fail.
+        let held = s["faults"].as_array().unwrap().iter().any(|f| {
+            f["process"] == "controller" && (f["kind"] == "hold" || f["kind"] == "envelope")
+        });
+        assert!(held, "no control published and no hold fault:\n{stderr}");
+        assert_eq!(s["verdict"], "failed", "{stderr}");
+        assert_ne!(code, Some(0), "a run that actuated nothing exited 0");
+    }
     let info: RunInfo =
         serde_json::from_str(&std::fs::read_to_string(dir.join("run.json")).unwrap()).unwrap();
     let p = info.b[0].len();

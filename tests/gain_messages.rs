@@ -121,7 +121,10 @@ proptest! {
         msg in message_of(value_near_bound())
     ) {
         // At the bound itself the verdict is rounding's: leave the last ulps out.
-        prop_assume!((0..2).all(|i| !((msg.k[0][i] - K1_MAX).abs() <= 1e-6 * K1_MAX)));
+        prop_assume!((0..2).all(|i| {
+            let k1 = msg.k[0][i];
+            k1.is_nan() || (k1 - K1_MAX).abs() > 1e-6 * K1_MAX
+        }));
         let s = holonomic();
         let mut task = ControllerTask::new(Controller::new(s.lqr, Gains::LQR), 1_000_000);
         let before = *task.gains();

@@ -223,7 +223,7 @@ fn an_outside_plant_sending_nan_fails_the_run_with_the_reason() {
     assert_eq!(bad.len(), 1, "{}", s["faults"]);
     // Reported once the bad run outlasts stale_after (3) inputs: at the fourth NaN or later.
     let tick = bad[0]["tick"].as_u64().unwrap();
-    assert!(tick >= FAULT_TICK + 3 && tick < 400, "{}", bad[0]);
+    assert!((FAULT_TICK + 3..400).contains(&tick), "{}", bad[0]);
     assert!(
         reasons(&s).contains("sensor invalid_input"),
         "{}",

@@ -638,9 +638,15 @@ struct ThreadProblem<T>(T);
 // SAFETY: a `GainProblem` holds shared references to the `Lqr` and the measurement, and owned
 // nalgebra storage. Every buffer `DefaultAllocator` makes is an `ArrayStorage` or a
 // `VecStorage` of `f64`, both `Send + Sync`; the compiler cannot see that through the generic
-// `Allocator::Buffer`. The measurement models are immutable data read through `&self`
-// (`Measurement`'s contract, documented there). Nothing in the worker outlives the scope.
-unsafe impl<T> Send for ThreadProblem<T> {}
+// `Allocator::Buffer`. The measurement is immutable data read through `&self` (the contract
+// documented on `Measurement`), so sharing `&H` is sound. Nothing in the worker outlives the
+// scope.
+unsafe impl<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>> Send
+    for ThreadProblem<GainProblem<'_, N, NU, M, H>>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+}
 
 /// The error when no start could be integrated: the first start's own failure.
 fn every_start_failed<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(

@@ -198,16 +198,21 @@ impl Reports {
         .collect()
     }
 
-    /// Samples lost: per hop published − received where both ends counted, else the gaps the
-    /// receiving stage saw (its sender runs outside obsloop and counts nothing).
+    /// Samples lost: per hop published − received where both ends counted, else, where the
+    /// sender runs outside obsloop and counts nothing, the gaps the receiving stage saw. A hop
+    /// with a dead end adds nothing: its loss is unknown (`None` in `lost_by_hop`).
     fn lost_samples(&self, lost_by_hop: &BTreeMap<String, Option<u64>>) -> u64 {
         let hops = Process::LOOP
             .iter()
             .zip(Process::LOOP.iter().cycle().skip(1));
+        // An outside stage's report (written by the launcher) has no counters; a killed
+        // instance has no report at all.
+        let outside = |p: Process| self.0.get(&p).is_some_and(|r| r.counters.is_none());
         hops.map(
             |(&from, &to)| match lost_by_hop.get(&format!("{from}->{to}")) {
                 Some(Some(n)) => *n,
-                _ => self.counter(to, |c| c.gaps),
+                _ if outside(from) => self.counter(to, |c| c.gaps),
+                _ => 0,
             },
         )
         .sum()
