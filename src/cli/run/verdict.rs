@@ -190,11 +190,23 @@ fn degradations(s: &RunSummary, cx: &Context, r: &mut Reasons) {
         ));
     }
     for (topic, q) in &s.sequence {
-        if q.gaps + q.out_of_order > 0 {
+        // obsloop's own stages never reorder or repeat a tick, and the ticks they leave out
+        // are the deadline misses judged above (a host stall costs a few in most runs); behind
+        // an outside sender every gap counts.
+        let outside = sender_of(q.receiver).is_some_and(|p| s.external.contains(&p));
+        let gaps = if outside { q.gaps } else { 0 };
+        if gaps + q.out_of_order + q.duplicates > 0 {
             r.degrade(format!(
                 "{topic} (as the {} received it): {} ticks missing, {} out of order ({} duplicates)",
                 q.receiver, q.gaps, q.out_of_order, q.duplicates
             ));
         }
     }
+}
+
+/// The loop stage that publishes what `receiver` takes: the one before it in the cycle.
+fn sender_of(receiver: Process) -> Option<Process> {
+    let loop_ = Process::LOOP;
+    let i = loop_.iter().position(|&p| p == receiver)?;
+    Some(loop_[(i + loop_.len() - 1) % loop_.len()])
 }
