@@ -29,6 +29,8 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 /// How long anything here waits before the test gives up.
 const PATIENCE: Duration = Duration::from_secs(60);
+/// The status lines a running loop's board shows once every stage and the optimiser reported.
+const NEEDLES: [&str; 4] = ["‖x̂ − x‖", "λ_min", "gains: v", "Theorem 1 margin of v"];
 const STAGES: [&str; 5] = ["plant", "sensor", "ekf", "controller", "e2e"];
 
 /// `obsloop run` of `seconds` at the default rate, in the background.
@@ -128,7 +130,17 @@ fn the_view_drawn_from_a_running_loop_shows_every_stage_and_advancing_ticks() {
         std::thread::sleep(Duration::from_millis(50));
     };
     std::thread::sleep(Duration::from_millis(600));
-    let (second, _) = frame();
+    // The optimiser reports once its synthesis and the gain delay are over, which a loaded host
+    // can push past the first frames: wait for its line rather than for a fixed time.
+    let give_up = Instant::now() + PATIENCE;
+    let second = loop {
+        let (lines, _) = frame();
+        let text = lines.join("\n");
+        if NEEDLES.iter().all(|n| text.contains(n)) || Instant::now() > give_up {
+            break lines;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
     eprintln!(
         "first frame:\n{}\nsecond frame:\n{}",
         first.join("\n"),
@@ -142,7 +154,7 @@ fn the_view_drawn_from_a_running_loop_shows_every_stage_and_advancing_ticks() {
         "the plant's tick count did not advance: {t1:?} then {t2:?}"
     );
     let text = second.join("\n");
-    for needle in ["‖x̂ − x‖", "λ_min", "gains: v", "Theorem 1 margin of v"] {
+    for needle in NEEDLES {
         assert!(text.contains(needle), "no `{needle}` line:\n{text}");
     }
     assert!(
