@@ -130,8 +130,9 @@ fn the_c_header_compiles_and_its_asserts_hold() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// The venv's python3 with the iceoryx2 wheel, set up on first use.
 fn python() -> Command {
-    Command::new("python3")
+    common::python::python()
 }
 
 #[test]
@@ -211,6 +212,59 @@ fn a_foreign_payload_type_and_a_second_publisher_are_refused_by_name() {
     assert!(e.contains(&Topic::Control.service_name(&id)), "{e}");
 }
 
+/// When obsloop opened the topic first, the outside side's error names both payloads too.
+#[test]
+fn a_foreign_payload_opened_after_obsloop_is_refused_naming_both_sides() {
+    let id = run_id("refuse-py");
+    let node = obsloop::runtime::node::create(&id, "test").unwrap();
+    let _ours = open_topic::<_, StateMsg>(&node, &id, Topic::State).unwrap();
+    let dir = std::env::temp_dir().join(format!("obsloop-{id}"));
+    std::fs::create_dir_all(&dir).unwrap();
+    let module = dir.join("obsloop_contract.py");
+    std::fs::write(&module, schema(&id, "--python")).unwrap();
+    // The outside author's payload: the contract's name, another layout.
+    let script = "import ctypes, importlib.util, sys, iceoryx2 as iox2\n\
+        spec = importlib.util.spec_from_file_location('c', sys.argv[1])\n\
+        c = importlib.util.module_from_spec(spec); spec.loader.exec_module(c)\n\
+        class Old(ctypes.Structure):\n\
+        \x20   _fields_ = [('seq', ctypes.c_uint32)]\n\
+        \x20   @staticmethod\n\
+        \x20   def type_name(): return 'mine::OldState'\n\
+        c.TOPICS['state']['payload'] = Old\n\
+        try:\n\
+        \x20   c.open_topic(iox2, c.node(iox2, 'outside'), 'state')\n\
+        except c.PayloadMismatch as e:\n\
+        \x20   print(e); sys.exit(3)\n";
+    let out = python()
+        .arg("-c")
+        .arg(script)
+        .arg(&module)
+        .output()
+        .unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "no PayloadMismatch: {text}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let held = format!(
+        "holds `{}` ({} bytes, alignment {})",
+        obsloop::runtime::msg::type_name::<StateMsg>(),
+        size_of::<StateMsg>(),
+        align_of::<StateMsg>()
+    );
+    let service = Topic::State.service_name(&id);
+    for part in [
+        service.as_str(),
+        &held,
+        "`mine::OldState` (4 bytes, alignment 4",
+    ] {
+        assert!(text.contains(part), "`{part}` missing from: {text}");
+    }
+}
+
 /// The example processes, with the contract module generated for run `id`.
 struct Examples {
     dir: PathBuf,
@@ -221,15 +275,6 @@ impl Examples {
         let dir = std::env::temp_dir().join(format!("obsloop-ex-{id}"));
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("obsloop_contract.py"), schema(id, "--python")).unwrap();
-        let check = python()
-            .args(["-c", "import iceoryx2"])
-            .output()
-            .expect("python3 is needed");
-        assert!(
-            check.status.success(),
-            "the iceoryx2==0.10.0 wheel is needed (pip install iceoryx2==0.10.0): {}",
-            String::from_utf8_lossy(&check.stderr)
-        );
         Self { dir }
     }
 

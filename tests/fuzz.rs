@@ -13,12 +13,15 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::prelude::PortFactory;
 use obsloop::rng::SplitMix64;
+use obsloop::runtime::Process;
 use obsloop::runtime::clock::now_ns;
 use obsloop::runtime::msg::{
     ControlMsg, EstimateMsg, FLAG_LAST, GainsMsg, MAX_DIM, MeasurementMsg, StateMsg, Values,
 };
+use obsloop::runtime::msg::{Header, Plain};
 use obsloop::runtime::record::{self, RECORD_DIR, topic_path};
 use obsloop::runtime::report::RunInfo;
+use obsloop::runtime::runner::Stamped;
 use obsloop::runtime::topics::{Topic, open_topic, publisher};
 use obsloop::runtime::wake::Wake;
 use serde_json::Value;
@@ -231,10 +234,10 @@ fn garbage_from_an_outside_plant_and_random_gain_sets_never_reach_the_actuator()
     assert!(s["invalid_gains_rejected"].as_u64().unwrap() > 0, "{s}");
 }
 
-/// A random gain set at every tick: today the controller falls behind and the run never ends
-/// (issue 24 item 3, the cost of each gain set on the controller's path).
+/// A random gain set at every tick. The controller once printed a line per rejected set;
+/// `finish` reads the run's stderr only at its end (as a caller collecting the output would),
+/// so the pipe filled and blocked the controller's tick in `write`: the run never ended.
 #[test]
-#[ignore = "random gain sets at the run's rate hang the run (issue 24 item 3)"]
 fn random_gain_sets_at_the_runs_rate_never_hang_the_run() {
     let s = fuzz_run(false, 1);
     assert!(s["invalid_gains_rejected"].as_u64().unwrap() > 0, "{s}");
@@ -325,4 +328,251 @@ fn fuzz_run(chaos: bool, gain_every: u64) -> Value {
     let left = shm_entries(&id);
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
     s
+}
+
+// ---------------------------------------------------------------------------------------------
+// The other loop topics: this test takes the sensor's, the EKF's or the controller's place and
+// answers each input with garbage on that stage's output (the plant's tick keeps the time).
+
+/// A header for tick `input`'s answer: its tick and times, a sequence number that may jump.
+fn answer_header<I: Stamped>(rng: &mut SplitMix64, input: &I) -> Header {
+    let h = *input.header();
+    Header {
+        seq: seq(rng, h.seq, true),
+        flags: (rng.next_u64() as u32) & !FLAG_LAST,
+        t_pub_ns: now_ns(),
+        t_prev_pub_ns: h.t_pub_ns,
+        ..h
+    }
+}
+
+/// A mangled answer: raw bytes one time in five, else garbage values under a near header.
+fn garbage<O: Stamped>(
+    rng: &mut SplitMix64,
+    h: Header,
+    fill: impl FnOnce(&mut SplitMix64, &mut O),
+) -> O {
+    let mut o = if rng.next_u64().is_multiple_of(5) {
+        raw::<O>(rng)
+    } else {
+        let mut o = O::default();
+        fill(rng, &mut o);
+        o
+    };
+    let flags = o.header().flags & !FLAG_LAST;
+    *o.header_mut() = Header { flags, ..h };
+    o
+}
+
+fn measurement(rng: &mut SplitMix64, h: Header, (m, p): (usize, usize)) -> MeasurementMsg {
+    garbage(rng, h, |r, o: &mut MeasurementMsg| {
+        o.y = vector(r, m);
+        o.u_applied = vector(r, p);
+    })
+}
+
+fn estimate(rng: &mut SplitMix64, h: Header, n: usize) -> EstimateMsg {
+    garbage(rng, h, |r, o: &mut EstimateMsg| {
+        o.x_hat = vector(r, n);
+        o.sigma = vector(r, n);
+        (o.obs_lambda_min, o.obs_cond) = (nasty(r), nasty(r));
+    })
+}
+
+fn control(rng: &mut SplitMix64, h: Header, p: usize) -> ControlMsg {
+    garbage(rng, h, |r, o: &mut ControlMsg| {
+        o.u = vector(r, p);
+        o.gain_version = r.next_u64();
+    })
+}
+
+/// Plays `role`: answers every input with `answer(rng, header, input)` on the role's output
+/// and wakes its reader, until the input's last tick, which it passes on cleanly.
+fn fuzz_stage<I: Stamped, O: Stamped>(
+    run: &mut Child,
+    id: &str,
+    role: Process,
+    mut answer: impl FnMut(&mut SplitMix64, Header, &I) -> O,
+) {
+    let (input, output) = (role.input().unwrap(), role.output().unwrap());
+    let node = obsloop::runtime::node::create(id, "fuzz-stage").unwrap();
+    let sub = open_topic::<_, I>(&node, id, input).unwrap();
+    let sub = sub.subscriber_builder().create().unwrap();
+    let out_f = open_topic::<_, O>(&node, id, output).unwrap();
+    let out = publisher(&out_f, id, output).unwrap();
+    let wake = Wake::open(id, output).unwrap();
+    let mut rng = SplitMix64(0xf022_57a6 ^ role as u64);
+    let start = Instant::now();
+    loop {
+        assert!(
+            start.elapsed() < RUN_LIMIT,
+            "the {role}'s input never ended"
+        );
+        let Some(s) = sub.receive().unwrap() else {
+            if run.try_wait().unwrap().is_some() {
+                return; // the run ended early: the caller's checks say why
+            }
+            std::thread::sleep(Duration::from_micros(100));
+            continue;
+        };
+        let msg = *s.payload();
+        let h = answer_header(&mut rng, &msg);
+        let o = if msg.header().flags & FLAG_LAST != 0 {
+            let mut last = O::default();
+            let (seq, flags) = (msg.header().seq, FLAG_LAST);
+            *last.header_mut() = Header { seq, flags, ..h };
+            last
+        } else {
+            answer(&mut rng, h, &msg)
+        };
+        out.send_copy(o).unwrap();
+        wake.notify();
+        if o.header().flags & FLAG_LAST != 0 {
+            return;
+        }
+    }
+}
+
+/// A 2 s recorded run at 500 Hz with `role` played by `play`, the checks every fuzzed run must
+/// pass, then `check(summary, run dir, run info)`; returns the summary.
+fn fuzz_role(
+    role: Process,
+    play: impl FnOnce(&mut Child, &str, &RunInfo),
+    check: impl FnOnce(&Value, &Path, &RunInfo),
+) -> Value {
+    let id = run_id(&format!("fuzz-{role}"));
+    let dir = out_dir(&id);
+    let mut run = obsloop()
+        .args([
+            "run",
+            "--rate-hz",
+            "500",
+            "--duration",
+            "2",
+            "--record",
+            "--json",
+        ])
+        .args(["--external", role.name(), "--run-id", &id, "--out"])
+        .arg(&dir)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let info = run_info(&mut run, &dir);
+    play(&mut run, &id, &info);
+    let (code, stdout, stderr) = finish(run);
+    assert!(
+        !stderr.contains("panicked"),
+        "a process panicked:\n{stderr}"
+    );
+    let s: Value = serde_json::from_str(&stdout)
+        .unwrap_or_else(|e| panic!("no summary ({e}), exit {code:?}:\n{stderr}"));
+    for p in s["processes"].as_array().unwrap() {
+        let c = p["exit_code"].as_i64();
+        assert!(c != Some(101), "{}: exit {c:?}\n{stderr}", p["name"]);
+    }
+    assert!(s["verdict"].is_string(), "no verdict:\n{s}");
+    if s["verdict"] != "ok" {
+        assert!(
+            s["reasons"].as_array().is_some_and(|r| !r.is_empty()),
+            "{s}"
+        );
+    }
+    if s["verdict"] == "failed" {
+        assert_ne!(code, Some(0), "a failed run exited 0:\n{s}");
+    }
+    check(&s, &dir, &info);
+    let left = shm_entries(&id);
+    assert!(left.is_empty(), "shared memory left behind: {left:?}");
+    s
+}
+
+fn recorded<T: Stamped + Plain>(dir: &Path, topic: Topic) -> Vec<T> {
+    let r = record::read::<T>(&topic_path(&dir.join(RECORD_DIR), topic)).unwrap();
+    r.samples.into_iter().map(|(_, m)| m).collect()
+}
+
+/// Every control obsloop's controller published is finite and of the plant's width.
+fn controls_are_finite(dir: &Path, p: usize) -> usize {
+    let controls = recorded::<ControlMsg>(dir, Topic::Control);
+    for c in &controls {
+        let u = c.u.as_slice();
+        assert_eq!(u.len(), p, "tick {}: u.len", c.h.seq);
+        assert!(
+            u.iter().all(|x| x.is_finite()),
+            "tick {}: u = {u:?}",
+            c.h.seq
+        );
+    }
+    controls.len()
+}
+
+#[test]
+fn garbage_measurements_from_an_outside_sensor_never_reach_the_actuator() {
+    let s = fuzz_role(
+        Process::Sensor,
+        |run, id, info| {
+            let dims = (info.noise_std.len(), info.b[0].len());
+            fuzz_stage(run, id, Process::Sensor, |r, h, _: &StateMsg| {
+                measurement(r, h, dims)
+            });
+        },
+        |s, dir, info| {
+            controls_are_finite(dir, info.b[0].len());
+            assert!(s["ekf_skipped_updates"].as_u64().unwrap() > 0, "{s}");
+        },
+    );
+    eprintln!("{s}");
+}
+
+#[test]
+fn garbage_estimates_from_an_outside_ekf_never_reach_the_actuator() {
+    let s = fuzz_role(
+        Process::Ekf,
+        |run, id, info| {
+            let n = info.x0.len();
+            fuzz_stage(run, id, Process::Ekf, |r, h, _: &MeasurementMsg| {
+                estimate(r, h, n)
+            });
+        },
+        |s, dir, info| {
+            controls_are_finite(dir, info.b[0].len());
+            let held = s["faults"].as_array().unwrap().iter().any(|f| {
+                f["process"] == "controller" && (f["kind"] == "hold" || f["kind"] == "envelope")
+            });
+            assert!(
+                held,
+                "garbage estimates and no hold or envelope fault:\n{s}"
+            );
+            assert_eq!(s["verdict"], "failed", "{s}");
+        },
+    );
+    eprintln!("{s}");
+}
+
+#[test]
+fn garbage_controls_from_an_outside_controller_are_never_applied() {
+    let s = fuzz_role(
+        Process::Controller,
+        |run, id, info| {
+            let p = info.b[0].len();
+            fuzz_stage(run, id, Process::Controller, |r, h, _: &EstimateMsg| {
+                control(r, h, p)
+            });
+        },
+        |s, dir, info| {
+            let states = recorded::<StateMsg>(dir, Topic::State);
+            assert!(!states.is_empty(), "no state recorded:\n{s}");
+            for m in &states {
+                let u = m.u_applied.as_slice();
+                assert_eq!(u.len(), info.b[0].len(), "tick {}: u_applied.len", m.h.seq);
+                assert!(
+                    u.iter().all(|x| x.is_finite()),
+                    "tick {}: applied {u:?}",
+                    m.h.seq
+                );
+            }
+        },
+    );
+    eprintln!("{s}");
 }

@@ -119,22 +119,60 @@ def node(iox2, name):
     )
 
 
+class PayloadMismatch(RuntimeError):
+    """The service exists with a payload type other than this module's."""
+
+
+def held_payload(iox2, node, service):
+    """The payload type the existing `service` holds, as "`name` (N bytes, alignment A)", or
+    None. The wheel exposes it only in the details' text, so it is read from there."""
+    import re
+
+    try:
+        d = iox2.Service.details(
+            iox2.ServiceName.new(service),
+            node.config,
+            iox2.MessagingPattern.PublishSubscribe,
+            iox2.ServiceType.Ipc,
+        )
+    except Exception:
+        return None
+    m = re.search(
+        r'payload: TypeDetail \{[^}]*?type_name: [^{]*\{[^"]*"([^"]*)"[^}]*\},\s*size: (\d+),'
+        r"\s*alignment: (\d+)",
+        str(d),
+    )
+    return m and f"`{m[1]}` ({m[2]} bytes, alignment {m[3]})"
+
+
 def open_topic(iox2, node, topic):
-    """Opens (or creates) `topic` with the QoS every obsloop process asks for."""
+    """Opens (or creates) `topic` with the QoS every obsloop process asks for. A payload type
+    that differs from the run's raises PayloadMismatch naming both sides."""
     t = TOPICS[topic]
     q = t["qos"]
-    return (
-        node.service_builder(iox2.ServiceName.new(t["service"]))
-        .publish_subscribe(t["payload"])
-        .enable_safe_overflow(q["enable_safe_overflow"])
-        .history_size(q["history_size"])
-        .subscriber_max_buffer_size(q["subscriber_max_buffer_size"])
-        .subscriber_max_borrowed_samples(q["subscriber_max_borrowed_samples"])
-        .max_publishers(q["max_publishers"])
-        .max_subscribers(q["max_subscribers"])
-        .max_nodes(q["max_nodes"])
-        .open_or_create()
-    )
+    try:
+        return (
+            node.service_builder(iox2.ServiceName.new(t["service"]))
+            .publish_subscribe(t["payload"])
+            .enable_safe_overflow(q["enable_safe_overflow"])
+            .history_size(q["history_size"])
+            .subscriber_max_buffer_size(q["subscriber_max_buffer_size"])
+            .subscriber_max_borrowed_samples(q["subscriber_max_borrowed_samples"])
+            .max_publishers(q["max_publishers"])
+            .max_subscribers(q["max_subscribers"])
+            .max_nodes(q["max_nodes"])
+            .open_or_create()
+        )
+    except Exception as e:
+        if "IncompatibleTypes" not in str(e):
+            raise
+        p = t["payload"]
+        held = held_payload(iox2, node, t["service"]) or "another payload type"
+        raise PayloadMismatch(
+            f"open {t['service']}: it holds {held}, this side's is `{p.type_name()}` "
+            f"({ctypes.sizeof(p)} bytes, alignment {ctypes.alignment(p)}, contract "
+            f"v{CONTRACT_VERSION}): regenerate this side's types with `obsloop schema --python`"
+        ) from e
 "#;
 
 /// The C declarator of a field: base type and the array dimensions, outermost first.

@@ -251,7 +251,6 @@ impl Channels {
             seq_gaps,
             complete: error.is_none() && gaps == 0,
             gaps,
-            lost: error.is_some(),
             error,
         }
     }

@@ -312,12 +312,8 @@ pub struct RecorderReport {
     /// Recorder restarts, each a gap in every file.
     #[serde(default)]
     pub gaps: u64,
-    /// The first write error.
+    /// The first write error: the samples after it are gone, and the run's verdict is `failed`.
     pub error: Option<String>,
-    /// Set when samples the recording should hold are gone (a write error, a restart that
-    /// lost what came before): the run's verdict is `failed`.
-    #[serde(default)]
-    pub lost: bool,
 }
 
 /// What only one kind of process reports.

@@ -2,6 +2,7 @@
 //! What the whole-loop tests share: unique run ids and directories, the `obsloop` binary, the
 //! run's shared-memory files and its time series.
 
+pub mod python;
 pub mod tmux;
 
 use std::path::{Path, PathBuf};

@@ -151,8 +151,6 @@ fn recording(s: &RunSummary, r: &mut Reasons) {
     let Some(rec) = &s.record else { return };
     if let Some(e) = &rec.error {
         r.fail(format!("the recording stopped early: {e}"));
-    } else if rec.lost {
-        r.fail("the recording lost samples".into());
     }
 }
 

@@ -242,10 +242,7 @@ where
             }
             false => {
                 self.rejected += 1;
-                eprintln!(
-                    "obsloop-controller: gain set v{} rejected: {reason}",
-                    msg.version
-                );
+                log_rejection(self.rejected, msg.version, &reason);
                 let mut st = self.status(msg.version, GainOutcome::Rejected);
                 st.set_reason(&reason);
                 Some(st)
@@ -305,5 +302,20 @@ where
                 .map(|r| r.as_slice().to_vec())
                 .collect(),
         })
+    }
+}
+
+/// Rejections printed on stderr; later ones are only counted (status topic and summary).
+const REJECTIONS_PRINTED: u64 = 8;
+
+/// Prints the first [`REJECTIONS_PRINTED`] rejections. Bounded because stderr is a pipe the
+/// launcher's caller may not drain while the loop runs: a line per rejected set (a sender
+/// pushing at the loop's rate) filled it and blocked the controller's tick in `write`.
+fn log_rejection(nth: u64, version: u64, reason: &str) {
+    if nth <= REJECTIONS_PRINTED {
+        eprintln!("obsloop-controller: gain set v{version} rejected: {reason}");
+    }
+    if nth == REJECTIONS_PRINTED {
+        eprintln!("obsloop-controller: further rejected gain sets are counted, not printed");
     }
 }
