@@ -26,6 +26,7 @@ pub mod optimiser;
 pub mod plant;
 pub mod process;
 pub mod real;
+pub mod report;
 pub mod rng;
 #[cfg(feature = "runtime")]
 pub mod runtime;

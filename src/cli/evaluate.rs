@@ -1,17 +1,11 @@
 //! `obsloop evaluate`: the LQR solution, `u(x0)`, `J`, the empirical observability Gramian and
 //! the Theorem 1 margin of a scenario's gains.
 
-use nalgebra::{Dim, Matrix, RawStorage};
-use serde_json::{Value, json};
+use serde_json::Value;
 
-use obsloop::admission::RateBounds;
-use obsloop::controller::tv_opt_ctrl;
-use obsloop::cost::{
-    CostWeights, Evaluation, Measures, Objective, ObjectiveReport, objective_report,
-    scenario_evaluator,
-};
-use obsloop::scenario::{Scenario, SizedScenario, WithDims, validate_rate};
-use obsloop::sensitivity::gradient;
+use obsloop::cost::Objective;
+use obsloop::report::rate_hz;
+use obsloop::scenario::Scenario;
 
 use super::{CliError, print_json};
 
@@ -32,20 +26,7 @@ pub struct Args {
     pub rate_hz: Option<f64>,
 }
 
-/// `--rate-hz` of `evaluate` and `optimise`, or the scenario's `[runtime] rate_hz` (the rate
-/// `obsloop run` defaults to), checked as `run` checks it.
-pub fn rate_hz(arg: Option<f64>, sc: &Scenario) -> Result<f64, CliError> {
-    let r = arg.unwrap_or(sc.runtime.rate_hz);
-    validate_rate("--rate-hz", r).map_err(|e| CliError::Input(e.to_string()))?;
-    Ok(r)
-}
-
-/// The sampled-data bound as JSON: `rate_hz`, `k1_max` per input, `refused` (null: admitted).
-pub fn bound_json(rb: &RateBounds) -> Value {
-    json!({ "rate_hz": rb.rate_hz, "k1_max": rb.k1_max, "refused": rb.refused })
-}
-
-/// The `sampled_bound` block of [`bound_json`] as text.
+/// The `sampled_bound` block of [`obsloop::report::bound_json`] as text.
 pub fn print_bound(v: &Value) {
     let k1_max: Vec<String> = v["k1_max"]
         .as_array()
@@ -66,106 +47,10 @@ pub fn print_bound(v: &Value) {
     }
 }
 
-fn finite_or_null(v: f64) -> Value {
-    if v.is_finite() { json!(v) } else { json!(null) }
-}
-
-/// [`Measures`] as JSON (`cond` null when infinite).
-pub fn measures_json(m: &Measures) -> Value {
-    json!({
-        "trace": m.trace, "min_eig": m.min_eig, "log_det": m.log_det,
-        "inv_trace": finite_or_null(m.inv_trace), "cond": finite_or_null(m.cond),
-    })
-}
-
-/// `J` under every objective and every measure of both Gramians.
-pub fn objective_report_json(r: &ObjectiveReport) -> Value {
-    let j: serde_json::Map<String, Value> = Objective::ALL
-        .iter()
-        .map(|o| (o.as_str().to_string(), json!(r.j_of(*o))))
-        .collect();
-    json!({
-        "j_by_objective": j,
-        "gramian": measures_json(&r.gramian),
-        "discounted_gramian": measures_json(&r.discounted),
-    })
-}
-
-/// A matrix as a list of rows, the scenario files' layout.
-pub fn rows<R: Dim, C: Dim, S: RawStorage<f64, R, C>>(m: &Matrix<f64, R, C, S>) -> Value {
-    Value::from(
-        (0..m.nrows())
-            .map(|i| (0..m.ncols()).map(|j| m[(i, j)]).collect::<Vec<_>>())
-            .collect::<Vec<_>>(),
-    )
-}
-
-struct Evaluate(Option<Objective>, f64);
-
-impl WithDims for Evaluate {
-    type Output = Result<Value, CliError>;
-    fn run<N: nalgebra::Dim, NU: obsloop::dims::InputDim, M: nalgebra::Dim>(
-        self,
-        f: &SizedScenario<N, NU, M>,
-    ) -> Self::Output
-    where
-        nalgebra::DefaultAllocator: obsloop::dims::Alloc<N, NU, M>,
-    {
-        let mut s = f.clone();
-        if let Some(o) = self.0 {
-            s.cost.objective = o;
-        }
-        let s = &s;
-        let all = objective_report(
-            &s.lqr,
-            &s.model,
-            CostWeights::from(&s.cost),
-            s.x0.clone(),
-            &s.gains,
-            obsloop::ode::Tolerances::DEFAULT,
-        )
-        .map_err(|e| CliError::Failed(format!("integration failed: {e}")))?;
-        let ev: Evaluation<N> = scenario_evaluator(s)
-            .evaluate(&s.gains)
-            .map_err(|e| CliError::Failed(format!("integration failed: {e}")))?;
-        let u0 = tv_opt_ctrl(&s.lqr, s.gains.as_array(), &s.x0);
-        let grad = gradient(s, &s.gains)
-            .map_err(|e| CliError::Failed(format!("sensitivity integration failed: {e}")))?;
-        let d = &grad.dj_dk;
-        let g = &ev.gramian;
-        let (bound, _) = RateBounds::of(s, self.1, &s.gains);
-        Ok(json!({
-            "scenario": s.name,
-            "n": s.lqr.a.nrows(), "p_inputs": s.lqr.b.ncols(), "m": s.noise_std.len(),
-            "p": rows(&s.lqr.p),
-            "k_lqr": rows(&s.lqr.k),
-            "care_residual": s.lqr.care_residual,
-            "x0": s.x0.as_slice(),
-            "gains": s.gains.to_table(),
-            "u_x0": u0.as_slice(),
-            "j": ev.j,
-            "objective": s.cost.objective.as_str(),
-            "measures": objective_report_json(&all),
-            "gramian": {
-                "trace": g.trace, "min_eig": g.min_eig, "max_eig": g.max_eig,
-                "det": g.det, "cond": if g.cond.is_finite() { json!(g.cond) } else { json!(null) },
-                "matrix": rows(&g.matrix),
-            },
-            "gradient": { "k1": d[0].as_slice(), "k2": d[1].as_slice(), "k3": d[2].as_slice(), "k4": d[3].as_slice() },
-            "sampled_bound": bound_json(&bound),
-            "theorem1_margin": ev.theorem1_margin,
-            "theorem1_margin_t": ev.theorem1_margin_t,
-            "theorem1_violated": ev.theorem1_violated(),
-            "x_final": ev.x_final.as_slice(),
-            "integrator": { "method": "DOP853", "steps": ev.stats.steps, "rejected": ev.stats.rejected, "rhs_evals": ev.stats.rhs_evals },
-        }))
-    }
-}
-
 pub fn main(args: Args) -> Result<(), CliError> {
     let sc = Scenario::load(&args.scenario)?;
     let rate = rate_hz(args.rate_hz, &sc)?;
-    let out = sc.with_dims(Evaluate(args.objective, rate))??;
+    let out = obsloop::report::evaluate(&sc, args.objective, rate)?;
     if args.json {
         print_json(&out);
     } else {
@@ -197,7 +82,7 @@ fn print_table(v: &Value) {
     line("x_final", &v["x_final"]);
 }
 
-/// The `measures` block of [`objective_report_json`] as text.
+/// The `measures` block of [`obsloop::report::objective_report_json`] as text.
 pub fn print_measures(m: &Value, objective: &str) {
     let num = |x: &Value| {
         x.as_f64()

@@ -3,22 +3,18 @@
 
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use indicatif::{ProgressBar, ProgressStyle};
-use serde_json::{Value, json};
+use serde_json::Value;
 
-use obsloop::cost::{Gramian, Objective, ObjectiveReport};
+use obsloop::cost::Objective;
 use obsloop::gains::{GAIN_NAMES, GainsTable};
-use obsloop::optimiser::{
-    Progress, SolverKind, Synthesis, SynthesisError, SynthesisOptions, optimise_scenario,
-};
-use obsloop::scenario::{Scenario, SizedScenario, WithDims};
+use obsloop::optimiser::{Progress, SolverKind, SynthesisOptions};
+use obsloop::report::{OptimiseRequest, rate_hz};
+use obsloop::scenario::Scenario;
 
-use super::evaluate::{bound_json, objective_report_json, print_bound, print_measures, rate_hz};
+use super::evaluate::{print_bound, print_measures};
 use super::{CliError, print_json};
-use obsloop::admission::RateBounds;
-use obsloop::cost::objective_report;
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -63,157 +59,6 @@ pub struct Args {
     #[cfg(feature = "zenoh")]
     #[command(flatten)]
     pub remote: super::bridge::RemotePushArgs,
-}
-
-struct Optimise<'a> {
-    args: &'a Args,
-    rate_hz: f64,
-}
-
-fn gramian_json<N: nalgebra::Dim>(g: &Gramian<N>) -> Value
-where
-    nalgebra::DefaultAllocator:
-        nalgebra::allocator::Allocator<N, N> + nalgebra::allocator::Allocator<N>,
-{
-    json!({ "trace": g.trace, "min_eig": g.min_eig, "max_eig": g.max_eig, "det": g.det })
-}
-
-fn table_json(t: &GainsTable) -> Value {
-    json!({ "k1": t.k1, "k2": t.k2, "k3": t.k3, "k4": t.k4 })
-}
-
-fn report<N: nalgebra::Dim, NU: obsloop::dims::InputDim, M: nalgebra::Dim>(
-    s: &SizedScenario<N, NU, M>,
-    r: &Synthesis<N, NU>,
-    measures: [&ObjectiveReport; 2],
-    elapsed: f64,
-    threads: usize,
-) -> Value
-where
-    nalgebra::DefaultAllocator: obsloop::dims::Alloc<N, NU, M>,
-{
-    let name = |&(j, i): &(usize, usize)| format!("{}[{i}]", GAIN_NAMES[j]);
-    let finite = |v: f64| if v.is_finite() { json!(v) } else { json!(null) };
-    json!({
-        "scenario": s.name,
-        "method": r.method.as_str(),
-        "threads": threads,
-        "k": table_json(&r.gains.to_table()),
-        "j": r.optimum.j,
-        "j_lqr": r.lqr.j,
-        "objective": r.weights.objective.as_str(),
-        "measures_opt": objective_report_json(measures[0]),
-        "measures_lqr": objective_report_json(measures[1]),
-        "gramian_opt": gramian_json(&r.optimum.gramian),
-        "gramian_lqr": gramian_json(&r.lqr.gramian),
-        "gradient": r.gradient.iter().map(|row| row.as_slice().to_vec()).collect::<Vec<_>>(),
-        "projected_gradient": r.projected_gradient,
-        "termination": r.termination.as_str(),
-        "iterations": r.iterations,
-        "evaluations": r.evaluations,
-        "hessian_min_eig": finite(r.hessian.min_eig),
-        "hessian_max_eig": finite(r.hessian.max_eig),
-        "hessian_curvature": r.hessian.curvature.as_str(),
-        "hessian_free": r.hessian.free.iter().map(name).collect::<Vec<_>>(),
-        "hessian_inert": r.hessian.inert.iter().map(name).collect::<Vec<_>>(),
-        "w": r.weights.w,
-        "alpha": r.weights.alpha,
-        "w_initial": s.cost.w,
-        "weight_halvings": r.weight_halvings,
-        "theorem1_ok": r.theorem1_ok,
-        "theorem1_margin": r.optimum.theorem1_margin,
-        "x_final": r.optimum.x_final.as_slice(),
-        "starts": r.starts.iter().map(|o| json!({
-            "start": o.start, "j": o.j, "iterations": o.iterations, "termination": o.termination.as_str(),
-        })).collect::<Vec<_>>(),
-        "elapsed_s": elapsed,
-    })
-}
-
-impl WithDims for Optimise<'_> {
-    type Output = Result<(Value, GainsTable), CliError>;
-    fn run<N: nalgebra::Dim, NU: obsloop::dims::InputDim, M: nalgebra::Dim>(
-        self,
-        f: &SizedScenario<N, NU, M>,
-    ) -> Self::Output
-    where
-        nalgebra::DefaultAllocator: obsloop::dims::Alloc<N, NU, M>,
-    {
-        // The box within the loop's sampled-data bound: no result the run would refuse.
-        let mut s = obsloop::admission::clipped_to_rate(f, self.rate_hz);
-        if let Some(o) = self.args.objective {
-            s.cost.objective = o;
-        }
-        if let Some(r) = self.args.restarts {
-            s.optimiser.restarts = r;
-        }
-        if let Some(m) = self.args.max_iterations {
-            if m == 0 {
-                return Err(CliError::Input(
-                    "--max-iterations: must be at least 1".into(),
-                ));
-            }
-            s.optimiser.max_iterations = m;
-        }
-        if self.args.threads == Some(0) {
-            return Err(CliError::Input("--threads: must be at least 1".into()));
-        }
-        let defaults = SynthesisOptions::default();
-        let opts = SynthesisOptions {
-            method: self.args.method,
-            seed: self.args.seed,
-            threads: self.args.threads.unwrap_or(defaults.threads),
-            ..defaults
-        };
-        let bar = if self.args.json || !std::io::stderr().is_terminal() {
-            ProgressBar::hidden()
-        } else {
-            let per_round = ((s.optimiser.restarts + 1) * s.optimiser.max_iterations) as u64;
-            let style = ProgressStyle::with_template(
-                "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} {msg}",
-            )
-            .unwrap_or_else(|_| ProgressStyle::default_bar());
-            ProgressBar::new(per_round).with_style(style)
-        };
-        let mut round = 0;
-        let mut on_progress = |p: &Progress| {
-            if p.round != round {
-                round = p.round;
-                bar.set_length((p.starts * p.max_iterations) as u64);
-            }
-            bar.set_position((p.start * p.max_iterations + p.iteration) as u64);
-            bar.set_message(format!(
-                "start {}/{} w={} J={:.6} best={:.6}",
-                p.start + 1,
-                p.starts,
-                p.w,
-                p.f,
-                p.best
-            ));
-        };
-        let t0 = Instant::now();
-        let result = optimise_scenario(&s, &opts, &mut on_progress);
-        bar.finish_and_clear();
-        let r = result.map_err(|e| match e {
-            SynthesisError::StartOutside { .. } | SynthesisError::Gains(_) => {
-                CliError::Input(format!("scenario: {e}"))
-            }
-            SynthesisError::Integration { .. } | SynthesisError::NonFiniteEstimate => {
-                CliError::Failed(e.to_string())
-            }
-        })?;
-        let elapsed = t0.elapsed().as_secs_f64();
-        let all = |g| {
-            objective_report(&s.lqr, &s.model, r.weights, s.x0.clone(), g, opts.tol)
-                .map_err(|e| CliError::Failed(format!("integration failed: {e}")))
-        };
-        let (m_opt, m_lqr) = (all(&r.gains)?, all(&obsloop::gains::Gains::lqr(s.lqr.p()))?);
-        let mut v = report(&s, &r, [&m_opt, &m_lqr], elapsed, opts.threads);
-        let (bound, _) = RateBounds::of(&s, self.rate_hz, &r.gains);
-        v["sampled_bound"] = bound_json(&bound);
-        v["k1_box"] = json!(s.optimiser.bounds[0]);
-        Ok((v, r.gains.to_table()))
-    }
 }
 
 /// Refuses an `--out` whose directory does not exist before any work is done.
@@ -278,10 +123,44 @@ pub fn main(args: Args) -> Result<(), CliError> {
     }
     let sc = Scenario::load(&args.scenario)?;
     let rate_hz = rate_hz(args.rate_hz, &sc)?;
-    let (out, gains) = sc.with_dims(Optimise {
-        args: &args,
+    let req = OptimiseRequest {
+        method: args.method,
+        restarts: args.restarts,
+        max_iterations: args.max_iterations,
+        seed: args.seed,
+        threads: args.threads,
+        objective: args.objective,
         rate_hz,
-    })??;
+    };
+    let bar = if args.json || !std::io::stderr().is_terminal() {
+        ProgressBar::hidden()
+    } else {
+        let restarts = args.restarts.unwrap_or(sc.optimiser.restarts);
+        let iterations = args.max_iterations.unwrap_or(sc.optimiser.max_iterations);
+        let style =
+            ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} {msg}")
+                .unwrap_or_else(|_| ProgressStyle::default_bar());
+        ProgressBar::new(((restarts + 1) * iterations) as u64).with_style(style)
+    };
+    let mut round = 0;
+    let mut on_progress = |p: &Progress| {
+        if p.round != round {
+            round = p.round;
+            bar.set_length((p.starts * p.max_iterations) as u64);
+        }
+        bar.set_position((p.start * p.max_iterations + p.iteration) as u64);
+        bar.set_message(format!(
+            "start {}/{} w={} J={:.6} best={:.6}",
+            p.start + 1,
+            p.starts,
+            p.w,
+            p.f,
+            p.best
+        ));
+    };
+    let result = obsloop::report::optimise(&sc, &req, &mut on_progress);
+    bar.finish_and_clear();
+    let (out, gains) = result?;
     if let Some(p) = &args.out {
         write_gains(p, &gains, &out)?;
     }
