@@ -60,7 +60,7 @@ def test_flags_are_refused_as_the_cli_refuses_them(cli):
 def test_bad_gains_name_the_gain():
     with pytest.raises(ValueError, match=r"^scenario: gains\.k2\[1\]"):
         obsloop.evaluate("holonomic", [[0, 0], [0, np.nan], [0, 0], [0, 0]])
-    with pytest.raises(ValueError, match=r"^scenario: gains\.k1[: ].*-1"):
+    with pytest.raises(ValueError, match=r"^scenario: gains\.k1\[0\]: .* = -1 is outside"):
         obsloop.evaluate("holonomic", [[-1, 0], [0, 0], [0, 0], [0, 0]])
     with pytest.raises(ValueError, match=r"^gains: expected 4 rows"):
         obsloop.evaluate("holonomic", np.zeros((3, 2)))

@@ -40,7 +40,7 @@ def test_evaluate_of_a_scenario_file_and_object_and_other_gains(cli, tmp_path):
     other = tmp_path / "other.toml"
     start = text.index("[gains]")
     end = text.index("\n[", start + 1)
-    rows = "\n".join(f"k{j + 1} = {list(gains[j])}" for j in range(4))
+    rows = "\n".join(f"k{j + 1} = {[float(v) for v in gains[j]]}" for j in range(4))
     other.write_text(text[:start] + "[gains]\n" + rows + "\n" + text[end:])
     ref_other = cli_json(cli, "evaluate", "--scenario", str(other))
     assert ref_other["j"] != ref["j"]

@@ -1,5 +1,6 @@
 """The GIL is released while Rust computes."""
 
+import hashlib
 import os
 import threading
 import time
@@ -38,16 +39,19 @@ def test_python_runs_while_rust_computes():
     assert inside >= 10, (inside, t1 - t0)
 
 
-@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs 2 cores")
-def test_two_threads_finish_clearly_faster_than_two_calls_in_a_row():
+def pair_ratio(call, rounds=5):
+    """Best two-thread wall time over best two-calls-in-a-row wall time (≈ 1 if the calls
+    serialise, ≈ 0.5 if they run on two cores), rounds interleaved so a burst of load elsewhere
+    on a shared host hits both alike."""
+
     def serial():
         t0 = time.perf_counter()
-        work()
-        work()
+        call()
+        call()
         return time.perf_counter() - t0
 
     def parallel():
-        threads = [threading.Thread(target=work) for _ in range(2)]
+        threads = [threading.Thread(target=call) for _ in range(2)]
         t0 = time.perf_counter()
         for t in threads:
             t.start()
@@ -55,12 +59,33 @@ def test_two_threads_finish_clearly_faster_than_two_calls_in_a_row():
             t.join()
         return time.perf_counter() - t0
 
-    work()  # warm caches and the allocator
-    # Best of several rounds, interleaved, so a burst of load on a shared host hits both alike.
+    call()  # warm caches and the allocator
     s, p = [], []
-    for _ in range(7):
+    for _ in range(rounds):
         s.append(serial())
         p.append(parallel())
-    # Held GIL: parallel ≈ serial (ratio ≈ 1). Released on 2 cores: ratio ≈ 0.5.
-    ratio = min(p) / min(s)
-    assert ratio < 0.8, (ratio, s, p)
+    return min(p) / min(s)
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs 2 cores")
+def test_two_threads_finish_clearly_faster_than_two_calls_in_a_row():
+    # The reference: hashing a large buffer, which CPython does with the GIL released. It tells
+    # whether this host has two free cores right now (other builds may be using them).
+    t0 = time.perf_counter()
+    work()
+    one = time.perf_counter() - t0
+    block = b"\0" * (8 << 20)
+    t0 = time.perf_counter()
+    hashlib.sha256(block).digest()
+    reps = max(1, round(one / max(time.perf_counter() - t0, 1e-6)))
+
+    def reference():
+        for _ in range(reps):
+            hashlib.sha256(block).digest()
+
+    ref = pair_ratio(reference)
+    if ref >= 0.75:
+        pytest.skip(f"no two free cores: the GIL-free reference ran {ref:.2f}x the serial time")
+    ratio = pair_ratio(work)
+    # Held GIL: ratio ≈ 1 while the reference is ≈ 0.5.
+    assert ratio < max(0.8, ref + 0.15), (ratio, ref)
