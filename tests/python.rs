@@ -23,10 +23,7 @@ fn target_dir() -> PathBuf {
 
 /// Skips (prints why) outside CI, fails under CI.
 fn unavailable(why: String) {
-    assert!(
-        std::env::var_os("CI").is_none(),
-        "python package: {why}"
-    );
+    assert!(std::env::var_os("CI").is_none(), "python package: {why}");
     eprintln!("skipping the Python package tests: {why}");
 }
 
@@ -113,7 +110,14 @@ fn python_package_passes_its_pytest_suite() {
     // From the repository root: `python -m` puts the working directory on sys.path, and in
     // python/ that would shadow the installed package with its source folder (no compiled module).
     let status = Command::new(&py)
-        .args(["-m", "pytest", "-q", "-p", "no:cacheprovider", "python/tests"])
+        .args([
+            "-m",
+            "pytest",
+            "-q",
+            "-p",
+            "no:cacheprovider",
+            "python/tests",
+        ])
         .current_dir(root())
         .env("OBSLOOP_BIN", env!("CARGO_BIN_EXE_obsloop"))
         .status()

@@ -115,6 +115,31 @@ fn matrix_from_py(m: &PyArrayLike2<'_, f64, AllowTypeChange>) -> DMatrix<f64> {
 #[derive(Clone)]
 struct Scenario {
     inner: sc::Scenario,
+    /// The TOML it was read from and the name or path that named it, so a pickled scenario
+    /// (sent to another process) is rebuilt by the same validation.
+    text: String,
+    source: String,
+}
+
+impl Scenario {
+    fn parse(text: String, source: &str) -> PyResult<Self> {
+        sc::Scenario::from_toml(&text, source)
+            .map(|inner| Self {
+                inner,
+                text,
+                source: source.to_string(),
+            })
+            .map_err(scenario_error)
+    }
+}
+
+/// What `__reduce__` returns: the rebuilding function and its arguments.
+type Reduced<'py> = (Bound<'py, PyAny>, (String, String, Bound<'py, PyAny>));
+
+/// Unpickles a [`Scenario`]: its TOML, then its gains (which `with_gains` may have changed).
+#[pyfunction]
+fn _scenario_from(text: String, source: &str, gains: &Bound<'_, PyAny>) -> PyResult<Scenario> {
+    Scenario::parse(text, source)?.with_gains(gains)
 }
 
 fn scenario_error(e: sc::ScenarioError) -> PyErr {
@@ -127,18 +152,14 @@ impl Scenario {
     #[new]
     fn new(source: &Bound<'_, PyAny>) -> PyResult<Self> {
         let path = fspath(source)?;
-        sc::Scenario::load(&path)
-            .map(|inner| Self { inner })
-            .map_err(scenario_error)
+        Self::parse(sc::source_text(&path).map_err(scenario_error)?, &path)
     }
 
     /// Parses a scenario from TOML text; `name` prefixes syntax errors (as a path would).
     #[staticmethod]
     #[pyo3(signature = (text, name = "<string>"))]
     fn from_toml(text: &str, name: &str) -> PyResult<Self> {
-        sc::Scenario::from_toml(text, name)
-            .map(|inner| Self { inner })
-            .map_err(scenario_error)
+        Self::parse(text.to_string(), name)
     }
 
     #[getter]
@@ -212,7 +233,16 @@ impl Scenario {
         let mut inner = self.inner.clone();
         inner.gains = gains_table(gains)?;
         check_sizes(&inner)?;
-        Ok(Self { inner })
+        Ok(Self {
+            inner,
+            text: self.text.clone(),
+            source: self.source.clone(),
+        })
+    }
+    fn __reduce__<'py>(&self, py: Python<'py>) -> PyResult<Reduced<'py>> {
+        let rebuild = py.import("obsloop._obsloop")?.getattr("_scenario_from")?;
+        let gains = table_to_py(py, &self.inner.gains);
+        Ok((rebuild, (self.text.clone(), self.source.clone(), gains)))
     }
     fn __repr__(&self) -> String {
         format!(
@@ -259,14 +289,23 @@ fn gains_table(g: &Bound<'_, PyAny>) -> PyResult<GainsTable> {
                 .extract()
                 .map_err(|_| value_error("gains: keys must be k1, k2, k3, k4"))?;
             let j = GAIN_NAMES.iter().position(|n| *n == key).ok_or_else(|| {
-                value_error(format!("gains: unknown key `{key}` (expected k1, k2, k3, k4)"))
+                value_error(format!(
+                    "gains: unknown key `{key}` (expected k1, k2, k3, k4)"
+                ))
             })?;
-            let arr: Vec<f64> = v.extract().or_else(|_| {
-                let np = v.py().import("numpy")?;
-                np.call_method1("asarray", (v, "float64"))?
-                    .call_method0("tolist")?
-                    .extract()
-            }).map_err(|_| value_error(format!("gains.{key}: expected a list of numbers, one per input")))?;
+            let arr: Vec<f64> = v
+                .extract()
+                .or_else(|_| {
+                    let np = v.py().import("numpy")?;
+                    np.call_method1("asarray", (v, "float64"))?
+                        .call_method0("tolist")?
+                        .extract()
+                })
+                .map_err(|_| {
+                    value_error(format!(
+                        "gains.{key}: expected a list of numbers, one per input"
+                    ))
+                })?;
             rows[j] = Some(arr);
         }
         let [k1, k2, k3, k4] = rows;
@@ -315,7 +354,10 @@ fn check_sizes(s: &sc::Scenario) -> PyResult<()> {
 }
 
 /// The scenario argument with `gains` (when given) in place of its `[gains]`.
-fn scenario_with(source: &Bound<'_, PyAny>, gains: Option<&Bound<'_, PyAny>>) -> PyResult<sc::Scenario> {
+fn scenario_with(
+    source: &Bound<'_, PyAny>,
+    gains: Option<&Bound<'_, PyAny>>,
+) -> PyResult<sc::Scenario> {
     let mut s = scenario_arg(source)?;
     if let Some(g) = gains {
         s.gains = gains_table(g)?;
@@ -356,14 +398,15 @@ fn lqr_py<'py>(
         matrix_from_py(&q),
         matrix_from_py(&r),
     );
-    let (sol, eig) = py.detach(|| {
-        obsloop::lqr::solve_care(&a, &b, &q, &r).map(|sol| {
-            let closed = &a - &b * &sol.k;
-            let eig = closed.complex_eigenvalues();
-            (sol, eig)
+    let (sol, eig) = py
+        .detach(|| {
+            obsloop::lqr::solve_care(&a, &b, &q, &r).map(|sol| {
+                let closed = &a - &b * &sol.k;
+                let eig = closed.complex_eigenvalues();
+                (sol, eig)
+            })
         })
-    })
-    .map_err(|e| value_error(e.to_string()))?;
+        .map_err(|e| value_error(e.to_string()))?;
     let e: Vec<Complex64> = eig.iter().map(|z| Complex64::new(z.re, z.im)).collect();
     Ok((
         matrix_to_py(py, &sol.k),
@@ -525,10 +568,19 @@ fn simulate<'py>(
     ] {
         d.set_item(k, rows_to_py(py, rows)?)?;
     }
-    d.set_item("y_valid", Array1::from(run.y_valid.clone()).into_pyarray(py))?;
+    d.set_item(
+        "y_valid",
+        Array1::from(run.y_valid.clone()).into_pyarray(py),
+    )?;
     d.set_item("nis", Array1::from(run.nis.clone()).into_pyarray(py))?;
-    d.set_item("skipped", Array1::from(run.skipped.clone()).into_pyarray(py))?;
-    d.set_item("estimate_error", Array1::from(run.estimate_error()).into_pyarray(py))?;
+    d.set_item(
+        "skipped",
+        Array1::from(run.skipped.clone()).into_pyarray(py),
+    )?;
+    d.set_item(
+        "estimate_error",
+        Array1::from(run.estimate_error()).into_pyarray(py),
+    )?;
     let summary =
         serde_json::to_value(&run.summary).map_err(|e| PyRuntimeError::new_err(e.to_string()))?;
     d.set_item("summary", to_py(py, &summary)?)?;
@@ -538,6 +590,7 @@ fn simulate<'py>(
 #[pymodule]
 fn _obsloop(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Scenario>()?;
+    m.add_function(wrap_pyfunction!(_scenario_from, m)?)?;
     m.add_function(wrap_pyfunction!(lqr_py, m)?)?;
     m.add_function(wrap_pyfunction!(evaluate, m)?)?;
     m.add_function(wrap_pyfunction!(gram, m)?)?;

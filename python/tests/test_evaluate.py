@@ -70,3 +70,15 @@ def test_simulate_summary_equals_the_cli_and_series_are_arrays(cli):
     assert run["x"][0].tobytes() == sc.x0.tobytes()
     assert run["x"][-1].tobytes() == np.asarray(ref["state_final"]).tobytes()
     assert run["y_valid"].dtype == np.bool_
+
+
+def test_a_scenario_pickles_with_its_gains():
+    # Process pools (and the sweeps built on them) send scenarios to other processes.
+    import pickle
+
+    gains = np.array([[0.5, 0.25], [0.0, 0.0], [0.1, 0.2], [0.0, 0.3]])
+    sc = obsloop.Scenario("holonomic").with_gains(gains)
+    back = pickle.loads(pickle.dumps(sc))
+    assert repr(back) == repr(sc)
+    assert back.gains.tobytes() == gains.tobytes()
+    assert_bitwise(obsloop.evaluate(back), obsloop.evaluate(sc))

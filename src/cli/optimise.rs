@@ -137,9 +137,10 @@ pub fn main(args: Args) -> Result<(), CliError> {
     } else {
         let restarts = args.restarts.unwrap_or(sc.optimiser.restarts);
         let iterations = args.max_iterations.unwrap_or(sc.optimiser.max_iterations);
-        let style =
-            ProgressStyle::with_template("{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} {msg}")
-                .unwrap_or_else(|_| ProgressStyle::default_bar());
+        let style = ProgressStyle::with_template(
+            "{spinner} [{elapsed_precise}] {bar:40} {pos}/{len} {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar());
         ProgressBar::new(((restarts + 1) * iterations) as u64).with_style(style)
     };
     let mut round = 0;
