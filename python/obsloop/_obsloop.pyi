@@ -3,25 +3,28 @@
 from __future__ import annotations
 
 import os
-from typing import Any, Literal, Mapping, Optional, Sequence, TypedDict, Union
+from typing import Any, Literal, Mapping, Optional, Sequence, TypedDict, Union, final, type_check_only
 
 import numpy as np
 import numpy.typing as npt
 
-FloatArray = npt.NDArray[np.float64]
-ArrayLike = npt.ArrayLike
+_FloatArray = npt.NDArray[np.float64]
+_ArrayLike = npt.ArrayLike
+
+__all__ = ["Scenario", "lqr", "evaluate", "gram", "optimise", "simulate", "BUILTIN_SCENARIOS"]
 
 BUILTIN_SCENARIOS: list[str]
 
-Objective = Literal["trace", "min_eig", "log_det", "inv_trace"]
+_Objective = Literal["trace", "min_eig", "log_det", "inv_trace"]
 # A 4 x p array (rows k1..k4) or a mapping with exactly the keys k1..k4.
-GainsLike = Union[ArrayLike, Mapping[str, ArrayLike]]
-ScenarioLike = Union["Scenario", str, os.PathLike[str]]
+_GainsLike = Union[_ArrayLike, Mapping[str, _ArrayLike]]
+_ScenarioLike = Union["Scenario", str, os.PathLike[str]]
 
+@final
 class Scenario:
     """A validated scenario: a built-in name or a TOML file, checked as the command line does."""
 
-    def __init__(self, source: Union[str, os.PathLike[str]]) -> None: ...
+    def __new__(cls, source: Union[str, os.PathLike[str]]) -> Scenario: ...
     @staticmethod
     def from_toml(text: str, name: str = "<string>") -> Scenario: ...
     @property
@@ -33,24 +36,25 @@ class Scenario:
     @property
     def m(self) -> int: ...
     @property
-    def A(self) -> FloatArray: ...
+    def A(self) -> _FloatArray: ...
     @property
-    def B(self) -> FloatArray: ...
+    def B(self) -> _FloatArray: ...
     @property
-    def Q(self) -> FloatArray: ...
+    def Q(self) -> _FloatArray: ...
     @property
-    def R(self) -> FloatArray: ...
+    def R(self) -> _FloatArray: ...
     @property
-    def x0(self) -> FloatArray: ...
+    def x0(self) -> _FloatArray: ...
     @property
-    def gains(self) -> FloatArray: ...
+    def gains(self) -> _FloatArray: ...
     @property
     def cost(self) -> dict[str, Any]: ...
     @property
     def rate_hz(self) -> float: ...
-    def with_gains(self, gains: GainsLike) -> Scenario: ...
-    def __reduce__(self) -> tuple[Any, tuple[str, str, FloatArray]]: ...
+    def with_gains(self, gains: _GainsLike) -> Scenario: ...
+    def __reduce__(self) -> tuple[Any, tuple[str, str, _FloatArray]]: ...
 
+@type_check_only
 class Measures(TypedDict):
     trace: float
     min_eig: float
@@ -58,36 +62,42 @@ class Measures(TypedDict):
     inv_trace: Optional[float]
     cond: Optional[float]
 
+@type_check_only
 class ObjectiveMeasures(TypedDict):
     j_by_objective: dict[str, float]
     gramian: Measures
     discounted_gramian: Measures
 
+@type_check_only
 class GramianStats(TypedDict):
     trace: float
     min_eig: float
     max_eig: float
     det: float
     cond: Optional[float]
-    matrix: FloatArray
+    matrix: _FloatArray
 
+@type_check_only
 class GainRows(TypedDict):
-    k1: FloatArray
-    k2: FloatArray
-    k3: FloatArray
-    k4: FloatArray
+    k1: _FloatArray
+    k2: _FloatArray
+    k3: _FloatArray
+    k4: _FloatArray
 
+@type_check_only
 class SampledBound(TypedDict):
     rate_hz: float
-    k1_max: Union[FloatArray, list[Optional[float]]]
+    k1_max: Union[_FloatArray, list[Optional[float]]]
     refused: Optional[str]
 
+@type_check_only
 class Integrator(TypedDict):
     method: str
     steps: int
     rejected: int
     rhs_evals: int
 
+@type_check_only
 class EvaluateResult(TypedDict):
     """The object ``obsloop evaluate --json`` prints; lists of numbers are arrays."""
 
@@ -95,14 +105,14 @@ class EvaluateResult(TypedDict):
     n: int
     p_inputs: int
     m: int
-    p: FloatArray
-    k_lqr: FloatArray
+    p: _FloatArray
+    k_lqr: _FloatArray
     care_residual: float
-    x0: FloatArray
+    x0: _FloatArray
     gains: GainRows
-    u_x0: FloatArray
+    u_x0: _FloatArray
     j: float
-    objective: Objective
+    objective: _Objective
     measures: ObjectiveMeasures
     gramian: GramianStats
     gradient: GainRows
@@ -110,21 +120,24 @@ class EvaluateResult(TypedDict):
     theorem1_margin: float
     theorem1_margin_t: float
     theorem1_violated: bool
-    x_final: FloatArray
+    x_final: _FloatArray
     integrator: Integrator
 
+@type_check_only
 class GramianBrief(TypedDict):
     trace: float
     min_eig: float
     max_eig: float
     det: float
 
+@type_check_only
 class StartOutcome(TypedDict):
     start: int
     j: float
     iterations: int
     termination: str
 
+@type_check_only
 class OptimiseResult(TypedDict):
     """The object ``obsloop optimise --json`` prints; lists of numbers are arrays."""
 
@@ -134,12 +147,12 @@ class OptimiseResult(TypedDict):
     k: GainRows
     j: float
     j_lqr: float
-    objective: Objective
+    objective: _Objective
     measures_opt: ObjectiveMeasures
     measures_lqr: ObjectiveMeasures
     gramian_opt: GramianBrief
     gramian_lqr: GramianBrief
-    gradient: FloatArray
+    gradient: _FloatArray
     projected_gradient: float
     termination: str
     iterations: int
@@ -155,12 +168,13 @@ class OptimiseResult(TypedDict):
     weight_halvings: int
     theorem1_ok: bool
     theorem1_margin: float
-    x_final: FloatArray
+    x_final: _FloatArray
     starts: list[StartOutcome]
     elapsed_s: float
     sampled_bound: SampledBound
-    k1_box: FloatArray
+    k1_box: _FloatArray
 
+@type_check_only
 class SimSummary(TypedDict):
     """The object ``obsloop simulate --json`` prints."""
 
@@ -173,55 +187,57 @@ class SimSummary(TypedDict):
     estimate_error_final: float
     estimate_error_rms_last20: float
     inside_3sigma_fraction: float
-    state_final: FloatArray
+    state_final: _FloatArray
     j: float
     skipped_updates: int
     gap_predictions: int
     invalid_readings: int
     mean_nis: float
 
+@type_check_only
 class SimulateResult(TypedDict):
     """Row k of every series is sample k (t = k T)."""
 
-    t: FloatArray
-    x: FloatArray
-    x_hat: FloatArray
-    sigma: FloatArray
-    u: FloatArray
-    y: FloatArray
+    t: _FloatArray
+    x: _FloatArray
+    x_hat: _FloatArray
+    sigma: _FloatArray
+    u: _FloatArray
+    y: _FloatArray
     y_valid: npt.NDArray[np.bool_]
-    nis: FloatArray
+    nis: _FloatArray
     skipped: npt.NDArray[np.bool_]
-    estimate_error: FloatArray
+    estimate_error: _FloatArray
     summary: SimSummary
 
+def _scenario_from(text: str, source: str, gains: _GainsLike) -> Scenario: ...
 def lqr(
-    a: ArrayLike, b: ArrayLike, q: ArrayLike, r: ArrayLike
-) -> tuple[FloatArray, FloatArray, npt.NDArray[np.complex128]]: ...
+    a: _ArrayLike, b: _ArrayLike, q: _ArrayLike, r: _ArrayLike
+) -> tuple[_FloatArray, _FloatArray, npt.NDArray[np.complex128]]: ...
 def evaluate(
-    scenario: ScenarioLike,
-    gains: Optional[GainsLike] = None,
+    scenario: _ScenarioLike,
+    gains: Optional[_GainsLike] = None,
     *,
-    objective: Optional[Objective] = None,
+    objective: Optional[_Objective] = None,
     rate_hz: Optional[float] = None,
 ) -> EvaluateResult: ...
 def gram(
-    scenario: ScenarioLike, type: Literal["o"] = "o", gains: Optional[GainsLike] = None
-) -> FloatArray: ...
+    scenario: _ScenarioLike, type: Literal["o"] = "o", gains: Optional[_GainsLike] = None
+) -> _FloatArray: ...
 def optimise(
-    scenario: ScenarioLike,
+    scenario: _ScenarioLike,
     *,
     method: Literal["bfgs", "pg"] = "bfgs",
     restarts: Optional[int] = None,
     max_iterations: Optional[int] = None,
     seed: Optional[int] = None,
     threads: Optional[int] = None,
-    objective: Optional[Objective] = None,
+    objective: Optional[_Objective] = None,
     rate_hz: Optional[float] = None,
 ) -> OptimiseResult: ...
 def simulate(
-    scenario: ScenarioLike,
-    gains: Optional[GainsLike] = None,
+    scenario: _ScenarioLike,
+    gains: Optional[_GainsLike] = None,
     *,
     seed: int = 1,
     estimate: bool = False,
