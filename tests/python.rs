@@ -2,10 +2,11 @@
 //! suite (python/tests) against the `obsloop` binary this build made.
 //!
 //! The venv is `target/ci-python` (the one `.ci/run` makes for the iceoryx2 wheel); maturin,
-//! numpy, SciPy and pytest are installed into it when missing. Without Python, pip or the wheel
-//! the test skips, except under CI (`CI` set), where that is a failure. The wheel is built in
-//! the workspace's target/, so the maths it shares with the root crate's maths-only build is
-//! compiled once.
+//! numpy, SciPy, pytest and mypy (its stubtest checks the stubs) are installed into it when
+//! missing. Without Python, pip or the wheel the test skips, except under CI (`CI` set), where
+//! that is a failure. The wheel is built in the workspace's target/ (release profile), so later
+//! runs rebuild only what changed; the maths itself is compiled for it once more, since the
+//! wheel's feature set (no runtime, no dev-dependencies) matches none of the test builds'.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -45,15 +46,15 @@ fn venv_python(venv: &Path) -> Result<PathBuf, String> {
         )?;
     }
     let have = Command::new(&py)
-        .args(["-c", "import maturin, numpy, scipy, pytest"])
+        .args(["-c", "import maturin, numpy, scipy, pytest, mypy"])
         .status()
         .is_ok_and(|s| s.success());
     if !have {
         run(
             Command::new(&py).args([
-                "-m", "pip", "install", "-q", "maturin", "numpy", "scipy", "pytest",
+                "-m", "pip", "install", "-q", "maturin", "numpy", "scipy", "pytest", "mypy",
             ]),
-            "pip install maturin numpy scipy pytest",
+            "pip install maturin numpy scipy pytest mypy",
         )?;
     }
     Ok(py)
