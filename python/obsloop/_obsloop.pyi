@@ -11,7 +11,16 @@ import numpy.typing as npt
 _FloatArray = npt.NDArray[np.float64]
 _ArrayLike = npt.ArrayLike
 
-__all__ = ["Scenario", "lqr", "evaluate", "gram", "optimise", "simulate", "BUILTIN_SCENARIOS"]
+__all__ = [
+    "Scenario",
+    "_scenario_from",
+    "lqr",
+    "evaluate",
+    "gram",
+    "optimise",
+    "simulate",
+    "BUILTIN_SCENARIOS",
+]
 
 BUILTIN_SCENARIOS: list[str]
 
