@@ -39,18 +39,18 @@ def test_python_runs_while_rust_computes():
     assert inside >= 10, (inside, t1 - t0)
 
 
-def pair_ratio(call, rounds=5):
-    """Best two-thread wall time over best two-calls-in-a-row wall time (≈ 1 if the calls
-    serialise, ≈ 0.5 if they run on two cores), rounds interleaved so a burst of load elsewhere
-    on a shared host hits both alike."""
+def pair_ratios(calls, rounds=5):
+    """For each call: best two-thread wall time over best two-calls-in-a-row wall time (≈ 1 if
+    the calls serialise, ≈ 0.5 if they run on two cores). The calls' rounds are interleaved, so a
+    burst of load elsewhere on a shared host hits them all alike."""
 
-    def serial():
+    def serial(call):
         t0 = time.perf_counter()
         call()
         call()
         return time.perf_counter() - t0
 
-    def parallel():
+    def parallel(call):
         threads = [threading.Thread(target=call) for _ in range(2)]
         t0 = time.perf_counter()
         for t in threads:
@@ -59,12 +59,15 @@ def pair_ratio(call, rounds=5):
             t.join()
         return time.perf_counter() - t0
 
-    call()  # warm caches and the allocator
-    s, p = [], []
+    for call in calls:
+        call()  # warm caches and the allocator
+    s = [[] for _ in calls]
+    p = [[] for _ in calls]
     for _ in range(rounds):
-        s.append(serial())
-        p.append(parallel())
-    return min(p) / min(s)
+        for i, call in enumerate(calls):
+            s[i].append(serial(call))
+            p[i].append(parallel(call))
+    return [min(pi) / min(si) for si, pi in zip(s, p)]
 
 
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs 2 cores")
@@ -83,9 +86,8 @@ def test_two_threads_finish_clearly_faster_than_two_calls_in_a_row():
         for _ in range(reps):
             hashlib.sha256(block).digest()
 
-    ref = pair_ratio(reference)
+    ref, ratio = pair_ratios([reference, work])
     if ref >= 0.75:
         pytest.skip(f"no two free cores: the GIL-free reference ran {ref:.2f}x the serial time")
-    ratio = pair_ratio(work)
     # Held GIL: ratio ≈ 1 while the reference is ≈ 0.5.
     assert ratio < max(0.8, ref + 0.15), (ratio, ref)
