@@ -88,6 +88,7 @@ fn case(n: usize) -> Case {
 fn weights() -> CostWeights {
     CostWeights {
         eps: 0.01,
+        state_scale: 1.0,
         tf: 5.0,
         alpha: 1.0,
         w: 1.0,

@@ -23,8 +23,13 @@ use crate::system::Lqr;
 /// The scalars of the cost (the `[cost]` table without `x0`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CostWeights {
-    /// Perturbation ε of eq. `EmpObsGram`.
+    /// Perturbation ε of eq. `EmpObsGram`, in units of [`CostWeights::state_scale`].
     pub eps: f64,
+    /// The state's unit `s` (1: the paper's problem from `cost.x0`). The Gramian is that of the
+    /// normalised state `x/s`: perturbations `±ε·s` of `x`, output differences divided by
+    /// `2ε` (not `2εs`), so `W = s²·W_{εs}(x)`. A replan from a small estimate uses
+    /// `s = ‖x̂‖/‖x0‖` (README, "Observability near the origin").
+    pub state_scale: f64,
     pub tf: f64,
     /// Discount α of `l2`.
     pub alpha: f64,
@@ -34,10 +39,18 @@ pub struct CostWeights {
     pub objective: Objective,
 }
 
+impl CostWeights {
+    /// The perturbation of `x` each side, `ε·s` (eq. `AugStateEq`'s `x0 ± εe_i`).
+    pub fn perturbation(&self) -> f64 {
+        self.eps * self.state_scale
+    }
+}
+
 impl From<&crate::scenario::CostSettings> for CostWeights {
     fn from(c: &crate::scenario::CostSettings) -> Self {
         Self {
             eps: c.eps,
+            state_scale: 1.0,
             tf: c.tf,
             alpha: c.alpha,
             w: c.w,
@@ -568,7 +581,7 @@ where
         }
         let y = &mut self.y[..];
         y.fill(0.0);
-        Trajectories::initial(&self.x0, self.weights.eps).write(|i, v| y[i] = v);
+        Trajectories::initial(&self.x0, self.weights.perturbation()).write(|i, v| y[i] = v);
         let k = gains.as_array();
         let mut sys = AugOde {
             lqr: self.lqr,

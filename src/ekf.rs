@@ -4,7 +4,8 @@
 //! updated with the nonlinear `y = h(x)` linearised at the prediction.
 //!
 //! The covariance update is in Joseph form, `P = (I − KH)P⁻(I − KH)ᵀ + KRKᵀ`, symmetrised and
-//! checked positive definite, so rounding can never make `P` indefinite. A measurement the model
+//! checked positive semidefinite (a direction may be known exactly: see [`is_psd_in`]), so
+//! rounding can never make `P` indefinite. A measurement the model
 //! cannot use (flagged invalid by the sensor, non-finite, `h` undefined at the prediction, or a
 //! singular innovation covariance) is skipped and counted; the estimate is then the prediction,
 //! never a NaN.
@@ -30,11 +31,24 @@ pub const OBSERVABILITY_WINDOW_S: f64 = 1.0;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ObservabilityIndex {
     /// Smallest eigenvalue of the windowed information matrix: how well the worst-seen direction
-    /// of the state is pinned down (0: unobserved).
+    /// of the state is pinned down (0: unobserved), in the state's units (`1/x²`). A bearing's
+    /// information grows like `1/‖x‖²` towards the origin, so this says more about `‖x̂‖` than
+    /// about the loop there; [`ObservabilityIndex::lambda_min_rel`] does not.
     pub lambda_min: f64,
     pub lambda_max: f64,
-    /// `λ_max / λ_min` (infinite when `λ_min ≤ 0`).
+    /// `λ_min` of the information about the normalised state `x/‖x̂‖`, `‖x̂‖²·λ_min`: scale-free.
+    /// `1/√λ_min_rel` is the Cramér–Rao bound on the worst direction's error relative to
+    /// `‖x̂‖` (1e4: the window pins the state to 1 % of its size).
+    pub lambda_min_rel: f64,
+    /// `λ_max / λ_min` (infinite when `λ_min ≤ 0`): scale-free already.
     pub cond: f64,
+}
+
+/// Eq. `EmpObsGram`'s local Gramian for the normalised state `x/‖x̂‖`: the information about
+/// `x/s` is `s²` times that about `x` (`∂h/∂(x/s) = s·∂h/∂x`), so its eigenvalues are `s²λ`.
+#[inline]
+pub fn normalised_eigenvalue(lambda: f64, state_norm: f64) -> f64 {
+    state_norm * state_norm * lambda
 }
 
 /// Why the last update was skipped.
@@ -46,7 +60,7 @@ pub enum Skip {
     ModelInvalid,
     /// The innovation covariance `HPHᵀ + R` is not positive definite.
     SingularInnovation,
-    /// The posterior was not finite or not positive definite; the prediction was kept.
+    /// The posterior was not finite or not positive semidefinite; the prediction was kept.
     BadPosterior,
 }
 
@@ -264,6 +278,81 @@ where
     true
 }
 
+/// Whether the symmetric `a` is positive semidefinite up to rounding, using `w` as the
+/// workspace. A posterior may legitimately be singular: an undriven stable mode without process
+/// noise is known ever better (`P_zz` shrinks by `e^{−2λT}` a tick, to below the smallest
+/// double), so positive *definiteness* would refuse exact updates. The test is a Cholesky
+/// factorisation of the correlation matrix `D^{-1/2} a D^{-1/2}` (`D = diag a`), which is
+/// scale-free, with pivots down to `−PSD_TOL` taken as zero; a diagonal entry at rounding
+/// level of the largest is a known direction (its row must then be rounding too).
+fn is_psd_in<D: Dim>(a: &OMatrix<f64, D, D>, w: &mut OMatrix<f64, D, D>) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = a.nrows();
+    let big = (0..n).map(|i| a[(i, i)]).fold(0.0, f64::max);
+    if !(big.is_finite() && big > 0.0) {
+        return false;
+    }
+    let known = |i: usize| a[(i, i)] <= PSD_TOL * big;
+    for i in 0..n {
+        if a[(i, i)] < -PSD_TOL * big {
+            return false;
+        }
+    }
+    for i in 0..n {
+        for j in 0..n {
+            w[(i, j)] = match (known(i), known(j)) {
+                (false, false) => a[(i, j)] / (a[(i, i)] * a[(j, j)]).sqrt(),
+                // A known direction is uncorrelated with everything, up to rounding.
+                (true, _) | (_, true) if a[(i, j)].abs() > PSD_TOL.sqrt() * big => return false,
+                _ => f64::from(u8::from(i == j && !known(i))),
+            };
+        }
+    }
+    semidefinite_cholesky_in_place(w)
+}
+
+/// A pivot of a correlation matrix's Cholesky factorisation this close to zero is rounding (a
+/// few thousand `ε`: the Joseph form's products over `N ≤ 32`); a diagonal entry this small
+/// relative to the largest is a direction known exactly.
+const PSD_TOL: f64 = 1e-12;
+
+/// [`cholesky_in_place`] for a matrix with unit (or zero) diagonal that may be singular: a
+/// pivot in `[−PSD_TOL, PSD_TOL]` is a dependent direction (its column below must vanish to
+/// `√PSD_TOL`); `false` below that, or if a dependent column does not vanish.
+fn semidefinite_cholesky_in_place<D: Dim>(a: &mut OMatrix<f64, D, D>) -> bool
+where
+    DefaultAllocator: Allocator<D, D>,
+{
+    let n = a.nrows();
+    for j in 0..n {
+        let mut d = a[(j, j)];
+        for k in 0..j {
+            d -= a[(j, k)] * a[(j, k)];
+        }
+        if d.is_nan() || d < -PSD_TOL {
+            return false;
+        }
+        let l = if d > PSD_TOL { d.sqrt() } else { 0.0 };
+        a[(j, j)] = l;
+        for i in j + 1..n {
+            let mut v = a[(i, j)];
+            for k in 0..j {
+                v -= a[(i, k)] * a[(j, k)];
+            }
+            if l > 0.0 {
+                a[(i, j)] = v / l;
+            } else if v.abs() > PSD_TOL.sqrt() {
+                return false;
+            } else {
+                a[(i, j)] = 0.0;
+            }
+        }
+    }
+    true
+}
+
 /// Solves `L Lᵀ z = b` in place (`b` becomes `z`), `L` the lower triangle of `l`.
 fn cholesky_solve<D: Dim>(l: &OMatrix<f64, D, D>, b: &mut [f64])
 where
@@ -450,6 +539,7 @@ where
         ObservabilityIndex {
             lambda_min,
             lambda_max,
+            lambda_min_rel: normalised_eigenvalue(lambda_min, self.x.norm()),
             cond: if lambda_min > 0.0 {
                 lambda_max / lambda_min
             } else {
@@ -556,8 +646,7 @@ where
         w.nn.gemm(1.0, &w.ht, &w.kt, 1.0);
         symmetrise_in_place(&mut w.nn);
         let finite = w.x.iter().chain(w.nn.iter()).all(|v| v.is_finite()) && nis.is_finite();
-        w.nn3.copy_from(&w.nn);
-        if !finite || !cholesky_in_place(&mut w.nn3) {
+        if !finite || !is_psd_in(&w.nn, &mut w.nn3) {
             return Some(Skip::BadPosterior);
         }
         self.x.copy_from(&w.x);

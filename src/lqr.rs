@@ -78,6 +78,8 @@ const SYMMETRY_TOL: f64 = 1e-12;
 /// only accurate to about √ε, and a mode this weakly controllable would need a gain of
 /// order 1/√ε anyway.
 const PBH_TOL: f64 = 1e-8;
+/// A PBH row or column this small relative to the largest is rounding, not coupling.
+const EQUILIBRATE_NOISE: f64 = 1e3 * f64::EPSILON;
 /// Relative to ‖A‖_F: modes this close to the imaginary axis are treated as marginal, since
 /// rounding in the eigenvalue computation cannot tell them from Re λ = 0.
 const STABILITY_MARGIN: f64 = 1e-9;
@@ -323,8 +325,12 @@ fn symmetric_part(field: &'static str, m: &DMatrix<f64>) -> Result<DMatrix<f64>,
 /// PBH test: every eigenvalue λ of A with Re λ ≥ 0 must satisfy rank [A − λI, B] = n
 /// (called with the cost-weighted input matrix, which has the same rank).
 ///
-/// A and B are normalised separately first, because rank is invariant under scaling B
-/// while an absolute tolerance is not.
+/// Each PBH matrix is equilibrated before its smallest singular value is compared with
+/// [`PBH_TOL`]: rows, then columns, to unit norm ([`equilibrate`]). Scaling rows and columns
+/// by invertible diagonals leaves the rank unchanged, while an absolute tolerance on a matrix
+/// scaled as a whole would not: with `A` divided by `‖A‖`, a stable mode at −1e8 shrinks a
+/// double integrator's coupling to 1e-8, and with `B` divided by `‖B‖`, `b = diag(1e8, 1)`
+/// shrinks its second input to 1e-8; both were refused as "not stabilisable" though neither is.
 fn check_stabilisable(a: &DMatrix<f64>, b: &DMatrix<f64>) -> Result<(), CareError> {
     // Without a Schur form the test cannot run; the closed-loop checks after solving still
     // refuse to return a non-stabilising answer.
@@ -334,10 +340,8 @@ fn check_stabilisable(a: &DMatrix<f64>, b: &DMatrix<f64>) -> Result<(), CareErro
     let n = a.nrows();
     let p = b.ncols();
     let a_scale = positive_or_one(a.norm());
-    let a_unit = a / a_scale;
-    let b_unit = b / positive_or_one(b.norm());
     // σₙ([A − λI, B]) ≥ σₙ(B) for every λ, so a B of full row rank settles the test at once.
-    if p >= n && smallest_singular_value(b_unit.clone()).is_some_and(|s| s > PBH_TOL) {
+    if p >= n && smallest_singular_value(equilibrate(b.clone())).is_some_and(|s| s > PBH_TOL) {
         return Ok(());
     }
     for lambda in quasi_triangular_eigenvalues(&t) {
@@ -345,23 +349,22 @@ fn check_stabilisable(a: &DMatrix<f64>, b: &DMatrix<f64>) -> Result<(), CareErro
         if lambda.im < 0.0 || lambda.re < -STABILITY_MARGIN * a_scale {
             continue;
         }
-        let shift = lambda / a_scale;
         let pbh_real = DMatrix::from_fn(n, n + p, |i, j| {
             if j < n {
-                a_unit[(i, j)] - if i == j { shift.re } else { 0.0 }
+                a[(i, j)] - if i == j { lambda.re } else { 0.0 }
             } else {
-                b_unit[(i, j - n)]
+                b[(i, j - n)]
             }
         });
         // Real eigenvalues get a real SVD, about four times cheaper than a complex one.
-        let sigma_min = if shift.im == 0.0 {
-            smallest_singular_value(pbh_real)
+        let sigma_min = if lambda.im == 0.0 {
+            smallest_singular_value(equilibrate(pbh_real))
         } else {
             let mut pbh = pbh_real.map(|x| Complex::new(x, 0.0));
             for i in 0..n {
-                pbh[(i, i)].im = -shift.im;
+                pbh[(i, i)].im = -lambda.im;
             }
-            smallest_singular_value(pbh)
+            smallest_singular_value(equilibrate(pbh))
         };
         if sigma_min.is_some_and(|s| s <= PBH_TOL) {
             return Err(CareError::NotStabilisable {
@@ -371,6 +374,31 @@ fn check_stabilisable(a: &DMatrix<f64>, b: &DMatrix<f64>) -> Result<(), CareErro
         }
     }
     Ok(())
+}
+
+/// `m` with every row, then every column, scaled to unit norm. A row or column at rounding
+/// level ([`EQUILIBRATE_NOISE`] of the largest) is set to zero instead: scaled up it would
+/// look independent, and an uncontrollable mode whose PBH row is rounding noise would pass.
+fn equilibrate<T: nalgebra::ComplexField<RealField = f64>>(mut m: DMatrix<T>) -> DMatrix<T> {
+    let rows: Vec<f64> = (0..m.nrows()).map(|i| m.row(i).norm()).collect();
+    let floor = EQUILIBRATE_NOISE * rows.iter().copied().fold(0.0, f64::max);
+    for (i, &norm) in rows.iter().enumerate() {
+        if norm > floor {
+            m.row_mut(i).unscale_mut(norm);
+        } else {
+            m.row_mut(i).fill(T::zero());
+        }
+    }
+    let cols: Vec<f64> = (0..m.ncols()).map(|j| m.column(j).norm()).collect();
+    let floor = EQUILIBRATE_NOISE * cols.iter().copied().fold(0.0, f64::max);
+    for (j, &norm) in cols.iter().enumerate() {
+        if norm > floor {
+            m.column_mut(j).unscale_mut(norm);
+        } else {
+            m.column_mut(j).fill(T::zero());
+        }
+    }
+    m
 }
 
 fn smallest_singular_value<T: nalgebra::ComplexField<RealField = f64>>(

@@ -270,7 +270,7 @@ where
         );
         let y = &mut ev.y[..];
         y.fill(0.0);
-        Trajectories::initial(&ev.x0, ev.weights.eps).write(|i, v| y[i] = v);
+        Trajectories::initial(&ev.x0, ev.weights.perturbation()).write(|i, v| y[i] = v);
         let mut sys = SensOde {
             lqr: ev.lqr,
             model: ev.model,

@@ -198,6 +198,7 @@ fn empirical_gramian_of_linear_output_is_the_linear_gramian() {
     for eps in [1e-1, 1e-2, 1e-4] {
         let w = CostWeights {
             eps,
+            state_scale: 1.0,
             tf: 10.0,
             alpha: 3.0,
             w: 1.0,

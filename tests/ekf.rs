@@ -316,9 +316,12 @@ fn stress(noise_std: f64, p0: f64) -> (u64, Vec<Skip>) {
         );
         let p = ekf.covariance();
         assert_eq!(*p, p.transpose(), "step {k}: P not symmetric");
+        // Positive semidefinite up to rounding (a posterior may be singular: a direction the
+        // measurement pins beyond double precision).
+        let eig = p.symmetric_eigenvalues();
         assert!(
-            p.cholesky().is_some(),
-            "step {k}: P not positive definite: {p}"
+            eig.min() >= -1e-12 * eig.max() && eig.max() > 0.0,
+            "step {k}: P not positive semidefinite: {p}"
         );
         assert!(est.x_hat.iter().all(|v| v.is_finite()));
         if let Some(r) = ekf.last_skip() {
@@ -333,8 +336,9 @@ fn covariance_stays_symmetric_positive_definite() {
     // Precise bearings against a vague prior (σ_y = 1e-6, P0 = 100 I): every update is applied
     // and P stays SPD because of the Joseph form, not because updates are refused.
     assert_eq!(stress(1e-6, 1e2).0, 0);
-    // Beyond double precision (σ_y = 1e-9, P0 = 1e4 I) a posterior can come out indefinite:
-    // it is refused and the prediction kept, so P is still SPD at every step.
+    // Beyond double precision (σ_y = 1e-9, P0 = 1e4 I) a posterior can come out indefinite
+    // beyond rounding: it is refused and the prediction kept, so P is still positive
+    // semidefinite at every step.
     let (_, reasons) = stress(1e-9, 1e4);
     assert!(
         reasons.iter().all(|r| *r == Skip::BadPosterior),
@@ -374,5 +378,87 @@ fn bearing_innovation_is_wrapped() {
         (est.innovation[0] - 0.02).abs() < 1e-4,
         "{}",
         est.innovation[0]
+    );
+}
+
+/// A stiff linear system at a fast period (issue 24): `tests/data/linear-5-2-2.toml` with its
+/// undriven z mode at −1000 s⁻¹, sampled at 1 kHz, without process noise. `P_zz` decays by
+/// `e^{−2}` a tick, so after a few dozen ticks the covariance spans a hundred orders of
+/// magnitude. The filter must still apply every update, and agree with the textbook filter.
+#[test]
+fn a_stiff_mode_at_a_fast_period_skips_no_update() {
+    let mut a = SMatrix::<f64, 5, 5>::zeros();
+    a[(0, 1)] = 1.0;
+    a[(2, 3)] = 1.0;
+    a[(4, 4)] = -1000.0;
+    let mut b = SMatrix::<f64, 5, 2>::zeros();
+    b[(1, 0)] = 1.0;
+    b[(3, 1)] = 1.0;
+    let c = SMatrix::<f64, 2, 5>::new(1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0);
+    let noise_std = SVector::<f64, 2>::new(0.01, 0.01);
+    let t = 1e-3;
+    let x0 = SVector::<f64, 5>::new(2.0, 0.0, -1.0, 0.5, 1.0);
+    let disc = Discrete::new(&a, &b, 0.0, t);
+    let mut ekf: Ekf<Const<5>, Const<2>, Const<2>, _> = Ekf::new(
+        Linear { c },
+        disc,
+        &noise_std,
+        x0 * 1.25,
+        SMatrix::identity(),
+    );
+    let (ad, bd, qd) = discretise_dyn(
+        &DMatrix::from_column_slice(5, 5, a.as_slice()),
+        &DMatrix::from_column_slice(5, 2, b.as_slice()),
+        0.0,
+        t,
+    );
+    let mut kf = PlainKf {
+        ad: ad.clone(),
+        bd: bd.clone(),
+        qd,
+        c: DMatrix::from_column_slice(2, 5, c.as_slice()),
+        r: DMatrix::from_diagonal(&DVector::from_vec(vec![1e-4, 1e-4])),
+        x: DVector::from_column_slice((x0 * 1.25).as_slice()),
+        p: DMatrix::identity(5, 5),
+    };
+    let mut noise = Gaussian::new(11);
+    let mut x = DVector::from_column_slice(x0.as_slice());
+    let mut est = Estimate::default();
+    let mut worst: f64 = 0.0;
+    let control = |k: u64| SVector::<f64, 2>::new((3.0 * k as f64 * t).sin(), -0.5);
+    for k in 0..400 {
+        // `u` is the control applied over the interval before sample k.
+        let u = if k == 0 {
+            SVector::zeros()
+        } else {
+            control(k - 1)
+        };
+        let ud = DVector::from_column_slice(u.as_slice());
+        let y =
+            SVector::<f64, 2>::from_fn(|i, _| (&kf.c * &x)[i] + noise_std[i] * noise.next_normal());
+        if k > 0 {
+            kf.predict(&ud);
+        }
+        kf.update(&DVector::from_column_slice(y.as_slice()));
+        ekf.step(
+            &EkfInput {
+                seq: k,
+                y,
+                valid: true,
+                u,
+            },
+            &mut est,
+        );
+        assert!(!est.skipped, "tick {k}: {:?}", ekf.last_skip());
+        let dx = (DVector::from_column_slice(est.x_hat.as_slice()) - &kf.x)
+            .abs()
+            .max();
+        worst = worst.max(dx);
+        x = &ad * &x + &bd * DVector::from_column_slice(control(k).as_slice());
+    }
+    assert_eq!(ekf.skipped_count(), 0);
+    assert!(
+        worst < 1e-9,
+        "EKF vs plain KF: max estimate difference {worst:e}"
     );
 }

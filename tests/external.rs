@@ -190,7 +190,7 @@ fn a_foreign_payload_type_and_a_second_publisher_are_refused_by_name() {
         .unwrap_err()
         .to_string();
     let size = format!("{} bytes", size_of::<StateMsg>());
-    for part in [name.as_str(), "obsloop::v2::StateMsg", &size, "contract v2"] {
+    for part in [name.as_str(), "obsloop::v3::StateMsg", &size, "contract v3"] {
         assert!(e.contains(part), "`{part}` missing from: {e}");
     }
     drop(_foreign);

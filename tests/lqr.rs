@@ -893,3 +893,36 @@ fn error_messages_are_readable() {
         texts[4]
     );
 }
+
+/// Stiff but stabilisable problems are solved, not refused as "not stabilisable" (issue 24):
+/// `b = diag(1e8, 1)` on two integrators has `P = diag(1e-8, 1)` (`p_i = √(q r)/b_i`); a
+/// double integrator beside an undriven stable mode at −1e8 has the double integrator's
+/// closed form (`p11 = p22 = √3`, `p12 = 1`) and `p33 = q/(2·1e8)`.
+#[test]
+fn stiff_stabilisable_problems_are_solved() {
+    let sol = solve_care(
+        &DMatrix::zeros(2, 2),
+        &m(2, 2, &[1e8, 0.0, 0.0, 1.0]),
+        &eye(2),
+        &eye(2),
+    )
+    .unwrap_or_else(|e| panic!("b = diag(1e8, 1): {e}"));
+    let rel = |got: f64, want: f64| ((got - want) / want).abs();
+    assert!(rel(sol.p[(0, 0)], 1e-8) < 1e-9, "{}", sol.p);
+    assert!(rel(sol.p[(1, 1)], 1.0) < 1e-12, "{}", sol.p);
+    assert!(sol.p[(0, 1)].abs() < 1e-15, "{}", sol.p);
+
+    let a = m(3, 3, &[0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1e8]);
+    let b = m(3, 1, &[0.0, 1.0, 0.0]);
+    let sol =
+        solve_care(&a, &b, &eye(3), &eye(1)).unwrap_or_else(|e| panic!("stable mode at -1e8: {e}"));
+    let s3 = 3f64.sqrt();
+    let di = m(2, 2, &[s3, 1.0, 1.0, s3]);
+    assert!(
+        relative_difference(&sol.p.view((0, 0), (2, 2)).clone_owned(), &di) < 1e-10,
+        "{}",
+        sol.p
+    );
+    assert!(rel(sol.p[(2, 2)], 0.5e-8) < 1e-6, "{}", sol.p);
+    assert!(care_residual(&a, &b, &eye(3), &eye(1), &sol.p) < 1e-12);
+}

@@ -86,3 +86,75 @@ fn the_index_is_the_eigenvalues_of_the_information() {
     assert!(close(idx.lambda_max, eig.max()), "{idx:?} vs {eig}");
     assert!(close(idx.cond, eig.max() / eig.min()), "{idx:?}");
 }
+
+/// `scenario` with its whole geometry scaled by `c`: `x0`, the estimate's prior offset and
+/// spread (`P0·c²`), the process noise (`q·c²`), and for a range sensor its beacons and noise.
+/// Gains with `k2 = k3 = 0` make `S` constant, so the loop is linear and the run from `c·x0` is
+/// the run from `x0` scaled by `c` (sample for sample, same seeds).
+fn scaled(name: &str, c: f64) -> Scenario {
+    let mut s = Scenario::load(name).unwrap();
+    s.cost.x0.iter_mut().for_each(|v| *v *= c);
+    s.ekf.x_hat0_offset.iter_mut().for_each(|v| *v *= c);
+    s.ekf.p0 *= c * c;
+    s.ekf.process_noise *= c * c;
+    if let obsloop::scenario::MeasurementSpec::Range { beacons, .. } = &mut s.measurement {
+        beacons.iter_mut().flatten().for_each(|v| *v *= c);
+        s.noise_std.iter_mut().for_each(|v| *v *= c);
+    }
+    s
+}
+
+/// The index after one window (1 s) of `name` at scale `c`, on different constant `S` per input.
+fn index_after_one_window<const N: usize, const M: usize>(
+    name: &str,
+    c: f64,
+) -> obsloop::ekf::ObservabilityIndex {
+    let s = SizedScenario::<Const<N>, Const<2>, Const<M>>::fixed(&scaled(name, c)).unwrap();
+    let half_pi = std::f64::consts::FRAC_PI_2;
+    let g = Gains::new([[2.0, 0.0], [0.0; 2], [0.0; 2], [half_pi; 2]]).unwrap();
+    let mut lp = Loop::new(Stages::new(&s, g, s.x0, 7), true);
+    for _ in 0..(1.0 / s.ekf.sample_period).round() as usize {
+        lp.tick();
+    }
+    lp.stages.ekf.observability_index()
+}
+
+/// The scale-free index is that of the geometry, not of `‖x̂‖`: the same run at `x0` and at
+/// `1e-3·x0` agrees within 10 % on holonomic (bearing) and auv-range (range), and so does the
+/// condition number; the raw `λ_min` of holonomic's bearing grows by `1/c² = 1e6`.
+#[test]
+fn the_scale_free_index_does_not_depend_on_the_state_scale() {
+    let c = 1e-3;
+    let rel = |a: f64, b: f64| (a / b - 1.0).abs();
+    let cases = [
+        (
+            "holonomic",
+            index_after_one_window::<2, 1>("holonomic", 1.0),
+            index_after_one_window::<2, 1>("holonomic", c),
+        ),
+        (
+            "auv-range",
+            index_after_one_window::<4, 1>("auv-range", 1.0),
+            index_after_one_window::<4, 1>("auv-range", c),
+        ),
+    ];
+    for (name, big, small) in cases {
+        assert!(big.lambda_min_rel > 0.0, "{name}: {big:?}");
+        assert!(
+            rel(small.lambda_min_rel, big.lambda_min_rel) < 0.1,
+            "{name}: scale-free λ_min {} at x0 vs {} at 1e-3·x0",
+            big.lambda_min_rel,
+            small.lambda_min_rel
+        );
+        assert!(
+            rel(small.cond, big.cond) < 0.1,
+            "{name}: {big:?} vs {small:?}"
+        );
+    }
+    let (_, big, small) = cases[0];
+    let raw = small.lambda_min / big.lambda_min;
+    assert!(
+        (0.5e6..2e6).contains(&raw),
+        "holonomic raw λ_min grew by {raw:e}, expected about 1/c² = 1e6"
+    );
+}

@@ -10,7 +10,7 @@ use obsloop::cost::CostEvaluator;
 use obsloop::gains::Gains;
 use obsloop::optimiser::SynthesisError;
 use obsloop::optimiser::SynthesisOptions;
-use obsloop::optimiser::receding::{improves, replan, replan_weights};
+use obsloop::optimiser::receding::{ReplanCost, improves, replan};
 use obsloop::scenario::{Receding, Scenario, SizedScenario};
 
 fn holonomic() -> SizedScenario<Const<2>, Const<2>, Const<1>> {
@@ -21,6 +21,7 @@ const RECEDING: Receding = Receding {
     replan_period: 1.0,
     horizon: 3.0,
     margin: 0.01,
+    ..Receding::DEFAULT
 };
 
 /// `J` of `g` from `x_hat` over the replan's horizon, by a fresh evaluator.
@@ -29,7 +30,8 @@ fn j(
     x_hat: SVector<f64, 2>,
     g: &Gains<Const<2>>,
 ) -> f64 {
-    let mut e = CostEvaluator::new(&s.lqr, &s.model, replan_weights(s, &RECEDING), x_hat);
+    let c = ReplanCost::new(s, &RECEDING, &x_hat);
+    let mut e = CostEvaluator::new(&c.lqr, &s.model, c.weights, x_hat);
     e.evaluate(g).unwrap().j
 }
 

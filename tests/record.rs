@@ -215,7 +215,7 @@ fn export_writes_one_row_per_recorded_sample() {
     assert_eq!(
         head,
         "recv_ns,seq,t_tick_ns,t_sample_ns,t_pub_ns,t_prev_pub_ns,period_ns,flags,\
-         xhat0,xhat1,sigma0,sigma1,obs_lambda_min,obs_cond"
+         xhat0,xhat1,sigma0,sigma1,obs_lambda_min,obs_lambda_min_rel,obs_cond"
     );
 }
 

@@ -230,10 +230,13 @@ fn pushed_gains_are_swapped_or_rejected_with_a_reason() {
 
 /// Holonomic with the optimiser in receding mode: replans every `period` s over a 3 s horizon.
 fn receding_scenario(dir: &Path, period: f64) -> std::path::PathBuf {
-    let text = obsloop::scenario::BUILTIN[0].1.replace(
-        "start = { k1",
-        &format!("mode = \"receding\"\nreplan_period = {period}\nhorizon = 3.0\nstart = {{ k1"),
-    );
+    let text = obsloop::scenario::BUILTIN[0]
+        .1
+        .replace(
+            "start = { k1",
+            &format!("mode = \"receding\"\nreplan_period = {period}\nhorizon = 3.0\nstart = {{ k1"),
+        )
+        .replace("w = 50.0", "w = 50.0\nobjective = \"trace\"");
     let path = dir.join("receding.toml");
     std::fs::write(&path, text).unwrap();
     path
@@ -271,7 +274,12 @@ fn receding_mode_replans_and_every_published_set_is_swapped_in() {
     let n = |k: &str| c[k].as_u64().unwrap();
     let ran = n("published") + n("not_better") + n("failed");
     assert!(ran >= 1, "no replan ran: {r}");
-    let total = ran + n("skipped_no_estimate") + n("skipped_non_finite") + n("skipped_late");
+    let total = ran
+        + n("skipped_no_estimate")
+        + n("skipped_non_finite")
+        + n("skipped_late")
+        + n("skipped_within_uncertainty")
+        + n("skipped_observable");
     assert_eq!(records.len() as u64, total, "{r}");
     let mut published = Vec::new();
     for rec in records {
@@ -337,6 +345,51 @@ fn receding_mode_replans_and_every_published_set_is_swapped_in() {
     );
 }
 
+/// Near the origin replans stay comparable and stop (issue 29): over an 8 s holonomic run,
+/// replanning every second, no replan's `J` exceeds the first's `|J|` by more than 100× (with the
+/// paper's fixed ε they grew from −58 to −1.2e9), and the replans skipped by the stop rules are
+/// counted in the summary, each record with its reason.
+#[test]
+fn replans_near_the_origin_stay_comparable_and_stop() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("origin");
+    let dir = out_dir(&id);
+    std::fs::create_dir_all(&dir).unwrap();
+    let s = run_receding(&id, &dir, 1.0, "8");
+    let r = &s["receding"];
+    let records = r["replans"].as_array().unwrap();
+    let js: Vec<f64> = records
+        .iter()
+        .flat_map(|rec| [rec["j_before"].as_f64(), rec["j_after"].as_f64()])
+        .flatten()
+        .collect();
+    let first = js.first().copied().expect("no replan ran").abs();
+    for j in &js {
+        assert!(
+            j.abs() <= 100.0 * first,
+            "J {j} against the first {first}: {r}"
+        );
+    }
+    let c = &r["counts"];
+    let stopped = |reason: &str| {
+        records
+            .iter()
+            .filter(|rec| rec["outcome"] == "skipped" && rec["reason"] == reason)
+            .count() as u64
+    };
+    let (within, observable) = (stopped("within_uncertainty"), stopped("observable"));
+    assert_eq!(
+        c["skipped_within_uncertainty"].as_u64(),
+        Some(within),
+        "{c}"
+    );
+    assert_eq!(c["skipped_observable"].as_u64(), Some(observable), "{c}");
+    assert!(
+        within + observable >= 1,
+        "no replan stopped near the origin: {r}"
+    );
+}
+
 #[test]
 fn replans_longer_than_their_period_are_skipped_as_late_not_queued() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
@@ -354,7 +407,12 @@ fn replans_longer_than_their_period_are_skipped_as_late_not_queued() {
 
     // Kept bounded: the newest 256 records, the rest counted as dropped.
     let records = r["replans"].as_array().unwrap();
-    let total = ran + n("skipped_no_estimate") + n("skipped_non_finite") + n("skipped_late");
+    let total = ran
+        + n("skipped_no_estimate")
+        + n("skipped_non_finite")
+        + n("skipped_late")
+        + n("skipped_within_uncertainty")
+        + n("skipped_observable");
     let kept = total.min(256);
     assert_eq!(records.len() as u64, kept);
     assert_eq!(r["replans_dropped"].as_u64().unwrap(), total - kept);

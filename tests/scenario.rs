@@ -269,6 +269,11 @@ fn with_optimiser(extra: &str) -> String {
     HOLONOMIC.replace("start = { k1", &format!("{extra}\nstart = {{ k1"))
 }
 
+/// [`with_optimiser`] with `cost.objective` written out, as receding mode needs.
+fn with_receding(extra: &str) -> String {
+    with_optimiser(extra).replace("w = 50.0", "w = 50.0\nobjective = \"trace\"")
+}
+
 #[test]
 fn optimiser_mode_defaults_to_once_and_receding_takes_its_defaults() {
     use obsloop::scenario::{OptimiserMode, Receding};
@@ -279,28 +284,30 @@ fn optimiser_mode_defaults_to_once_and_receding_takes_its_defaults() {
         OptimiserMode::Once
     );
     assert_eq!(
-        load(&with_optimiser("mode = \"receding\"")),
+        load(&with_receding("mode = \"receding\"")),
         OptimiserMode::Receding(Receding {
-            replan_period: Receding::DEFAULT_REPLAN_PERIOD,
             horizon: 10.0, // cost.tf
-            margin: Receding::DEFAULT_MARGIN,
+            ..Receding::DEFAULT
         })
     );
     assert_eq!(
-        load(&with_optimiser(
-            "mode = \"receding\"\nreplan_period = 0.25\nhorizon = 2.0\nmargin = 0.0"
+        load(&with_receding(
+            "mode = \"receding\"\nreplan_period = 0.25\nhorizon = 2.0\nmargin = 0.0\n\
+             stop_sigmas = 1.5\nstop_index = 1e4"
         )),
         OptimiserMode::Receding(Receding {
             replan_period: 0.25,
             horizon: 2.0,
             margin: 0.0,
+            stop_sigmas: 1.5,
+            stop_index: 1e4,
         })
     );
 }
 
 #[test]
 fn bad_optimiser_mode_settings_name_their_field() {
-    let rec = |line: &str| with_optimiser(&format!("mode = \"receding\"\n{line}"));
+    let rec = |line: &str| with_receding(&format!("mode = \"receding\"\n{line}"));
     let cases = [
         (with_optimiser("mode = \"sometimes\""), "optimiser.mode"),
         (with_optimiser("mode = 3"), "optimiser.mode"),
@@ -313,6 +320,13 @@ fn bad_optimiser_mode_settings_name_their_field() {
         (rec("margin = -0.1"), "optimiser.margin"),
         (rec("margin = 1.0"), "optimiser.margin"),
         (rec("horizons = 2.0"), "horizons"),
+        (rec("stop_sigmas = -1.0"), "optimiser.stop_sigmas"),
+        (rec("stop_sigmas = inf"), "optimiser.stop_sigmas"),
+        (rec("stop_index = 0.0"), "optimiser.stop_index"),
+        (rec("stop_index = nan"), "optimiser.stop_index"),
+        // The trace objective in receding mode only when asked for by name.
+        (with_optimiser("mode = \"receding\""), "cost.objective"),
+        (with_optimiser("stop_index = 1.0"), "optimiser.stop_index"),
         // Receding settings under mode = "once" would be silently unused.
         (
             with_optimiser("replan_period = 0.5"),
@@ -347,4 +361,41 @@ fn scenario_text_hash_is_stable_and_tells_texts_apart() {
     assert_ne!(text_hash(&text), text_hash(&format!("{text} ")));
     // FNV-1a's published test vector: the hash is the same on every machine.
     assert_eq!(text_hash("a"), 0xaf63_dc4c_8601_ec8c);
+}
+
+/// Noise or output scales that would make the EKF refuse every update (`σ²` or `HPHᵀ` outside
+/// the doubles) are load errors naming the field (issue 24); the range's ends still load.
+#[test]
+fn output_scales_that_would_void_every_update_are_refused() {
+    let linear = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/data/linear-5-2-2.toml"
+    ))
+    .unwrap();
+    let cases = [
+        (
+            HOLONOMIC.replace("noise_std = [0.005]", "noise_std = [1e-170]"),
+            "measurement.noise_std[0]",
+        ),
+        (
+            HOLONOMIC.replace("noise_std = [0.005]", "noise_std = [1e160]"),
+            "measurement.noise_std[0]",
+        ),
+        (
+            linear.replace("noise_std = [0.01, 0.01]", "noise_std = [0.01, 1e-200]"),
+            "measurement.noise_std[1]",
+        ),
+        (
+            linear.replace("[0.0, 0.0, 1.0, 0.0, 1.0]]", "[0.0, 0.0, 1.0, 0.0, 1e200]]"),
+            "measurement.c[1][4]",
+        ),
+    ];
+    for (text, field) in &cases {
+        let e = err(text);
+        assert!(e.contains(field), "expected `{field}` in: {e}");
+    }
+    for ok in ["1e-150", "1e150"] {
+        let text = HOLONOMIC.replace("noise_std = [0.005]", &format!("noise_std = [{ok}]"));
+        assert!(Scenario::from_toml(&text, "t").is_ok(), "{ok}");
+    }
 }

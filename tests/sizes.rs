@@ -100,6 +100,7 @@ fn linear_output_gramian_equals_the_lyapunov_gramian() {
         // h is linear, so any ε is exact; a large one keeps the differences well above round-off.
         let weights = CostWeights {
             eps: 0.5,
+            state_scale: 1.0,
             tf,
             alpha: 1.0,
             w: 1.0,
@@ -146,6 +147,7 @@ fn gradient_case(n: usize, p: usize, model: Model<Dyn, Dyn>, seed: u64) {
     let l = lqr(&sys);
     let weights = CostWeights {
         eps: 0.01,
+        state_scale: 1.0,
         tf: 3.0,
         alpha: 1.0,
         w: 1.0,

@@ -94,7 +94,7 @@ pub struct RemoteStatus {
     pub active_version: u64,
     pub max_seen_version: u64,
     pub version: u64,
-    /// `in_effect`, `pending` or `rejected`.
+    /// `in_effect`, `pending`, `rejected` or `no set yet` (`GainOutcome::label`).
     pub outcome: String,
     pub reason: String,
     pub tick: u64,
@@ -103,11 +103,7 @@ pub struct RemoteStatus {
 
 impl From<&GainStatusMsg> for RemoteStatus {
     fn from(s: &GainStatusMsg) -> Self {
-        let outcome = match s.outcome() {
-            Some(GainOutcome::InEffect) => "in_effect",
-            Some(GainOutcome::Pending) => "pending",
-            _ => "rejected",
-        };
+        let outcome = s.outcome().unwrap_or(GainOutcome::Rejected).label();
         Self {
             active_version: s.active_version,
             max_seen_version: s.max_seen_version,
@@ -127,6 +123,8 @@ pub struct RemoteEstimate {
     pub t_tick_ns: u64,
     pub x_hat: Vec<f64>,
     pub sigma: Vec<f64>,
+    /// Scale-free (`EstimateMsg::obs_lambda_min_rel`), then the raw value.
+    pub obs_lambda_min_rel: Option<f64>,
     pub obs_lambda_min: Option<f64>,
     pub obs_cond: Option<f64>,
 }
@@ -139,6 +137,7 @@ impl From<&EstimateMsg> for RemoteEstimate {
             t_tick_ns: e.h.t_tick_ns,
             x_hat: e.x_hat.as_slice().to_vec(),
             sigma: e.sigma.as_slice().to_vec(),
+            obs_lambda_min_rel: finite(e.obs_lambda_min_rel),
             obs_lambda_min: finite(e.obs_lambda_min),
             obs_cond: finite(e.obs_cond),
         }

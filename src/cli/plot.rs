@@ -255,7 +255,11 @@ fn observability_panel(rec: &Recorded) -> Panel {
         x_label: "t (s)".into(),
         y_label: "log10".into(),
         series: vec![
-            Series::line("λ_min", series(|e| e.obs_lambda_min), PALETTE[0]),
+            Series::line(
+                "λ_min of x/‖x̂‖",
+                series(|e| e.obs_lambda_min_rel),
+                PALETTE[0],
+            ),
             Series::line("λ_min / λ_max", series(|e| 1.0 / e.obs_cond), PALETTE[1]),
         ],
         ..Panel::default()

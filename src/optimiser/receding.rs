@@ -16,6 +16,7 @@ use crate::dims::{Alloc, InputDim};
 use crate::gains::Gains;
 use crate::scenario::{Receding, SizedScenario};
 use crate::sensitivity::SensitivityEvaluator;
+use crate::system::Lqr;
 
 /// The result of one replan from one estimate.
 #[derive(Debug, Clone, PartialEq)]
@@ -44,17 +45,80 @@ pub fn improves(j_before: f64, j_after: f64, margin: f64) -> bool {
     j_after.is_finite() && j_before.is_finite() && j_after < j_before - margin * j_before.abs()
 }
 
-/// The scenario's cost weights with the replan's horizon as `t_f`.
-pub fn replan_weights<N: nalgebra::Dim, NU: InputDim, M: nalgebra::Dim>(
-    s: &SizedScenario<N, NU, M>,
-    r: &Receding,
-) -> CostWeights
+/// The smallest state scale a replan uses (`‖x̂‖/‖x0‖`): at the origin itself the normalised
+/// state is undefined, and below this the stop ball of the skip rules holds anyway.
+pub const MIN_STATE_SCALE: f64 = 1e-6;
+
+/// What a replan from `x̂` minimises: eq. `ModCost` for the state in units of `s = ‖x̂‖/‖x0‖`
+/// (at least [`MIN_STATE_SCALE`]), over the replan's horizon. The Gramian is that of `x/s`
+/// (perturbations `±ε·s`, [`CostWeights::state_scale`]) and `l1` is divided by `s²` (`Q/s²`,
+/// `R/s²`; the law reads `K` and `BᵀP`, which a common scale of `Q` and `R` leaves unchanged).
+/// At `x̂ = x0` this is the paper's problem; near the origin `J` neither vanishes with `‖x̂‖²` nor
+/// grows like `1/‖x̂‖²` (a bearing's Gramian at a fixed `ε`), so replans stay comparable.
+#[derive(Debug, Clone)]
+pub struct ReplanCost<N: nalgebra::Dim, NU: InputDim>
 where
-    DefaultAllocator: Alloc<N, NU, M>,
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
 {
-    CostWeights {
-        tf: r.horizon,
-        ..CostWeights::from(&s.cost)
+    pub lqr: Lqr<N, NU>,
+    pub weights: CostWeights,
+}
+
+impl<N: nalgebra::Dim, NU: InputDim> ReplanCost<N, NU>
+where
+    DefaultAllocator: Alloc<N, NU, nalgebra::U1>,
+{
+    pub fn new<M: nalgebra::Dim>(
+        s: &SizedScenario<N, NU, M>,
+        r: &Receding,
+        x_hat: &OVector<f64, N>,
+    ) -> Self
+    where
+        DefaultAllocator: Alloc<N, NU, M>,
+    {
+        let scale = (x_hat.norm() / s.x0.norm()).max(MIN_STATE_SCALE);
+        let l1_scale = 1.0 / (scale * scale);
+        let mut lqr = s.lqr.clone();
+        lqr.q *= l1_scale;
+        lqr.r *= l1_scale;
+        Self {
+            lqr,
+            weights: CostWeights {
+                tf: r.horizon,
+                state_scale: scale,
+                ..CostWeights::from(&s.cost)
+            },
+        }
+    }
+}
+
+/// Why a replan near the origin is not worth running (`optimiser.stop_sigmas`,
+/// `optimiser.stop_index`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stop {
+    /// `‖x̂‖ ≤ stop_sigmas·‖σ‖`: the estimate cannot tell the state from the origin.
+    WithinUncertainty,
+    /// The live scale-free index reached `stop_index`: every direction is seen already.
+    Observable,
+}
+
+/// The stop rules for an estimate `x̂` with standard deviations `σ` and live scale-free index
+/// `index_rel` (NaN while unknown: never a stop).
+pub fn stop<N: nalgebra::Dim>(
+    x_hat: &OVector<f64, N>,
+    sigma: &OVector<f64, N>,
+    index_rel: f64,
+    r: &Receding,
+) -> Option<Stop>
+where
+    DefaultAllocator: nalgebra::allocator::Allocator<N>,
+{
+    if x_hat.norm() <= r.stop_sigmas * sigma.norm() {
+        Some(Stop::WithinUncertainty)
+    } else if index_rel >= r.stop_index {
+        Some(Stop::Observable)
+    } else {
+        None
     }
 }
 
@@ -77,14 +141,14 @@ where
     if !x_hat.iter().all(|v| v.is_finite()) {
         return Err(SynthesisError::NonFiniteEstimate);
     }
-    let weights = replan_weights(s, r);
-    let mut evaluator = CostEvaluator::new(&s.lqr, &s.model, weights, x_hat.clone());
+    let cost = ReplanCost::new(s, r, &x_hat);
+    let mut evaluator = CostEvaluator::new(&cost.lqr, &s.model, cost.weights, x_hat.clone());
     evaluator.tol = opts.tol;
     let j_before = evaluator
         .evaluate(in_force)
         .map_err(integration("gains in force"))?
         .j;
-    let mut sens = SensitivityEvaluator::new(&s.lqr, &s.model, weights, x_hat);
+    let mut sens = SensitivityEvaluator::new(&cost.lqr, &s.model, cost.weights, x_hat);
     sens.tol = opts.tol;
     let mut problem = GainProblem {
         sens,

@@ -5,7 +5,7 @@
 //!
 //! The layouts are read from the Rust types themselves (`size_of`, `align_of`, `offset_of!`), so
 //! the contract cannot drift from what the processes send. The contract version is part of
-//! every payload's iceoryx2 type name (`obsloop::v2::StateMsg`): iceoryx2 refuses to connect two
+//! every payload's iceoryx2 type name (`obsloop::v3::StateMsg`): iceoryx2 refuses to connect two
 //! sides whose type names differ, so a process built for another version cannot join a run.
 
 use serde::Serialize;
@@ -125,7 +125,10 @@ describe! {
     Values { len: u32, _pad: u32, v: [f64; MAX_DIM] }
     StateMsg { h: Header, x: Values, u_applied: Values }
     MeasurementMsg { h: Header, y: Values, u_applied: Values }
-    EstimateMsg { h: Header, x_hat: Values, sigma: Values, obs_lambda_min: f64, obs_cond: f64 }
+    EstimateMsg {
+        h: Header, x_hat: Values, sigma: Values, obs_lambda_min: f64, obs_lambda_min_rel: f64,
+        obs_cond: f64,
+    }
     ControlMsg { h: Header, u: Values, gain_version: u64 }
     GainsMsg { version: u64, t_pub_ns: u64, inputs: u32, _pad: u32, k: [[f64; MAX_DIM]; 4] }
     GainStatusMsg {
@@ -138,7 +141,8 @@ describe! {
         window: LatencyStats, total: LatencyStats, e2e_window: LatencyStats,
         e2e_total: LatencyStats, deadline_misses: u64, lost: u64, stale: u64,
         gain_version: u64, gain_changed_tick: u64, gain_changed_ns: u64, x: Values,
-        sigma: Values, obs_lambda_min: f64, obs_cond: f64, theorem1_margin: f64,
+        sigma: Values, obs_lambda_min: f64, obs_lambda_min_rel: f64, obs_cond: f64,
+        theorem1_margin: f64,
     }
 }
 

@@ -13,7 +13,7 @@ use super::topics::TransportError;
 /// The message contract's version: bumped whenever a payload's layout changes (it is in every
 /// type name, `super::contract`), and stamped on
 /// every recording (`super::record`) so old recordings are refused, not misread.
-pub const CONTRACT_VERSION: u32 = 2;
+pub const CONTRACT_VERSION: u32 = 3;
 
 /// A payload whose bytes are all it is: `#[repr(C)]`, no implicit padding (every gap is an
 /// explicit `_pad` field), only integers, floats and arrays of them. Any byte pattern of its size
@@ -56,7 +56,7 @@ pub const FLAG_INVALID: u32 = 2;
 /// A fixed-capacity vector of `f64` (the used length plus `MAX_DIM` slots).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v2::Values")]
+#[type_name("obsloop::v3::Values")]
 pub struct Values {
     pub len: u32,
     pub _pad: u32,
@@ -130,7 +130,7 @@ impl Values {
 /// What every loop message starts with.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v2::Header")]
+#[type_name("obsloop::v3::Header")]
 pub struct Header {
     /// The plant tick this message belongs to.
     pub seq: u64,
@@ -188,7 +188,7 @@ impl StateMsg {
 /// Plant → sensor: the true state `x_k` and the control applied over `[t_{k−1}, t_k]`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v2::StateMsg")]
+#[type_name("obsloop::v3::StateMsg")]
 pub struct StateMsg {
     pub h: Header,
     pub x: Values,
@@ -198,7 +198,7 @@ pub struct StateMsg {
 /// Sensor → EKF: `y_k = h(x_k) + v_k` (`FLAG_INVALID` if unmeasurable) and the forwarded control.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v2::MeasurementMsg")]
+#[type_name("obsloop::v3::MeasurementMsg")]
 pub struct MeasurementMsg {
     pub h: Header,
     pub y: Values,
@@ -209,21 +209,25 @@ pub struct MeasurementMsg {
 /// refreshed at 10 Hz or every tick below it, held in between).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v2::EstimateMsg")]
+#[type_name("obsloop::v3::EstimateMsg")]
 pub struct EstimateMsg {
     pub h: Header,
     pub x_hat: Values,
     pub sigma: Values,
-    /// λ_min of the windowed information matrix.
+    /// λ_min of the windowed information matrix (raw: in `1/x²`, grows like `1/‖x̂‖²` for a
+    /// bearing near the origin).
     pub obs_lambda_min: f64,
-    /// Its condition number (infinite while λ_min ≤ 0).
+    /// λ_min of the information about the normalised state `x/‖x̂‖` (`ObservabilityIndex::
+    /// lambda_min_rel`): scale-free, what `top`, `watch` and `plot` show.
+    pub obs_lambda_min_rel: f64,
+    /// Its condition number (infinite while λ_min ≤ 0; the same for both).
     pub obs_cond: f64,
 }
 
 /// Controller → plant: `u_k`, and which gain set computed it.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v2::ControlMsg")]
+#[type_name("obsloop::v3::ControlMsg")]
 pub struct ControlMsg {
     pub h: Header,
     pub u: Values,
@@ -233,7 +237,7 @@ pub struct ControlMsg {
 /// A versioned gain set, not yet validated: `k[j][i]` is `k_{j+1}` of input `i < inputs`.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v2::GainsMsg")]
+#[type_name("obsloop::v3::GainsMsg")]
 pub struct GainsMsg {
     /// Must exceed every version the controller has seen, or the set is refused.
     pub version: u64,
@@ -292,7 +296,7 @@ impl GainsMsg {
 /// [`super::gain_status::STATUS_KEY`] of `gain_status`).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v2::GainStatusMsg")]
+#[type_name("obsloop::v3::GainStatusMsg")]
 pub struct GainStatusMsg {
     /// The version in use.
     pub active_version: u64,
@@ -317,7 +321,7 @@ impl Default for GainStatusMsg {
             active_version: 0,
             max_seen_version: 0,
             version: 0,
-            outcome: GainOutcome::Rejected as u32,
+            outcome: GainOutcome::NoSet as u32,
             reason_len: 0,
             tick: 0,
             latency_ns: 0,
@@ -356,6 +360,8 @@ pub enum GainOutcome {
     InEffect = 1,
     /// Accepted, no control computed with it yet.
     Pending = 2,
+    /// The board before the first set reached the controller (version 0).
+    NoSet = 3,
 }
 
 impl GainOutcome {
@@ -364,7 +370,18 @@ impl GainOutcome {
             0 => Some(Self::Rejected),
             1 => Some(Self::InEffect),
             2 => Some(Self::Pending),
+            3 => Some(Self::NoSet),
             _ => None,
+        }
+    }
+
+    /// As `watch` and `export` print it.
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Rejected => "rejected",
+            Self::InEffect => "in_effect",
+            Self::Pending => "pending",
+            Self::NoSet => "no set yet",
         }
     }
 }
@@ -375,7 +392,7 @@ pub const TELEMETRY_LAST: u32 = 1;
 /// Latency percentiles of one histogram (ns; all 0 while it is empty).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v2::LatencyStats")]
+#[type_name("obsloop::v3::LatencyStats")]
 pub struct LatencyStats {
     pub count: u64,
     pub p50_ns: u64,
@@ -388,7 +405,7 @@ pub struct LatencyStats {
 /// process does not know stay at their defaults: zero counts, empty vectors, NaN indices.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
-#[type_name("obsloop::v2::TelemetryMsg")]
+#[type_name("obsloop::v3::TelemetryMsg")]
 pub struct TelemetryMsg {
     /// The sender: `Process::index` (plant 0, sensor 1, ekf 2, controller 3, optimiser 4,
     /// recorder 5).
@@ -422,8 +439,10 @@ pub struct TelemetryMsg {
     pub x: Values,
     /// The EKF's `σ` (at `tick`).
     pub sigma: Values,
-    /// The EKF's observability index (`EstimateMsg::obs_lambda_min`, `obs_cond`).
+    /// The EKF's observability index (`EstimateMsg::obs_lambda_min`, `obs_lambda_min_rel`,
+    /// `obs_cond`).
     pub obs_lambda_min: f64,
+    pub obs_lambda_min_rel: f64,
     pub obs_cond: f64,
     /// The optimiser's Theorem 1 margin `min_t (l1 − w·l2)` of the set `gain_version`,
     /// computed offline from `x0` over `[0, t_f]` (not measured online: see the README).
@@ -452,6 +471,7 @@ impl Default for TelemetryMsg {
             x: Values::default(),
             sigma: Values::default(),
             obs_lambda_min: f64::NAN,
+            obs_lambda_min_rel: f64::NAN,
             obs_cond: f64::NAN,
             theorem1_margin: f64::NAN,
         }

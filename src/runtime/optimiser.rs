@@ -21,7 +21,7 @@ use crate::dims::{Alloc, InputDim};
 use crate::error::Error;
 use crate::gains::Gains;
 use crate::optimiser::SynthesisOptions;
-use crate::optimiser::receding::replan;
+use crate::optimiser::receding::{replan, stop};
 use crate::scenario::{OptimiserMode, Receding, SizedScenario};
 
 use super::clock::{now_ns, sleep_until_ns};
@@ -304,9 +304,9 @@ impl EstimateTap {
         Ok(())
     }
 
-    /// The newest estimate not used before, as a state of `N` finite values; or why there is
-    /// none. Either way the estimate counts as used.
-    fn take<N: Dim>(&mut self, n: N) -> Result<(u64, OVector<f64, N>), SkipReason>
+    /// The newest estimate not used before, as a state of `N` finite values, if the stop
+    /// rules of `r` let a replan start from it; or why not. Either way it counts as used.
+    fn take<N: Dim>(&mut self, n: N, r: &Receding) -> Result<(u64, OVector<f64, N>), SkipReason>
     where
         DefaultAllocator: nalgebra::allocator::Allocator<N>,
     {
@@ -315,9 +315,13 @@ impl EstimateTap {
             .filter(|m| self.used_seq.is_none_or(|u| m.h.seq > u))
             .ok_or(SkipReason::NoEstimate)?;
         self.used_seq = Some(m.h.seq);
-        match m.x_hat.get(n) {
-            Some(x) if x.iter().all(|v| v.is_finite()) => Ok((m.h.seq, x)),
-            _ => Err(SkipReason::NonFiniteEstimate),
+        let (x, sigma) = match (m.x_hat.get(n), m.sigma.get(n)) {
+            (Some(x), Some(s)) if x.iter().chain(s.iter()).all(|v| v.is_finite()) => (x, s),
+            _ => return Err(SkipReason::NonFiniteEstimate),
+        };
+        match stop(&x, &sigma, m.obs_lambda_min_rel, r) {
+            Some(why) => Err(why.into()),
+            None => Ok((m.h.seq, x)),
         }
     }
 }
@@ -404,7 +408,7 @@ where
         DefaultAllocator: Alloc<N, NU, M>,
     {
         let t0 = now_ns();
-        let (seq, x_hat) = match self.tap.take(f.lqr.n()) {
+        let (seq, x_hat) = match self.tap.take(f.lqr.n(), &self.r) {
             Ok(v) => v,
             Err(reason) => return skipped(t0, reason, self.tap.used_seq),
         };

@@ -393,6 +393,7 @@ loop_payload!(
     Topic::Estimate,
     [(x_hat, "xhat", n), (sigma, "sigma", n)],
     obs_lambda_min,
+    obs_lambda_min_rel,
     obs_cond
 );
 loop_payload!(ControlMsg, Topic::Control, [(u, "u", p)], gain_version);
@@ -432,7 +433,7 @@ impl Payload for GainStatusMsg {
     fn cells(&self, _: Dims, out: &mut Vec<String>) {
         let outcome = self
             .outcome()
-            .map_or(self.outcome.to_string(), |o| format!("{o:?}"));
+            .map_or(self.outcome.to_string(), |o| o.label().to_string());
         out.extend([
             self.active_version.to_string(),
             self.max_seen_version.to_string(),
@@ -522,7 +523,7 @@ mod tests {
         w.flush();
         let e = read::<ControlMsg>(&path).unwrap_err().to_string();
         assert!(
-            e.contains("control.bin") && e.contains("obsloop::v2::StateMsg"),
+            e.contains("control.bin") && e.contains("obsloop::v3::StateMsg"),
             "{e}"
         );
         std::fs::write(&path, b"not a record").unwrap();
@@ -568,10 +569,14 @@ mod tests {
                 "sigma0",
                 "sigma1",
                 "obs_lambda_min",
+                "obs_lambda_min_rel",
                 "obs_cond"
             ]
         );
-        assert_eq!(cells[7..], ["1.0", "2.0", "0.5", "0.25", "0.0", "0.0"]);
+        assert_eq!(
+            cells[7..],
+            ["1.0", "2.0", "0.5", "0.25", "0.0", "0.0", "0.0"]
+        );
         for (cols, cells) in [
             (GainsMsg::columns(d), {
                 let mut c = Vec::new();

@@ -292,6 +292,11 @@ fn replay_ekf<N: Dim, NU: InputDim, M: Dim>(
                 out.values(tick, Topic::Estimate, "sigma", &r.sigma, &est.sigma);
                 let index = [
                     ("obs_lambda_min", r.obs_lambda_min, est.obs_lambda_min),
+                    (
+                        "obs_lambda_min_rel",
+                        r.obs_lambda_min_rel,
+                        est.obs_lambda_min_rel,
+                    ),
                     ("obs_cond", r.obs_cond, est.obs_cond),
                 ];
                 out.scalars(tick, Topic::Estimate, &index);

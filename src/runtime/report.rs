@@ -155,6 +155,19 @@ pub enum SkipReason {
     NonFiniteEstimate,
     /// The slot's start passed while the previous replan still ran: skipped, not queued.
     Late,
+    /// `‖x̂‖ ≤ optimiser.stop_sigmas·‖σ‖`: the estimate cannot tell the state from the origin.
+    WithinUncertainty,
+    /// The live scale-free index `λ_min` reached `optimiser.stop_index`.
+    Observable,
+}
+
+impl From<crate::optimiser::receding::Stop> for SkipReason {
+    fn from(s: crate::optimiser::receding::Stop) -> Self {
+        match s {
+            crate::optimiser::receding::Stop::WithinUncertainty => Self::WithinUncertainty,
+            crate::optimiser::receding::Stop::Observable => Self::Observable,
+        }
+    }
 }
 
 /// What one replan slot came to.
@@ -206,6 +219,11 @@ pub struct ReplanCounts {
     pub skipped_no_estimate: u64,
     pub skipped_non_finite: u64,
     pub skipped_late: u64,
+    /// Near the origin, by the stop rules (`optimiser.stop_sigmas`, `optimiser.stop_index`).
+    #[serde(default)]
+    pub skipped_within_uncertainty: u64,
+    #[serde(default)]
+    pub skipped_observable: u64,
 }
 
 impl ReplanCounts {
@@ -218,6 +236,8 @@ impl ReplanCounts {
                 SkipReason::NoEstimate => &mut self.skipped_no_estimate,
                 SkipReason::NonFiniteEstimate => &mut self.skipped_non_finite,
                 SkipReason::Late => &mut self.skipped_late,
+                SkipReason::WithinUncertainty => &mut self.skipped_within_uncertainty,
+                SkipReason::Observable => &mut self.skipped_observable,
             },
         };
         *c += 1;
@@ -229,7 +249,12 @@ impl ReplanCounts {
     }
 
     pub fn skipped(&self) -> u64 {
-        self.skipped_no_estimate + self.skipped_non_finite + self.skipped_late
+        self.skipped_no_estimate + self.skipped_non_finite + self.skipped_late + self.stopped()
+    }
+
+    /// Skipped by the stop rules near the origin.
+    pub fn stopped(&self) -> u64 {
+        self.skipped_within_uncertainty + self.skipped_observable
     }
 }
 

@@ -262,9 +262,10 @@ fn status_lines(b: &Board, now_ns: u64) -> Vec<Line<'static>> {
     }));
     lines.push(Line::from(match b.latest(Process::Ekf) {
         Some(e) => format!(
-            "observability index (EKF, 1 s window): λ_min {}  cond {}",
-            sci(e.obs_lambda_min),
-            sci(e.obs_cond)
+            "observability index (EKF, 1 s window, state x/‖x̂‖): λ_min {}  cond {}  (raw λ_min {})",
+            sci(e.obs_lambda_min_rel),
+            sci(e.obs_cond),
+            sci(e.obs_lambda_min)
         ),
         None => "observability index: (no EKF telemetry)".into(),
     }));

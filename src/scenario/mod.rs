@@ -191,6 +191,13 @@ pub struct Receding {
     /// A replan's gains are published only if they lower `J` by this fraction of `|J|` of the
     /// gains in force (`optimiser.margin`), so noise in the estimate does not churn versions.
     pub margin: f64,
+    /// A replan is skipped while `‖x̂‖ ≤ stop_sigmas·‖σ‖` (`optimiser.stop_sigmas`): inside that
+    /// ball the estimate cannot tell the state from the origin, and a replan would optimise
+    /// the noise.
+    pub stop_sigmas: f64,
+    /// A replan is skipped while the live scale-free index `λ_min` is at least this
+    /// (`optimiser.stop_index`; infinite: never): the loop already sees every direction.
+    pub stop_index: f64,
 }
 
 impl Receding {
@@ -198,6 +205,18 @@ impl Receding {
     pub const DEFAULT_REPLAN_PERIOD: f64 = 1.0;
     /// `optimiser.margin` when not given.
     pub const DEFAULT_MARGIN: f64 = 0.01;
+    /// `optimiser.stop_sigmas` when not given: the 3σ ball.
+    pub const DEFAULT_STOP_SIGMAS: f64 = 3.0;
+    /// `optimiser.stop_index` when not given.
+    pub const DEFAULT_STOP_INDEX: f64 = f64::INFINITY;
+    /// Every setting at its default (`horizon` is `cost.tf` in a scenario).
+    pub const DEFAULT: Self = Self {
+        replan_period: Self::DEFAULT_REPLAN_PERIOD,
+        horizon: 10.0,
+        margin: Self::DEFAULT_MARGIN,
+        stop_sigmas: Self::DEFAULT_STOP_SIGMAS,
+        stop_index: Self::DEFAULT_STOP_INDEX,
+    };
 }
 
 /// `[ekf]`: the paper's EKF study settings.

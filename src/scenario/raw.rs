@@ -110,6 +110,8 @@ pub(super) struct RawOptimiser {
     pub replan_period: Option<f64>,
     pub horizon: Option<f64>,
     pub margin: Option<f64>,
+    pub stop_sigmas: Option<f64>,
+    pub stop_index: Option<f64>,
 }
 
 /// `optimiser.mode` as written.

@@ -31,7 +31,7 @@ pub(super) fn scenario(raw: RawScenario) -> Result<Scenario, ScenarioError> {
         measurement,
         noise_std,
         gains: raw.gains,
-        optimiser: optimiser(&raw.optimiser, p, cost.tf)?,
+        optimiser: optimiser(&raw.optimiser, p, &raw.cost)?,
         cost,
         ekf: ekf(&raw.ekf, n)?,
         runtime: runtime(&raw.runtime)?,
@@ -98,7 +98,7 @@ fn measurement(
             MeasurementSpec::Range { beacons, dim }
         }
         R::Linear { c, noise_std } => MeasurementSpec::Linear {
-            c: matrix("measurement.c", c, (outputs(noise_std)?, n))?,
+            c: output_matrix(matrix("measurement.c", c, (outputs(noise_std)?, n))?)?,
         },
         R::Unknown => {
             return Err(ScenarioError::field(
@@ -110,7 +110,13 @@ fn measurement(
     Ok((spec, raw.into_noise_std()))
 }
 
-/// `measurement.noise_std`: one finite standard deviation > 0 per output; the output count.
+/// The range of `measurement.noise_std` and of `measurement.c`'s entries: outside it `σ²`, `R⁻¹`
+/// or `HPHᵀ` leave the doubles (an `R` of 0 or ∞), and the EKF would refuse every update (a
+/// singular or non-finite posterior).
+pub const OUTPUT_SCALE_RANGE: [f64; 2] = [1e-150, 1e150];
+
+/// `measurement.noise_std`: one finite standard deviation per output, inside
+/// [`OUTPUT_SCALE_RANGE`]; the output count.
 fn outputs(noise_std: &[f64]) -> Result<usize, ScenarioError> {
     if noise_std.is_empty() {
         return Err(ScenarioError::field(
@@ -118,10 +124,38 @@ fn outputs(noise_std: &[f64]) -> Result<usize, ScenarioError> {
             "needs one value per output (at least one)",
         ));
     }
+    let [lo, hi] = OUTPUT_SCALE_RANGE;
     for (j, v) in noise_std.iter().enumerate() {
-        finite_positive(&format!("measurement.noise_std[{j}]"), *v)?;
+        let field = format!("measurement.noise_std[{j}]");
+        let v = finite_positive(&field, *v)?;
+        if !(lo..=hi).contains(&v) {
+            return Err(ScenarioError::field(
+                field,
+                format!(
+                    "{v:e} is outside [{lo:e}, {hi:e}]: its square (the EKF's R) would leave the \
+                     floating-point range and every update would be refused"
+                ),
+            ));
+        }
     }
     Ok(noise_std.len())
+}
+
+/// `measurement.c`: every entry at most [`OUTPUT_SCALE_RANGE`]'s upper end in size, so `HPHᵀ`
+/// stays finite.
+fn output_matrix(c: DMatrix<f64>) -> Result<DMatrix<f64>, ScenarioError> {
+    let hi = OUTPUT_SCALE_RANGE[1];
+    match c.iter().position(|v| v.abs() > hi) {
+        Some(k) => Err(ScenarioError::field(
+            format!("measurement.c[{}][{}]", k % c.nrows(), k / c.nrows()),
+            format!(
+                "{:e} exceeds {hi:e} in size: HPHᵀ would overflow and every update would be \
+                 refused",
+                c[k]
+            ),
+        )),
+        None => Ok(c),
+    }
 }
 
 /// `kind = "ratio"`: `y_j = x[num_j] / x[den_j]`, `m` outputs of `n` states.
@@ -254,7 +288,7 @@ fn cost(c: &RawCost, n: usize) -> Result<CostSettings, ScenarioError> {
 
 /// `[optimiser]` for `p` inputs: bounds inside each gain's valid range, a valid start, and the
 /// mode (`tf`: `cost.tf`, the default horizon).
-fn optimiser(o: &RawOptimiser, p: usize, tf: f64) -> Result<OptimiserSettings, ScenarioError> {
+fn optimiser(o: &RawOptimiser, p: usize, c: &RawCost) -> Result<OptimiserSettings, ScenarioError> {
     let mut bounds = [[0.0, 1.0], [0.5, 20.0], [-5.0, 5.0], [0.0, FRAC_PI_2]];
     let given = [o.k1_bounds, o.k2_bounds, o.k3_bounds, o.k4_bounds];
     let legal = [
@@ -302,17 +336,23 @@ fn optimiser(o: &RawOptimiser, p: usize, tf: f64) -> Result<OptimiserSettings, S
         start,
         restarts: o.restarts.unwrap_or(3),
         max_iterations: o.max_iterations.unwrap_or(100),
-        mode: mode(o, tf)?,
+        mode: mode(o, c)?,
     })
 }
 
 /// `optimiser.mode` and its settings: `replan_period` and `horizon` finite and > 0, `margin` in
-/// `[0, 1)`; given with `mode = "once"`, they would be silently unused, so they are refused.
-fn mode(o: &RawOptimiser, tf: f64) -> Result<OptimiserMode, ScenarioError> {
+/// `[0, 1)`, `stop_sigmas` ≥ 0, `stop_index` > 0 (infinite allowed); given with
+/// `mode = "once"`, they would be silently unused, so they are refused. Receding mode needs
+/// `cost.objective` written out: the trace objective (the default) rewards the Gramian's
+/// largest directions, which a replan can buy by exciting a direction already seen, and it is
+/// the one objective whose value is not invariant (up to a constant) to the state's scale.
+fn mode(o: &RawOptimiser, c: &RawCost) -> Result<OptimiserMode, ScenarioError> {
     let given = [
         ("optimiser.replan_period", o.replan_period),
         ("optimiser.horizon", o.horizon),
         ("optimiser.margin", o.margin),
+        ("optimiser.stop_sigmas", o.stop_sigmas),
+        ("optimiser.stop_index", o.stop_index),
     ];
     if o.mode.unwrap_or_default() == ModeName::Once {
         return match given.iter().find(|(_, v)| v.is_some()) {
@@ -322,6 +362,14 @@ fn mode(o: &RawOptimiser, tf: f64) -> Result<OptimiserMode, ScenarioError> {
             )),
             None => Ok(OptimiserMode::Once),
         };
+    }
+    if c.objective.is_none() {
+        return Err(ScenarioError::field(
+            "cost.objective",
+            "optimiser.mode = \"receding\" needs it written out: the default trace objective \
+             rewards the Gramian's largest directions, which a replan can raise by exciting a \
+             direction already seen; write objective = \"log_det\" (or \"trace\" to keep it)",
+        ));
     }
     let replan_period = o.replan_period.unwrap_or(Receding::DEFAULT_REPLAN_PERIOD);
     let margin = o.margin.unwrap_or(Receding::DEFAULT_MARGIN);
@@ -333,9 +381,26 @@ fn mode(o: &RawOptimiser, tf: f64) -> Result<OptimiserMode, ScenarioError> {
     }
     Ok(OptimiserMode::Receding(Receding {
         replan_period: finite_positive("optimiser.replan_period", replan_period)?,
-        horizon: finite_positive("optimiser.horizon", o.horizon.unwrap_or(tf))?,
+        horizon: finite_positive("optimiser.horizon", o.horizon.unwrap_or(c.tf))?,
         margin,
+        stop_sigmas: finite_nonneg(
+            "optimiser.stop_sigmas",
+            o.stop_sigmas.unwrap_or(Receding::DEFAULT_STOP_SIGMAS),
+        )?,
+        stop_index: stop_index(o.stop_index)?,
     }))
+}
+
+/// `optimiser.stop_index`: > 0, infinite (never stop) by default.
+fn stop_index(v: Option<f64>) -> Result<f64, ScenarioError> {
+    match v {
+        None => Ok(Receding::DEFAULT_STOP_INDEX),
+        Some(v) if v > 0.0 => Ok(v),
+        Some(v) => Err(ScenarioError::field(
+            "optimiser.stop_index",
+            format!("must be > 0 (a scale-free λ_min), got {v}"),
+        )),
+    }
 }
 
 /// A start for the optimiser that breaks the symmetry between inputs (identical gains on every

@@ -398,7 +398,7 @@ fn print_gains_and_faults(s: &RunSummary) {
         let c = &r.counts;
         println!(
             "replans every {} s over {} s: {} ran (published {}, not better {}, failed {}), \
-             {} skipped (no estimate {}, non-finite {}, late {})",
+             {} skipped (no estimate {}, non-finite {}, late {}, stop rules {})",
             r.replan_period_s,
             r.horizon_s,
             c.ran(),
@@ -408,7 +408,8 @@ fn print_gains_and_faults(s: &RunSummary) {
             c.skipped(),
             c.skipped_no_estimate,
             c.skipped_non_finite,
-            c.skipped_late
+            c.skipped_late,
+            c.stopped()
         );
     }
     if s.invalid_gains_rejected > 0 {

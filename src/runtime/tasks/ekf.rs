@@ -61,6 +61,7 @@ where
             index: ObservabilityIndex {
                 lambda_min: 0.0,
                 lambda_max: 0.0,
+                lambda_min_rel: 0.0,
                 cond: f64::INFINITY,
             },
             ekf,
@@ -111,6 +112,7 @@ where
             self.index = self.ekf.observability_index();
         }
         out.obs_lambda_min = self.index.lambda_min;
+        out.obs_lambda_min_rel = self.index.lambda_min_rel;
         out.obs_cond = self.index.cond;
         self.last = Some(m.h.seq);
         self.last_x.copy_from(&self.est.x_hat);
@@ -130,6 +132,7 @@ where
         t.x.set(&self.est.x_hat);
         t.sigma.set(&self.est.sigma);
         t.obs_lambda_min = self.index.lambda_min;
+        t.obs_lambda_min_rel = self.index.lambda_min_rel;
         t.obs_cond = self.index.cond;
     }
 
