@@ -170,6 +170,7 @@ fn random_12_4_adjoint_matches_forward_and_differences() {
     let x0 = DVector::from_fn(n, |i, _| if i < 3 { 2.0 + i as f64 } else { 0.3 });
     let w = CostWeights {
         eps: 0.01,
+        state_scale: 1.0,
         tf: 3.0,
         alpha: 1.0,
         w: 1.0,

@@ -196,9 +196,9 @@ fn a_foreign_payload_type_and_a_second_publisher_are_refused_by_name() {
     );
     for part in [
         name.as_str(),
-        "obsloop::v2::StateMsg",
+        "obsloop::v3::StateMsg",
         &size,
-        "contract v2",
+        "contract v3",
         &foreign,
     ] {
         assert!(e.contains(part), "`{part}` missing from: {e}");
