@@ -44,14 +44,14 @@ fn a_replan_is_warm_started_and_never_worse_than_its_start() {
     let s = holonomic();
     let x_hat = SVector::from([2.5, 1.5]);
     let in_force = Gains::new([[0.4, 0.2], [1.0, 2.0], [1.5, 0.5], [0.5, 1.0]]).unwrap();
-    let p = replan(
-        &s,
-        x_hat,
-        &in_force,
-        &RECEDING,
-        &SynthesisOptions::default(),
-    )
-    .unwrap();
+    // A replan's J is that of the normalised state x/s (issue 29): at s = ‖x̂‖/‖x0‖ ≈ 0.5, l1
+    // counts 1/s² ≈ 4 times and the Gramian is that of a state of ‖x0‖'s size, so these gains
+    // leave under 1 % to gain (31.17 -> 30.95), and the margin here is 0.1 %.
+    let rec = Receding {
+        margin: 0.001,
+        ..RECEDING
+    };
+    let p = replan(&s, x_hat, &in_force, &rec, &SynthesisOptions::default()).unwrap();
 
     // Warm start: the first search starts from the gains in force (inside the box here).
     assert_eq!(p.starts[0].start, flat(&in_force));
@@ -64,14 +64,14 @@ fn a_replan_is_warm_started_and_never_worse_than_its_start() {
     let (before, after) = (j(&s, x_hat, &in_force), j(&s, x_hat, &p.gains));
     assert_eq!((p.j_before, p.j_after), (before, after));
     assert!(after <= before, "J {before} -> {after}");
-    assert_eq!(p.better, improves(before, after, RECEDING.margin));
+    assert_eq!(p.better, improves(before, after, rec.margin));
     assert!(
         p.better,
         "from these gains J should fall: {before} -> {after}"
     );
 
     // Warm-started from its own result, the next replan finds nothing better by the margin.
-    let q = replan(&s, x_hat, &p.gains, &RECEDING, &SynthesisOptions::default()).unwrap();
+    let q = replan(&s, x_hat, &p.gains, &rec, &SynthesisOptions::default()).unwrap();
     assert_eq!(q.starts[0].start, flat(&p.gains));
     assert!(!q.better, "J {} -> {}", q.j_before, q.j_after);
     assert!(q.j_after <= q.j_before);
