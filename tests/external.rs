@@ -473,7 +473,7 @@ fn an_external_plant_that_never_connects_times_out_cleanly() {
     assert!(stderr.contains(&Topic::State.service_name(&id)), "{stderr}");
     // What an outside side with another payload type would have been refused against.
     let held = format!(
-        "which holds `obsloop::v2::StateMsg` ({} bytes, alignment 8)",
+        "which holds `obsloop::v3::StateMsg` ({} bytes, alignment 8)",
         size_of::<StateMsg>()
     );
     assert!(stderr.contains(&held), "{stderr}");

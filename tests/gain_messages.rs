@@ -186,3 +186,28 @@ fn closed_loop_converges_through_a_burst_of_random_valid_swaps() {
     assert_eq!(swaps, 300);
     assert!(x.norm() < 1e-3 * s.x0.norm(), "‖x(10 s)‖ = {}", x.norm());
 }
+
+/// Before the first set reaches the controller the gain-status board reads "no set yet"
+/// (issue 29), not `rejected, version 0`: the board's initial value, and what `watch` (through
+/// the bridge's `RemoteStatus`) and `export` (`GainOutcome::label`) print of it.
+#[test]
+fn the_gain_status_board_starts_at_no_set_yet() {
+    use obsloop::runtime::msg::GainStatusMsg;
+    let board = GainStatusMsg::default();
+    assert_eq!(board.outcome(), Some(GainOutcome::NoSet));
+    assert_eq!((board.version, board.active_version), (0, 0));
+    assert_eq!(GainOutcome::NoSet.label(), "no set yet");
+    assert_eq!(GainOutcome::from_u32(3), Some(GainOutcome::NoSet));
+    for o in [
+        GainOutcome::Rejected,
+        GainOutcome::InEffect,
+        GainOutcome::Pending,
+    ] {
+        assert_ne!(o.label(), GainOutcome::NoSet.label());
+    }
+    #[cfg(feature = "zenoh")]
+    assert_eq!(
+        obsloop::bridge::wire::RemoteStatus::from(&board).outcome,
+        "no set yet"
+    );
+}

@@ -139,6 +139,7 @@ fn the_scale_free_index_does_not_depend_on_the_state_scale() {
         ),
     ];
     for (name, big, small) in cases {
+        eprintln!("{name}: at x0 {big:?}\n{name}: at 1e-3·x0 {small:?}");
         assert!(big.lambda_min_rel > 0.0, "{name}: {big:?}");
         assert!(
             rel(small.lambda_min_rel, big.lambda_min_rel) < 0.1,

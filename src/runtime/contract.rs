@@ -22,8 +22,9 @@ pub use super::msg::CONTRACT_VERSION;
 
 /// [`fingerprint`] of the layouts of [`CONTRACT_VERSION`]: a test fails when a layout changes
 /// and the version does not. v2: every vector holds 32 values (was 8), for `obsloop run` at up to
-/// 32 states and outputs.
-pub const LAYOUT_FINGERPRINT: u64 = 0xdd62_a2d1_b9ee_0879;
+/// 32 states and outputs. v3: the estimate and telemetry carry the scale-free index
+/// `obs_lambda_min_rel` (issue 29), and the gain-status outcome 3 is "no set yet".
+pub const LAYOUT_FINGERPRINT: u64 = 0x6a7c_0758_77df_f889;
 
 /// The iceoryx2 release both sides must run (its shared-memory layout is not stable across
 /// releases).
