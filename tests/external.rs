@@ -197,9 +197,9 @@ fn a_foreign_payload_type_and_a_second_publisher_are_refused_by_name() {
     );
     for part in [
         name.as_str(),
-        "obsloop::v2::StateMsg",
+        "obsloop::v3::StateMsg",
         &size,
-        "contract v2",
+        "contract v3",
         &foreign,
     ] {
         assert!(e.contains(part), "`{part}` missing from: {e}");
@@ -518,7 +518,7 @@ fn an_external_plant_that_never_connects_times_out_cleanly() {
     assert!(stderr.contains(&Topic::State.service_name(&id)), "{stderr}");
     // What an outside side with another payload type would have been refused against.
     let held = format!(
-        "which holds `obsloop::v2::StateMsg` ({} bytes, alignment 8)",
+        "which holds `obsloop::v3::StateMsg` ({} bytes, alignment 8)",
         size_of::<StateMsg>()
     );
     assert!(stderr.contains(&held), "{stderr}");

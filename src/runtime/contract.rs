@@ -5,7 +5,7 @@
 //!
 //! The layouts are read from the Rust types themselves (`size_of`, `align_of`, `offset_of!`), so
 //! the contract cannot drift from what the processes send. The contract version is part of
-//! every payload's iceoryx2 type name (`obsloop::v2::StateMsg`): iceoryx2 refuses to connect two
+//! every payload's iceoryx2 type name (`obsloop::v3::StateMsg`): iceoryx2 refuses to connect two
 //! sides whose type names differ, so a process built for another version cannot join a run.
 
 use serde::Serialize;
@@ -22,8 +22,9 @@ pub use super::msg::CONTRACT_VERSION;
 
 /// [`fingerprint`] of the layouts of [`CONTRACT_VERSION`]: a test fails when a layout changes
 /// and the version does not. v2: every vector holds 32 values (was 8), for `obsloop run` at up to
-/// 32 states and outputs.
-pub const LAYOUT_FINGERPRINT: u64 = 0xdd62_a2d1_b9ee_0879;
+/// 32 states and outputs. v3: the estimate and telemetry carry the scale-free index
+/// `obs_lambda_min_rel` (issue 29), and the gain-status outcome 3 is "no set yet".
+pub const LAYOUT_FINGERPRINT: u64 = 0x6a7c_0758_77df_f889;
 
 /// The iceoryx2 release both sides must run (its shared-memory layout is not stable across
 /// releases).
@@ -125,7 +126,10 @@ describe! {
     Values { len: u32, _pad: u32, v: [f64; MAX_DIM] }
     StateMsg { h: Header, x: Values, u_applied: Values }
     MeasurementMsg { h: Header, y: Values, u_applied: Values }
-    EstimateMsg { h: Header, x_hat: Values, sigma: Values, obs_lambda_min: f64, obs_cond: f64 }
+    EstimateMsg {
+        h: Header, x_hat: Values, sigma: Values, obs_lambda_min: f64, obs_lambda_min_rel: f64,
+        obs_cond: f64,
+    }
     ControlMsg { h: Header, u: Values, gain_version: u64 }
     GainsMsg { version: u64, t_pub_ns: u64, inputs: u32, _pad: u32, k: [[f64; MAX_DIM]; 4] }
     GainStatusMsg {
@@ -138,7 +142,8 @@ describe! {
         window: LatencyStats, total: LatencyStats, e2e_window: LatencyStats,
         e2e_total: LatencyStats, deadline_misses: u64, lost: u64, stale: u64,
         gain_version: u64, gain_changed_tick: u64, gain_changed_ns: u64, x: Values,
-        sigma: Values, obs_lambda_min: f64, obs_cond: f64, theorem1_margin: f64,
+        sigma: Values, obs_lambda_min: f64, obs_lambda_min_rel: f64, obs_cond: f64,
+        theorem1_margin: f64,
     }
 }
 
