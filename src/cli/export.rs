@@ -1,6 +1,9 @@
 //! `obsloop export RUN_DIR --csv DIR`: a recording as one CSV per topic (`DIR/<topic>.csv`),
 //! one row per sample in the order received, columns named by field (`recv_ns`, the header's
 //! `seq` … `flags`, then `x0..x{n-1}`, `xhat0..`, `u0..` and so on), for pandas or MATLAB.
+//!
+//! `obsloop export RUN_DIR --mcap OUT.mcap`: the recording as one MCAP file
+//! ([`obsloop::runtime::mcap_export`]), for Foxglove and the other MCAP viewers.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -15,25 +18,44 @@ pub struct Args {
     /// A run directory written by `obsloop run --record`.
     pub run_dir: PathBuf,
     /// Where the CSV files go (created if missing).
+    #[arg(long, required_unless_present = "mcap")]
+    pub csv: Option<PathBuf>,
+    /// Write the recording as this MCAP file (JSON messages with JSON schemas, and plot-ready
+    /// `/plot/*` channels); replaced only once the new file is complete.
     #[arg(long)]
-    pub csv: PathBuf,
+    pub mcap: Option<PathBuf>,
 }
 
 pub fn main(a: Args) -> Result<(), CliError> {
     let rec = Recorded::load(&a.run_dir)?;
+    if let Some(out) = &a.mcap {
+        let r = obsloop::runtime::mcap_export::export(&rec, out)?;
+        let total: u64 = r.channels.values().sum();
+        println!(
+            "{}: {total} messages on {} channels, {} bytes",
+            r.path,
+            r.channels.len(),
+            r.bytes
+        );
+    }
+    let Some(csv) = &a.csv else { return Ok(()) };
+    csv_files(&rec, csv)
+}
+
+fn csv_files(rec: &Recorded, csv: &Path) -> Result<(), CliError> {
     let d = Dims {
         n: rec.scenario.n(),
         p: rec.scenario.p(),
         m: rec.scenario.m(),
     };
-    std::fs::create_dir_all(&a.csv)
-        .map_err(|e| CliError::Failed(format!("cannot create {}: {e}", a.csv.display())))?;
-    write(&a.csv, d, &rec.states)?;
-    write(&a.csv, d, &rec.measurements)?;
-    write(&a.csv, d, &rec.estimates)?;
-    write(&a.csv, d, &rec.controls)?;
-    write(&a.csv, d, &rec.gains)?;
-    write(&a.csv, d, &rec.statuses)?;
+    std::fs::create_dir_all(csv)
+        .map_err(|e| CliError::Failed(format!("cannot create {}: {e}", csv.display())))?;
+    write(csv, d, &rec.states)?;
+    write(csv, d, &rec.measurements)?;
+    write(csv, d, &rec.estimates)?;
+    write(csv, d, &rec.controls)?;
+    write(csv, d, &rec.gains)?;
+    write(csv, d, &rec.statuses)?;
     Ok(())
 }
 

@@ -3,6 +3,11 @@
 //!
 //! Every loop payload starts with a [`Header`] carrying the plant tick's sequence number and its
 //! CLOCK_MONOTONIC sample time, so any process can measure a stage delay with one subtraction.
+//!
+//! The recorded payloads also derive `serde::Serialize` and `schemars::JsonSchema`: their JSON
+//! form and its schema (`obsloop export --mcap`) come from these definitions, not from a second
+//! description. In JSON a [`Values`] is the array of its `len` used values, `_pad` fields are
+//! left out, a gain status's reason is its text, and a non-finite `f64` is `null`.
 
 use iceoryx2::prelude::ZeroCopySend;
 use nalgebra::allocator::Allocator;
@@ -73,6 +78,33 @@ impl Default for Values {
     }
 }
 
+/// The used values only: the slots past `len` are not part of the vector.
+impl serde::Serialize for Values {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_seq(self.as_slice())
+    }
+}
+
+impl schemars::JsonSchema for Values {
+    fn schema_name() -> std::borrow::Cow<'static, str> {
+        "Values".into()
+    }
+    fn json_schema(_: &mut schemars::SchemaGenerator) -> schemars::Schema {
+        schemars::json_schema!({
+            "type": "array",
+            "maxItems": MAX_DIM,
+            // serde_json writes a non-finite value as null.
+            "items": {"type": ["number", "null"]},
+        })
+    }
+}
+
+/// `[u8; N]` text up to its first NUL (serde has no impl for arrays this long).
+fn nul_terminated<S: serde::Serializer, const N: usize>(b: &[u8; N], s: S) -> Result<S::Ok, S::Error> {
+    let end = b.iter().position(|&c| c == 0).unwrap_or(N);
+    s.serialize_str(&String::from_utf8_lossy(&b[..end]))
+}
+
 impl Values {
     pub fn from_slice(s: &[f64]) -> Result<Self, TransportError> {
         if s.len() > MAX_DIM {
@@ -135,7 +167,7 @@ impl Values {
 
 /// What every loop message starts with.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
 #[type_name("obsloop::v2::Header")]
 pub struct Header {
     /// The plant tick this message belongs to.
@@ -152,6 +184,7 @@ pub struct Header {
     /// The tick period (ns).
     pub period_ns: u64,
     pub flags: u32,
+    #[serde(skip)]
     pub _pad: u32,
 }
 
@@ -193,7 +226,7 @@ impl StateMsg {
 
 /// Plant → sensor: the true state `x_k` and the control applied over `[t_{k−1}, t_k]`.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
 #[type_name("obsloop::v2::StateMsg")]
 pub struct StateMsg {
     pub h: Header,
@@ -203,7 +236,7 @@ pub struct StateMsg {
 
 /// Sensor → EKF: `y_k = h(x_k) + v_k` (`FLAG_INVALID` if unmeasurable) and the forwarded control.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
 #[type_name("obsloop::v2::MeasurementMsg")]
 pub struct MeasurementMsg {
     pub h: Header,
@@ -214,21 +247,23 @@ pub struct MeasurementMsg {
 /// EKF → controller: `x̂_k`, `σ`, and the live observability index (`Ekf::observability_index`,
 /// refreshed at 10 Hz or every tick below it, held in between).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
 #[type_name("obsloop::v2::EstimateMsg")]
 pub struct EstimateMsg {
     pub h: Header,
     pub x_hat: Values,
     pub sigma: Values,
     /// λ_min of the windowed information matrix.
+    #[schemars(with = "Option<f64>")]
     pub obs_lambda_min: f64,
-    /// Its condition number (infinite while λ_min ≤ 0).
+    /// Its condition number (infinite while λ_min ≤ 0; `null` in JSON then).
+    #[schemars(with = "Option<f64>")]
     pub obs_cond: f64,
 }
 
 /// Controller → plant: `u_k`, and which gain set computed it.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
 #[type_name("obsloop::v2::ControlMsg")]
 pub struct ControlMsg {
     pub h: Header,
@@ -238,14 +273,16 @@ pub struct ControlMsg {
 
 /// A versioned gain set, not yet validated: `k[j][i]` is `k_{j+1}` of input `i < inputs`.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
 #[type_name("obsloop::v2::GainsMsg")]
 pub struct GainsMsg {
     /// Must exceed every version the controller has seen, or the set is refused.
     pub version: u64,
     pub t_pub_ns: u64,
     pub inputs: u32,
+    #[serde(skip)]
     pub _pad: u32,
+    /// All `MAX_DIM` slots of each list; the first `inputs` are the set.
     pub k: [[f64; MAX_DIM]; 4],
 }
 
@@ -297,7 +334,7 @@ impl GainsMsg {
 /// Controller → whoever pushed gains: the outcome of the latest gain set (blackboard entry
 /// [`super::gain_status::STATUS_KEY`] of `gain_status`).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
 #[type_name("obsloop::v2::GainStatusMsg")]
 pub struct GainStatusMsg {
     /// The version in use.
@@ -314,6 +351,8 @@ pub struct GainStatusMsg {
     pub tick: u64,
     /// Gain publish → first control computed with it (ns; accepted only).
     pub latency_ns: u64,
+    #[serde(serialize_with = "nul_terminated")]
+    #[schemars(with = "String")]
     pub reason: [u8; REASON_LEN],
 }
 
@@ -345,6 +384,8 @@ impl GainStatusMsg {
             end -= 1;
         }
         self.reason[..end].copy_from_slice(&text.as_bytes()[..end]);
+        // Zeroed past the text, so the bytes read as text up to the first NUL too (JSON).
+        self.reason[end..].fill(0);
         self.reason_len = end as u32;
     }
 

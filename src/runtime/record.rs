@@ -544,6 +544,10 @@ pub trait Payload: Plain {
     fn key(&self) -> u64 {
         self.header().map_or(0, |h| h.seq)
     }
+    /// When the sender published it (CLOCK_MONOTONIC ns), for the payloads that say.
+    fn t_pub_ns(&self) -> Option<u64> {
+        self.header().map(|h| h.t_pub_ns)
+    }
     fn columns(d: Dims) -> Vec<String>;
     fn cells(&self, d: Dims, out: &mut Vec<String>);
 }
@@ -630,6 +634,9 @@ impl Payload for GainsMsg {
     const KEY: &'static str = "version";
     fn key(&self) -> u64 {
         self.version
+    }
+    fn t_pub_ns(&self) -> Option<u64> {
+        Some(self.t_pub_ns)
     }
     fn columns(d: Dims) -> Vec<String> {
         let mut c: Vec<String> = ["version", "t_pub_ns", "inputs"].map(String::from).into();

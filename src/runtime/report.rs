@@ -521,6 +521,22 @@ pub struct RunSummary {
     /// The recorder's counts (`--record` only).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub record: Option<RecorderReport>,
+    /// The MCAP file written from the recording after the run (`--record --mcap` only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mcap: Option<McapReport>,
+}
+
+/// An MCAP export of a recording ([`super::mcap_export`]).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct McapReport {
+    /// The file (empty when it was not written).
+    pub path: String,
+    pub bytes: u64,
+    /// Messages per channel, every channel listed.
+    pub channels: BTreeMap<String, u64>,
+    /// Why the file was not written.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub error: Option<String>,
 }
 
 /// `<run dir>/run.json`: what an outside process needs to take a stage's place (with the

@@ -61,6 +61,10 @@ pub struct Args {
     /// is printed after it, as without.
     #[arg(long)]
     pub live: bool,
+    /// With `--record`: after the run, write the recording as `<run dir>/run.mcap` (as
+    /// `obsloop export --mcap`); the summary names the file.
+    #[arg(long)]
+    pub mcap: bool,
 }
 
 impl Args {
@@ -85,6 +89,8 @@ pub struct Plan {
     pub external: Vec<Process>,
     /// `--live`: the view runs in the launcher.
     pub live: bool,
+    /// `--mcap`: convert the recording once the run is over.
+    pub mcap: bool,
 }
 
 impl Plan {
@@ -127,12 +133,19 @@ impl Plan {
         // futex wake-ups are several times faster with cores kept out of deep idle.
         let rt = !a.no_rt && (a.rt || wait != WaitStrategy::Spin);
         let s = Settings::resolve(run, run_id, pin, rt)?;
+        if a.mcap && !s.record {
+            return Err(CliError::Input(
+                "--mcap converts the recording: it needs --record (or `[runtime] record = true`)"
+                    .into(),
+            ));
+        }
         Ok(Self {
             s,
             restart: a.restart,
             keep_awake: a.keep_awake,
             external,
             live: a.live,
+            mcap: a.mcap,
         })
     }
 }
@@ -171,6 +184,10 @@ pub fn main(args: Args) -> Result<(), CliError> {
             .map(|r| r.reason.as_str())
             .collect();
         return Err(CliError::Failed(format!("run failed: {}", why.join("; "))));
+    }
+    // Asked for and not written: the run is fine, the command did not do all it was told.
+    if let Some(e) = summary.mcap.as_ref().and_then(|m| m.error.as_ref()) {
+        return Err(CliError::Failed(format!("--mcap: {e}")));
     }
     Ok(())
 }

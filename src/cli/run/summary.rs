@@ -388,6 +388,7 @@ pub fn summarise(
         receding: reports.receding(clock),
         run_dir: s.out.display().to_string(),
         record: reports.recorder(),
+        mcap: None,
     };
     let cx = Context {
         x0: &s.scenario.cost.x0,
@@ -612,4 +613,26 @@ fn print_record(s: &RunSummary) {
     if let Some(e) = &r.error {
         println!("recording stopped early: {e}");
     }
+    match &s.mcap {
+        Some(m) if m.error.is_none() => {
+            let total: u64 = m.channels.values().sum();
+            let n = m.channels.len();
+            println!("MCAP: {} ({total} messages on {n} channels)", m.path);
+        }
+        Some(m) => println!("MCAP not written: {}", m.error.as_deref().unwrap_or("")),
+        None => {}
+    }
+}
+
+/// `<run dir>/run.mcap` from `<run dir>/record/`, or why not.
+pub fn write_mcap(run_dir: &Path) -> obsloop::runtime::report::McapReport {
+    use obsloop::runtime::mcap_export::{RUN_FILE, export};
+    use obsloop::runtime::replay::Recorded;
+    let out = run_dir.join(RUN_FILE);
+    Recorded::load(run_dir)
+        .and_then(|rec| export(&rec, &out))
+        .unwrap_or_else(|e| obsloop::runtime::report::McapReport {
+            error: Some(e.to_string()),
+            ..Default::default()
+        })
 }

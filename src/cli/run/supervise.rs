@@ -612,13 +612,18 @@ pub fn launch(plan: &Plan, show: &dyn Fn(&RunSummary)) -> Result<RunSummary, Cli
     }
     let plan = &sup.plan;
     let ends = sup.ends();
-    let summary = summarise(
+    let mut summary = summarise(
         plan,
         ends,
         &sup.faults,
         signal::stop_requested(),
         setup.as_deref(),
     );
+    // Every process has ended, the recorder closed its files: the conversion is offline, after
+    // the last tick, never beside it.
+    if plan.mcap {
+        summary.mcap = Some(super::summary::write_mcap(&plan.s.out));
+    }
     show(&summary);
     let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
     if let Err(e) = file.write(&text) {
