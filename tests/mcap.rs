@@ -49,7 +49,15 @@ fn recorded() -> &'static Run {
         let id = run_id("mcap");
         let dir = out_dir(&id);
         let out = obsloop()
-            .args(["run", "--record", "--mcap", "--duration", "2", "--rate-hz", "200"])
+            .args([
+                "run",
+                "--record",
+                "--mcap",
+                "--duration",
+                "2",
+                "--rate-hz",
+                "200",
+            ])
             .args(["--gain-delay", "0.5", "--json", "--run-id", &id, "--out"])
             .arg(&dir)
             .output()
@@ -72,8 +80,7 @@ fn reader_python() -> Option<PathBuf> {
         let py = venv.join("bin/python3");
         let ok = |c: &mut Command| c.output().is_ok_and(|o| o.status.success());
         let has_mcap = || ok(Command::new(&py).args(["-c", "import mcap"]));
-        let why = if !py.exists() && !ok(Command::new("python3").arg("-m").arg("venv").arg(&venv))
-        {
+        let why = if !py.exists() && !ok(Command::new("python3").arg("-m").arg("venv").arg(&venv)) {
             Some(format!("cannot create the venv {}", venv.display()))
         } else if !has_mcap()
             && !ok(Command::new(venv.join("bin/pip")).args(["install", "-q", "mcap"]))
@@ -134,7 +141,10 @@ fn the_python_reader_finds_every_recorded_topic_and_the_plots() {
         assert_eq!(c["schema_encoding"], "jsonschema", "/{t}");
         assert_eq!(c["message_encoding"], "json", "/{t}");
         assert!(
-            c["schema_name"].as_str().unwrap().starts_with("obsloop::v2::"),
+            c["schema_name"]
+                .as_str()
+                .unwrap()
+                .starts_with("obsloop::v2::"),
             "/{t}: {c}"
         );
     }
@@ -159,7 +169,10 @@ fn the_python_reader_finds_every_recorded_topic_and_the_plots() {
             continue;
         }
         assert_eq!(c["monotonic"], true, "{topic}: log times go back");
-        assert_eq!(c["keys_match_schema"], true, "{topic}: keys differ from the schema");
+        assert_eq!(
+            c["keys_match_schema"], true,
+            "{topic}: keys differ from the schema"
+        );
         assert_eq!(c["seq_is_tick"], true, "{topic}: sequence is not the tick");
         if !topic.starts_with("/plot") && !topic.starts_with("/gain") {
             assert_eq!(c["log_is_pub"], true, "{topic}: log time is not t_pub_ns");
@@ -205,7 +218,10 @@ print(json.dumps(last))
     for i in 0..n {
         let (x, xhat) = (x[i].as_f64().unwrap(), xhat[i].as_f64().unwrap());
         assert_eq!(last["/plot/state"][format!("x{i}")].as_f64(), Some(x));
-        assert_eq!(last["/plot/estimate"][format!("xhat{i}")].as_f64(), Some(xhat));
+        assert_eq!(
+            last["/plot/estimate"][format!("xhat{i}")].as_f64(),
+            Some(xhat)
+        );
         let e = last["/plot/error"][format!("e{i}")].as_f64().unwrap();
         assert_eq!(e, xhat - x, "e{i}");
         norm2 += e * e;
@@ -256,12 +272,23 @@ fn export_writes_the_same_file_as_the_run_and_replaces_an_old_one() {
     std::fs::write(&out, b"an older file").unwrap();
     let (code, stdout, stderr) = export(&dir, &out);
     assert_eq!(code, Some(0), "{stderr}");
-    assert!(stdout.contains("again.mcap") && stdout.contains("9 channels"), "{stdout}");
+    assert!(
+        stdout.contains("again.mcap") && stdout.contains("9 channels"),
+        "{stdout}"
+    );
     // The export is a function of the recording alone.
     let a = std::fs::read(&out).unwrap();
     let b = std::fs::read(run.dir.join("run.mcap")).unwrap();
-    assert!(a == b, "export and run --mcap differ ({} vs {} bytes)", a.len(), b.len());
-    assert_eq!(others(&dir, &[RECORD_DIR, "again.mcap"]), Vec::<String>::new());
+    assert!(
+        a == b,
+        "export and run --mcap differ ({} vs {} bytes)",
+        a.len(),
+        b.len()
+    );
+    assert_eq!(
+        others(&dir, &[RECORD_DIR, "again.mcap"]),
+        Vec::<String>::new()
+    );
 }
 
 #[test]
@@ -274,7 +301,10 @@ fn a_bad_recording_or_output_fails_naming_the_file_and_keeps_the_good_file() {
     std::fs::create_dir_all(&empty).unwrap();
     let (code, _, stderr) = export(&empty, &empty.join("x.mcap"));
     assert_eq!(code, Some(2), "{stderr}");
-    assert!(stderr.contains(&empty.join(RECORD_DIR).display().to_string()), "{stderr}");
+    assert!(
+        stderr.contains(&empty.join(RECORD_DIR).display().to_string()),
+        "{stderr}"
+    );
     assert!(!empty.join("x.mcap").exists());
 
     // A recording cut short: refused by the state file's name, the old output untouched and
@@ -284,22 +314,35 @@ fn a_bad_recording_or_output_fails_naming_the_file_and_keeps_the_good_file() {
     std::fs::write(&out, &good).unwrap();
     let state = topic_path(&dir.join(RECORD_DIR), Topic::State);
     let bytes = std::fs::read(&state).unwrap();
-    std::fs::write(&state, &bytes[..HEADER_LEN + (bytes.len() - HEADER_LEN) / 2]).unwrap();
+    std::fs::write(
+        &state,
+        &bytes[..HEADER_LEN + (bytes.len() - HEADER_LEN) / 2],
+    )
+    .unwrap();
     let (code, _, stderr) = export(&dir, &out);
     assert_eq!(code, Some(2), "{stderr}");
     assert!(
         stderr.contains(&state.display().to_string()) && stderr.contains("not whole"),
         "{stderr}"
     );
-    assert!(std::fs::read(&out).unwrap() == good, "the old file was changed");
-    assert_eq!(others(&dir, &[RECORD_DIR, "out.mcap"]), Vec::<String>::new());
+    assert!(
+        std::fs::read(&out).unwrap() == good,
+        "the old file was changed"
+    );
+    assert_eq!(
+        others(&dir, &[RECORD_DIR, "out.mcap"]),
+        Vec::<String>::new()
+    );
 
     // An output that cannot be written: in a missing directory, or where a directory stands.
     let dir = copy_of(run, "mcap-unwritable");
     let missing = dir.join("no/such/dir/out.mcap");
     let (code, _, stderr) = export(&dir, &missing);
     assert_eq!(code, Some(1), "{stderr}");
-    assert!(stderr.contains(&dir.join("no/such/dir").display().to_string()), "{stderr}");
+    assert!(
+        stderr.contains(&dir.join("no/such/dir").display().to_string()),
+        "{stderr}"
+    );
     let taken = dir.join("taken.mcap");
     std::fs::create_dir(&taken).unwrap();
     std::fs::write(taken.join("keep"), b"kept").unwrap();
@@ -307,7 +350,10 @@ fn a_bad_recording_or_output_fails_naming_the_file_and_keeps_the_good_file() {
     assert_eq!(code, Some(1), "{stderr}");
     assert!(stderr.contains(&taken.display().to_string()), "{stderr}");
     assert_eq!(std::fs::read(taken.join("keep")).unwrap(), b"kept");
-    assert_eq!(others(&dir, &[RECORD_DIR, "taken.mcap"]), Vec::<String>::new());
+    assert_eq!(
+        others(&dir, &[RECORD_DIR, "taken.mcap"]),
+        Vec::<String>::new()
+    );
 }
 
 #[test]
@@ -315,12 +361,23 @@ fn mcap_without_a_recording_is_refused_before_the_run() {
     let id = run_id("mcap-norec");
     let dir = out_dir(&id);
     let out = obsloop()
-        .args(["run", "--mcap", "--duration", "0.1", "--run-id", &id, "--out"])
+        .args([
+            "run",
+            "--mcap",
+            "--duration",
+            "0.1",
+            "--run-id",
+            &id,
+            "--out",
+        ])
         .arg(&dir)
         .output()
         .unwrap();
     let (_, stderr) = text(&out);
     assert_eq!(out.status.code(), Some(2), "{stderr}");
-    assert!(stderr.contains("--mcap") && stderr.contains("--record"), "{stderr}");
+    assert!(
+        stderr.contains("--mcap") && stderr.contains("--record"),
+        "{stderr}"
+    );
     assert!(!dir.join("summary.json").exists());
 }

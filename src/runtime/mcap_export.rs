@@ -60,7 +60,13 @@ pub fn export(rec: &Recorded, out: &Path) -> Result<McapReport, Error> {
     let tmp = temp_path(out);
     let written = write_file(rec, out, &tmp).and_then(|report| {
         std::fs::rename(&tmp, out)
-            .map_err(|e| Error::Failed(format!("rename {} to {}: {e}", tmp.display(), out.display())))
+            .map_err(|e| {
+                Error::Failed(format!(
+                    "rename {} to {}: {e}",
+                    tmp.display(),
+                    out.display()
+                ))
+            })
             .map(|()| report)
     });
     match written {
@@ -79,7 +85,9 @@ pub fn export(rec: &Recorded, out: &Path) -> Result<McapReport, Error> {
 /// `<dir of out>/.<name of out>.<pid>.tmp`: the same file system as `out`, so the rename is
 /// atomic, and hidden, so no viewer picks it up half-written.
 fn temp_path(out: &Path) -> PathBuf {
-    let name = out.file_name().map_or("out.mcap".into(), |n| n.to_string_lossy());
+    let name = out
+        .file_name()
+        .map_or("out.mcap".into(), |n| n.to_string_lossy());
     let dir = out.parent().filter(|d| !d.as_os_str().is_empty());
     dir.unwrap_or(Path::new("."))
         .join(format!(".{name}.{}.tmp", std::process::id()))
@@ -251,7 +259,10 @@ impl Out<'_> {
     fn plots(&mut self, rec: &Recorded) -> Result<(), OutError> {
         let n = rec.scenario.n();
         let names = |p: &str| (0..n).map(|i| format!("{p}{i}")).collect::<Vec<_>>();
-        let states = rec.states.iter().map(|(t, s)| (*t, s, s.x.as_slice().to_vec()));
+        let states = rec
+            .states
+            .iter()
+            .map(|(t, s)| (*t, s, s.x.as_slice().to_vec()));
         self.plot::<StateMsg>(PLOT_STATE, &names("x"), states)?;
         let estimates = rec
             .estimates

@@ -100,7 +100,10 @@ impl schemars::JsonSchema for Values {
 }
 
 /// `[u8; N]` text up to its first NUL (serde has no impl for arrays this long).
-fn nul_terminated<S: serde::Serializer, const N: usize>(b: &[u8; N], s: S) -> Result<S::Ok, S::Error> {
+fn nul_terminated<S: serde::Serializer, const N: usize>(
+    b: &[u8; N],
+    s: S,
+) -> Result<S::Ok, S::Error> {
     let end = b.iter().position(|&c| c == 0).unwrap_or(N);
     s.serialize_str(&String::from_utf8_lossy(&b[..end]))
 }
@@ -167,7 +170,9 @@ impl Values {
 
 /// What every loop message starts with.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema,
+)]
 #[type_name("obsloop::v2::Header")]
 pub struct Header {
     /// The plant tick this message belongs to.
@@ -226,7 +231,9 @@ impl StateMsg {
 
 /// Plant → sensor: the true state `x_k` and the control applied over `[t_{k−1}, t_k]`.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema,
+)]
 #[type_name("obsloop::v2::StateMsg")]
 pub struct StateMsg {
     pub h: Header,
@@ -236,7 +243,9 @@ pub struct StateMsg {
 
 /// Sensor → EKF: `y_k = h(x_k) + v_k` (`FLAG_INVALID` if unmeasurable) and the forwarded control.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema,
+)]
 #[type_name("obsloop::v2::MeasurementMsg")]
 pub struct MeasurementMsg {
     pub h: Header,
@@ -247,7 +256,9 @@ pub struct MeasurementMsg {
 /// EKF → controller: `x̂_k`, `σ`, and the live observability index (`Ekf::observability_index`,
 /// refreshed at 10 Hz or every tick below it, held in between).
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema,
+)]
 #[type_name("obsloop::v2::EstimateMsg")]
 pub struct EstimateMsg {
     pub h: Header,
@@ -263,7 +274,9 @@ pub struct EstimateMsg {
 
 /// Controller → plant: `u_k`, and which gain set computed it.
 #[repr(C)]
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, schemars::JsonSchema,
+)]
 #[type_name("obsloop::v2::ControlMsg")]
 pub struct ControlMsg {
     pub h: Header,
