@@ -82,8 +82,7 @@ fn reader_python() -> Option<PathBuf> {
         let has_mcap = || ok(Command::new(&py).args(["-c", "import mcap"]));
         let why = if !py.exists() && !ok(Command::new("python3").arg("-m").arg("venv").arg(&venv)) {
             Some(format!("cannot create the venv {}", venv.display()))
-        } else if !has_mcap()
-            && !ok(Command::new(venv.join("bin/pip")).args(["install", "-q", "mcap"]))
+        } else if !has_mcap() && !ok(Command::new(&py).args(["-m", "pip", "install", "-q", "mcap"]))
         {
             Some(format!("pip install mcap into {} failed", venv.display()))
         } else if !has_mcap() {
