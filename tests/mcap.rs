@@ -71,12 +71,15 @@ fn recorded() -> &'static Run {
     })
 }
 
+/// The venv's python3 with the `mcap` package (the independent reader), installed on first use.
+fn reader() -> Command {
+    common::python::python_with(&["mcap"], &["mcap"])
+}
+
 /// What the independent reader says about `file`.
 fn read_with_python(file: &Path) -> Value {
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/read_mcap.py");
-    // The venv's python3 with the `mcap` package, installed on first use.
-    let mut py = common::python::python_with(&["mcap"], &["mcap"]);
-    let out = py.arg(script).arg(file).output().unwrap();
+    let out = reader().arg(script).arg(file).output().unwrap();
     let (stdout, stderr) = text(&out);
     assert!(out.status.success(), "read_mcap.py failed:\n{stderr}");
     serde_json::from_str(&stdout).unwrap_or_else(|e| panic!("{e}: {stdout}"))
@@ -162,7 +165,7 @@ with open(sys.argv[1], "rb") as f:
         last[ch.topic] = json.loads(m.data)
 print(json.dumps(last))
 "#;
-    let out = Command::new(&py)
+    let out = reader()
         .args(["-c", script])
         .arg(run.dir.join("run.mcap"))
         .output()

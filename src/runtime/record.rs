@@ -710,7 +710,7 @@ mod tests {
         assert_eq!(size_of::<Values>(), values);
         assert_eq!(size_of::<StateMsg>(), header + 2 * values);
         assert_eq!(size_of::<MeasurementMsg>(), header + 2 * values);
-        assert_eq!(size_of::<EstimateMsg>(), header + 2 * values + 2 * 8);
+        assert_eq!(size_of::<EstimateMsg>(), header + 2 * values + 3 * 8);
         assert_eq!(size_of::<ControlMsg>(), header + values + 8);
         assert_eq!(
             size_of::<GainsMsg>(),
