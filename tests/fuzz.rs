@@ -162,12 +162,11 @@ fn run_info(run: &mut Child, dir: &Path) -> RunInfo {
 /// random gain set per tick, and a clean last state. Returns the gain sets sent.
 fn fuzz_plant(
     run: &mut Child,
-    dir: &Path,
     id: &str,
+    info: &RunInfo,
     chaos: bool,
     gain_every: u64,
 ) -> Vec<GainsMsg> {
-    let info = run_info(run, dir);
     let (n, p) = (info.x0.len(), info.b[0].len());
     let node = obsloop::runtime::node::create(id, "fuzz-plant").unwrap();
     let state_f = open_topic::<_, StateMsg>(&node, id, Topic::State).unwrap();
@@ -250,84 +249,40 @@ fn random_sequence_numbers_from_an_outside_plant_never_hang_the_run() {
     fuzz_run(true, 0);
 }
 
-/// One fuzzed 2 s run at 500 Hz, recorded, a random gain set every `gain_every` ticks (none if
-/// 0), and its checks; returns the summary.
+/// One fuzzed 2 s run at 500 Hz with this test as the plant, a random gain set every
+/// `gain_every` ticks (none if 0), and its checks; returns the summary.
 fn fuzz_run(chaos: bool, gain_every: u64) -> Value {
-    let id = run_id("fuzz-plant");
-    let dir = out_dir(&id);
-    let mut run = obsloop()
-        .args([
-            "run",
-            "--rate-hz",
-            "500",
-            "--duration",
-            "2",
-            "--record",
-            "--json",
-        ])
-        .args(["--external", "plant", "--run-id", &id, "--out"])
-        .arg(&dir)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let sent = fuzz_plant(&mut run, &dir, &id, chaos, gain_every);
-    let (code, stdout, stderr) = finish(run);
-    assert!(
-        !stderr.contains("panicked"),
-        "a process panicked:\n{stderr}"
-    );
-    let s: Value = serde_json::from_str(&stdout)
-        .unwrap_or_else(|e| panic!("no summary ({e}), exit {code:?}:\n{stderr}"));
-    for p in s["processes"].as_array().unwrap() {
-        let c = p["exit_code"].as_i64();
-        assert!(
-            c.is_some() && c != Some(101),
-            "{}: exit {c:?}\n{stderr}",
-            p["name"]
-        );
-    }
-
-    // Every control obsloop published is finite and of the plant's width.
-    let controls = record::read::<ControlMsg>(&topic_path(&dir.join(RECORD_DIR), Topic::Control));
-    let controls = controls.unwrap().samples;
-    if controls.is_empty() {
-        // Garbage can leave the EKF without a usable estimate from the start: the controller
-        // then holds (publishes nothing), and the run must say so and fail.
-        let held = s["faults"].as_array().unwrap().iter().any(|f| {
-            f["process"] == "controller" && (f["kind"] == "hold" || f["kind"] == "envelope")
-        });
-        assert!(held, "no control published and no hold fault:\n{stderr}");
-        assert_eq!(s["verdict"], "failed", "{stderr}");
-        assert_ne!(code, Some(0), "a run that actuated nothing exited 0");
-    }
-    let info: RunInfo =
-        serde_json::from_str(&std::fs::read_to_string(dir.join("run.json")).unwrap()).unwrap();
-    let p = info.b[0].len();
-    for (_, c) in &controls {
-        assert_eq!(c.u.len as usize, p, "tick {}: u.len", c.h.seq);
-        let u = c.u.as_slice();
-        assert!(
-            u.iter().all(|x| x.is_finite()),
-            "tick {}: u = {u:?}",
-            c.h.seq
-        );
-    }
-
-    // Every gain set that took effect was finite; the garbage was refused and counted.
-    for swap in s["gain_swaps"].as_array().unwrap() {
-        let v = swap["version"].as_u64().unwrap();
-        let Some(g) = sent.iter().find(|g| g.version == v) else {
-            continue; // the optimiser's own set
-        };
-        let mut used = g.k.iter().flat_map(|row| &row[..p]);
-        assert!(used.all(|x| x.is_finite()), "v{v} applied: {:?}", g.k);
-    }
-    // Mangled states reach the EKF as unusable readings, each one skipped and counted.
-    assert!(s["ekf_skipped_updates"].as_u64().unwrap() > 0, "{s}");
-    let left = shm_entries(&id);
-    assert!(left.is_empty(), "shared memory left behind: {left:?}");
-    s
+    fuzz_role(
+        Process::Plant,
+        |run, id, info| fuzz_plant(run, id, info, chaos, gain_every),
+        |s, dir, info, sent| {
+            for p in s["processes"].as_array().unwrap() {
+                let c = p["exit_code"].as_i64();
+                assert!(c.is_some(), "{}: exit {c:?}\n{s}", p["name"]);
+            }
+            let p = info.b[0].len();
+            if controls_are_finite(dir, p) == 0 {
+                // Garbage can leave the EKF without a usable estimate from the start: the
+                // controller then holds (publishes nothing), and the run must say so and fail.
+                assert!(
+                    controller_held(s),
+                    "no control published and no hold fault:\n{s}"
+                );
+                assert_eq!(s["verdict"], "failed", "{s}");
+            }
+            // Every gain set that took effect was finite; the garbage was refused and counted.
+            for swap in s["gain_swaps"].as_array().unwrap() {
+                let v = swap["version"].as_u64().unwrap();
+                let Some(g) = sent.iter().find(|g| g.version == v) else {
+                    continue; // the optimiser's own set
+                };
+                let mut used = g.k.iter().flat_map(|row| &row[..p]);
+                assert!(used.all(|x| x.is_finite()), "v{v} applied: {:?}", g.k);
+            }
+            // Mangled states reach the EKF as unusable readings, each one skipped and counted.
+            assert!(s["ekf_skipped_updates"].as_u64().unwrap() > 0, "{s}");
+        },
+    )
 }
 
 // ---------------------------------------------------------------------------------------------
@@ -434,11 +389,11 @@ fn fuzz_stage<I: Stamped, O: Stamped>(
 }
 
 /// A 2 s recorded run at 500 Hz with `role` played by `play`, the checks every fuzzed run must
-/// pass, then `check(summary, run dir, run info)`; returns the summary.
-fn fuzz_role(
+/// pass, then `check(summary, run dir, run info, what play returned)`; returns the summary.
+fn fuzz_role<P>(
     role: Process,
-    play: impl FnOnce(&mut Child, &str, &RunInfo),
-    check: impl FnOnce(&Value, &Path, &RunInfo),
+    play: impl FnOnce(&mut Child, &str, &RunInfo) -> P,
+    check: impl FnOnce(&Value, &Path, &RunInfo, P),
 ) -> Value {
     let id = run_id(&format!("fuzz-{role}"));
     let dir = out_dir(&id);
@@ -459,7 +414,7 @@ fn fuzz_role(
         .spawn()
         .unwrap();
     let info = run_info(&mut run, &dir);
-    play(&mut run, &id, &info);
+    let played = play(&mut run, &id, &info);
     let (code, stdout, stderr) = finish(run);
     assert!(
         !stderr.contains("panicked"),
@@ -481,7 +436,7 @@ fn fuzz_role(
     if s["verdict"] == "failed" {
         assert_ne!(code, Some(0), "a failed run exited 0:\n{s}");
     }
-    check(&s, &dir, &info);
+    check(&s, &dir, &info, played);
     let left = shm_entries(&id);
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
     s
@@ -492,7 +447,17 @@ fn recorded<T: Stamped + Plain>(dir: &Path, topic: Topic) -> Vec<T> {
     r.samples.into_iter().map(|(_, m)| m).collect()
 }
 
-/// Every control obsloop's controller published is finite and of the plant's width.
+/// The controller held or fell back to the LQR law at least once (a `hold` or `envelope` fault).
+fn controller_held(s: &Value) -> bool {
+    s["faults"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .any(|f| f["process"] == "controller" && (f["kind"] == "hold" || f["kind"] == "envelope"))
+}
+
+/// Every control obsloop's controller published is finite and of the plant's width; returns
+/// how many there were.
 fn controls_are_finite(dir: &Path, p: usize) -> usize {
     let controls = recorded::<ControlMsg>(dir, Topic::Control);
     for c in &controls {
@@ -517,7 +482,7 @@ fn garbage_measurements_from_an_outside_sensor_never_reach_the_actuator() {
                 measurement(r, h, dims)
             });
         },
-        |s, dir, info| {
+        |s, dir, info, ()| {
             controls_are_finite(dir, info.b[0].len());
             assert!(s["ekf_skipped_updates"].as_u64().unwrap() > 0, "{s}");
         },
@@ -535,13 +500,10 @@ fn garbage_estimates_from_an_outside_ekf_never_reach_the_actuator() {
                 estimate(r, h, n)
             });
         },
-        |s, dir, info| {
+        |s, dir, info, ()| {
             controls_are_finite(dir, info.b[0].len());
-            let held = s["faults"].as_array().unwrap().iter().any(|f| {
-                f["process"] == "controller" && (f["kind"] == "hold" || f["kind"] == "envelope")
-            });
             assert!(
-                held,
+                controller_held(s),
                 "garbage estimates and no hold or envelope fault:\n{s}"
             );
             assert_eq!(s["verdict"], "failed", "{s}");
@@ -560,7 +522,7 @@ fn garbage_controls_from_an_outside_controller_are_never_applied() {
                 control(r, h, p)
             });
         },
-        |s, dir, info| {
+        |s, dir, info, ()| {
             let states = recorded::<StateMsg>(dir, Topic::State);
             assert!(!states.is_empty(), "no state recorded:\n{s}");
             for m in &states {

@@ -9,14 +9,14 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 use std::sync::OnceLock;
 
 use obsloop::runtime::record::{HEADER_LEN, RECORD_DIR, topic_path};
 use obsloop::runtime::topics::Topic;
 use serde_json::Value;
 
-use common::{obsloop, out_dir, run_id, shm_entries};
+use common::{obsloop, out_dir, run_id, shm_entries, text};
 
 const TICKS: u64 = 400;
 const RECORDED: [&str; 6] = [
@@ -32,13 +32,6 @@ const PLOTS: [&str; 3] = ["/plot/state", "/plot/estimate", "/plot/error"];
 struct Run {
     dir: PathBuf,
     summary: Value,
-}
-
-fn text(out: &Output) -> (String, String) {
-    (
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
 }
 
 /// 2 s at 200 Hz with the optimiser's gain set swapped in mid-run (so `gains` and

@@ -5,7 +5,6 @@
 mod common;
 
 use std::path::{Path, PathBuf};
-use std::process::Output;
 use std::sync::OnceLock;
 
 use obsloop::runtime::msg::{ControlMsg, MeasurementMsg};
@@ -13,7 +12,7 @@ use obsloop::runtime::record::{self, HEADER_LEN, RECORD_DIR, topic_path};
 use obsloop::runtime::topics::Topic;
 use serde_json::Value;
 
-use common::{obsloop, out_dir, run_id, shm_entries};
+use common::{obsloop, out_dir, run_id, shm_entries, text};
 
 const TICKS: u64 = 600;
 
@@ -21,13 +20,6 @@ const TICKS: u64 = 600;
 struct Run {
     dir: PathBuf,
     summary: Value,
-}
-
-fn text(out: &Output) -> (String, String) {
-    (
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
 }
 
 fn recorded() -> &'static Run {

@@ -28,6 +28,14 @@ pub fn obsloop() -> Command {
     Command::new(env!("CARGO_BIN_EXE_obsloop"))
 }
 
+/// A finished process's stdout and stderr, as text.
+pub fn text(out: &std::process::Output) -> (String, String) {
+    (
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
 /// Every /dev/shm file naming the run.
 pub fn shm_entries(id: &str) -> Vec<String> {
     std::fs::read_dir("/dev/shm")
