@@ -11,6 +11,8 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
+mod common;
+
 fn root() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
 }
@@ -34,30 +36,6 @@ fn run(cmd: &mut Command, what: &str) -> Result<(), String> {
         Ok(s) => Err(format!("{what} failed ({s})")),
         Err(e) => Err(format!("{what}: cannot start: {e}")),
     }
-}
-
-/// The venv's python, made (`python3 -m venv`) and furnished (`pip install`) when needed.
-fn venv_python(venv: &Path) -> Result<PathBuf, String> {
-    let py = venv.join("bin").join("python3");
-    if !py.exists() {
-        run(
-            Command::new("python3").args(["-m", "venv"]).arg(venv),
-            "python3 -m venv",
-        )?;
-    }
-    let have = Command::new(&py)
-        .args(["-c", "import maturin, numpy, scipy, pytest, mypy"])
-        .status()
-        .is_ok_and(|s| s.success());
-    if !have {
-        run(
-            Command::new(&py).args([
-                "-m", "pip", "install", "-q", "maturin", "numpy", "scipy", "pytest", "mypy",
-            ]),
-            "pip install maturin numpy scipy pytest mypy",
-        )?;
-    }
-    Ok(py)
 }
 
 /// `maturin build --release` into target/wheels/obsloop-py and `pip install` of that wheel (not
@@ -100,8 +78,8 @@ fn install_wheel(py: &Path) -> Result<(), String> {
 
 #[test]
 fn python_package_passes_its_pytest_suite() {
-    let venv = target_dir().join("ci-python");
-    let py = match venv_python(&venv) {
+    let needs = ["maturin", "numpy", "scipy", "pytest", "mypy"];
+    let py = match common::python::venv_python(&needs, &needs) {
         Ok(py) => py,
         Err(e) => return unavailable(e),
     };

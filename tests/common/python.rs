@@ -21,31 +21,38 @@ pub fn venv() -> PathBuf {
 /// A `python3` that can import each of `modules`; the venv is created and `packages` installed
 /// into it when one is missing. Panics, naming what failed, when that cannot be done.
 pub fn python_with(modules: &[&str], packages: &[&str]) -> Command {
+    let py = venv_python(modules, packages).unwrap_or_else(|e| panic!("{e}"));
+    let mut cmd = Command::new(&py);
+    // Scripts that start further Python processes (`python3 ...`) find the venv's first.
+    let path = std::env::var("PATH").unwrap_or_default();
+    cmd.env("PATH", format!("{}:{path}", venv().join("bin").display()));
+    cmd
+}
+
+/// The venv's `python3`, made and furnished as [`python_with`] says; `Err` names what failed.
+pub fn venv_python(modules: &[&str], packages: &[&str]) -> Result<PathBuf, String> {
     let _g = SETUP.lock().unwrap_or_else(|e| e.into_inner());
     let py = venv().join("bin/python3");
     if !py.exists() {
         run(
             Command::new("python3").args(["-m", "venv"]).arg(venv()),
             "create the venv",
-        );
+        )?;
     }
     if !imports(&py, modules) {
         // `python -m pip`, not the venv's `pip` script: a copied venv's script points into
         // the venv it was copied from.
         let mut pip = Command::new(&py);
         pip.args(["-m", "pip", "install", "-q"]).args(packages);
-        run(&mut pip, &format!("pip install {}", packages.join(" ")));
-        assert!(
-            imports(&py, modules),
-            "{} installed, but {py:?} still cannot import {modules:?}",
-            packages.join(" ")
-        );
+        run(&mut pip, &format!("pip install {}", packages.join(" ")))?;
+        if !imports(&py, modules) {
+            return Err(format!(
+                "{} installed, but {py:?} still cannot import {modules:?}",
+                packages.join(" ")
+            ));
+        }
     }
-    let mut cmd = Command::new(&py);
-    // Scripts that start further Python processes (`python3 ...`) find the venv's first.
-    let path = std::env::var("PATH").unwrap_or_default();
-    cmd.env("PATH", format!("{}:{path}", venv().join("bin").display()));
-    cmd
+    Ok(py)
 }
 
 /// The venv's `python3` with the iceoryx2 wheel.
@@ -65,14 +72,16 @@ fn imports(py: &Path, modules: &[&str]) -> bool {
         .is_ok_and(|o| o.status.success())
 }
 
-fn run(cmd: &mut Command, what: &str) {
+fn run(cmd: &mut Command, what: &str) -> Result<(), String> {
     let out = cmd
         .output()
-        .unwrap_or_else(|e| panic!("cannot {what} (is python3 with venv installed?): {e}"));
-    assert!(
-        out.status.success(),
-        "cannot {what}: {}{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
+        .map_err(|e| format!("cannot {what} (is python3 with venv installed?): {e}"))?;
+    match out.status.success() {
+        true => Ok(()),
+        false => Err(format!(
+            "cannot {what}: {}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        )),
+    }
 }
