@@ -5,6 +5,8 @@ use nalgebra::Const;
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
+
+mod common;
 use nalgebra::SVector;
 
 use obsloop::controller::tv_opt_ctrl;
@@ -33,5 +35,9 @@ fn bench(c: &mut Criterion) {
     });
 }
 
-criterion_group!(benches, bench);
+criterion_group! {
+    name = benches;
+    config = common::criterion();
+    targets = bench
+}
 criterion_main!(benches);

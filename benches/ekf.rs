@@ -4,6 +4,8 @@ use nalgebra::Const;
 use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
+
+mod common;
 use nalgebra::SVector;
 use obsloop::ekf::{Ekf, EkfInput, Estimate};
 use obsloop::gains::Gains;
@@ -41,5 +43,9 @@ fn ekf_step(c: &mut Criterion) {
     );
 }
 
-criterion_group!(benches, ekf_step);
+criterion_group! {
+    name = benches;
+    config = common::criterion();
+    targets = ekf_step
+}
 criterion_main!(benches);

@@ -8,6 +8,8 @@ use std::time::Duration;
 
 use criterion::{Criterion, criterion_group, criterion_main};
 
+mod common;
+
 use obsloop::cost::scenario_evaluator;
 use obsloop::optimiser::{SynthesisOptions, optimise_scenario};
 use obsloop::scenario::{Scenario, SizedScenario};
@@ -53,5 +55,9 @@ fn bench(c: &mut Criterion) {
     bench_one::<3, 1, 2>(c, "consensus");
 }
 
-criterion_group!(benches, bench);
+criterion_group! {
+    name = benches;
+    config = common::criterion();
+    targets = bench
+}
 criterion_main!(benches);

@@ -303,15 +303,34 @@ where
         &mut self,
         k: &GainRows<f64, NU>,
     ) -> Result<(Evaluation<N>, GainRows<f64, NU>), OdeError> {
+        let evaluation = self.forward(k)?;
+        let dj_dk = self.backward(k, &evaluation);
+        Ok((evaluation, dj_dk))
+    }
+
+    /// The forward half: `J` and the rest of its evaluation, keeping the checkpoints that
+    /// [`AdjointEvaluator::backward`] sweeps back through. A line search calls only this for a
+    /// trial point it may reject.
+    pub fn forward(&mut self, k: &GainRows<f64, NU>) -> Result<Evaluation<N>, OdeError> {
         let len = self.sweep.dim();
         let (times, states) = (&mut self.times, &mut self.states);
         times.clear();
         states.clear();
-        let evaluation = self.cost.evaluate_observed(k, |t, y| {
+        self.cost.evaluate_observed(k, |t, y| {
             times.push(t);
             states.extend_from_slice(&y[..len]);
-        })?;
-        let phi = sweep_weights(&evaluation);
+        })
+    }
+
+    /// The backward half: `∂J/∂k` at the gains `k` of the last [`AdjointEvaluator::forward`],
+    /// whose evaluation is `evaluation`.
+    pub fn backward(
+        &mut self,
+        k: &GainRows<f64, NU>,
+        evaluation: &Evaluation<N>,
+    ) -> GainRows<f64, NU> {
+        let len = self.sweep.dim();
+        let phi = sweep_weights(evaluation);
         let mut sys = AdjointOde {
             lqr: self.cost.lqr,
             model: self.cost.model,
@@ -329,8 +348,7 @@ where
                 .step_back(&mut sys, t, h, y, &mut self.lam, &mut self.kbar);
         }
         let p = self.kbar.len() / 4;
-        let dj_dk = std::array::from_fn(|j| k[j].map_with_location(|i, _, _| self.kbar[j * p + i]));
-        Ok((evaluation, dj_dk))
+        std::array::from_fn(|j| k[j].map_with_location(|i, _, _| self.kbar[j * p + i]))
     }
 }
 

@@ -182,6 +182,17 @@ impl GradientMethod {
     }
 }
 
+/// What [`SensitivityEvaluator::cost_raw`] computed for its gains.
+enum Pending<N: Dim, NU: Dim>
+where
+    DefaultAllocator: Allocator<N, N> + Allocator<N> + Allocator<NU>,
+{
+    /// The adjoint's forward half: the sweep back is still to run.
+    Forward(Evaluation<N>),
+    /// The forward sensitivities: everything.
+    Whole(Gradient<N, NU>),
+}
+
 /// Integrates `J`, `∂J/∂k`, the Gramian and the Theorem 1 margin for one gain set; reusable
 /// across evaluations (the integrator's workspace and the state are allocated once).
 pub struct SensitivityEvaluator<'a, N: Dim, NU: Dim, M: Dim, H>
@@ -199,6 +210,8 @@ where
     y: Vec<f64>,
     /// The adjoint's workspace, made at its first use.
     adjoint: Option<AdjointEvaluator<'a, N, NU, M, H>>,
+    /// The gains of the last [`SensitivityEvaluator::cost_raw`] and what it computed.
+    pending: Option<(GainRows<f64, NU>, Pending<N, NU>)>,
     outputs: PhantomData<fn() -> M>,
 }
 
@@ -223,6 +236,7 @@ where
             integrator: Integrator::new(Scheme::Dop853, total),
             y: vec![0.0; total],
             adjoint: None,
+            pending: None,
             outputs: PhantomData,
         }
     }
@@ -236,15 +250,48 @@ where
     /// validity bounds, and a finite-difference Hessian at `k1 = 0` or `k4 = π/2` needs points
     /// just beyond them. Never hand such gains to the loop.
     pub fn evaluate_raw(&mut self, k: &GainRows<f64, NU>) -> Result<Gradient<N, NU>, OdeError> {
+        self.pending = None;
         match self.method.resolve(self.lqr.a.nrows()) {
             GradientMethod::Adjoint => self.adjoint_raw(k),
             _ => self.forward_raw(k),
         }
     }
 
-    /// [`SensitivityEvaluator::evaluate_raw`] by the adjoint sweep, at this evaluator's weights,
-    /// start and tolerances.
-    fn adjoint_raw(&mut self, k: &GainRows<f64, NU>) -> Result<Gradient<N, NU>, OdeError> {
+    /// `J` alone, for a trial point a search may reject; [`SensitivityEvaluator::gradient_raw`]
+    /// at the same gains completes it. The adjoint runs only its forward half here (the sweep
+    /// back is most of its cost). The forward sensitivities integrate `J` and `∂J/∂k` as one
+    /// system, so they run whole and keep the result.
+    pub fn cost_raw(&mut self, k: &GainRows<f64, NU>) -> Result<f64, OdeError> {
+        let pending = match self.method.resolve(self.lqr.a.nrows()) {
+            GradientMethod::Adjoint => Pending::Forward(self.adjoint_evaluator().forward(k)?),
+            _ => Pending::Whole(self.forward_raw(k)?),
+        };
+        let j = match &pending {
+            Pending::Forward(e) => e.j,
+            Pending::Whole(g) => g.j(),
+        };
+        self.pending = Some((k.clone(), pending));
+        Ok(j)
+    }
+
+    /// `J` and `∂J/∂k` at `k`: the rest of the last [`SensitivityEvaluator::cost_raw`] if it was
+    /// at `k` and nothing was evaluated since, else a whole
+    /// [`SensitivityEvaluator::evaluate_raw`]. Call it before changing the public fields (the
+    /// weights, start or tolerances): the rest is computed under those of `cost_raw`.
+    pub fn gradient_raw(&mut self, k: &GainRows<f64, NU>) -> Result<Gradient<N, NU>, OdeError> {
+        match self.pending.take() {
+            Some((at, Pending::Whole(g))) if at == *k => Ok(g),
+            Some((at, Pending::Forward(evaluation))) if at == *k => {
+                let dj_dk = self.adjoint_evaluator().backward(k, &evaluation);
+                Ok(Gradient { evaluation, dj_dk })
+            }
+            _ => self.evaluate_raw(k),
+        }
+    }
+
+    /// The adjoint's workspace (made at its first use), at this evaluator's weights, start and
+    /// tolerances.
+    fn adjoint_evaluator(&mut self) -> &mut AdjointEvaluator<'a, N, NU, M, H> {
         let (lqr, model, w, x0) = (self.lqr, self.model, self.weights, &self.x0);
         let ev = self
             .adjoint
@@ -252,7 +299,12 @@ where
         ev.cost.weights = self.weights;
         ev.cost.x0.copy_from(&self.x0);
         ev.cost.tol = self.tol;
-        let (evaluation, dj_dk) = ev.evaluate_raw(k)?;
+        ev
+    }
+
+    /// [`SensitivityEvaluator::evaluate_raw`] by the adjoint sweep.
+    fn adjoint_raw(&mut self, k: &GainRows<f64, NU>) -> Result<Gradient<N, NU>, OdeError> {
+        let (evaluation, dj_dk) = self.adjoint_evaluator().evaluate_raw(k)?;
         Ok(Gradient { evaluation, dj_dk })
     }
 

@@ -1,5 +1,6 @@
-//! `obsloop optimise` end to end: the parallel starts give the same gains on any number of
-//! threads, and bad `--threads` or `[optimiser] gradient` values exit 2 naming what is wrong.
+//! `obsloop optimise` end to end: the parallel starts and Hessian columns give the same result
+//! on any number of threads, and bad `--threads` or `[optimiser] gradient` values exit 2 naming
+//! what is wrong.
 
 use std::process::Command;
 
@@ -37,8 +38,19 @@ fn holonomic_with_three_restarts_gives_the_same_gains_on_one_and_two_threads() {
     assert_eq!(two["threads"], 2);
     assert_eq!(one["starts"].as_array().unwrap().len(), 4);
     // Bit for bit: every start is the same search on its own evaluator, and the best is chosen
-    // in start order.
-    for key in ["k", "j", "starts", "iterations", "evaluations", "gradient"] {
+    // in start order; every column of the Hessian is the same pair of gradients.
+    for key in [
+        "k",
+        "j",
+        "starts",
+        "iterations",
+        "evaluations",
+        "gradient",
+        "hessian_min_eig",
+        "hessian_max_eig",
+        "hessian_curvature",
+        "hessian_free",
+    ] {
         assert_eq!(one[key], two[key], "{key} differs between 1 and 2 threads");
     }
     eprintln!(

@@ -123,3 +123,29 @@ fn the_margin_is_relative_to_the_gains_in_force() {
     assert!(!improves(10.0, f64::NAN, 0.01));
     assert!(!improves(f64::NAN, 1.0, 0.01));
 }
+
+/// A replan whose deadline has passed stops each search after its first accepted step, at its
+/// best point so far, and says so: the result is still valid and no worse than the gains in
+/// force under the replan's own `J`. The same replan without a deadline runs on.
+#[test]
+fn a_replan_past_its_deadline_is_cut_short_at_its_best_point() {
+    let s = holonomic();
+    let x_hat = SVector::from([2.5, 1.5]);
+    let in_force = Gains::new([[0.4, 0.2], [1.0, 2.0], [1.5, 0.5], [0.5, 1.0]]).unwrap();
+    let cut = SynthesisOptions {
+        deadline: Some(std::time::Instant::now()),
+        ..SynthesisOptions::default()
+    };
+    let p = replan(&s, x_hat, &in_force, &RECEDING, &cut).unwrap();
+    assert!(p.cut_short, "{p:?}");
+    for o in &p.starts {
+        assert_eq!(o.termination.as_str(), "cut short at its deadline", "{o:?}");
+        assert!(o.iterations <= 1, "{o:?}");
+    }
+    assert!(p.j_after <= p.j_before, "{} > {}", p.j_after, p.j_before);
+    assert_eq!(p.j_after, j(&s, x_hat, &p.gains));
+
+    let full = replan(&s, x_hat, &in_force, &RECEDING, &SynthesisOptions::default()).unwrap();
+    assert!(!full.cut_short, "{full:?}");
+    assert!(full.iterations > p.iterations, "{} vs {}", full.iterations, p.iterations);
+}

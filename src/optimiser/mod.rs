@@ -13,7 +13,7 @@
 pub mod receding;
 pub mod solver;
 
-use nalgebra::{DMatrix, DefaultAllocator, Dim, OVector, U1};
+use nalgebra::{DMatrix, DVector, DefaultAllocator, Dim, OVector, U1};
 
 use self::solver::{
     Bounds, Iterate, Minimum, Options, Problem, ProjectedBfgs, ProjectedGradient, Solver,
@@ -50,6 +50,16 @@ where
 {
     fn width(&self, j: usize) -> f64 {
         self.bounds[j][1] - self.bounds[j][0]
+    }
+
+    /// `∂J/∂z` of `r` into `grad`: the gain gradient times each gain's box width.
+    fn scaled_gradient(&self, r: &crate::sensitivity::Gradient<N, NU>, grad: &mut [f64]) {
+        let p = self.inputs();
+        for j in 0..4 {
+            for i in 0..p {
+                grad[j * p + i] = r.dj_dk[j][i] * self.width(j);
+            }
+        }
     }
 
     /// The number of inputs `p`.
@@ -120,17 +130,20 @@ where
         4 * self.inputs()
     }
     fn cost_gradient(&mut self, z: &[f64], grad: &mut [f64]) -> Result<f64, OdeError> {
-        let k = self.to_gains(z);
-        let r = self.sens.evaluate_raw(&k)?;
-        let p = self.inputs();
-        for j in 0..4 {
-            for i in 0..p {
-                grad[j * p + i] = r.dj_dk[j][i] * self.width(j);
-            }
-        }
+        let r = self.sens.evaluate_raw(&self.to_gains(z))?;
+        self.scaled_gradient(&r, grad);
         let j = r.j();
         self.last = Some(r);
         Ok(j)
+    }
+    fn cost(&mut self, z: &[f64], _grad: &mut [f64]) -> Result<f64, OdeError> {
+        self.sens.cost_raw(&self.to_gains(z))
+    }
+    fn gradient(&mut self, z: &[f64], grad: &mut [f64]) -> Result<(), OdeError> {
+        let r = self.sens.gradient_raw(&self.to_gains(z))?;
+        self.scaled_gradient(&r, grad);
+        self.last = Some(r);
+        Ok(())
     }
 }
 
@@ -384,15 +397,8 @@ where
         progress,
     )?;
     let gains = Gains::from_rows(round.k.clone())?;
-    let hessian = hessian(
-        &mut problem.sens,
-        &round.k,
-        &round.at.dj_dk,
-        &settings.bounds,
-        &round.best,
-        opts.hessian_step,
-    )
-    .map_err(integration("Hessian"))?;
+    let hessian = hessian(&mut problem, search.threads, &round, opts.hessian_step)
+        .map_err(integration("Hessian"))?;
     let weights = problem.sens.weights;
     let mut lqr_eval = CostEvaluator::new(lqr, model, weights, x0.clone());
     lqr_eval.tol = opts.tol;
@@ -567,9 +573,8 @@ impl MultiStart {
         }
     }
 
-    /// The search from every candidate, in candidate order (`None` where it failed): on this
-    /// thread with `problem` if one thread is allowed, else on worker threads that take the
-    /// next start as they finish one, each with its own [`GainProblem::fresh`].
+    /// The search from every candidate, in candidate order (`None` where it failed), on up to
+    /// `threads` threads ([`on_workers`]); each iterate reaches `report` with its start's index.
     fn searches<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
         &self,
         problem: &mut GainProblem<'_, N, NU, M, H>,
@@ -579,42 +584,13 @@ impl MultiStart {
     where
         DefaultAllocator: Alloc<N, NU, M>,
     {
-        let threads = self.threads.min(candidates.len());
-        if threads <= 1 {
-            return candidates
-                .iter()
-                .enumerate()
-                .map(|(si, z0)| self.search(problem, z0, &mut |it| report(si, it)).ok())
-                .collect();
-        }
-        let next = std::sync::atomic::AtomicUsize::new(0);
-        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Minimum, Iterate>)>();
-        let mut results = vec![None; candidates.len()];
-        std::thread::scope(|scope| {
-            for _ in 0..threads {
-                let (tx, next) = (tx.clone(), &next);
-                let mut own = ThreadProblem(problem.fresh());
-                scope.spawn(move || {
-                    let own = &mut own;
-                    loop {
-                        let si = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                        let Some(z0) = candidates.get(si) else { break };
-                        let mut on = |it: &Iterate| drop(tx.send((si, Err(*it))));
-                        if let Ok(m) = self.search(&mut own.0, z0, &mut on) {
-                            drop(tx.send((si, Ok(m))));
-                        }
-                    }
-                });
-            }
-            drop(tx);
-            for (si, msg) in rx {
-                match msg {
-                    Ok(m) => results[si] = Some(m),
-                    Err(it) => report(si, &it),
-                }
-            }
-        });
-        results
+        on_workers(
+            problem,
+            self.threads,
+            candidates.len(),
+            |p, si, on| self.search(p, &candidates[si], &mut |it| on(*it)).ok(),
+            &mut |si, it| report(si, &it),
+        )
     }
 
     /// One search from `z0` with the chosen solver.
@@ -630,6 +606,66 @@ impl MultiStart {
             SolverKind::ProjectedBfgs => ProjectedBfgs.minimise(problem, b, z0, o, report),
         }
     }
+}
+
+/// `job(problem, i, report)` for every `i < count`, the results in index order whatever the
+/// threads: on this thread with `problem` if one thread is allowed, else on up to `threads`
+/// worker threads that take the next index as they finish one, each with its own
+/// [`GainProblem::fresh`]. What a job passes to its `report` reaches `on_report` on this thread,
+/// with the job's index.
+fn on_workers<N, NU, M, H, T, R, J>(
+    problem: &mut GainProblem<'_, N, NU, M, H>,
+    threads: usize,
+    count: usize,
+    job: J,
+    on_report: &mut dyn FnMut(usize, R),
+) -> Vec<T>
+where
+    N: Dim,
+    NU: InputDim,
+    M: Dim,
+    H: Measurement<N, M>,
+    T: Send,
+    R: Send,
+    J: Fn(&mut GainProblem<'_, N, NU, M, H>, usize, &mut dyn FnMut(R)) -> T + Sync,
+    DefaultAllocator: Alloc<N, NU, M>,
+{
+    let threads = threads.min(count);
+    if threads <= 1 {
+        return (0..count)
+            .map(|i| job(problem, i, &mut |r| on_report(i, r)))
+            .collect();
+    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<T, R>)>();
+    let mut results: Vec<Option<T>> = (0..count).map(|_| None).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..threads {
+            let (tx, next, job) = (tx.clone(), &next, &job);
+            let mut own = ThreadProblem(problem.fresh());
+            scope.spawn(move || {
+                let own = &mut own;
+                loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    if i >= count {
+                        break;
+                    }
+                    let t = job(&mut own.0, i, &mut |r| drop(tx.send((i, Err(r)))));
+                    drop(tx.send((i, Ok(t))));
+                }
+            });
+        }
+        drop(tx);
+        for (i, msg) in rx {
+            match msg {
+                Ok(t) => results[i] = Some(t),
+                Err(r) => on_report(i, r),
+            }
+        }
+    });
+    // Every index was taken by a worker and answered before the channel closed, unless a job
+    // panicked, and then the scope has already re-raised that panic.
+    results.into_iter().flatten().collect()
 }
 
 /// A worker's own problem, moved into its thread.
@@ -716,21 +752,21 @@ where
     )
 }
 
-/// Central differences of the exact gradient on the free gains: those not held at a bound by an
-/// outward gradient. Steps may leave the box (the formulas are smooth across it).
+/// Central differences of the exact gradient on the free gains (those not held at a bound by an
+/// outward gradient) at the round's result, a column per free gain on up to `threads` threads.
+/// Steps may leave the box (the formulas are smooth across it).
 fn hessian<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
-    sens: &mut SensitivityEvaluator<'_, N, NU, M, H>,
-    k: &GainRows<f64, NU>,
-    grad: &GainRows<f64, NU>,
-    bounds: &[[f64; 2]; 4],
-    m: &Minimum,
+    problem: &mut GainProblem<'_, N, NU, M, H>,
+    threads: usize,
+    round: &Round<N, NU>,
     rel_step: f64,
 ) -> Result<Hessian, OdeError>
 where
     DefaultAllocator: Alloc<N, NU, M>,
 {
-    let (free, inert) = free_gains(k, grad, bounds, m);
-    let h = difference_matrix(sens, k, bounds, &free, rel_step)?;
+    let bounds = problem.bounds;
+    let (free, inert) = free_gains(&round.k, &round.at.dj_dk, &bounds, &round.best);
+    let h = difference_matrix(problem, threads, &round.best.x, &free, rel_step)?;
     let (min_eig, max_eig, curvature) = curvature(&h);
     Ok(Hessian {
         free,
@@ -777,30 +813,44 @@ where
     (free, inert)
 }
 
-/// The symmetrised central-difference matrix of the exact gradient on `free`, in gain units.
+/// The symmetrised central-difference matrix of the exact gradient on `free`, in gain units, at
+/// the unit-box point `z` (a free gain's box has a width: a point box is never free).
 fn difference_matrix<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
-    sens: &mut SensitivityEvaluator<'_, N, NU, M, H>,
-    k: &GainRows<f64, NU>,
-    bounds: &[[f64; 2]; 4],
+    problem: &mut GainProblem<'_, N, NU, M, H>,
+    threads: usize,
+    z: &[f64],
     free: &[(usize, usize)],
     rel_step: f64,
 ) -> Result<DMatrix<f64>, OdeError>
 where
     DefaultAllocator: Alloc<N, NU, M>,
 {
+    let column = |p: &mut GainProblem<'_, N, NU, M, H>, c: usize| -> Result<Vec<f64>, OdeError> {
+        let (j, i) = free[c];
+        let width = p.width(j);
+        let step = rel_step * width.max(1e-3);
+        let mut gradient_at = |sign: f64| {
+            let mut zs = z.to_vec();
+            zs[j * p.inputs() + i] += sign * step / width;
+            p.sens.evaluate_raw(&p.to_gains(&zs)).map(|r| r.dj_dk)
+        };
+        let (gp, gm) = (gradient_at(1.0)?, gradient_at(-1.0)?);
+        Ok(free
+            .iter()
+            .map(|&(jr, ir)| (gp[jr][ir] - gm[jr][ir]) / (2.0 * step))
+            .collect())
+    };
+    let columns = on_workers(
+        problem,
+        threads,
+        free.len(),
+        |p, c, _| column(p, c),
+        &mut |_, ()| {},
+    );
     let nf = free.len();
     let mut h = DMatrix::zeros(nf, nf);
-    for (c, &(j, i)) in free.iter().enumerate() {
-        let step = rel_step * (bounds[j][1] - bounds[j][0]).max(1e-3);
-        let mut kp = k.clone();
-        kp[j][i] += step;
-        let gp = sens.evaluate_raw(&kp)?.dj_dk;
-        let mut km = k.clone();
-        km[j][i] -= step;
-        let gm = sens.evaluate_raw(&km)?.dj_dk;
-        for (r, &(jr, ir)) in free.iter().enumerate() {
-            h[(r, c)] = (gp[jr][ir] - gm[jr][ir]) / (2.0 * step);
-        }
+    for (c, col) in columns.into_iter().enumerate() {
+        h.set_column(c, &DVector::from_vec(col?));
     }
     Ok((&h + h.transpose()) * 0.5)
 }

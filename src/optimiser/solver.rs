@@ -24,6 +24,18 @@ pub trait Problem {
     fn dim(&self) -> usize;
     /// `f(x)`, writing `∇f(x)` into `grad` (`grad.len() == dim()`).
     fn cost_gradient(&mut self, x: &[f64], grad: &mut [f64]) -> Result<f64, Self::Error>;
+    /// `f(x)` at a trial point the search may reject; if it keeps it, it calls
+    /// [`Problem::gradient`] at the same `x` before anything else. Override both where `f`
+    /// alone costs less than `f` with `∇f` (an adjoint gradient); by default this is
+    /// [`Problem::cost_gradient`] and `gradient` has nothing left to do.
+    fn cost(&mut self, x: &[f64], grad: &mut [f64]) -> Result<f64, Self::Error> {
+        self.cost_gradient(x, grad)
+    }
+    /// `∇f(x)` into `grad` at the `x` of the last [`Problem::cost`], which wrote `grad` last.
+    fn gradient(&mut self, x: &[f64], grad: &mut [f64]) -> Result<(), Self::Error> {
+        let _ = (x, grad);
+        Ok(())
+    }
 }
 
 /// The box `lo ≤ x ≤ hi` (`lo_i == hi_i` fixes variable `i`).
@@ -232,10 +244,11 @@ impl<'a, Pb: Problem> Search<'a, Pb> {
                 continue;
             }
             self.evaluations += 1;
-            let ft = self.p.cost_gradient(&self.trial_x, &mut self.trial_g);
+            let ft = self.p.cost(&self.trial_x, &mut self.trial_g);
             if let Ok(ft) = ft
                 && ft.is_finite()
                 && ft <= self.f + self.opts.armijo * slope
+                && self.p.gradient(&self.trial_x, &mut self.trial_g).is_ok()
             {
                 let step = Step {
                     s: (0..d.len()).map(|i| self.trial_x[i] - self.x[i]).collect(),
