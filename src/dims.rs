@@ -107,6 +107,10 @@ pub fn exceeded(
 /// deadline computed from one is exact.
 pub const MAX_SECONDS: f64 = 86_400.0;
 
+/// Most initial states in a robust design's set (`[cost] x0_set`, `--x0-set`): each is one
+/// evaluation of `J` and its gradient per optimiser iteration.
+pub const MAX_X0_SET: usize = 10_000;
+
 /// `v` as a span of seconds in `[0, MAX_SECONDS]` (`0` only with `allow_zero`), or what is wrong
 /// with it, naming the value and the bound (the caller names the field).
 pub fn check_seconds(v: f64, allow_zero: bool) -> Result<f64, String> {

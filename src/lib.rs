@@ -28,6 +28,7 @@ pub mod process;
 pub mod real;
 pub mod report;
 pub mod rng;
+pub mod robust;
 #[cfg(feature = "runtime")]
 pub mod runtime;
 pub mod scenario;

@@ -14,10 +14,29 @@ use crate::cost::{
 };
 use crate::gains::{GAIN_NAMES, GainsTable};
 use crate::optimiser::{
-    Progress, SolverKind, Synthesis, SynthesisError, SynthesisOptions, optimise_scenario,
+    Progress, SolverKind, Synthesis, SynthesisError, SynthesisOptions, available_threads,
+    optimise_scenario,
 };
 use crate::scenario::{Scenario, SizedScenario, WithDims, validate_rate};
 use crate::sensitivity::gradient;
+
+/// `--x0-set FILE` and `--aggregate` of `evaluate` and `optimise`, applied to `sc` (the file's
+/// `aggregate` first, the flag over it).
+pub fn apply_x0_set(
+    sc: &mut Scenario,
+    file: Option<&str>,
+    aggregate: Option<&str>,
+) -> Result<(), Error> {
+    if let Some(path) = file {
+        sc.set_x0_set_file(path)
+            .map_err(|e| Error::Input(format!("--x0-set {e}")))?;
+    }
+    if let Some(a) = aggregate {
+        sc.set_aggregate("--aggregate", a)
+            .map_err(|e| Error::Input(e.to_string()))?;
+    }
+    Ok(())
+}
 
 /// `--rate-hz` of `evaluate` and `optimise`, or the scenario's `[runtime] rate_hz` (the rate
 /// `obsloop run` defaults to), checked as `run` checks it.
@@ -100,7 +119,14 @@ impl WithDims for Evaluate {
         let d = &grad.dj_dk;
         let g = &ev.gramian;
         let (bound, _) = RateBounds::of(s, self.1, &s.gains);
-        Ok(json!({
+        let set = robust_json(
+            s,
+            CostWeights::from(&s.cost),
+            s.gains.as_array(),
+            crate::ode::Tolerances::DEFAULT,
+            available_threads(),
+        )?;
+        let mut out = json!({
             "scenario": s.name,
             "n": s.lqr.a.nrows(), "p_inputs": s.lqr.b.ncols(), "m": s.noise_std.len(),
             "p": rows(&s.lqr.p),
@@ -124,8 +150,69 @@ impl WithDims for Evaluate {
             "theorem1_violated": ev.theorem1_violated(),
             "x_final": ev.x_final.as_slice(),
             "integrator": { "method": "DOP853", "steps": ev.stats.steps, "rejected": ev.stats.rejected, "rhs_evals": ev.stats.rhs_evals },
-        }))
+        });
+        if let Some(set) = set {
+            out["x0_set"] = set;
+        }
+        Ok(out)
     }
+}
+
+/// The `x0_set` block of `evaluate` and `optimise` when the scenario has an initial-state set
+/// (`None` otherwise): the aggregate `J` and its gradient at gains `k`, and the spread over the
+/// starts — per start (columns in set order) its state, `J`, `λ_min(W)`, Theorem 1 margin and
+/// weight in the aggregate, and their minimum, mean and maximum.
+pub fn robust_json<N: Dim, NU: crate::dims::InputDim, M: Dim>(
+    s: &SizedScenario<N, NU, M>,
+    weights: CostWeights,
+    k: &crate::gains::GainRows<f64, NU>,
+    tol: crate::ode::Tolerances,
+    threads: usize,
+) -> Result<Option<Value>, Error>
+where
+    nalgebra::DefaultAllocator: crate::dims::Alloc<N, NU, M>,
+{
+    let Some((states, aggregate)) = crate::robust::scenario_set(s) else {
+        return Ok(None);
+    };
+    let mut template = crate::sensitivity::scenario_sensitivity(s);
+    template.weights = weights;
+    template.tol = tol;
+    template.method = s.optimiser.gradient;
+    let r = crate::robust::RobustSet::new(states, aggregate, threads)
+        .gradient(&template, k)
+        .map_err(|e| Error::Failed(format!("integration failed on the x0 set: {e}")))?;
+    let col = |f: &dyn Fn(&crate::sensitivity::Gradient<N, NU>) -> f64| -> Vec<f64> {
+        r.per_start.iter().map(f).collect()
+    };
+    let j = col(&|g| g.evaluation.j);
+    let min_eig = col(&|g| g.evaluation.gramian.min_eig);
+    let margin = col(&|g| g.evaluation.theorem1_margin);
+    let d = &r.total.dj_dk;
+    Ok(Some(json!({
+        "aggregate": aggregate.to_string(),
+        "count": j.len(),
+        "j": r.total.evaluation.j,
+        "gradient": { "k1": d[0].as_slice(), "k2": d[1].as_slice(), "k3": d[2].as_slice(), "k4": d[3].as_slice() },
+        "j_spread": spread(&j),
+        "min_eig_spread": spread(&min_eig),
+        "theorem1_margin_spread": spread(&margin),
+        "theorem1_violated": margin.iter().any(|m| *m <= 0.0),
+        "per_start": {
+            "x0": s.cost.x0_set.clone().unwrap_or_default(),
+            "j": j,
+            "min_eig": min_eig,
+            "theorem1_margin": margin,
+            "weight": r.weights,
+        },
+    })))
+}
+
+/// `{min, mean, max}` of `v` (not empty).
+fn spread(v: &[f64]) -> Value {
+    let min = v.iter().copied().fold(f64::INFINITY, f64::min);
+    let max = v.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    json!({ "min": min, "mean": v.iter().sum::<f64>() / v.len() as f64, "max": max })
 }
 
 /// `obsloop evaluate --json`: the LQR solution, `u(x0)`, `J` and its gradient, the empirical
@@ -278,6 +365,9 @@ impl WithDims for Optimise<'_> {
         };
         let (m_opt, m_lqr) = (all(&r.gains)?, all(&crate::gains::Gains::lqr(s.lqr.p()))?);
         let mut v = report(&s, &r, [&m_opt, &m_lqr], elapsed, opts.threads);
+        if let Some(set) = robust_json(&s, r.weights, r.gains.as_array(), opts.tol, opts.threads)? {
+            v["x0_set"] = set;
+        }
         let (bound, _) = RateBounds::of(&s, req.rate_hz, &r.gains);
         v["sampled_bound"] = bound_json(&bound);
         v["k1_box"] = json!(s.optimiser.bounds[0]);

@@ -2,8 +2,8 @@
 //! suite (python/tests) against the `obsloop` binary this build made.
 //!
 //! The venv is `target/ci-python` (the one `.ci/run` makes for the iceoryx2 wheel); maturin,
-//! numpy, SciPy, pytest and mypy (its stubtest checks the stubs) are installed into it when
-//! missing. Without Python, pip or the wheel the test skips, except under CI (`CI` set), where
+//! numpy, SciPy, pytest, mypy (its stubtest checks the stubs), Dask distributed and pandas (the
+//! sweep driver) are installed into it when missing. Without Python, pip or the wheel the test skips, except under CI (`CI` set), where
 //! that is a failure. The wheel is built in the workspace's target/ (release profile), so later
 //! runs rebuild only what changed; the maths itself is compiled for it once more, since the
 //! wheel's feature set (no runtime, no dev-dependencies) matches none of the test builds'.
@@ -78,8 +78,26 @@ fn install_wheel(py: &Path) -> Result<(), String> {
 
 #[test]
 fn python_package_passes_its_pytest_suite() {
-    let needs = ["maturin", "numpy", "scipy", "pytest", "mypy"];
-    let py = match common::python::venv_python(&needs, &needs) {
+    // Dask distributed and pandas for the sweep driver's test on a real LocalCluster.
+    let modules = [
+        "maturin",
+        "numpy",
+        "scipy",
+        "pytest",
+        "mypy",
+        "dask.distributed",
+        "pandas",
+    ];
+    let packages = [
+        "maturin",
+        "numpy",
+        "scipy",
+        "pytest",
+        "mypy",
+        "dask[distributed]",
+        "pandas",
+    ];
+    let py = match common::python::venv_python(&modules, &packages) {
         Ok(py) => py,
         Err(e) => return unavailable(e),
     };

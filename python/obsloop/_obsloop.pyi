@@ -7,6 +7,7 @@ from typing import Any, Literal, Mapping, Optional, Sequence, TypedDict, Union, 
 
 import numpy as np
 import numpy.typing as npt
+from typing_extensions import NotRequired
 
 _FloatArray = npt.NDArray[np.float64]
 _ArrayLike = npt.ArrayLike
@@ -28,6 +29,11 @@ _Objective = Literal["trace", "min_eig", "log_det", "inv_trace"]
 # A 4 x p array (rows k1..k4) or a mapping with exactly the keys k1..k4.
 _GainsLike = Union[_ArrayLike, Mapping[str, _ArrayLike]]
 _ScenarioLike = Union["Scenario", str, os.PathLike[str]]
+# `[cost] x0_set`: an N x n array of states, or {"kind": "box", "lo", "hi", "count", "seed"} /
+# {"kind": "ball", "center", "radius", "count", "seed"}.
+_X0SetLike = Union[_ArrayLike, Mapping[str, Any]]
+# "mean", "max", "max:TEMPERATURE" or "cvar:LEVEL".
+_Aggregate = str
 
 @final
 class Scenario:
@@ -60,7 +66,11 @@ class Scenario:
     def cost(self) -> dict[str, Any]: ...
     @property
     def rate_hz(self) -> float: ...
+    @property
+    def x0_set(self) -> Optional[_FloatArray]: ...
     def with_gains(self, gains: _GainsLike) -> Scenario: ...
+    def with_overrides(self, overrides: Mapping[str, Any]) -> Scenario: ...
+    def with_x0_set(self, x0_set: _X0SetLike, aggregate: Optional[_Aggregate] = None) -> Scenario: ...
     def __reduce__(self) -> tuple[Any, tuple[str, str, _FloatArray]]: ...
 
 @type_check_only
@@ -107,6 +117,34 @@ class Integrator(TypedDict):
     rhs_evals: int
 
 @type_check_only
+class Spread(TypedDict):
+    min: float
+    mean: float
+    max: float
+
+@type_check_only
+class PerStart(TypedDict):
+    x0: _FloatArray
+    j: _FloatArray
+    min_eig: _FloatArray
+    theorem1_margin: _FloatArray
+    weight: _FloatArray
+
+@type_check_only
+class X0SetReport(TypedDict):
+    """The aggregate J over the initial-state set and its spread (only with a set)."""
+
+    aggregate: str
+    count: int
+    j: float
+    gradient: GainRows
+    j_spread: Spread
+    min_eig_spread: Spread
+    theorem1_margin_spread: Spread
+    theorem1_violated: bool
+    per_start: PerStart
+
+@type_check_only
 class EvaluateResult(TypedDict):
     """The object ``obsloop evaluate --json`` prints; lists of numbers are arrays."""
 
@@ -131,6 +169,7 @@ class EvaluateResult(TypedDict):
     theorem1_violated: bool
     x_final: _FloatArray
     integrator: Integrator
+    x0_set: NotRequired[X0SetReport]
 
 @type_check_only
 class GramianBrief(TypedDict):
@@ -182,6 +221,7 @@ class OptimiseResult(TypedDict):
     elapsed_s: float
     sampled_bound: SampledBound
     k1_box: _FloatArray
+    x0_set: NotRequired[X0SetReport]
 
 @type_check_only
 class SimSummary(TypedDict):
@@ -229,6 +269,8 @@ def evaluate(
     *,
     objective: Optional[_Objective] = None,
     rate_hz: Optional[float] = None,
+    x0_set: Optional[_X0SetLike] = None,
+    aggregate: Optional[_Aggregate] = None,
 ) -> EvaluateResult: ...
 def gram(
     scenario: _ScenarioLike, type: Literal["o"] = "o", gains: Optional[_GainsLike] = None
@@ -243,6 +285,8 @@ def optimise(
     threads: Optional[int] = None,
     objective: Optional[_Objective] = None,
     rate_hz: Optional[float] = None,
+    x0_set: Optional[_X0SetLike] = None,
+    aggregate: Optional[_Aggregate] = None,
 ) -> OptimiseResult: ...
 def simulate(
     scenario: _ScenarioLike,

@@ -12,7 +12,7 @@ use numpy::ndarray::{Array1, Array2};
 use numpy::{AllowTypeChange, Complex64, IntoPyArray, PyArrayLike2};
 use pyo3::exceptions::{PyRuntimeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::{PyDict, PyList};
+use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
 use serde_json::Value;
 
 use obsloop::Error;
@@ -133,6 +133,123 @@ impl Scenario {
     }
 }
 
+// ---------------------------------------------------------------------------------------------
+// Overrides: a Python mapping merged into the scenario's TOML, which is then read again by the
+// one validation of scenario files (so every message names the field as for a file).
+
+/// A Python value as TOML: numbers, strings, booleans, lists/tuples, dicts with string keys, and
+/// anything with `tolist()` (numpy arrays and scalars). `path` names it in errors.
+fn py_to_toml(o: &Bound<'_, PyAny>, path: &str) -> PyResult<toml::Value> {
+    use toml::Value as T;
+    if o.is_instance_of::<PyBool>() {
+        return Ok(T::Boolean(o.extract()?));
+    }
+    if o.is_instance_of::<PyInt>() {
+        return o
+            .extract::<i64>()
+            .map(T::Integer)
+            .map_err(|_| value_error(format!("{path}: integer out of range")));
+    }
+    if o.is_instance_of::<PyFloat>() {
+        return Ok(T::Float(o.extract()?));
+    }
+    if o.is_instance_of::<PyString>() {
+        return Ok(T::String(o.extract()?));
+    }
+    if let Ok(d) = o.cast::<PyDict>() {
+        return Ok(T::Table(table_from_py(d, path)?));
+    }
+    if o.is_instance_of::<PyList>() || o.is_instance_of::<PyTuple>() {
+        let items = o
+            .try_iter()?
+            .enumerate()
+            .map(|(i, x)| py_to_toml(&x?, &format!("{path}[{i}]")))
+            .collect::<PyResult<Vec<_>>>()?;
+        return Ok(T::Array(items));
+    }
+    if o.hasattr("tolist")? {
+        return py_to_toml(&o.call_method0("tolist")?, path);
+    }
+    Err(value_error(format!(
+        "{path}: {} is not a scenario value (numbers, strings, booleans, lists, dicts)",
+        o.get_type().name()?
+    )))
+}
+
+/// A dict of overrides as a TOML table (`path` prefixes the keys in errors).
+fn table_from_py(d: &Bound<'_, PyDict>, path: &str) -> PyResult<toml::Table> {
+    let mut t = toml::Table::new();
+    for (k, v) in d.iter() {
+        let key: String = k
+            .extract()
+            .map_err(|_| value_error(format!("{path}: keys must be strings")))?;
+        let sub = if path.is_empty() {
+            key.clone()
+        } else {
+            format!("{path}.{key}")
+        };
+        t.insert(key, py_to_toml(&v, &sub)?);
+    }
+    Ok(t)
+}
+
+/// Merges `over` into `base`: tables key by key, anything else replaced. A table whose `kind`
+/// changes (another measurement model) is replaced whole, since each kind has its own keys.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o))
+                if o.get("kind").is_none_or(|kind| b.get("kind") == Some(kind)) =>
+            {
+                merge(b, o)
+            }
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+impl Scenario {
+    /// This scenario (with its current gains) with `over` merged into its TOML, validated again.
+    fn overridden(&self, over: toml::Table) -> PyResult<Self> {
+        let mut t: toml::Table = self
+            .text
+            .parse()
+            .map_err(|e| PyRuntimeError::new_err(format!("scenario text: {e}")))?;
+        let g = &self.inner.gains;
+        let gains: toml::Table = [("k1", &g.k1), ("k2", &g.k2), ("k3", &g.k3), ("k4", &g.k4)]
+            .into_iter()
+            .map(|(k, v)| {
+                let row = v.iter().map(|x| toml::Value::Float(*x)).collect();
+                (k.to_string(), toml::Value::Array(row))
+            })
+            .collect();
+        t.insert("gains".into(), toml::Value::Table(gains));
+        merge(&mut t, over);
+        Self::parse(t.to_string(), &self.source)
+    }
+
+    /// [`Scenario::overridden`] with `[cost] x0_set` and `aggregate` when given.
+    fn with_set(
+        &self,
+        x0_set: Option<&Bound<'_, PyAny>>,
+        aggregate: Option<&str>,
+    ) -> PyResult<Self> {
+        if x0_set.is_none() && aggregate.is_none() {
+            return Ok(self.clone());
+        }
+        let mut cost = toml::Table::new();
+        if let Some(x) = x0_set {
+            cost.insert("x0_set".into(), py_to_toml(x, "cost.x0_set")?);
+        }
+        if let Some(a) = aggregate {
+            cost.insert("aggregate".into(), toml::Value::String(a.to_string()));
+        }
+        self.overridden([("cost".to_string(), toml::Value::Table(cost))].into_iter().collect())
+    }
+}
+
 /// What `__reduce__` returns: the rebuilding function and its arguments.
 type Reduced<'py> = (Bound<'py, PyAny>, (String, String, Bound<'py, PyAny>));
 
@@ -220,7 +337,34 @@ impl Scenario {
         d.set_item("alpha", c.alpha)?;
         d.set_item("w", c.w)?;
         d.set_item("objective", c.objective.as_str())?;
+        d.set_item("x0_set", self.x0_set(py)?)?;
+        d.set_item(
+            "aggregate",
+            c.x0_set.as_ref().map(|_| c.aggregate.to_string()),
+        )?;
         Ok(d)
+    }
+    /// `[cost] x0_set` as an N × n array (sampled sets already drawn), or `None`.
+    #[getter]
+    fn x0_set<'py>(&self, py: Python<'py>) -> PyResult<Option<Bound<'py, PyAny>>> {
+        self.inner
+            .cost
+            .x0_set
+            .as_ref()
+            .map(|rows| rows_to_py(py, rows))
+            .transpose()
+    }
+    /// This scenario with `overrides` merged into its TOML (a dict of tables, e.g.
+    /// `{"cost": {"w": 10.0}, "measurement": {"beacons": [[1, 2]]}}`), validated as a file is.
+    fn with_overrides(&self, overrides: &Bound<'_, PyDict>) -> PyResult<Self> {
+        self.overridden(table_from_py(overrides, "")?)
+    }
+    /// This scenario with `[cost] x0_set` (an N × n array of states, or a dict
+    /// `{"kind": "box", "lo", "hi", "count", "seed"}` / `{"kind": "ball", "center", "radius",
+    /// "count", "seed"}`) and `aggregate` (`"mean"`, `"max"`, `"max:τ"`, `"cvar:β"`).
+    #[pyo3(signature = (x0_set, aggregate = None))]
+    fn with_x0_set(&self, x0_set: &Bound<'_, PyAny>, aggregate: Option<&str>) -> PyResult<Self> {
+        self.with_set(Some(x0_set), aggregate)
     }
     /// `[runtime] rate_hz`, the rate whose sampled-data bound `evaluate` and `optimise` report.
     #[getter]
@@ -353,6 +497,22 @@ fn check_sizes(s: &sc::Scenario) -> PyResult<()> {
     s.with_dims(Check).map_err(scenario_error)
 }
 
+/// The scenario argument with an initial-state set and aggregate (when given).
+fn scenario_set(
+    source: &Bound<'_, PyAny>,
+    x0_set: Option<&Bound<'_, PyAny>>,
+    aggregate: Option<&str>,
+) -> PyResult<sc::Scenario> {
+    if x0_set.is_none() && aggregate.is_none() {
+        return scenario_arg(source);
+    }
+    let s = match source.cast::<Scenario>() {
+        Ok(s) => s.get().clone(),
+        Err(_) => Scenario::new(source)?,
+    };
+    Ok(s.with_set(x0_set, aggregate)?.inner)
+}
+
 /// The scenario argument with `gains` (when given) in place of its `[gains]`.
 fn scenario_with(
     source: &Bound<'_, PyAny>,
@@ -415,17 +575,24 @@ fn lqr_py<'py>(
     ))
 }
 
-/// `obsloop evaluate --json` of `scenario` (with `gains` in place of its own, when given).
+/// `obsloop evaluate --json` of `scenario` (with `gains` in place of its own, and an
+/// initial-state set and aggregate, when given).
 #[pyfunction]
-#[pyo3(signature = (scenario, gains = None, *, objective = None, rate_hz = None))]
+#[pyo3(signature = (scenario, gains = None, *, objective = None, rate_hz = None, x0_set = None,
+    aggregate = None))]
 fn evaluate<'py>(
     py: Python<'py>,
     scenario: &Bound<'py, PyAny>,
     gains: Option<&Bound<'py, PyAny>>,
     objective: Option<&str>,
     rate_hz: Option<f64>,
+    x0_set: Option<&Bound<'py, PyAny>>,
+    aggregate: Option<&str>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let s = scenario_with(scenario, gains)?;
+    let mut s = scenario_set(scenario, x0_set, aggregate)?;
+    if let Some(g) = gains {
+        s.gains = gains_table(g)?;
+    }
     let objective = objective_arg(objective)?;
     let v = py
         .detach(|| report::evaluate(&s, objective, report::rate_hz(rate_hz, &s)?))
@@ -477,7 +644,8 @@ fn gram<'py>(
 /// `obsloop optimise --json` of `scenario`.
 #[pyfunction]
 #[pyo3(signature = (scenario, *, method = "bfgs", restarts = None, max_iterations = None,
-    seed = None, threads = None, objective = None, rate_hz = None))]
+    seed = None, threads = None, objective = None, rate_hz = None, x0_set = None,
+    aggregate = None))]
 #[allow(clippy::too_many_arguments)]
 fn optimise<'py>(
     py: Python<'py>,
@@ -489,8 +657,10 @@ fn optimise<'py>(
     threads: Option<usize>,
     objective: Option<&str>,
     rate_hz: Option<f64>,
+    x0_set: Option<&Bound<'py, PyAny>>,
+    aggregate: Option<&str>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let s = scenario_arg(scenario)?;
+    let s = scenario_set(scenario, x0_set, aggregate)?;
     let method: SolverKind = serde_json::from_value(Value::String(method.to_string()))
         .map_err(|_| value_error(format!("method: unknown `{method}` (expected bfgs or pg)")))?;
     let objective = objective_arg(objective)?;

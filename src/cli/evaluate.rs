@@ -24,6 +24,15 @@ pub struct Args {
     /// `[runtime] rate_hz`, as `obsloop run` uses).
     #[arg(long)]
     pub rate_hz: Option<f64>,
+    /// A set of initial states to aggregate `J` over instead of `cost.x0` alone: TOML with
+    /// `x0_set` (a list of states, or a box/ball table as `[cost] x0_set`) and optionally
+    /// `aggregate`; replaces the scenario's `[cost] x0_set`.
+    #[arg(long, value_name = "FILE")]
+    pub x0_set: Option<String>,
+    /// How the per-start `J` of the set are combined: `mean`, `max` (smooth, `max:TEMPERATURE`)
+    /// or `cvar:LEVEL` (e.g. `cvar:0.9`; default: the file's, the scenario's, else `mean`).
+    #[arg(long)]
+    pub aggregate: Option<String>,
 }
 
 /// The `sampled_bound` block of [`obsloop::report::bound_json`] as text.
@@ -48,7 +57,8 @@ pub fn print_bound(v: &Value) {
 }
 
 pub fn main(args: Args) -> Result<(), CliError> {
-    let sc = Scenario::load(&args.scenario)?;
+    let mut sc = Scenario::load(&args.scenario)?;
+    obsloop::report::apply_x0_set(&mut sc, args.x0_set.as_deref(), args.aggregate.as_deref())?;
     let rate = rate_hz(args.rate_hz, &sc)?;
     let out = obsloop::report::evaluate(&sc, args.objective, rate)?;
     if args.json {
@@ -80,6 +90,57 @@ fn print_table(v: &Value) {
         );
     }
     line("x_final", &v["x_final"]);
+    print_x0_set(&v["x0_set"]);
+}
+
+/// The `x0_set` block of [`obsloop::report::robust_json`] as text (nothing without a set).
+pub fn print_x0_set(v: &Value) {
+    if v.is_null() {
+        return;
+    }
+    let num = |x: &Value| {
+        x.as_f64()
+            .map_or_else(|| x.to_string(), |f| format!("{f:.6e}"))
+    };
+    println!(
+        "x0 set: {} states, aggregate {}: J {}",
+        v["count"],
+        v["aggregate"].as_str().unwrap_or(""),
+        num(&v["j"])
+    );
+    for (label, key) in [
+        ("J", "j_spread"),
+        ("lambda_min(W)", "min_eig_spread"),
+        ("theorem1_margin", "theorem1_margin_spread"),
+    ] {
+        let s = &v[key];
+        println!(
+            "  {label:<20} min {}  mean {}  max {}",
+            num(&s["min"]),
+            num(&s["mean"]),
+            num(&s["max"])
+        );
+    }
+    let p = &v["per_start"];
+    println!(
+        "  {:>5}  {:<28} {:>13} {:>13} {:>13} {:>9}",
+        "start", "x0", "J", "lambda_min", "margin", "weight"
+    );
+    let empty = Vec::new();
+    let x0 = p["x0"].as_array().unwrap_or(&empty);
+    for (i, x) in x0.iter().enumerate() {
+        println!(
+            "  {i:>5}  {:<28} {:>13} {:>13} {:>13} {:>9.3e}",
+            compact(x),
+            num(&p["j"][i]),
+            num(&p["min_eig"][i]),
+            num(&p["theorem1_margin"][i]),
+            p["weight"][i].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    if v["theorem1_violated"].as_bool() == Some(true) {
+        println!("  warning: l1 - w*l2 < 0 on the horizon from some start: Theorem 1's condition fails there");
+    }
 }
 
 /// The `measures` block of [`obsloop::report::objective_report_json`] as text.

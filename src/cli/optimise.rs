@@ -51,6 +51,15 @@ pub struct Args {
     /// scenario's `[runtime] rate_hz`, as `obsloop run` uses).
     #[arg(long)]
     pub rate_hz: Option<f64>,
+    /// A set of initial states to aggregate `J` over instead of `cost.x0` alone: TOML with
+    /// `x0_set` (a list of states, or a box/ball table as `[cost] x0_set`) and optionally
+    /// `aggregate`; replaces the scenario's `[cost] x0_set`.
+    #[arg(long, value_name = "FILE")]
+    pub x0_set: Option<String>,
+    /// How the per-start `J` of the set are combined: `mean`, `max` (smooth, `max:TEMPERATURE`)
+    /// or `cvar:LEVEL` (e.g. `cvar:0.9`; default: the file's, the scenario's, else `mean`).
+    #[arg(long)]
+    pub aggregate: Option<String>,
     /// Push the result to run RUN_ID on another host, through its `obsloop bridge` (with
     /// `--zenoh`, `--peer`, `--key-file`).
     #[cfg(feature = "zenoh")]
@@ -121,7 +130,8 @@ pub fn main(args: Args) -> Result<(), CliError> {
         }
         None => {}
     }
-    let sc = Scenario::load(&args.scenario)?;
+    let mut sc = Scenario::load(&args.scenario)?;
+    obsloop::report::apply_x0_set(&mut sc, args.x0_set.as_deref(), args.aggregate.as_deref())?;
     let rate_hz = rate_hz(args.rate_hz, &sc)?;
     let req = OptimiseRequest {
         method: args.method,
@@ -242,6 +252,7 @@ fn print_table(v: &Value, out: Option<&Path>) {
     println!("LQR:");
     print_measures(&v["measures_lqr"], v["objective"].as_str().unwrap_or(""));
     println!("{:<22} {}", "x_final", list(&v["x_final"]));
+    super::evaluate::print_x0_set(&v["x0_set"]);
     println!(
         "{:<22} {:.3} s",
         "elapsed",

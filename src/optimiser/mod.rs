@@ -26,6 +26,7 @@ use crate::measurement::Measurement;
 use crate::ode::{OdeError, Tolerances};
 use crate::scenario::{OptimiserSettings, SizedScenario};
 use crate::sensitivity::SensitivityEvaluator;
+use crate::robust::{Aggregate, RobustSet};
 use crate::system::Lqr;
 
 // ---------------------------------------------------------------------------------------------
@@ -42,6 +43,9 @@ where
     pub bounds: [[f64; 2]; 4],
     /// The last evaluation, for the caller's monitors.
     pub last: Option<crate::sensitivity::Gradient<N, NU>>,
+    /// When set, `J` is the aggregate over this set of initial states ([`crate::robust`]),
+    /// integrated with `sens`'s system, weights and tolerances (`sens.x0` unused).
+    pub robust: Option<RobustSet<'a, N, NU, M, H>>,
 }
 
 impl<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>> GainProblem<'_, N, NU, M, H>
@@ -68,7 +72,7 @@ where
     }
 
     /// A problem with the same settings and its own evaluator (one per thread of the
-    /// multistart).
+    /// multistart; a set's starts then run on that thread alone).
     fn fresh(&self) -> Self {
         let e = &self.sens;
         let mut sens = SensitivityEvaluator::new(e.lqr, e.model, e.weights, e.x0.clone());
@@ -78,6 +82,18 @@ where
             sens,
             bounds: self.bounds,
             last: None,
+            robust: self.robust.as_ref().map(|r| r.fresh(1)),
+        }
+    }
+
+    /// `J` and `∂J/∂k` at `k`: of `sens.x0`, or the set's aggregate.
+    pub fn gradient_at(
+        &mut self,
+        k: &GainRows<f64, NU>,
+    ) -> Result<crate::sensitivity::Gradient<N, NU>, OdeError> {
+        match &mut self.robust {
+            Some(set) => Ok(set.gradient(&self.sens, k)?.total),
+            None => self.sens.evaluate_raw(k),
         }
     }
 
@@ -130,16 +146,24 @@ where
         4 * self.inputs()
     }
     fn cost_gradient(&mut self, z: &[f64], grad: &mut [f64]) -> Result<f64, OdeError> {
-        let r = self.sens.evaluate_raw(&self.to_gains(z))?;
+        let r = self.gradient_at(&self.to_gains(z))?;
         self.scaled_gradient(&r, grad);
         let j = r.j();
         self.last = Some(r);
         Ok(j)
     }
-    fn cost(&mut self, z: &[f64], _grad: &mut [f64]) -> Result<f64, OdeError> {
+    /// A set's aggregate runs whole (its members' gradients are needed together); a single
+    /// start defers its gradient to [`Problem::gradient`].
+    fn cost(&mut self, z: &[f64], grad: &mut [f64]) -> Result<f64, OdeError> {
+        if self.robust.is_some() {
+            return self.cost_gradient(z, grad);
+        }
         self.sens.cost_raw(&self.to_gains(z))
     }
     fn gradient(&mut self, z: &[f64], grad: &mut [f64]) -> Result<(), OdeError> {
+        if self.robust.is_some() {
+            return Ok(());
+        }
         let r = self.sens.gradient_raw(&self.to_gains(z))?;
         self.scaled_gradient(&r, grad);
         self.last = Some(r);
@@ -373,14 +397,42 @@ pub fn optimise_gains<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
 where
     DefaultAllocator: Alloc<N, NU, M>,
 {
+    optimise_gains_over(lqr, model, weights, x0, None, settings, opts, progress)
+}
+
+/// [`optimise_gains`] of the aggregate `J` over an initial-state set when `set` is given
+/// ([`crate::robust`]; `J_lqr` and the Hessian are then the aggregate's too). A set of more than
+/// one state spends `opts.threads` on its starts and runs the multistart's searches one after
+/// another, so the two never oversubscribe the cores.
+#[allow(clippy::too_many_arguments)]
+pub fn optimise_gains_over<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
+    lqr: &Lqr<N, NU>,
+    model: &H,
+    weights: CostWeights,
+    x0: OVector<f64, N>,
+    set: Option<(Vec<OVector<f64, N>>, Aggregate)>,
+    settings: &OptimiserSettings,
+    opts: &SynthesisOptions,
+    progress: &mut dyn FnMut(&Progress),
+) -> Result<Synthesis<N, NU>, SynthesisError>
+where
+    DefaultAllocator: Alloc<N, NU, M>,
+{
     let start = checked_start(lqr.p(), settings)?;
     let mut sens = SensitivityEvaluator::new(lqr, model, weights, x0.clone());
     sens.tol = opts.tol;
     sens.method = settings.gradient;
+    let robust = set.map(|(states, a)| RobustSet::new(states, a, opts.threads));
+    let parallel_set = robust.as_ref().is_some_and(|r| r.states.len() > 1);
     let mut problem = GainProblem {
         sens,
         bounds: settings.bounds,
         last: None,
+        robust,
+    };
+    let opts = &SynthesisOptions {
+        threads: if parallel_set { 1 } else { opts.threads },
+        ..*opts
     };
     let mut search = MultiStart::new(problem.unit_bounds(), settings, opts);
     let candidates = starts(
@@ -400,11 +452,17 @@ where
     let hessian = hessian(&mut problem, search.threads, &round, opts.hessian_step)
         .map_err(integration("Hessian"))?;
     let weights = problem.sens.weights;
-    let mut lqr_eval = CostEvaluator::new(lqr, model, weights, x0.clone());
-    lqr_eval.tol = opts.tol;
-    let lqr_result = lqr_eval
-        .evaluate(&Gains::lqr(lqr.p()))
-        .map_err(integration("LQR gains"))?;
+    let lqr_result = match problem.robust.is_some() {
+        true => problem
+            .gradient_at(Gains::lqr(lqr.p()).as_array())
+            .map(|g| g.evaluation),
+        false => {
+            let mut lqr_eval = CostEvaluator::new(lqr, model, weights, x0.clone());
+            lqr_eval.tol = opts.tol;
+            lqr_eval.evaluate(&Gains::lqr(lqr.p()))
+        }
+    }
+    .map_err(integration("LQR gains"))?;
     Ok(synthesis(
         gains, round, &search, weights, lqr_result, hessian,
     ))
@@ -480,10 +538,7 @@ where
     loop {
         let (best, outcomes) = search.round(problem, &candidates, progress)?;
         let k = problem.to_gains(&best.x);
-        let at = problem
-            .sens
-            .evaluate_raw(&k)
-            .map_err(integration("result"))?;
+        let at = problem.gradient_at(&k).map_err(integration("result"))?;
         let violated = at.evaluation.theorem1_violated();
         if violated && search.halvings < max_halvings {
             problem.sens.weights.w *= 0.5;
@@ -741,11 +796,12 @@ pub fn optimise_scenario<N: Dim, NU: InputDim, M: Dim>(
 where
     DefaultAllocator: Alloc<N, NU, M>,
 {
-    optimise_gains(
+    optimise_gains_over(
         &s.lqr,
         &s.model,
         CostWeights::from(&s.cost),
         s.x0.clone(),
+        crate::robust::scenario_set(s),
         &s.optimiser,
         opts,
         progress,
@@ -832,7 +888,7 @@ where
         let mut gradient_at = |sign: f64| {
             let mut zs = z.to_vec();
             zs[j * p.inputs() + i] += sign * step / width;
-            p.sens.evaluate_raw(&p.to_gains(&zs)).map(|r| r.dj_dk)
+            p.gradient_at(&p.to_gains(&zs)).map(|r| r.dj_dk)
         };
         let (gp, gm) = (gradient_at(1.0)?, gradient_at(-1.0)?);
         Ok(free

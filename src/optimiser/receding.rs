@@ -157,6 +157,7 @@ where
         sens,
         bounds: s.optimiser.bounds,
         last: None,
+        robust: None,
     };
     let mut candidates = vec![problem.to_unit(in_force.as_array())];
     let cold = problem.to_unit(s.start_gains().as_array());

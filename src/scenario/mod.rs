@@ -22,6 +22,7 @@ use crate::system::{LinearSystem, Lqr};
 mod raw;
 mod validate;
 
+pub use raw::RawX0Set;
 pub use validate::external_roles;
 
 /// The built-in scenarios, by name.
@@ -146,6 +147,11 @@ pub struct CostSettings {
     pub w: f64,
     /// Which measure of the Gramian the cost rewards (default: the paper's trace).
     pub objective: crate::cost::Objective,
+    /// `x0_set`: the initial states a robust design's `J` is aggregated over (`None`: the
+    /// paper's single `x0`). `x0` stays the nominal start of the EKF study and the simulation.
+    pub x0_set: Option<Vec<Vec<f64>>>,
+    /// `aggregate`: how the per-start `J` of `x0_set` are combined (default the mean).
+    pub aggregate: crate::robust::Aggregate,
 }
 
 /// `[optimiser]`: the box the gains are searched in, and where the search starts.
@@ -329,6 +335,52 @@ impl Scenario {
     }
     pub fn m(&self) -> usize {
         self.noise_std.len()
+    }
+
+    /// Replaces `[cost] x0_set` (and, when given, `aggregate`) with `raw`, checked as the file's
+    /// table is; `field` names it in errors (`--x0-set FILE: x0_set`).
+    pub fn set_x0_set(
+        &mut self,
+        field: &str,
+        raw: &RawX0Set,
+        aggregate: Option<&str>,
+    ) -> Result<(), ScenarioError> {
+        self.cost.x0_set = Some(validate::x0_set(field, raw, self.n(), &self.cost.x0)?);
+        if let Some(a) = aggregate {
+            self.cost.aggregate = validate::aggregate("aggregate", Some(a))?;
+        }
+        Ok(())
+    }
+
+    /// [`Scenario::set_x0_set`] from an `--x0-set FILE`: TOML with `x0_set` (a list of states or
+    /// a box/ball table, as `[cost] x0_set`) and optionally `aggregate`.
+    pub fn set_x0_set_file(&mut self, path: &str) -> Result<(), ScenarioError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError::Io {
+            path: path.to_string(),
+            message: e.to_string(),
+        })?;
+        let raw: raw::RawX0SetFile = toml::from_str(&text).map_err(|e| ScenarioError::Parse {
+            source_name: path.to_string(),
+            message: e.to_string().trim_end().to_string(),
+        })?;
+        let field = format!("{path}: x0_set");
+        self.set_x0_set(&field, &raw.x0_set, None)?;
+        if let Some(a) = &raw.aggregate {
+            self.cost.aggregate = validate::aggregate(&format!("{path}: aggregate"), Some(a))?;
+        }
+        Ok(())
+    }
+
+    /// Sets `[cost] aggregate` (`field` names it in errors); refused without an `x0_set`.
+    pub fn set_aggregate(&mut self, field: &str, a: &str) -> Result<(), ScenarioError> {
+        if self.cost.x0_set.is_none() {
+            return Err(ScenarioError::field(
+                field,
+                "only used with an initial-state set (cost.x0_set or --x0-set)",
+            ));
+        }
+        self.cost.aggregate = validate::aggregate(field, Some(a))?;
+        Ok(())
     }
 
     /// Runs `v` at this scenario's sizes (fixed at compile time when they are compiled in).

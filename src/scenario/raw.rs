@@ -84,6 +84,55 @@ pub(super) struct RawCost {
     pub w: f64,
     #[serde(default, deserialize_with = "cost_objective")]
     pub objective: Option<crate::cost::Objective>,
+    #[serde(default, deserialize_with = "cost_x0_set")]
+    pub x0_set: Option<RawX0Set>,
+    pub aggregate: Option<String>,
+}
+
+/// `cost.x0_set` (and `x0_set` of an `--x0-set` file) as written: a list of states, or a table
+/// `{ kind = "box", lo, hi, count, seed }` / `{ kind = "ball", center, radius, count, seed }`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum RawX0Set {
+    List(Vec<Vec<f64>>),
+    Sampled(RawSampledSet),
+}
+
+/// The table form of [`RawX0Set`]; the fields each kind needs are checked in validation.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawSampledSet {
+    pub kind: String,
+    pub lo: Option<Vec<f64>>,
+    pub hi: Option<Vec<f64>>,
+    pub center: Option<Vec<f64>>,
+    pub radius: Option<f64>,
+    pub count: Option<i64>,
+    pub seed: Option<u64>,
+}
+
+/// What an `x0_set` may be, for the messages (serde's untagged error names no form).
+pub(super) const X0_SET_FORMS: &str = "a list of states [[x, ...], ...] or a table { kind = \"box\", lo = [...], hi = [...], count = N, seed = S } or { kind = \"ball\", center = [...], radius = r, count = N, seed = S }";
+
+/// `cost.x0_set` with its key and the accepted forms in the message.
+fn cost_x0_set<'de, D: Deserializer<'de>>(d: D) -> Result<Option<RawX0Set>, D::Error> {
+    Option::<RawX0Set>::deserialize(d).map_err(|_| {
+        serde::de::Error::custom(format_args!("cost.x0_set: expected {X0_SET_FORMS}"))
+    })
+}
+
+/// An `--x0-set FILE`: the set, and optionally its aggregate.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(super) struct RawX0SetFile {
+    #[serde(deserialize_with = "file_x0_set")]
+    pub x0_set: RawX0Set,
+    pub aggregate: Option<String>,
+}
+
+fn file_x0_set<'de, D: Deserializer<'de>>(d: D) -> Result<RawX0Set, D::Error> {
+    RawX0Set::deserialize(d)
+        .map_err(|_| serde::de::Error::custom(format_args!("x0_set: expected {X0_SET_FORMS}")))
 }
 
 /// `cost.objective` with its key in the message (toml prints no key).

@@ -7,7 +7,7 @@ use std::f64::consts::FRAC_PI_2;
 use nalgebra::DMatrix;
 
 use super::raw::{
-    MEASUREMENT_KINDS, ModeName, RawCost, RawEkf, RawMeasurement, RawOptimiser, RawRuntime,
+    MEASUREMENT_KINDS, ModeName, RawCost, RawSampledSet, RawX0Set, RawEkf, RawMeasurement, RawOptimiser, RawRuntime,
     RawScenario, RawSystem,
 };
 use crate::process::Process;
@@ -16,7 +16,9 @@ use super::{
     CostSettings, EkfSettings, MeasurementSpec, OptimiserMode, OptimiserSettings, Receding,
     RuntimeSettings, Scenario, ScenarioError, WaitStrategy, validate_rate,
 };
+use crate::dims::MAX_X0_SET;
 use crate::gains::{GAIN_NAMES, GainError, Gains, GainsTable};
+use crate::robust::Aggregate;
 use crate::system::LinearSystem;
 
 pub(super) fn scenario(raw: RawScenario) -> Result<Scenario, ScenarioError> {
@@ -266,10 +268,26 @@ fn gains(t: &GainsTable, p: usize) -> Result<(), ScenarioError> {
     Ok(())
 }
 
-/// `[cost]`: `x0` has `n` values, not all zero; `eps`, `tf` > 0; `alpha`, `w` ≥ 0.
+/// `[cost]`: `x0` has `n` values, not all zero; `eps`, `tf` > 0; `alpha`, `w` ≥ 0; `x0_set` as
+/// [`x0_set`] checks it; `aggregate` only with `x0_set`.
 fn cost(c: &RawCost, n: usize) -> Result<CostSettings, ScenarioError> {
     list("cost.x0", &c.x0, n)?;
+    let x0_set = match &c.x0_set {
+        Some(raw) => Some(x0_set("cost.x0_set", raw, n, &c.x0)?),
+        None => None,
+    };
+    let aggregate = match (&c.aggregate, &x0_set) {
+        (Some(_), None) => {
+            return Err(ScenarioError::field(
+                "cost.aggregate",
+                "only used with cost.x0_set (a set of initial states)",
+            ));
+        }
+        (a, _) => aggregate("cost.aggregate", a.as_deref())?,
+    };
     let cost = CostSettings {
+        x0_set,
+        aggregate,
         x0: c.x0.clone(),
         eps: finite_positive("cost.eps", c.eps)?,
         tf: finite_positive("cost.tf", c.tf)?,
@@ -284,6 +302,133 @@ fn cost(c: &RawCost, n: usize) -> Result<CostSettings, ScenarioError> {
         ));
     }
     Ok(cost)
+}
+
+/// `aggregate` (named `field` in errors): `"mean"` when not given.
+pub(super) fn aggregate(field: &str, a: Option<&str>) -> Result<Aggregate, ScenarioError> {
+    a.map_or(Ok(Aggregate::Mean), |a| {
+        a.parse().map_err(|e| ScenarioError::field(field, e))
+    })
+}
+
+/// An initial-state set (named `field` in errors) for `n` states: a list of at least one state,
+/// or `count` samples of a box (`lo ≤ hi`) or a ball (`center`, default `x0`, and `radius` > 0);
+/// at most [`MAX_X0_SET`] states, every one of length `n`, finite and not the origin.
+pub(super) fn x0_set(
+    field: &str,
+    raw: &RawX0Set,
+    n: usize,
+    x0: &[f64],
+) -> Result<Vec<Vec<f64>>, ScenarioError> {
+    let states = match raw {
+        RawX0Set::List(states) => {
+            if states.is_empty() {
+                return Err(ScenarioError::field(field, "needs at least one state"));
+            }
+            states.clone()
+        }
+        RawX0Set::Sampled(s) => sampled_set(field, s, n, x0)?,
+    };
+    if states.len() > MAX_X0_SET {
+        return Err(ScenarioError::field(
+            field,
+            format!("{} states exceed the limit of {MAX_X0_SET}", states.len()),
+        ));
+    }
+    for (i, x) in states.iter().enumerate() {
+        let f = format!("{field}[{i}]");
+        list(&f, x, n)?;
+        if x.iter().all(|v| *v == 0.0) {
+            return Err(ScenarioError::field(
+                f,
+                "must not be the origin: the Gramian and the cost are trivial there",
+            ));
+        }
+    }
+    Ok(states)
+}
+
+/// The table form of an initial-state set, sampled.
+fn sampled_set(
+    field: &str,
+    s: &RawSampledSet,
+    n: usize,
+    x0: &[f64],
+) -> Result<Vec<Vec<f64>>, ScenarioError> {
+    let count = match s.count {
+        Some(c) if c >= 1 && c as u64 <= MAX_X0_SET as u64 => c as usize,
+        Some(c) => {
+            return Err(ScenarioError::field(
+                format!("{field}.count"),
+                format!("must be in [1, {MAX_X0_SET}], got {c}"),
+            ));
+        }
+        None => {
+            return Err(ScenarioError::field(
+                format!("{field}.count"),
+                "missing: how many states to sample",
+            ));
+        }
+    };
+    let seed = s.seed.unwrap_or(0);
+    let refuse = |key: &str, kind: &str| {
+        Err(ScenarioError::field(
+            format!("{field}.{key}"),
+            format!("not a field of kind = \"{kind}\""),
+        ))
+    };
+    let need = |key: &str, v: &Option<Vec<f64>>| -> Result<Vec<f64>, ScenarioError> {
+        let f = format!("{field}.{key}");
+        let v = v
+            .clone()
+            .ok_or_else(|| ScenarioError::field(&f, "missing"))?;
+        list(&f, &v, n)?;
+        Ok(v)
+    };
+    match s.kind.as_str() {
+        "box" => {
+            if s.center.is_some() {
+                return refuse("center", "box");
+            }
+            if s.radius.is_some() {
+                return refuse("radius", "box");
+            }
+            let (lo, hi) = (need("lo", &s.lo)?, need("hi", &s.hi)?);
+            if let Some(i) = (0..n).find(|&i| lo[i] > hi[i]) {
+                return Err(ScenarioError::field(
+                    format!("{field}.lo[{i}]"),
+                    format!("{} exceeds hi[{i}] = {}", lo[i], hi[i]),
+                ));
+            }
+            Ok(crate::robust::sample_box(&lo, &hi, count, seed))
+        }
+        "ball" => {
+            if s.lo.is_some() {
+                return refuse("lo", "ball");
+            }
+            if s.hi.is_some() {
+                return refuse("hi", "ball");
+            }
+            let center = match &s.center {
+                Some(_) => need("center", &s.center)?,
+                None => x0.to_vec(),
+            };
+            let radius = match s.radius {
+                Some(r) => finite_positive(&format!("{field}.radius"), r)?,
+                None => {
+                    return Err(ScenarioError::field(
+                        format!("{field}.radius"),
+                        "missing",
+                    ));
+                }
+            };
+            Ok(crate::robust::sample_ball(&center, radius, count, seed))
+        }
+        other => Err(ScenarioError::field(
+            format!("{field}.kind"),
+            format!("unknown kind `{other}`: expected \"box\" or \"ball\""),
+        )),
+    }
 }
 
 /// `[optimiser]` for `p` inputs: bounds inside each gain's valid range, a valid start, and the
