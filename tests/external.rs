@@ -67,10 +67,71 @@ fn every_payload_is_described_field_by_field() {
             topic.payload_type()
         );
     }
-    let json: Value = serde_json::from_str(&schema("layout", "--json")).unwrap();
+    // Every field says what it is, who writes it and (but for a few counters) its rule; every
+    // table entry names a field that exists.
+    for t in &c.types {
+        for f in &t.fields {
+            assert!(
+                !f.doc.meaning.is_empty() && !f.doc.writer.is_empty(),
+                "{}.{} has no meaning or writer in its table",
+                t.name,
+                f.name
+            );
+        }
+    }
+    for (name, table) in obsloop::runtime::contract::doc_tables() {
+        let t = c.types.iter().find(|t| t.name == name).unwrap();
+        for d in table {
+            assert!(
+                t.fields.iter().any(|f| f.name == d.field),
+                "{name}'s table describes `{}`, which it does not have",
+                d.field
+            );
+        }
+    }
+    let out = obsloop().args(["schema", "--json"]).output().unwrap();
+    assert!(out.status.success());
+    let json: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(json["contract_version"], CONTRACT_VERSION);
-    assert_eq!(json["topics"][0]["service_name"], "obsloop/layout/state");
-    assert_eq!(json["config"]["prefix"], "iox2_obsloop.layout.");
+    assert_eq!(json["topics"][0]["service_name"], "obsloop/RUN_ID/state");
+    assert_eq!(json["config"]["prefix"], "iox2_obsloop.RUN_ID.");
+    assert_eq!(json["run"], Value::Null, "no run named");
+    let u = &json["types"].as_array().unwrap().iter().find(|t| t["name"] == "StateMsg").unwrap()
+        ["fields"][2];
+    assert_eq!(u["name"], "u_applied");
+    assert!(
+        u["meaning"].as_str().unwrap().contains("[t_{k−1}, t_k]"),
+        "{u}"
+    );
+    let wake = &json["rules"]["wake"];
+    // FUTEX_WAKE without FUTEX_PRIVATE_FLAG: the counter is shared between processes.
+    assert_eq!(wake["futex_wake_op"], 1);
+    assert_eq!(wake["wake_count"], i32::MAX);
+    assert_eq!(wake["size_bytes"], 4);
+}
+
+#[test]
+fn the_schema_of_a_run_that_was_never_started_is_refused_naming_the_file() {
+    let id = run_id("norun");
+    let dir = out_dir(&id);
+    let out = obsloop()
+        .args(["schema", "--json", "--run-id", &id, "--run-dir"])
+        .arg(&dir)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    let file = dir.join("run.json");
+    assert!(stderr.contains(&file.display().to_string()), "{stderr}");
+    assert!(stderr.contains("start the run first"), "{stderr}");
+    assert!(out.stdout.is_empty(), "printed a contract for no run");
+    let out = obsloop()
+        .args(["schema", "--json", "--run-id", "not a/valid id"])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{stderr}");
+    assert!(stderr.contains("--run-id"), "{stderr}");
 }
 
 #[test]
@@ -554,4 +615,85 @@ fn the_launcher_creates_the_wake_file_between_two_outside_stages() {
     assert_eq!(out.status.code(), Some(1), "nobody connected");
     let left = shm_entries(&id);
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
+}
+
+/// `tests/outside/from_schema.py ROLE`, an outside stage written from `obsloop schema --json`
+/// alone, for run `id` in `dir`.
+fn from_schema(role: &str, id: &str, dir: &Path, extra: &[&str]) -> Child {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/outside/from_schema.py");
+    python()
+        .arg(script)
+        .args([role, env!("CARGO_BIN_EXE_obsloop"), id])
+        .arg(dir)
+        .args(extra)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
+/// A 2 s loop at 200 Hz with `roles` run by `from_schema.py` (each with `script_args`).
+/// Returns the run id, the launcher's output and the summary.
+fn run_from_schema(tag: &str, roles: &str, script_args: &[&str]) -> (String, Output, Value) {
+    let id = run_id(tag);
+    let dir = out_dir(&id);
+    let run = run_external(&id, &dir, roles, &["--duration", "2"]);
+    let children: Vec<(&str, Child)> = roles
+        .split(',')
+        .map(|r| (r, from_schema(r, &id, &dir, script_args)))
+        .collect();
+    for (role, child) in children {
+        assert!(finish(child, role).status.success(), "the outside {role} failed");
+    }
+    let out = finish(run, "obsloop run");
+    let s = summary(&dir);
+    (id, out, s)
+}
+
+#[test]
+fn a_plant_written_from_the_schema_alone_runs_the_loop() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (id, out, s) = run_from_schema("schemaplant", "plant", &[]);
+    assert!(out.status.success(), "obsloop run failed: {}", s["reasons"]);
+    assert_eq!(s["wait"], "event");
+    check_loop(&s, &id, 4);
+    // The plant bumped `state`'s wake counter once per state, as the sensor saw.
+    assert_eq!(s["sequence"]["state"]["wake_bumps"], 400, "{}", s["sequence"]);
+}
+
+#[test]
+fn a_plant_and_sensor_written_from_the_schema_alone_run_the_loop() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (id, out, s) = run_from_schema("schemaboth", "plant,sensor", &[]);
+    assert!(out.status.success(), "obsloop run failed: {}", s["reasons"]);
+    check_loop(&s, &id, 3);
+    assert_eq!(s["sequence"]["measurement"]["wake_bumps"], 400, "{}", s["sequence"]);
+    assert_eq!(s["lost_by_hop"]["sensor->ekf"], 0);
+}
+
+/// The silent failure of issue 27: samples sent, the wake counter never bumped.
+#[test]
+fn an_outside_plant_that_never_bumps_the_wake_counter_fails_the_run_naming_it() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (id, out, s) = run_from_schema("nobump", "plant", &["--no-bump"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{stderr}");
+    assert_eq!(s["verdict"], "failed");
+    let wake = obsloop::runtime::wake::path(&id, Topic::State);
+    let reason = s["reasons"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|r| r["reason"].as_str())
+        .find(|r| r.starts_with("state:"))
+        .unwrap_or_else(|| panic!("no reason names `state`: {}", s["reasons"]));
+    for part in [
+        "the sensor received 400 samples",
+        "bumped the topic's wake counter",
+        &wake.display().to_string(),
+        " 0 times",
+    ] {
+        assert!(reason.contains(part), "`{part}` missing from: {reason}");
+    }
+    assert_eq!(s["sequence"]["state"]["wake_bumps"], 0);
 }

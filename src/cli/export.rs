@@ -14,11 +14,12 @@ use obsloop::runtime::replay::Recorded;
 use super::CliError;
 
 #[derive(Debug, clap::Args)]
+#[command(group(clap::ArgGroup::new("output").required(true).multiple(true).args(["csv", "mcap"])))]
 pub struct Args {
     /// A run directory written by `obsloop run --record`.
     pub run_dir: PathBuf,
-    /// Where the CSV files go (created if missing).
-    #[arg(long, required_unless_present = "mcap")]
+    /// Where the CSV files go (created if missing). At least one of --csv and --mcap.
+    #[arg(long)]
     pub csv: Option<PathBuf>,
     /// Write the recording as this MCAP file (JSON messages with JSON schemas, and plot-ready
     /// `/plot/*` channels); replaced only once the new file is complete.

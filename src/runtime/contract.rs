@@ -12,7 +12,7 @@ use serde::Serialize;
 
 use super::gain_status::STATUS_KEY;
 use super::msg::{
-    ControlMsg, EstimateMsg, FLAG_INVALID, FLAG_LAST, GainStatusMsg, GainsMsg, Header, MAX_DIM,
+    ControlMsg, EstimateMsg, FLAG_INVALID, FLAG_LAST, FieldDoc, GainStatusMsg, GainsMsg, Header, MAX_DIM,
     MeasurementMsg, REASON_LEN, StateMsg, Values,
 };
 use super::msg::{LatencyStats, TELEMETRY_LAST, TelemetryMsg};
@@ -70,7 +70,7 @@ impl<T: Kind, const N: usize> Kind for [T; N] {
     }
 }
 
-/// One field of a payload.
+/// One field of a payload: its layout, and what it means ([`FieldDoc`]).
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct Field {
     pub name: &'static str,
@@ -78,6 +78,8 @@ pub struct Field {
     pub size: usize,
     #[serde(rename = "type")]
     pub ty: Ty,
+    #[serde(flatten)]
+    pub doc: FieldDoc,
 }
 
 /// One payload struct.
@@ -95,10 +97,15 @@ pub struct TypeDesc {
 /// Declares the field list of each `#[repr(C)]` payload (checked against the struct: a field
 /// left out leaves a hole the layout test finds).
 macro_rules! describe {
-    ($($t:ident { $($f:ident: $ft:ty),* $(,)? })*) => {
+    ($($t:ident = $doc:ident { $($f:ident: $ft:ty),* $(,)? })*) => {
         $(impl Kind for $t {
             fn ty() -> Ty { Ty::Struct(stringify!($t)) }
         })*
+
+        /// Every payload's field table, by payload name.
+        pub fn doc_tables() -> Vec<(&'static str, &'static [FieldDoc])> {
+            vec![$((stringify!($t), super::msg::$doc)),*]
+        }
 
         /// Every payload, each after the structs it contains.
         pub fn types() -> Vec<TypeDesc> {
@@ -112,6 +119,7 @@ macro_rules! describe {
                     offset: core::mem::offset_of!($t, $f),
                     size: size_of::<$ft>(),
                     ty: <$ft as Kind>::ty(),
+                    doc: doc_of(super::msg::$doc, stringify!($f)),
                 }),*],
             }),*]
         }
@@ -119,25 +127,25 @@ macro_rules! describe {
 }
 
 describe! {
-    Header {
+    Header = HEADER_DOC {
         seq: u64, t_tick_ns: u64, t_sample_ns: u64, t_pub_ns: u64, t_prev_pub_ns: u64,
         period_ns: u64, flags: u32, _pad: u32,
     }
-    Values { len: u32, _pad: u32, v: [f64; MAX_DIM] }
-    StateMsg { h: Header, x: Values, u_applied: Values }
-    MeasurementMsg { h: Header, y: Values, u_applied: Values }
-    EstimateMsg {
+    Values = VALUES_DOC { len: u32, _pad: u32, v: [f64; MAX_DIM] }
+    StateMsg = STATE_MSG_DOC { h: Header, x: Values, u_applied: Values }
+    MeasurementMsg = MEASUREMENT_MSG_DOC { h: Header, y: Values, u_applied: Values }
+    EstimateMsg = ESTIMATE_MSG_DOC {
         h: Header, x_hat: Values, sigma: Values, obs_lambda_min: f64, obs_lambda_min_rel: f64,
         obs_cond: f64,
     }
-    ControlMsg { h: Header, u: Values, gain_version: u64 }
-    GainsMsg { version: u64, t_pub_ns: u64, inputs: u32, _pad: u32, k: [[f64; MAX_DIM]; 4] }
-    GainStatusMsg {
+    ControlMsg = CONTROL_MSG_DOC { h: Header, u: Values, gain_version: u64 }
+    GainsMsg = GAINS_MSG_DOC { version: u64, t_pub_ns: u64, inputs: u32, _pad: u32, k: [[f64; MAX_DIM]; 4] }
+    GainStatusMsg = GAIN_STATUS_MSG_DOC {
         active_version: u64, max_seen_version: u64, version: u64, outcome: u32,
         reason_len: u32, tick: u64, latency_ns: u64, reason: [u8; REASON_LEN],
     }
-    LatencyStats { count: u64, p50_ns: u64, p99_ns: u64, max_ns: u64 }
-    TelemetryMsg {
+    LatencyStats = LATENCY_STATS_DOC { count: u64, p50_ns: u64, p99_ns: u64, max_ns: u64 }
+    TelemetryMsg = TELEMETRY_MSG_DOC {
         process: u32, flags: u32, sample: u64, t_pub_ns: u64, ticks: u64, tick: u64,
         window: LatencyStats, total: LatencyStats, e2e_window: LatencyStats,
         e2e_total: LatencyStats, deadline_misses: u64, lost: u64, stale: u64,
@@ -147,10 +155,58 @@ describe! {
     }
 }
 
+/// `field`'s entry in a payload's table (an empty one if it has none: a test finds that).
+fn doc_of(table: &[FieldDoc], field: &str) -> FieldDoc {
+    table
+        .iter()
+        .find(|d| d.field == field)
+        .copied()
+        .unwrap_or_default()
+}
+
+/// A payload's layout alone, as [`fingerprint`] hashes it (the field meanings are not layout).
+#[derive(Serialize)]
+struct Layout<'a> {
+    name: &'a str,
+    type_name: &'a str,
+    size: usize,
+    align: usize,
+    fields: Vec<FieldLayout<'a>>,
+}
+
+#[derive(Serialize)]
+struct FieldLayout<'a> {
+    name: &'a str,
+    offset: usize,
+    size: usize,
+    #[serde(rename = "type")]
+    ty: &'a Ty,
+}
+
 /// FNV-1a of every payload's name, size, alignment and fields (offsets and types): what a
 /// contract version stands for.
 pub fn fingerprint() -> u64 {
-    let text = serde_json::to_string(&types()).unwrap_or_default();
+    let types = types();
+    let layouts: Vec<Layout> = types
+        .iter()
+        .map(|t| Layout {
+            name: t.name,
+            type_name: t.type_name,
+            size: t.size,
+            align: t.align,
+            fields: t
+                .fields
+                .iter()
+                .map(|f| FieldLayout {
+                    name: f.name,
+                    offset: f.offset,
+                    size: f.size,
+                    ty: &f.ty,
+                })
+                .collect(),
+        })
+        .collect();
+    let text = serde_json::to_string(&layouts).unwrap_or_default();
     text.bytes().fold(0xcbf2_9ce4_8422_2325, |h, b| {
         (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
     })
@@ -197,8 +253,58 @@ pub struct Contract {
     pub run_id: String,
     pub config: IpcConfig,
     pub constants: Constants,
+    /// What no single field says: when tick 0 goes out, staleness, the end, the wake counter.
+    pub rules: Rules,
     pub types: Vec<TypeDesc>,
     pub topics: Vec<TopicDesc>,
+    /// The run's parameters (its `run.json`): `null` for the contract alone (no `--run-id`).
+    pub run: Option<super::report::RunInfo>,
+}
+
+/// The loop's rules for an outside process, as `obsloop schema --json` prints them.
+#[derive(Debug, Clone, Serialize)]
+pub struct Rules {
+    pub start: &'static str,
+    pub tick0: &'static str,
+    pub ticks: &'static str,
+    pub forward: &'static str,
+    pub staleness: &'static str,
+    pub end: &'static str,
+    pub telemetry: &'static str,
+    pub wake: super::wake::WakeSpec,
+}
+
+/// [`Rules`] of this build (the tick-0 rule is [`super::schedule::first_tick_ns`]'s).
+pub fn rules() -> Rules {
+    Rules {
+        start: "start an outside process once the launcher has written the run directory's \
+                run.json (printed as `run` by `obsloop schema --run-id ID --json`); open every \
+                topic with its qos, and subscribe to your input before you create your \
+                publisher (a publisher on a topic then means its stage is listening)",
+        tick0: "the plant sends tick 0 only when the whole chain is connected, or the first \
+                ticks are lost: wait until every loop topic has at least run.wait_for[topic] \
+                publishers and subscribers (your own ports included). Then choose t0 at least \
+                20 ms ahead, on the 1 ms grid plus half of g = gcd(period_ns, 1 000 000): \
+                t0 = ceil((now + 20 ms) / 1 ms)·1 ms + g/2 (CLOCK_MONOTONIC ns). Any t0 works; \
+                this one keeps every tick g/2 clear of the kernel's 1 ms scheduler tick",
+        ticks: "tick k (0 ≤ k ≤ run.last_seq = run.ticks − 1) is due at t_k = t0 + k·period_ns: \
+                at t_k the plant takes the newest control with seq < k, advances x over \
+                [t_{k−1}, t_k] with it (x_0 = run.x0, no step at tick 0) and publishes x_k \
+                with FLAG_LAST on the last tick; a plant that runs late still stamps \
+                t_tick_ns = t_k",
+        forward: "a forwarding stage (sensor, EKF, controller) publishes one output per input, \
+                  in order: the input's header with t_prev_pub_ns = the input's t_pub_ns, \
+                  t_pub_ns its own, flags ORed",
+        staleness: "an input for tick j is stale at tick k when k − j > run.stale_after; the \
+                    controller drops a stale estimate, the plant applies zero control while \
+                    its controls are stale; a stage whose upstream keeps its publisher but \
+                    sends nothing for longer is reported silent",
+        end: "every stage exits after it has forwarded FLAG_LAST; the plant waits a few \
+              periods (at least 20 ms) after its last tick so the last control can arrive",
+        telemetry: "optional: the telemetry/<process> topics feed `obsloop top` only; an outside \
+                    process need not publish there (its row then stays empty)",
+        wake: super::wake::spec(),
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -270,9 +376,17 @@ impl Contract {
                 flag_invalid: FLAG_INVALID,
                 telemetry_last: TELEMETRY_LAST,
             },
+            rules: rules(),
             types: types(),
             topics,
+            run: None,
         }
+    }
+
+    /// The contract with the run's parameters, as the launcher wrote them to `run.json`.
+    pub fn with_run(mut self, run: super::report::RunInfo) -> Self {
+        self.run = Some(run);
+        self
     }
 
     pub fn to_json(&self) -> String {

@@ -3,7 +3,83 @@
 
 use std::fmt::Write;
 
-use super::contract::{Contract, Ty, TypeDesc};
+use super::contract::{Contract, Field, Ty, TypeDesc};
+
+/// Width of the generated comments.
+const WIDTH: usize = 96;
+
+/// `text` in lines of at most `WIDTH` columns, each starting with `prefix`.
+fn wrap(prefix: &str, text: &str) -> String {
+    let mut out = String::new();
+    let mut line = String::from(prefix);
+    for word in text.split_whitespace() {
+        if line.len() > prefix.len() && line.len() + 1 + word.len() > WIDTH {
+            out.push_str(line.trim_end());
+            out.push('\n');
+            line = String::from(prefix);
+        }
+        if line.len() > prefix.len() {
+            line.push(' ');
+        }
+        line.push_str(word);
+    }
+    out.push_str(line.trim_end());
+    out.push('\n');
+    out
+}
+
+/// A field's meaning as one sentence run: "`name` [unit]: meaning. Writer: …. Rule: …."
+fn field_text(f: &Field) -> String {
+    let d = &f.doc;
+    let unit = if d.unit.is_empty() {
+        String::new()
+    } else {
+        format!(" [{}]", d.unit)
+    };
+    let rule = if d.rule.is_empty() {
+        String::new()
+    } else {
+        format!(" Rule: {}.", d.rule)
+    };
+    format!(
+        "{}{unit}: {}. Writer: {}.{rule}",
+        f.name, d.meaning, d.writer
+    )
+}
+
+/// The contract's rules as (name, text), in the order a writer meets them.
+fn rule_texts(c: &Contract) -> Vec<(&'static str, &'static str)> {
+    let r = &c.rules;
+    let w = &r.wake;
+    vec![
+        ("start", r.start),
+        ("tick 0", r.tick0),
+        ("ticks", r.ticks),
+        ("forwarding", r.forward),
+        ("staleness", r.staleness),
+        ("end", r.end),
+        ("telemetry", r.telemetry),
+        ("wake counter", w.file),
+        ("wake: word", w.word),
+        ("wake: byte order", w.byte_order),
+        ("wake: created by", w.created_by),
+        ("wake: open", w.open),
+        ("wake: bump", w.bump),
+        ("wake: futex", w.futex),
+        ("wake: wait", w.wait),
+        ("wake: needed", w.needed),
+        ("wake: missing bump", w.missing_bump),
+    ]
+}
+
+/// The rules as a comment block, every line starting with `prefix`.
+fn rules_comment(c: &Contract, prefix: &str) -> String {
+    let mut out = String::new();
+    for (name, text) in rule_texts(c) {
+        out.push_str(&wrap(prefix, &format!("{name}: {text}.")));
+    }
+    out
+}
 
 /// The contract's constants as (name, literal): the literals read the same in Python and C.
 fn constants(c: &Contract) -> Vec<(&'static str, String)> {
@@ -43,6 +119,7 @@ fn python_struct(out: &mut String, t: &TypeDesc) {
         t.size, t.align
     );
     for f in &t.fields {
+        out.push_str(&wrap("        # ", &field_text(f)));
         let _ = writeln!(out, "        (\"{}\", {}),", f.name, python_ty(&f.ty));
     }
     let _ = writeln!(
@@ -64,9 +141,28 @@ pub fn python(c: &Contract) -> String {
         run = c.run_id,
         ver = c.config.iceoryx2_version
     );
+    out.push_str(&rules_comment(c, "# "));
+    out.push('\n');
     for (name, value) in constants(c) {
         let _ = writeln!(out, "{name} = {value}");
     }
+    let w = &c.rules.wake;
+    let sys: Vec<String> = w
+        .sys_futex
+        .iter()
+        .map(|(arch, nr)| format!("\"{arch}\": {nr}"))
+        .collect();
+    let _ = writeln!(
+        out,
+        "# The wake counter (rules above): SYS_futex by `uname -m`, the shared futex ops, and how \
+         many waiters a bump wakes.\nWAKE_SYS_FUTEX = {{{}}}\nFUTEX_WAKE = {}\nFUTEX_WAIT = {}\n\
+         WAKE_ALL = {}\nWAKE_SIZE = {}",
+        sys.join(", "),
+        w.futex_wake_op,
+        w.futex_wait_op,
+        w.wake_count,
+        w.size_bytes
+    );
     for t in &c.types {
         python_struct(&mut out, t);
     }
@@ -103,6 +199,53 @@ pub fn python(c: &Contract) -> String {
 }
 
 const PYTHON_HELPERS: &str = r#"
+
+
+class Wake:
+    """A loop topic's wake counter (`wake_file`; the rules at the top): under wait = event,
+    call bump() after every sample you send on the topic, or its subscriber wakes only at its
+    timeout (and the run fails). wait() is for a process that waits on a topic itself."""
+
+    def __init__(self, topic):
+        import mmap
+        import os
+        import platform
+
+        path = TOPICS[topic]["wake_file"]
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o600)
+        try:
+            if os.fstat(fd).st_size < WAKE_SIZE:
+                os.ftruncate(fd, WAKE_SIZE)
+            self._map = mmap.mmap(fd, WAKE_SIZE)
+        finally:
+            os.close(fd)
+        self._word = ctypes.c_uint32.from_buffer(self._map)
+        self._addr = ctypes.addressof(self._word)
+        self._nr = WAKE_SYS_FUTEX[platform.machine()]
+        self._syscall = ctypes.CDLL(None, use_errno=True).syscall
+        self._syscall.restype = ctypes.c_long
+        self._syscall.argtypes = [
+            ctypes.c_long, ctypes.c_void_p, ctypes.c_int, ctypes.c_uint32, ctypes.c_void_p
+        ]
+
+    def seen(self):
+        """The counter now: pass it to wait() after finding the queue empty."""
+        return self._word.value
+
+    def bump(self):
+        # A topic has one publisher, so this load + store is the atomic add.
+        self._word.value = (self._word.value + 1) & 0xFFFFFFFF
+        self._syscall(self._nr, self._addr, FUTEX_WAKE, WAKE_ALL, None)
+
+    def wait(self, seen, timeout_ns):
+        """Sleeps until the counter differs from `seen` or `timeout_ns` has passed."""
+
+        class Timespec(ctypes.Structure):
+            _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+        ts = Timespec(timeout_ns // 1_000_000_000, timeout_ns % 1_000_000_000)
+        self._syscall(self._nr, self._addr, FUTEX_WAIT, seen, ctypes.addressof(ts))
+
 
 def config(iox2):
     """The run's iceoryx2 configuration: its resource prefix and root path."""
@@ -199,6 +342,8 @@ fn c_struct(out: &mut String, t: &TypeDesc) {
     let _ = writeln!(out, "\n/* iceoryx2 type name: {} */", t.type_name);
     let _ = writeln!(out, "typedef struct {n} {{");
     for f in &t.fields {
+        let text = wrap("     * ", &field_text(f));
+        let _ = writeln!(out, "    /*\n{text}     */");
         let _ = writeln!(out, "    {};", c_decl(&f.ty, f.name));
     }
     let _ = writeln!(out, "}} {n};");
@@ -239,20 +384,82 @@ pub fn c(c: &Contract) -> String {
         run = c.run_id,
         ver = c.config.iceoryx2_version
     );
+    let _ = writeln!(out, "/*\n{} */\n", rules_comment(c, " * "));
     for (name, value) in constants(c) {
         let _ = writeln!(out, "#define OBSLOOP_{name} {value}");
     }
     for t in &c.topics {
+        let name = t.topic.to_uppercase().replace('/', "_");
         let _ = writeln!(
             out,
-            "#define OBSLOOP_SERVICE_{} \"{}\"",
-            t.topic.to_uppercase().replace('/', "_"),
+            "#define OBSLOOP_SERVICE_{name} \"{}\"",
             t.service_name
         );
+        if let Some(w) = &t.wake_file {
+            let _ = writeln!(out, "#define OBSLOOP_WAKE_FILE_{name} \"{w}\"");
+        }
     }
     for t in &c.types {
         c_struct(&mut out, t);
     }
+    c_wake(&mut out, c);
     let _ = writeln!(out, "\n#endif /* {guard} */");
     out
+}
+
+/// The wake-counter helpers of the C header: POSIX and Linux calls, so only with
+/// `_GNU_SOURCE` or `_DEFAULT_SOURCE` (glibc's default unless `-std=c11`).
+fn c_wake(out: &mut String, c: &Contract) {
+    let w = &c.rules.wake;
+    let _ = write!(
+        out,
+        r#"
+#if defined(__linux__) && (defined(_GNU_SOURCE) || defined(_DEFAULT_SOURCE))
+#include <fcntl.h>
+#include <linux/futex.h>
+#include <sys/mman.h>
+#include <sys/stat.h>
+#include <sys/syscall.h>
+#include <time.h>
+#include <unistd.h>
+#define OBSLOOP_HAVE_WAKE 1
+#define OBSLOOP_WAKE_SIZE {size}
+#define OBSLOOP_WAKE_ALL {all}
+
+/* Maps a loop topic's wake counter (OBSLOOP_WAKE_FILE_*; the rules at the top); NULL on
+ * failure (errno set). Never unmapped: it lives as long as the process. */
+static inline uint32_t *obsloop_wake_open(const char *path) {{
+    int fd = open(path, O_RDWR | O_CREAT, 0600);
+    if (fd < 0) return NULL;
+    struct stat st;
+    if (fstat(fd, &st) != 0 || (st.st_size < OBSLOOP_WAKE_SIZE && ftruncate(fd, OBSLOOP_WAKE_SIZE) != 0)) {{
+        close(fd);
+        return NULL;
+    }}
+    void *p = mmap(NULL, OBSLOOP_WAKE_SIZE, PROT_READ | PROT_WRITE, MAP_SHARED, fd, 0);
+    close(fd);
+    return p == MAP_FAILED ? NULL : (uint32_t *)p;
+}}
+
+/* After every sample sent under wait = event: add 1, wake every waiter (shared futex). */
+static inline void obsloop_wake_bump(uint32_t *word) {{
+    __atomic_fetch_add(word, 1, __ATOMIC_RELEASE);
+    syscall(SYS_futex, word, FUTEX_WAKE, OBSLOOP_WAKE_ALL, NULL, NULL, 0);
+}}
+
+/* The counter now: pass it to obsloop_wake_wait after finding the queue empty. */
+static inline uint32_t obsloop_wake_seen(const uint32_t *word) {{
+    return __atomic_load_n(word, __ATOMIC_ACQUIRE);
+}}
+
+/* Sleeps until the counter differs from `seen` or `timeout_ns` has passed. */
+static inline void obsloop_wake_wait(uint32_t *word, uint32_t seen, uint64_t timeout_ns) {{
+    struct timespec ts = {{(time_t)(timeout_ns / 1000000000u), (long)(timeout_ns % 1000000000u)}};
+    syscall(SYS_futex, word, FUTEX_WAIT, seen, &ts, NULL, 0);
+}}
+#endif
+"#,
+        size = w.size_bytes,
+        all = w.wake_count,
+    );
 }

@@ -58,6 +58,54 @@ pub const FLAG_LAST: u32 = 1;
 /// `Header::flags`: the sensor could not measure (`Reading::valid == false`).
 pub const FLAG_INVALID: u32 = 2;
 
+/// What one payload field means, for whoever writes or reads it from outside: `obsloop schema`
+/// prints it beside the field's offset (`super::contract`), and the generated Python module and
+/// C header carry it as a comment. One table per payload, right after the struct it describes.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct FieldDoc {
+    /// The field's name in the struct.
+    #[serde(skip)]
+    pub field: &'static str,
+    pub meaning: &'static str,
+    /// Empty for a dimensionless field.
+    pub unit: &'static str,
+    /// Who fills it in.
+    pub writer: &'static str,
+    /// What a writer must put there, and what a reader does with it.
+    pub rule: &'static str,
+}
+
+/// A [`FieldDoc`]: field, unit, writer, meaning, rule.
+const fn doc(
+    field: &'static str,
+    unit: &'static str,
+    writer: &'static str,
+    meaning: &'static str,
+    rule: &'static str,
+) -> FieldDoc {
+    FieldDoc {
+        field,
+        meaning,
+        unit,
+        writer,
+        rule,
+    }
+}
+
+/// An explicit padding field.
+const fn pad(field: &'static str) -> FieldDoc {
+    doc(
+        field,
+        "",
+        "the publisher",
+        "padding (every gap in a payload is an explicit field)",
+        "write 0; never read",
+    )
+}
+
+/// Units of the clock every timestamp is read from.
+const MONO_NS: &str = "ns, CLOCK_MONOTONIC";
+
 /// A fixed-capacity vector of `f64` (the used length plus `MAX_DIM` slots).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
@@ -67,6 +115,28 @@ pub struct Values {
     pub _pad: u32,
     pub v: [f64; MAX_DIM],
 }
+
+/// [`Values`], field by field.
+pub const VALUES_DOC: &[FieldDoc] = &[
+    doc(
+        "len",
+        "count",
+        "the publisher",
+        "how many entries of `v` are the vector",
+        "must equal the dimension of the field that holds it (x, x_hat, sigma: n; u, \
+         u_applied: p; y: m, the run's `n`, `p`, `m`); a vector of another length is invalid \
+         input to the stage that reads it",
+    ),
+    pad("_pad"),
+    doc(
+        "v",
+        "those of the vector",
+        "the publisher",
+        "the entries v[0], …, v[len − 1]",
+        "finite f64 (NaN or ±inf is invalid input); the slots from `len` on are not part of \
+         the vector (write 0)",
+    ),
+];
 
 impl Default for Values {
     fn default() -> Self {
@@ -193,6 +263,66 @@ pub struct Header {
     pub _pad: u32,
 }
 
+/// [`Header`], field by field: the plant writes it, every later stage copies its input's and
+/// sets only `t_pub_ns`, `t_prev_pub_ns` and (the sensor) `FLAG_INVALID`.
+pub const HEADER_DOC: &[FieldDoc] = &[
+    doc(
+        "seq",
+        "tick",
+        "the plant; every later stage copies its input's",
+        "the plant tick k this message belongs to",
+        "the plant numbers its ticks 0, 1, …, ticks − 1 (run.last_seq), one state per tick, \
+         none skipped or repeated; a gap counts as lost samples, a step back as out of order",
+    ),
+    doc(
+        "t_tick_ns",
+        MONO_NS,
+        "the plant; every later stage copies its input's",
+        "when tick `seq` was due",
+        "exactly t0 + seq·period_ns (rules.tick0 says where t0 falls); the stages take their \
+         wake-up schedule and each input's staleness from it",
+    ),
+    doc(
+        "t_sample_ns",
+        MONO_NS,
+        "the plant; every later stage copies its input's",
+        "when the plant took the state x of this tick",
+        "the clock read once x_k is known, before publishing; e2e latency (summary \
+         latency_us.e2e) is the control's t_pub_ns minus this",
+    ),
+    doc(
+        "t_pub_ns",
+        MONO_NS,
+        "every stage, its own",
+        "when this message was published",
+        "the clock read just before the send (never copied from the input)",
+    ),
+    doc(
+        "t_prev_pub_ns",
+        MONO_NS,
+        "every stage",
+        "when the stage before published the input this message answers",
+        "the plant writes 0; a forwarding stage writes its input's t_pub_ns",
+    ),
+    doc(
+        "period_ns",
+        "ns",
+        "the plant; every later stage copies its input's",
+        "the tick period T",
+        "run.period_ns, never 0",
+    ),
+    doc(
+        "flags",
+        "bit set",
+        "the plant (FLAG_LAST), the sensor (FLAG_INVALID); every stage ORs in its input's",
+        "FLAG_LAST (1): the run's last tick; FLAG_INVALID (2): the sensor could not measure \
+         this state",
+        "the plant sets FLAG_LAST on seq = ticks − 1 only; a stage that forwards FLAG_LAST \
+         then exits; with FLAG_INVALID the EKF skips the update (y is not read); other bits: 0",
+    ),
+    pad("_pad"),
+];
+
 impl Header {
     pub fn is_last(&self) -> bool {
         self.flags & FLAG_LAST != 0
@@ -241,6 +371,36 @@ pub struct StateMsg {
     pub u_applied: Values,
 }
 
+/// [`StateMsg`], field by field.
+pub const STATE_MSG_DOC: &[FieldDoc] = &[
+    doc(
+        "h",
+        "",
+        "the plant",
+        "the tick's header (HEADER_DOC)",
+        "t_prev_pub_ns = 0; FLAG_LAST on the last tick",
+    ),
+    doc(
+        "x",
+        "the state's",
+        "the plant",
+        "the plant's true state x_k at t_tick_ns",
+        "len n; x_0 = run.x0; x_k = Φ·x_{k−1} + Γ·u_applied, the exact zero-order hold of \
+         ẋ = Ax + Bu over one period (Φ = e^{AT}, Γ = ∫_0^T e^{As} ds·B; run.a, run.b, \
+         run.period_ns), plus process noise if run.process_noise > 0",
+    ),
+    doc(
+        "u_applied",
+        "the input's",
+        "the plant",
+        "the control the plant applied over [t_{k−1}, t_k], which took x_{k−1} to x_k",
+        "len p; all zeros at tick 0; at tick k the `u` of the newest ControlMsg with seq < k \
+         received by t_k (normally the controller's message for tick k − 1), zeros while the \
+         controls are stale (none newer than run.stale_after ticks: the safe action); the EKF \
+         predicts with it",
+    ),
+];
+
 /// Sensor → EKF: `y_k = h(x_k) + v_k` (`FLAG_INVALID` if unmeasurable) and the forwarded control.
 #[repr(C)]
 #[derive(
@@ -252,6 +412,33 @@ pub struct MeasurementMsg {
     pub y: Values,
     pub u_applied: Values,
 }
+
+/// [`MeasurementMsg`], field by field.
+pub const MEASUREMENT_MSG_DOC: &[FieldDoc] = &[
+    doc(
+        "h",
+        "",
+        "the sensor",
+        "the state's header, forwarded",
+        "copied from the StateMsg; t_prev_pub_ns = its t_pub_ns; t_pub_ns its own; \
+         FLAG_INVALID added when h(x) is undefined or x is not finite or not n long",
+    ),
+    doc(
+        "y",
+        "the output's",
+        "the sensor",
+        "the reading y_k = h(x_k) + v_k, v_k ~ N(0, diag(run.noise_std)²)",
+        "len m = len(run.noise_std); h is run.measurement; with FLAG_INVALID it is not read \
+         (len may be 0)",
+    ),
+    doc(
+        "u_applied",
+        "the input's",
+        "the sensor",
+        "the state's u_applied, forwarded unchanged",
+        "len p; the EKF predicts from tick k − 1 to k with it",
+    ),
+];
 
 /// EKF → controller: `x̂_k`, `σ`, and the live observability index (`Ekf::observability_index`,
 /// refreshed at 10 Hz or every tick below it, held in between).
@@ -277,6 +464,52 @@ pub struct EstimateMsg {
     pub obs_cond: f64,
 }
 
+/// [`EstimateMsg`], field by field.
+pub const ESTIMATE_MSG_DOC: &[FieldDoc] = &[
+    doc(
+        "h",
+        "",
+        "the EKF",
+        "the measurement's header, forwarded",
+        "copied; t_prev_pub_ns = the measurement's t_pub_ns",
+    ),
+    doc(
+        "x_hat",
+        "the state's",
+        "the EKF",
+        "the estimate x̂_k after the update with y_k",
+        "len n, finite (the controller holds, publishing nothing, on any other)",
+    ),
+    doc(
+        "sigma",
+        "the state's",
+        "the EKF",
+        "σ_k = √diag P_k, the estimate's standard deviation per state",
+        "len n",
+    ),
+    doc(
+        "obs_lambda_min",
+        "1/(state unit)²",
+        "the EKF",
+        "λ_min of the windowed observability information matrix (raw)",
+        "refreshed at 10 Hz (every tick below 10 Hz), held between; informative only",
+    ),
+    doc(
+        "obs_lambda_min_rel",
+        "",
+        "the EKF",
+        "λ_min of the information about the normalised state x/‖x̂‖: scale-free",
+        "as obs_lambda_min; what `top`, `watch` and `plot` show",
+    ),
+    doc(
+        "obs_cond",
+        "",
+        "the EKF",
+        "the information matrix's condition number",
+        "+inf while λ_min ≤ 0 (null in JSON)",
+    ),
+];
+
 /// Controller → plant: `u_k`, and which gain set computed it.
 #[repr(C)]
 #[derive(
@@ -288,6 +521,33 @@ pub struct ControlMsg {
     pub u: Values,
     pub gain_version: u64,
 }
+
+/// [`ControlMsg`], field by field.
+pub const CONTROL_MSG_DOC: &[FieldDoc] = &[
+    doc(
+        "h",
+        "",
+        "the controller",
+        "the estimate's header, forwarded: seq k is the tick whose state this control answers",
+        "copied; t_prev_pub_ns = the estimate's t_pub_ns; e2e latency = t_pub_ns − t_sample_ns",
+    ),
+    doc(
+        "u",
+        "the input's",
+        "the controller",
+        "u_k = the feedback law at x̂_k with the gain set in force",
+        "len p, finite; due before t_{k+1}: the plant then applies it over [t_k, t_{k+1}] \
+         (u_applied of tick k + 1); a later one is a deadline miss, applied from the next \
+         tick it reaches if no newer one came",
+    ),
+    doc(
+        "gain_version",
+        "",
+        "the controller",
+        "the version of the gain set that computed u",
+        "0 for the scenario's own gains; then each accepted GainsMsg.version",
+    ),
+];
 
 /// A versioned gain set, not yet validated: `k[j][i]` is `k_{j+1}` of input `i < inputs`.
 #[repr(C)]
@@ -303,6 +563,41 @@ pub struct GainsMsg {
     /// All `MAX_DIM` slots of each list; the first `inputs` are the set.
     pub k: [[f64; MAX_DIM]; 4],
 }
+
+/// [`GainsMsg`], field by field.
+pub const GAINS_MSG_DOC: &[FieldDoc] = &[
+    doc(
+        "version",
+        "",
+        "the optimiser, `obsloop gains push`",
+        "this set's version",
+        "must exceed every version the controller has seen (gain_status.max_seen_version), \
+         or the set is rejected",
+    ),
+    doc(
+        "t_pub_ns",
+        MONO_NS,
+        "the publisher",
+        "when the set was published",
+        "the clock read just before the send; the swap latency is measured from it",
+    ),
+    doc(
+        "inputs",
+        "count",
+        "the publisher",
+        "how many inputs the set is for",
+        "must equal the run's p",
+    ),
+    pad("_pad"),
+    doc(
+        "k",
+        "",
+        "the publisher",
+        "the gains: k[j][i] is k_{j+1} of input i",
+        "the first `inputs` slots of each of the 4 lists are the set (finite, validated as \
+         a scenario's [gains]); the rest: 0",
+    ),
+];
 
 impl Default for GainsMsg {
     fn default() -> Self {
@@ -373,6 +668,66 @@ pub struct GainStatusMsg {
     #[schemars(with = "String")]
     pub reason: [u8; REASON_LEN],
 }
+
+/// [`GainStatusMsg`], field by field.
+pub const GAIN_STATUS_MSG_DOC: &[FieldDoc] = &[
+    doc(
+        "active_version",
+        "",
+        "the controller",
+        "the gain version in use",
+        "",
+    ),
+    doc(
+        "max_seen_version",
+        "",
+        "the controller",
+        "the highest version ever received, accepted or not",
+        "the next push must exceed it",
+    ),
+    doc(
+        "version",
+        "",
+        "the controller",
+        "the version this status is about",
+        "",
+    ),
+    doc(
+        "outcome",
+        "",
+        "the controller",
+        "0 rejected, 1 in effect, 2 pending (accepted, not used yet), 3 no set yet",
+        "any other value is not an obsloop controller's",
+    ),
+    doc(
+        "reason_len",
+        "bytes",
+        "the controller",
+        "the length of `reason`'s text",
+        "at most REASON_LEN",
+    ),
+    doc(
+        "tick",
+        "tick",
+        "the controller",
+        "the tick whose control first used the set",
+        "accepted sets only (else 0)",
+    ),
+    doc(
+        "latency_ns",
+        "ns",
+        "the controller",
+        "gain publish → first control computed with it",
+        "accepted sets only (else 0)",
+    ),
+    doc(
+        "reason",
+        "UTF-8",
+        "the controller",
+        "why the set was rejected",
+        "reason_len bytes of text, zeros after",
+    ),
+];
 
 impl Default for GainStatusMsg {
     fn default() -> Self {
@@ -461,6 +816,14 @@ pub struct LatencyStats {
     pub max_ns: u64,
 }
 
+/// [`LatencyStats`], field by field.
+pub const LATENCY_STATS_DOC: &[FieldDoc] = &[
+    doc("count", "count", "the sending process", "samples in the histogram", ""),
+    doc("p50_ns", "ns", "the sending process", "median", "0 while empty"),
+    doc("p99_ns", "ns", "the sending process", "99th percentile", "0 while empty"),
+    doc("max_ns", "ns", "the sending process", "largest sample", "0 while empty"),
+];
+
 /// Process → `obsloop top`: what one process of the loop looks like now, published on its own
 /// topic (`telemetry/<process>`) about ten times a second, after the tick's output. Fields a
 /// process does not know stay at their defaults: zero counts, empty vectors, NaN indices.
@@ -509,6 +872,125 @@ pub struct TelemetryMsg {
     /// computed offline from `x0` over `[0, t_f]` (not measured online: see the README).
     pub theorem1_margin: f64,
 }
+
+/// [`TelemetryMsg`], field by field. No outside process has to publish telemetry: only
+/// `obsloop top` reads it, and shows nothing for a process that sends none.
+pub const TELEMETRY_MSG_DOC: &[FieldDoc] = &[
+    doc(
+        "process",
+        "",
+        "the sending process",
+        "its index: plant 0, sensor 1, ekf 2, controller 3, optimiser 4, recorder 5",
+        "",
+    ),
+    doc(
+        "flags",
+        "bit set",
+        "the sending process",
+        "TELEMETRY_LAST (1): its last sample",
+        "",
+    ),
+    doc("sample", "count", "the sending process", "this sample's number, 0, 1, …", ""),
+    doc("t_pub_ns", MONO_NS, "the sending process", "when it was published", ""),
+    doc(
+        "ticks",
+        "count",
+        "the sending process",
+        "inputs handled (a downstream stage) or ticks run (the plant)",
+        "",
+    ),
+    doc(
+        "tick",
+        "tick",
+        "the sending process",
+        "the newest plant tick it has seen; x and sigma are for it",
+        "",
+    ),
+    doc(
+        "window",
+        "",
+        "the sending process",
+        "its own latency (input publish → output publish; the plant's wake-up lateness) over \
+         the last completed second",
+        "",
+    ),
+    doc("total", "", "the sending process", "the same since the start", ""),
+    doc(
+        "e2e_window",
+        "",
+        "the controller",
+        "plant sample → control published, over the last completed second",
+        "",
+    ),
+    doc("e2e_total", "", "the controller", "the same since the start", ""),
+    doc(
+        "deadline_misses",
+        "count",
+        "the plant",
+        "ticks whose control arrived late or never",
+        "",
+    ),
+    doc("lost", "count", "the sending process", "input samples lost (sequence gaps)", ""),
+    doc("stale", "count", "the sending process", "inputs stale on arrival", ""),
+    doc(
+        "gain_version",
+        "",
+        "the controller, the plant",
+        "the gain version in force",
+        "",
+    ),
+    doc(
+        "gain_changed_tick",
+        "tick",
+        "the controller, the plant",
+        "the tick it took effect",
+        "0 while never changed",
+    ),
+    doc(
+        "gain_changed_ns",
+        MONO_NS,
+        "the controller",
+        "when it took effect",
+        "0 while never changed",
+    ),
+    doc(
+        "x",
+        "the state's",
+        "the plant, the EKF",
+        "the true state x (plant) or the estimate x̂ (EKF) at `tick`",
+        "empty (len 0) from other processes",
+    ),
+    doc("sigma", "the state's", "the EKF", "σ at `tick`", "empty from other processes"),
+    doc(
+        "obs_lambda_min",
+        "1/(state unit)²",
+        "the EKF",
+        "as EstimateMsg.obs_lambda_min",
+        "NaN from other processes",
+    ),
+    doc(
+        "obs_lambda_min_rel",
+        "",
+        "the EKF",
+        "as EstimateMsg.obs_lambda_min_rel",
+        "NaN from other processes",
+    ),
+    doc(
+        "obs_cond",
+        "",
+        "the EKF",
+        "as EstimateMsg.obs_cond",
+        "NaN from other processes",
+    ),
+    doc(
+        "theorem1_margin",
+        "",
+        "the optimiser",
+        "Theorem 1's margin min_t (l1 − w·l2) of the set gain_version, computed offline from \
+         x0 over [0, t_f]",
+        "NaN from other processes",
+    ),
+];
 
 impl Default for TelemetryMsg {
     fn default() -> Self {

@@ -81,6 +81,9 @@ pub struct Counters {
     /// Inputs already stale when they arrived.
     pub stale_inputs: u64,
     pub stale_episodes: u64,
+    /// `event`: bumps of the input's wake counter while the stage ran (`Waiter::wake_bumps`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wake_bumps: Option<u64>,
 }
 
 /// One `{version, tick}` pair: a gain version first seen in the control of `tick`.
@@ -461,6 +464,11 @@ pub struct SeqCounts {
     pub gaps: u64,
     pub duplicates: u64,
     pub out_of_order: u64,
+    #[serde(default)]
+    pub received: u64,
+    /// `event`: how often the publisher bumped the topic's wake counter meanwhile.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub wake_bumps: Option<u64>,
 }
 
 /// `summary.json`, and what `obsloop run --json` prints.
@@ -581,6 +589,64 @@ pub struct RunInfo {
     /// `[measurement]` as in the scenario file: `kind` and its parameters.
     pub measurement: serde_json::Value,
     pub noise_std: Vec<f64>,
+    /// The last tick's sequence number, `ticks − 1`: the plant's message for it carries
+    /// `FLAG_LAST`.
+    #[serde(default)]
+    pub last_seq: u64,
+    /// An input for tick `j` is stale at tick `k` when `k − j > stale_after`.
+    #[serde(default)]
+    pub stale_after: u32,
+    /// States, inputs and outputs: the `len` of every `Values` (x, x̂, σ: `n`; u: `p`; y: `m`).
+    #[serde(default)]
+    pub n: usize,
+    #[serde(default)]
+    pub p: usize,
+    #[serde(default)]
+    pub m: usize,
+    /// The built-in plant's process noise density `q` (`Qc = q·I`; 0: none).
+    #[serde(default)]
+    pub process_noise: f64,
+    /// How long the launcher waits for the outside stages to publish (s).
+    #[serde(default)]
+    pub connect_timeout_s: f64,
+    /// Under `event`: how long a stage sleeps on its input's wake counter before it looks
+    /// anyway (ns).
+    #[serde(default)]
+    pub event_timeout_ns: u64,
+    /// Per loop topic, how many publishers and subscribers it has once the whole run is
+    /// connected (an outside plant's own included): the plant's tick 0 waits for them.
+    #[serde(default)]
+    pub wait_for: BTreeMap<String, Ports>,
+}
+
+/// Publisher and subscriber counts of a topic.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Ports {
+    pub publishers: usize,
+    pub subscribers: usize,
+}
+
+/// Who is on each loop topic once the run is connected: its publisher; its stage's
+/// subscriber, the recorder's (`record`), and the launcher's for each outside stage (its
+/// output and, but for the plant's, its input: `cli::run::external`).
+pub fn connected_ports(external: &[Process], record: bool) -> BTreeMap<String, Ports> {
+    use super::topics::Topic;
+    Topic::LOOP
+        .into_iter()
+        .map(|t| {
+            let launcher = external
+                .iter()
+                .filter(|r| {
+                    r.output() == Some(t) || (**r != Process::Plant && r.input() == Some(t))
+                })
+                .count();
+            let ports = Ports {
+                publishers: 1,
+                subscribers: 1 + usize::from(record) + launcher,
+            };
+            (t.as_str().to_string(), ports)
+        })
+        .collect()
 }
 
 impl RunInfo {
@@ -615,6 +681,15 @@ impl RunInfo {
             x0: sc.cost.x0.clone(),
             measurement,
             noise_std: sc.noise_std.clone(),
+            last_seq: s.ticks.saturating_sub(1),
+            stale_after: sc.runtime.stale_after,
+            n: sc.system.a.nrows(),
+            p: sc.system.b.ncols(),
+            m: sc.noise_std.len(),
+            process_noise: sc.ekf.process_noise,
+            connect_timeout_s: s.args.connect_timeout,
+            event_timeout_ns: super::waiter::event_timeout_ns(s.period_ns),
+            wait_for: connected_ports(external, s.record),
         }
     }
 }

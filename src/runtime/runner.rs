@@ -641,6 +641,10 @@ impl<'s, T: Task> Runner<'s, T> {
                 duplicates: self.seq.duplicates,
                 stale_inputs: self.stale_inputs,
                 stale_episodes: self.watch.episodes,
+                wake_bumps: match &self.trigger {
+                    Trigger::Input(w) => w.wake_bumps(),
+                    Trigger::Clock { .. } => None,
+                },
             }),
             faults,
             faults_unlisted,

@@ -138,7 +138,7 @@ impl Settings {
         let out = args
             .out
             .clone()
-            .unwrap_or_else(|| PathBuf::from("runs").join(&run_id));
+            .unwrap_or_else(|| default_out(&run_id));
         std::fs::create_dir_all(&out)
             .map_err(|e| Error::Failed(format!("cannot create {}: {e}", out.display())))?;
         let out = out.canonicalize().unwrap_or(out);
@@ -211,4 +211,9 @@ impl Settings {
         }
         v
     }
+}
+
+/// A run's directory when `--out` is not given: `runs/<run id>`.
+pub fn default_out(run_id: &str) -> PathBuf {
+    PathBuf::from("runs").join(run_id)
 }

@@ -47,7 +47,8 @@ pub const EVENT_TIMEOUT_MIN_NS: u64 = 20_000_000;
 pub const CATCH_UP_NS: u64 = 20_000;
 
 pub enum Mode {
-    Event(Wake),
+    /// The input's wake counter, and its value when the waiter was made.
+    Event(Wake, u32),
     Spin,
     Hybrid { lead_ns: u64, offset_ns: u64 },
 }
@@ -94,7 +95,11 @@ impl Waiter {
         let p = placement(role, s.wait, num_cores());
         let mode = match s.wait {
             WaitStrategy::Spin => Mode::Spin,
-            WaitStrategy::Event => Mode::Event(Wake::open(s.run_id(), input)?),
+            WaitStrategy::Event => {
+                let wake = Wake::open(s.run_id(), input)?;
+                let start = wake.seen();
+                Mode::Event(wake, start)
+            }
             WaitStrategy::Hybrid => {
                 let (_, lead_ns) = leads_ns(s.period_ns);
                 let (lead_ns, offset_ns) = match (p.second_on_core, realtime()) {
@@ -124,6 +129,16 @@ impl Waiter {
             seen_any: false,
             empty_slots: 0,
             pacer: Pacer::new(),
+        }
+    }
+
+    /// `event`: how often the input's publisher has bumped its wake counter since this waiter
+    /// was made (one atomic load; read at the end, off the tick path). A publisher that bumps
+    /// after every sample has bumped at least as often as samples arrived.
+    pub fn wake_bumps(&self) -> Option<u64> {
+        match &self.mode {
+            Mode::Event(wake, start) => Some(u64::from(wake.seen().wrapping_sub(*start))),
+            _ => None,
         }
     }
 
@@ -195,7 +210,7 @@ impl Waiter {
                     return o;
                 }
             },
-            Mode::Event(wake) => {
+            Mode::Event(wake, _) => {
                 let timeout_ns = event_timeout_ns(self.period_ns);
                 loop {
                     // The counter is read before the last check, so a sample published after

@@ -21,6 +21,73 @@ use super::topics::{Topic, resource_prefix};
 /// The file suffix of a wake counter.
 pub const SUFFIX: &str = ".wake";
 
+/// The counter's size: one 32-bit word at the file's start.
+pub const SIZE: usize = 4;
+
+/// How many waiters a bump wakes: all of them (`INT_MAX`), since a topic may have several
+/// (its stage, and any outside process that waits on it too).
+pub const WAKE_ALL: i32 = i32::MAX;
+
+/// `SYS_futex` by architecture (`uname -m`), for outside processes that call `syscall(2)`
+/// themselves (Python's ctypes has no futex wrapper).
+pub const SYS_FUTEX: [(&str, i64); 2] = [("x86_64", 202), ("aarch64", 98)];
+
+/// The wake counter, specified for an outside process (`obsloop schema --json`, `rules.wake`):
+/// everything [`Wake`] does, as data.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct WakeSpec {
+    pub file: &'static str,
+    pub size_bytes: usize,
+    pub word: &'static str,
+    pub byte_order: &'static str,
+    pub created_by: &'static str,
+    pub open: &'static str,
+    pub bump: &'static str,
+    pub futex: &'static str,
+    pub futex_wake_op: i32,
+    pub futex_wait_op: i32,
+    /// The `val` of `FUTEX_WAKE`: how many waiters.
+    pub wake_count: i32,
+    /// `SYS_futex` by `uname -m`.
+    pub sys_futex: std::collections::BTreeMap<&'static str, i64>,
+    pub wait: &'static str,
+    pub needed: &'static str,
+    pub missing_bump: &'static str,
+}
+
+/// [`WakeSpec`] of this build.
+pub fn spec() -> WakeSpec {
+    WakeSpec {
+        file: "/dev/shm/<config.prefix><topic>.wake: each loop topic's `wake_file`",
+        size_bytes: SIZE,
+        word: "one u32 at offset 0, a counter that only ever goes up by 1 (wrapping at 2^32)",
+        byte_order: "native (the host's own: little-endian on x86_64 and aarch64)",
+        created_by: "the launcher (`obsloop run`), for every loop topic (state, measurement, \
+                     estimate, control), before it starts any process; its clean-up removes it",
+        open: "open(file, O_RDWR | O_CREAT, 0600) without O_TRUNC, ftruncate to 4 bytes if \
+               shorter, mmap 4 bytes PROT_READ | PROT_WRITE, MAP_SHARED; never reset the value",
+        bump: "after each sample is sent: add 1 to the word (atomic add, release order; a plain \
+               load + store is that, since a topic has one publisher), then \
+               futex(word, FUTEX_WAKE, wake_count)",
+        futex: "shared: no FUTEX_PRIVATE_FLAG (op 1, not 129), since the waiter is another \
+                process mapping the same file",
+        futex_wake_op: libc::FUTEX_WAKE,
+        futex_wait_op: libc::FUTEX_WAIT,
+        wake_count: WAKE_ALL,
+        sys_futex: SYS_FUTEX.into_iter().collect(),
+        wait: "a subscriber reads the word (acquire), checks its queue, and if empty calls \
+               futex(word, FUTEX_WAIT, the value read, timeout): the kernel returns at once if \
+               the word has moved since, so no wake-up is lost; on every return drain all \
+               queued samples (bumps coalesce)",
+        needed: "under run.wait = event, by every publisher of a loop topic (obsloop's stages \
+                 wait on their input's counter); under hybrid and spin nobody waits, and a bump \
+                 is harmless",
+        missing_bump: "a stage then finds each sample only at its futex timeout \
+                       (run.event_timeout_ns), late and often stale; the run fails naming the \
+                       topic and its counter",
+    }
+}
+
 /// Where the wake counter of `topic` in run `run_id` lives.
 pub fn path(run_id: &str, topic: Topic) -> std::path::PathBuf {
     std::path::Path::new("/dev/shm").join(format!(
@@ -61,12 +128,14 @@ impl Wake {
             .truncate(false)
             .open(&path)
             .map_err(|e| failed("open", e))?;
-        file.set_len(4).map_err(|e| failed("size", e))?;
+        if file.metadata().map_err(|e| failed("size", e))?.len() < SIZE as u64 {
+            file.set_len(SIZE as u64).map_err(|e| failed("size", e))?;
+        }
         // SAFETY: a fresh shared mapping of the file's first 4 bytes; checked for failure.
         let p = unsafe {
             libc::mmap(
                 std::ptr::null_mut(),
-                4,
+                SIZE,
                 libc::PROT_READ | libc::PROT_WRITE,
                 libc::MAP_SHARED,
                 file.as_raw_fd(),
@@ -102,7 +171,7 @@ impl Wake {
                 libc::SYS_futex,
                 self.word,
                 libc::FUTEX_WAKE,
-                i32::MAX,
+                WAKE_ALL,
                 std::ptr::null::<libc::timespec>(),
             );
         }
@@ -126,6 +195,21 @@ impl Wake {
 impl Drop for Wake {
     fn drop(&mut self) {
         // SAFETY: unmaps exactly the mapping made in `open`.
-        unsafe { libc::munmap(self.word as *mut libc::c_void, 4) };
+        unsafe { libc::munmap(self.word as *mut libc::c_void, SIZE) };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_published_futex_numbers_are_this_hosts() {
+        let arch = std::env::consts::ARCH;
+        let nr = SYS_FUTEX.iter().find(|(a, _)| *a == arch).map(|&(_, n)| n);
+        assert_eq!(nr, Some(libc::SYS_futex), "SYS_FUTEX has no entry for {arch}");
+        let s = spec();
+        assert_eq!(s.futex_wake_op, 1, "a private futex would not wake another process");
+        assert_eq!(s.futex_wait_op, 0);
     }
 }

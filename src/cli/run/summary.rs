@@ -97,6 +97,8 @@ impl Reports {
                         gaps: c.gaps,
                         duplicates: c.duplicates,
                         out_of_order: c.out_of_order,
+                        received: c.received,
+                        wake_bumps: c.wake_bumps,
                     },
                 ))
             })

@@ -278,10 +278,12 @@ impl Supervisor {
     /// Opens the watch on the outside stages, starts every process and waits for the outside
     /// ones to connect; on failure stops those already started.
     fn start(&mut self) -> Result<(), CliError> {
+        // Always, so `obsloop schema --run-id` has the run's parameters and every wake counter
+        // exists before any process (or a stage between two outside ones) needs it.
+        write_run_info(&self.plan)?;
+        obsloop::runtime::wake::create_all(&self.plan.s.run_id)?;
         if !self.plan.external.is_empty() {
-            write_run_info(&self.plan)?;
             self.external = Some(external::ExternalWatch::open(&self.plan)?);
-            obsloop::runtime::wake::create_all(&self.plan.s.run_id)?;
         }
         self.start_all()?;
         self.connect_external()

@@ -4,6 +4,7 @@
 
 use obsloop::fault::FaultKind;
 use obsloop::runtime::Process;
+use obsloop::runtime::topics::Topic;
 use obsloop::runtime::report::{Reason, RunSummary, Verdict};
 
 /// Deadline misses above this fraction of the ticks degrade a run. A quiet host of this kind
@@ -15,6 +16,10 @@ pub const DEGRADED_STALE_FRACTION: f64 = 0.01;
 /// Measurement updates the EKF skipped above this fraction of its measurements degrade a run:
 /// the estimate is then mostly prediction.
 pub const DEGRADED_SKIP_FRACTION: f64 = 0.1;
+/// Under `event`, a topic whose wake counter moved for fewer than this fraction of the samples
+/// its subscriber received has a publisher that does not bump it: the run fails. obsloop's
+/// stages bump once per sample, so theirs is exactly 1.
+pub const MIN_WAKE_BUMPS_PER_SAMPLE: f64 = 0.5;
 /// A final state this many times farther from the origin than the start (or than 1, for a
 /// start at the origin) has diverged: the run fails.
 pub const DIVERGED_FACTOR: f64 = 1e3;
@@ -61,6 +66,7 @@ pub fn judge(s: &RunSummary, cx: &Context) -> (Verdict, Vec<Reason>) {
     plant_state(s, cx, &mut r);
     stage_faults(s, &mut r);
     deaths(s, &mut r);
+    wake_bumps(s, &mut r);
     recording(s, &mut r);
     degradations(s, cx, &mut r);
     let mut reasons = r.0;
@@ -144,6 +150,31 @@ fn deaths(s: &RunSummary, r: &mut Reasons) {
             .exit_code
             .map_or("a signal".into(), |c| format!("code {c}"));
         r.fail(format!("{} (pid {}) exited with {code}", p.name, p.pid));
+    }
+}
+
+/// A publisher that sends but does not bump the wake counter under `event`: its subscriber
+/// finds each sample only at its futex timeout, so the loop runs late and stale.
+fn wake_bumps(s: &RunSummary, r: &mut Reasons) {
+    for (topic, q) in &s.sequence {
+        let Some(bumps) = q.wake_bumps else { continue };
+        if q.received == 0 || bumps as f64 >= MIN_WAKE_BUMPS_PER_SAMPLE * q.received as f64 {
+            continue;
+        }
+        let sender = sender_of(q.receiver).map_or("its publisher".into(), |p| p.to_string());
+        let file = Topic::LOOP
+            .into_iter()
+            .find(|t| t.as_str() == topic)
+            .map_or(String::new(), |t| {
+                format!(" ({})", obsloop::runtime::wake::path(&s.run_id, t).display())
+            });
+        r.fail(format!(
+            "{topic}: the {} received {} samples but the {sender} bumped the topic's wake \
+             counter{file} {bumps} times: under --wait event bump it after every sample \
+             (`obsloop schema --json`, rules.wake), or each sample waits for the {}'s futex \
+             timeout",
+            q.receiver, q.received, q.receiver
+        ));
     }
 }
 
