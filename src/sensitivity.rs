@@ -166,9 +166,9 @@ pub enum GradientMethod {
 }
 
 /// Smallest `n` at which `auto` takes the adjoint: where the two cost the same in
-/// `cargo bench --bench scaling` (n = 4: 12.5 vs 12.6 ms; at n = 8 the adjoint is 1.8× faster,
-/// README "Scaling"). The built-in examples below it (holonomic, consensus) keep the paper's
-/// forward sensitivities at compile-time sizes.
+/// `cargo bench --bench scaling` (figures in docs/measurements/2026-12-22-scaling.md). The
+/// built-in examples below it (holonomic, consensus) keep the paper's forward sensitivities at
+/// compile-time sizes.
 pub const ADJOINT_FROM_STATES: usize = 4;
 
 impl GradientMethod {

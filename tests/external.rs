@@ -668,7 +668,9 @@ fn a_plant_and_sensor_written_from_the_schema_alone_run_the_loop() {
     assert!(out.status.success(), "obsloop run failed: {}", s["reasons"]);
     check_loop(&s, &id, 3);
     assert_eq!(s["sequence"]["measurement"]["wake_bumps"], 400, "{}", s["sequence"]);
-    assert_eq!(s["lost_by_hop"]["sensor->ekf"], 0);
+    // The outside sensor counts nothing, so its hop's loss is unknown; the EKF's is counted.
+    assert_eq!(s["lost_by_hop"]["sensor->ekf"], Value::Null);
+    assert_eq!(s["lost_by_hop"]["ekf->controller"], 0);
 }
 
 /// The silent failure of issue 27: samples sent, the wake counter never bumped.

@@ -20,7 +20,7 @@ def set_file(tmp_path, body):
 
 @pytest.mark.parametrize("aggregate", ["mean", "max", "cvar:0.5"])
 def test_evaluate_with_a_set_equals_the_cli_bitwise(cli, tmp_path, aggregate):
-    rows = ", ".join(f"[{a!r}, {b!r}]" for a, b in SET)
+    rows = ", ".join(f"[{float(a)!r}, {float(b)!r}]" for a, b in SET)
     path = set_file(tmp_path, f'x0_set = [{rows}]\naggregate = "{aggregate}"\n')
     ref = cli_json(cli, "evaluate", "--x0-set", path)
     got = obsloop.evaluate("holonomic", x0_set=SET, aggregate=aggregate)

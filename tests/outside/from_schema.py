@@ -200,3 +200,7 @@ def sensor():
 
 
 {"plant": plant, "sensor": sensor}[role]()
+# The services before the node, now: iceoryx2 removes a port's shared memory when it is dropped,
+# and the interpreter's exit does not promise to drop module globals.
+services.clear()
+del node
