@@ -96,8 +96,12 @@ fn every_payload_is_described_field_by_field() {
     assert_eq!(json["topics"][0]["service_name"], "obsloop/RUN_ID/state");
     assert_eq!(json["config"]["prefix"], "iox2_obsloop.RUN_ID.");
     assert_eq!(json["run"], Value::Null, "no run named");
-    let u = &json["types"].as_array().unwrap().iter().find(|t| t["name"] == "StateMsg").unwrap()
-        ["fields"][2];
+    let u = &json["types"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["name"] == "StateMsg")
+        .unwrap()["fields"][2];
     assert_eq!(u["name"], "u_applied");
     assert!(
         u["meaning"].as_str().unwrap().contains("[t_{k−1}, t_k]"),
@@ -643,7 +647,10 @@ fn run_from_schema(tag: &str, roles: &str, script_args: &[&str]) -> (String, Out
         .map(|r| (r, from_schema(r, &id, &dir, script_args)))
         .collect();
     for (role, child) in children {
-        assert!(finish(child, role).status.success(), "the outside {role} failed");
+        assert!(
+            finish(child, role).status.success(),
+            "the outside {role} failed"
+        );
     }
     let out = finish(run, "obsloop run");
     let s = summary(&dir);
@@ -658,7 +665,11 @@ fn a_plant_written_from_the_schema_alone_runs_the_loop() {
     assert_eq!(s["wait"], "event");
     check_loop(&s, &id, 4);
     // The plant bumped `state`'s wake counter once per state, as the sensor saw.
-    assert_eq!(s["sequence"]["state"]["wake_bumps"], 400, "{}", s["sequence"]);
+    assert_eq!(
+        s["sequence"]["state"]["wake_bumps"], 400,
+        "{}",
+        s["sequence"]
+    );
 }
 
 #[test]
@@ -667,7 +678,11 @@ fn a_plant_and_sensor_written_from_the_schema_alone_run_the_loop() {
     let (id, out, s) = run_from_schema("schemaboth", "plant,sensor", &[]);
     assert!(out.status.success(), "obsloop run failed: {}", s["reasons"]);
     check_loop(&s, &id, 3);
-    assert_eq!(s["sequence"]["measurement"]["wake_bumps"], 400, "{}", s["sequence"]);
+    assert_eq!(
+        s["sequence"]["measurement"]["wake_bumps"], 400,
+        "{}",
+        s["sequence"]
+    );
     // The outside sensor counts nothing, so its hop's loss is unknown; the EKF's is counted.
     assert_eq!(s["lost_by_hop"]["sensor->ekf"], Value::Null);
     assert_eq!(s["lost_by_hop"]["ekf->controller"], 0);
@@ -698,4 +713,99 @@ fn an_outside_plant_that_never_bumps_the_wake_counter_fails_the_run_naming_it() 
         assert!(reason.contains(part), "`{part}` missing from: {reason}");
     }
     assert_eq!(s["sequence"]["state"]["wake_bumps"], 0);
+}
+
+/// `libobsloop_c.a` (c/), built once per test run into this workspace's target/.
+fn c_library() -> PathBuf {
+    static BUILT: Mutex<Option<PathBuf>> = Mutex::new(None);
+    let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(lib) = &*built {
+        return lib.clone();
+    }
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+    let out = Command::new(cargo)
+        .args(["build", "--release", "-p", "obsloop-c"])
+        .current_dir(root)
+        .output()
+        .expect("cargo: cannot start");
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "building obsloop-c failed:\n{stderr}");
+    let lib = root.join("target/release/libobsloop_c.a");
+    assert!(lib.exists(), "{} missing after the build", lib.display());
+    *built = Some(lib.clone());
+    lib
+}
+
+/// `examples/c/plant.c` compiled against run `id`'s header (its parameters included) and
+/// `libobsloop_c.a`, in `dir`; the header waits for the launcher's run.json.
+fn c_plant(id: &str, dir: &Path) -> PathBuf {
+    let lib = c_library();
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    while !dir.join("run.json").exists() {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "no run.json in {}",
+            dir.display()
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let out = obsloop()
+        .args(["schema", "--c", "--run-id", id, "--run-dir"])
+        .arg(dir)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    std::fs::write(dir.join("obsloop_contract.h"), &out.stdout).unwrap();
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let exe = dir.join("plant");
+    let cc = Command::new("cc")
+        .args(["-O2", "-Wall", "-Wextra", "-Werror", "-I"])
+        .arg(dir)
+        .arg("-I")
+        .arg(root.join("c/include"))
+        .arg(root.join("examples/c/plant.c"))
+        .arg(&lib)
+        .args(["-lpthread", "-ldl", "-lm", "-o"])
+        .arg(&exe)
+        .output()
+        .expect("cc (the C compiler) is needed");
+    assert!(
+        cc.status.success(),
+        "{}",
+        String::from_utf8_lossy(&cc.stderr)
+    );
+    exe
+}
+
+#[test]
+fn a_c_plant_runs_the_loop() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("cplant");
+    let dir = out_dir(&id);
+    let run = run_external(&id, &dir, "plant", &["--duration", "2"]);
+    let exe = c_plant(&id, &dir);
+    let plant = Command::new(exe)
+        .arg(&id)
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    assert!(
+        finish(plant, "C plant").status.success(),
+        "the C plant failed"
+    );
+    let out = finish(run, "obsloop run");
+    let s = summary(&dir);
+    assert!(out.status.success(), "obsloop run failed: {}", s["reasons"]);
+    assert_eq!(s["external"], serde_json::json!(["plant"]));
+    check_loop(&s, &id, 4);
+    assert_eq!(
+        s["sequence"]["state"]["wake_bumps"], 400,
+        "{}",
+        s["sequence"]
+    );
 }

@@ -25,7 +25,8 @@ pub struct Args {
     /// A Python module of `ctypes.Structure`s (for the iceoryx2 wheel).
     #[arg(long, group = "format")]
     pub python: bool,
-    /// A C11 header with `_Static_assert`s on every size and offset.
+    /// A C11 header with `_Static_assert`s on every size and offset, wake-counter helpers, and
+    /// the run's parameters once its run.json exists.
     #[arg(long, group = "format")]
     pub c: bool,
     /// JSON (the default).
@@ -63,7 +64,18 @@ pub fn main(a: Args) -> Result<(), CliError> {
     let text = if a.python {
         c.to_python()
     } else if a.c {
-        c.to_c()
+        // The run's parameters too once the launcher has written them (a C plant compiles
+        // them in); before that, the contract alone.
+        match &a.run_id {
+            Some(id) => {
+                let dir = a.run_dir.clone().unwrap_or_else(|| default_out(id));
+                match dir.join("run.json").exists() {
+                    true => c.with_run(read_run(id, &dir)?).to_c(),
+                    false => c.to_c(),
+                }
+            }
+            None => c.to_c(),
+        }
     } else {
         match &a.run_id {
             Some(id) => {

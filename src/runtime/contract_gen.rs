@@ -390,11 +390,7 @@ pub fn c(c: &Contract) -> String {
     }
     for t in &c.topics {
         let name = t.topic.to_uppercase().replace('/', "_");
-        let _ = writeln!(
-            out,
-            "#define OBSLOOP_SERVICE_{name} \"{}\"",
-            t.service_name
-        );
+        let _ = writeln!(out, "#define OBSLOOP_SERVICE_{name} \"{}\"", t.service_name);
         if let Some(w) = &t.wake_file {
             let _ = writeln!(out, "#define OBSLOOP_WAKE_FILE_{name} \"{w}\"");
         }
@@ -402,9 +398,68 @@ pub fn c(c: &Contract) -> String {
     for t in &c.types {
         c_struct(&mut out, t);
     }
+    if let Some(run) = &c.run {
+        c_run(&mut out, run);
+    }
     c_wake(&mut out, c);
     let _ = writeln!(out, "\n#endif /* {guard} */");
     out
+}
+
+/// A C initialiser of `v`'s values (Rust's shortest round-trip form, exact in C).
+fn c_values(v: &[f64]) -> String {
+    let items: Vec<String> = v.iter().map(|x| format!("{x:?}")).collect();
+    format!("{{{}}}", items.join(", "))
+}
+
+fn c_matrix(rows: &[Vec<f64>]) -> String {
+    let items: Vec<String> = rows.iter().map(|r| c_values(r)).collect();
+    format!("{{{}}}", items.join(", "))
+}
+
+/// The run's parameters (`run.json`, the JSON's `run`), when the header is made for a started
+/// run: what a C plant needs at compile time.
+fn c_run(out: &mut String, r: &super::report::RunInfo) {
+    let event = u8::from(r.wait == crate::scenario::WaitStrategy::Event);
+    let _ = writeln!(
+        out,
+        "\n/* The run's parameters (run.json; `run` in `obsloop schema --run-id ID --json`). */\n\
+         #define OBSLOOP_HAVE_RUN 1\n#define OBSLOOP_RUN_N {n}\n#define OBSLOOP_RUN_P {p}\n\
+         #define OBSLOOP_RUN_M {m}\n#define OBSLOOP_RUN_PERIOD_NS {period}ULL\n\
+         #define OBSLOOP_RUN_TICKS {ticks}ULL\n#define OBSLOOP_RUN_LAST_SEQ {last}ULL\n\
+         #define OBSLOOP_RUN_STALE_AFTER {stale}u\n#define OBSLOOP_RUN_WAIT_EVENT {event}\n\
+         #define OBSLOOP_RUN_EVENT_TIMEOUT_NS {timeout}ULL\n#define OBSLOOP_RUN_SEED {seed}ULL\n\
+         __attribute__((unused)) static const double obsloop_run_a[{n}][{n}] = {a};\n\
+         __attribute__((unused)) static const double obsloop_run_b[{n}][{p}] = {b};\n\
+         __attribute__((unused)) static const double obsloop_run_x0[{n}] = {x0};",
+        n = r.n,
+        p = r.p,
+        m = r.m,
+        period = r.period_ns,
+        ticks = r.ticks,
+        last = r.last_seq,
+        stale = r.stale_after,
+        timeout = r.event_timeout_ns,
+        seed = r.seed,
+        a = c_matrix(&r.a),
+        b = c_matrix(&r.b),
+        x0 = c_values(&r.x0),
+    );
+    let ports: Vec<String> = crate::runtime::topics::Topic::LOOP
+        .iter()
+        .map(|t| {
+            let w = r.wait_for.get(t.as_str());
+            let (p, s) = w.map_or((0, 0), |w| (w.publishers, w.subscribers));
+            format!("{{{p}, {s}}}")
+        })
+        .collect();
+    let _ = writeln!(
+        out,
+        "/* rules.tick0: tick 0 waits until each loop topic (state, measurement, estimate, \
+         control) has these {{publishers, subscribers}}. */\n\
+         __attribute__((unused)) static const size_t obsloop_run_wait_for[4][2] = {{{}}};",
+        ports.join(", ")
+    );
 }
 
 /// The wake-counter helpers of the C header: POSIX and Linux calls, so only with
