@@ -386,7 +386,9 @@ where
                     let mut out = Vec::new();
                     loop {
                         let i = shared.next.fetch_add(1, Ordering::Relaxed);
-                        let Some(x0) = shared.states.get(i) else { break };
+                        let Some(x0) = shared.states.get(i) else {
+                            break;
+                        };
                         ev.0.x0.copy_from(x0);
                         out.push((i, ev.0.evaluate_raw(shared.k)));
                     }

@@ -145,7 +145,19 @@ fn a_replan_past_its_deadline_is_cut_short_at_its_best_point() {
     assert!(p.j_after <= p.j_before, "{} > {}", p.j_after, p.j_before);
     assert_eq!(p.j_after, j(&s, x_hat, &p.gains));
 
-    let full = replan(&s, x_hat, &in_force, &RECEDING, &SynthesisOptions::default()).unwrap();
+    let full = replan(
+        &s,
+        x_hat,
+        &in_force,
+        &RECEDING,
+        &SynthesisOptions::default(),
+    )
+    .unwrap();
     assert!(!full.cut_short, "{full:?}");
-    assert!(full.iterations > p.iterations, "{} vs {}", full.iterations, p.iterations);
+    assert!(
+        full.iterations > p.iterations,
+        "{} vs {}",
+        full.iterations,
+        p.iterations
+    );
 }

@@ -153,13 +153,16 @@ fn a_one_state_set_is_the_plain_cost_bit_for_bit() {
         );
     }
     // And through the scenario's own table, on the command's path.
-    let text = obsloop::scenario::source_text("holonomic").unwrap().replace(
-        "w = 50.0",
-        "w = 50.0\nx0_set = [[4.0, 4.0]]\naggregate = \"cvar:0.9\"",
-    );
+    let text = obsloop::scenario::source_text("holonomic")
+        .unwrap()
+        .replace(
+            "w = 50.0",
+            "w = 50.0\nx0_set = [[4.0, 4.0]]\naggregate = \"cvar:0.9\"",
+        );
     let sc = Scenario::from_toml(&text, "one").unwrap();
     let v = obsloop::report::evaluate(&sc, None, 100.0).unwrap();
-    let plain = obsloop::report::evaluate(&Scenario::load("holonomic").unwrap(), None, 100.0).unwrap();
+    let plain =
+        obsloop::report::evaluate(&Scenario::load("holonomic").unwrap(), None, 100.0).unwrap();
     let set = &v["x0_set"];
     assert_eq!(set["count"], 1);
     assert_eq!(set["aggregate"], "cvar:0.9");
@@ -184,7 +187,10 @@ fn the_thread_count_changes_nothing() {
             let many = RobustSet::new(states.clone(), a, threads)
                 .gradient(&template, &rows(K))
                 .unwrap();
-            assert_eq!(many.total.evaluation, one.total.evaluation, "{name} {threads}");
+            assert_eq!(
+                many.total.evaluation, one.total.evaluation,
+                "{name} {threads}"
+            );
             assert_eq!(many.total.dj_dk, one.total.dj_dk, "{name} {threads}");
             assert_eq!(many.weights, one.weights);
         }
@@ -266,15 +272,18 @@ fn a_valid_set_loads_in_each_form() {
             temperature: MAX_TEMPERATURE
         }
     );
-    let sc = load_with("x0_set = { kind = \"box\", lo = [1, 1], hi = [2, 3], count = 5, seed = 2 }")
-        .unwrap();
+    let sc =
+        load_with("x0_set = { kind = \"box\", lo = [1, 1], hi = [2, 3], count = 5, seed = 2 }")
+            .unwrap();
     assert_eq!(
         sc.cost.x0_set,
         Some(sample_box(&[1.0, 1.0], &[2.0, 3.0], 5, 2))
     );
     assert_eq!(sc.cost.aggregate, Aggregate::Mean);
-    let sc = load_with("x0_set = { kind = \"ball\", radius = 0.5, count = 3 }\naggregate = \"cvar:0.9\"")
-        .unwrap();
+    let sc = load_with(
+        "x0_set = { kind = \"ball\", radius = 0.5, count = 3 }\naggregate = \"cvar:0.9\"",
+    )
+    .unwrap();
     assert_eq!(sc.cost.x0_set, Some(sample_ball(&[4.0, 4.0], 0.5, 3, 0)));
     assert_eq!(sc.cost.aggregate, Aggregate::Cvar { beta: 0.9 });
     assert_eq!(sc.cost.aggregate.to_string(), "cvar:0.9");
@@ -283,10 +292,22 @@ fn a_valid_set_loads_in_each_form() {
 #[test]
 fn bad_sets_and_aggregates_are_refused_naming_the_field() {
     let cases = [
-        ("x0_set = [[4.0, 4.0], [1.0]]", "cost.x0_set[1]: expected 2 values, got 1"),
-        ("x0_set = [[4.0, nan]]", "cost.x0_set[0][1]: NaN is not finite"),
-        ("x0_set = [[4.0, inf]]", "cost.x0_set[0][1]: inf is not finite"),
-        ("x0_set = [[0.0, 0.0]]", "cost.x0_set[0]: must not be the origin"),
+        (
+            "x0_set = [[4.0, 4.0], [1.0]]",
+            "cost.x0_set[1]: expected 2 values, got 1",
+        ),
+        (
+            "x0_set = [[4.0, nan]]",
+            "cost.x0_set[0][1]: NaN is not finite",
+        ),
+        (
+            "x0_set = [[4.0, inf]]",
+            "cost.x0_set[0][1]: inf is not finite",
+        ),
+        (
+            "x0_set = [[0.0, 0.0]]",
+            "cost.x0_set[0]: must not be the origin",
+        ),
         ("x0_set = []", "cost.x0_set: needs at least one state"),
         ("x0_set = 3", "cost.x0_set: expected a list of states"),
         (
@@ -333,7 +354,10 @@ fn bad_sets_and_aggregates_are_refused_naming_the_field() {
             "x0_set = { kind = \"cube\", count = 2 }",
             "cost.x0_set.kind: unknown kind `cube`",
         ),
-        ("aggregate = \"mean\"", "cost.aggregate: only used with cost.x0_set"),
+        (
+            "aggregate = \"mean\"",
+            "cost.aggregate: only used with cost.x0_set",
+        ),
         (
             "x0_set = [[4.0, 4.0]]\naggregate = \"median\"",
             "cost.aggregate: unknown aggregate `median`",
@@ -357,7 +381,10 @@ fn bad_sets_and_aggregates_are_refused_naming_the_field() {
     ];
     for (lines, expected) in cases {
         let e = load_with(lines).unwrap_err();
-        assert!(e.contains(expected), "{lines}:\n  got {e}\n  want {expected}");
+        assert!(
+            e.contains(expected),
+            "{lines}:\n  got {e}\n  want {expected}"
+        );
     }
 }
 
@@ -379,8 +406,19 @@ fn the_x0_set_flag_reports_the_spread_and_refuses_bad_files() {
     )
     .unwrap();
     let good = good.to_str().unwrap();
-    let out = obsloop(&["evaluate", "--scenario", "holonomic", "--x0-set", good, "--json"]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = obsloop(&[
+        "evaluate",
+        "--scenario",
+        "holonomic",
+        "--x0-set",
+        good,
+        "--json",
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let set = &v["x0_set"];
     assert_eq!(set["count"], 3);
@@ -394,8 +432,14 @@ fn the_x0_set_flag_reports_the_spread_and_refuses_bad_files() {
     let lam = set["per_start"]["min_eig"].as_array().unwrap();
     assert_eq!(lam.len(), 3);
     let spread = &set["j_spread"];
-    assert_eq!(spread["min"].as_f64().unwrap(), j.iter().copied().fold(f64::INFINITY, f64::min));
-    assert_eq!(spread["max"].as_f64().unwrap(), j.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+    assert_eq!(
+        spread["min"].as_f64().unwrap(),
+        j.iter().copied().fold(f64::INFINITY, f64::min)
+    );
+    assert_eq!(
+        spread["max"].as_f64().unwrap(),
+        j.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+    );
     let expect = Aggregate::Cvar { beta: 0.5 }.combine(&j).0;
     assert_eq!(set["j"].as_f64().unwrap(), expect);
     // The flag overrides the file's aggregate; the table prints the per-start rows.
@@ -407,16 +451,28 @@ fn the_x0_set_flag_reports_the_spread_and_refuses_bad_files() {
 
     let bad = dir.join("bad.toml");
     for (body, expected) in [
-        ("x0_set = [[4.0, 4.0, 1.0]]\n", "x0_set[0]: expected 2 values, got 3"),
-        ("x0_set = [[4.0, 4.0]]\nextra = 1\n", "unknown field `extra`"),
-        ("x0_set = [[4.0, 4.0]]\naggregate = \"cvar:2\"\n", "aggregate: cvar: the level"),
+        (
+            "x0_set = [[4.0, 4.0, 1.0]]\n",
+            "x0_set[0]: expected 2 values, got 3",
+        ),
+        (
+            "x0_set = [[4.0, 4.0]]\nextra = 1\n",
+            "unknown field `extra`",
+        ),
+        (
+            "x0_set = [[4.0, 4.0]]\naggregate = \"cvar:2\"\n",
+            "aggregate: cvar: the level",
+        ),
         ("aggregate = \"mean\"\n", "missing field `x0_set`"),
     ] {
         std::fs::write(&bad, body).unwrap();
         let out = obsloop(&["evaluate", "--x0-set", bad.to_str().unwrap()]);
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{body}: {err}");
-        assert!(err.contains("--x0-set") && err.contains(expected), "{body}: {err}");
+        assert!(
+            err.contains("--x0-set") && err.contains(expected),
+            "{body}: {err}"
+        );
     }
     let out = obsloop(&["optimise", "--aggregate", "max"]);
     assert_eq!(out.status.code(), Some(2));

@@ -497,7 +497,10 @@ fn replans_longer_than_their_period_are_skipped_as_late_not_queued() {
 
     // Cut to their period: a replan that ran records its period and whether its searches were
     // cut short, and one that ended after its period was not published as if on time.
-    let ran: Vec<&Value> = records.iter().filter(|r| r["outcome"] != "skipped").collect();
+    let ran: Vec<&Value> = records
+        .iter()
+        .filter(|r| r["outcome"] != "skipped")
+        .collect();
     assert!(ran.iter().any(|r| r["cut_short"] == true), "{r}");
     for rec in ran {
         assert_eq!(rec["period_ms"].as_f64(), Some(1.0), "{rec}");

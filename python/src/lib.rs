@@ -246,7 +246,11 @@ impl Scenario {
         if let Some(a) = aggregate {
             cost.insert("aggregate".into(), toml::Value::String(a.to_string()));
         }
-        self.overridden([("cost".to_string(), toml::Value::Table(cost))].into_iter().collect())
+        self.overridden(
+            [("cost".to_string(), toml::Value::Table(cost))]
+                .into_iter()
+                .collect(),
+        )
     }
 }
 

@@ -139,7 +139,9 @@ pub fn print_x0_set(v: &Value) {
         );
     }
     if v["theorem1_violated"].as_bool() == Some(true) {
-        println!("  warning: l1 - w*l2 < 0 on the horizon from some start: Theorem 1's condition fails there");
+        println!(
+            "  warning: l1 - w*l2 < 0 on the horizon from some start: Theorem 1's condition fails there"
+        );
     }
 }
 

@@ -24,9 +24,9 @@ use crate::dims::{Alloc, InputDim};
 use crate::gains::{GAIN_NAMES, GainRows, Gains};
 use crate::measurement::Measurement;
 use crate::ode::{OdeError, Tolerances};
+use crate::robust::{Aggregate, RobustSet};
 use crate::scenario::{OptimiserSettings, SizedScenario};
 use crate::sensitivity::SensitivityEvaluator;
-use crate::robust::{Aggregate, RobustSet};
 use crate::system::Lqr;
 
 // ---------------------------------------------------------------------------------------------

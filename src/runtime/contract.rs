@@ -12,8 +12,8 @@ use serde::Serialize;
 
 use super::gain_status::STATUS_KEY;
 use super::msg::{
-    ControlMsg, EstimateMsg, FLAG_INVALID, FLAG_LAST, FieldDoc, GainStatusMsg, GainsMsg, Header, MAX_DIM,
-    MeasurementMsg, REASON_LEN, StateMsg, Values,
+    ControlMsg, EstimateMsg, FLAG_INVALID, FLAG_LAST, FieldDoc, GainStatusMsg, GainsMsg, Header,
+    MAX_DIM, MeasurementMsg, REASON_LEN, StateMsg, Values,
 };
 use super::msg::{LatencyStats, TELEMETRY_LAST, TelemetryMsg};
 use super::topics::{Qos, Topic, resource_prefix};

@@ -818,10 +818,34 @@ pub struct LatencyStats {
 
 /// [`LatencyStats`], field by field.
 pub const LATENCY_STATS_DOC: &[FieldDoc] = &[
-    doc("count", "count", "the sending process", "samples in the histogram", ""),
-    doc("p50_ns", "ns", "the sending process", "median", "0 while empty"),
-    doc("p99_ns", "ns", "the sending process", "99th percentile", "0 while empty"),
-    doc("max_ns", "ns", "the sending process", "largest sample", "0 while empty"),
+    doc(
+        "count",
+        "count",
+        "the sending process",
+        "samples in the histogram",
+        "",
+    ),
+    doc(
+        "p50_ns",
+        "ns",
+        "the sending process",
+        "median",
+        "0 while empty",
+    ),
+    doc(
+        "p99_ns",
+        "ns",
+        "the sending process",
+        "99th percentile",
+        "0 while empty",
+    ),
+    doc(
+        "max_ns",
+        "ns",
+        "the sending process",
+        "largest sample",
+        "0 while empty",
+    ),
 ];
 
 /// Process → `obsloop top`: what one process of the loop looks like now, published on its own
@@ -890,8 +914,20 @@ pub const TELEMETRY_MSG_DOC: &[FieldDoc] = &[
         "TELEMETRY_LAST (1): its last sample",
         "",
     ),
-    doc("sample", "count", "the sending process", "this sample's number, 0, 1, …", ""),
-    doc("t_pub_ns", MONO_NS, "the sending process", "when it was published", ""),
+    doc(
+        "sample",
+        "count",
+        "the sending process",
+        "this sample's number, 0, 1, …",
+        "",
+    ),
+    doc(
+        "t_pub_ns",
+        MONO_NS,
+        "the sending process",
+        "when it was published",
+        "",
+    ),
     doc(
         "ticks",
         "count",
@@ -914,7 +950,13 @@ pub const TELEMETRY_MSG_DOC: &[FieldDoc] = &[
          the last completed second",
         "",
     ),
-    doc("total", "", "the sending process", "the same since the start", ""),
+    doc(
+        "total",
+        "",
+        "the sending process",
+        "the same since the start",
+        "",
+    ),
     doc(
         "e2e_window",
         "",
@@ -922,7 +964,13 @@ pub const TELEMETRY_MSG_DOC: &[FieldDoc] = &[
         "plant sample → control published, over the last completed second",
         "",
     ),
-    doc("e2e_total", "", "the controller", "the same since the start", ""),
+    doc(
+        "e2e_total",
+        "",
+        "the controller",
+        "the same since the start",
+        "",
+    ),
     doc(
         "deadline_misses",
         "count",
@@ -930,8 +978,20 @@ pub const TELEMETRY_MSG_DOC: &[FieldDoc] = &[
         "ticks whose control arrived late or never",
         "",
     ),
-    doc("lost", "count", "the sending process", "input samples lost (sequence gaps)", ""),
-    doc("stale", "count", "the sending process", "inputs stale on arrival", ""),
+    doc(
+        "lost",
+        "count",
+        "the sending process",
+        "input samples lost (sequence gaps)",
+        "",
+    ),
+    doc(
+        "stale",
+        "count",
+        "the sending process",
+        "inputs stale on arrival",
+        "",
+    ),
     doc(
         "gain_version",
         "",
@@ -960,7 +1020,13 @@ pub const TELEMETRY_MSG_DOC: &[FieldDoc] = &[
         "the true state x (plant) or the estimate x̂ (EKF) at `tick`",
         "empty (len 0) from other processes",
     ),
-    doc("sigma", "the state's", "the EKF", "σ at `tick`", "empty from other processes"),
+    doc(
+        "sigma",
+        "the state's",
+        "the EKF",
+        "σ at `tick`",
+        "empty from other processes",
+    ),
     doc(
         "obs_lambda_min",
         "1/(state unit)²",

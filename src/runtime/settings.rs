@@ -135,10 +135,7 @@ impl Settings {
         }
         let duration_s = args.duration.unwrap_or(scenario.runtime.duration_s);
         let wait = args.wait.unwrap_or(scenario.runtime.wait);
-        let out = args
-            .out
-            .clone()
-            .unwrap_or_else(|| default_out(&run_id));
+        let out = args.out.clone().unwrap_or_else(|| default_out(&run_id));
         std::fs::create_dir_all(&out)
             .map_err(|e| Error::Failed(format!("cannot create {}: {e}", out.display())))?;
         let out = out.canonicalize().unwrap_or(out);

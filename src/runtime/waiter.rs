@@ -50,7 +50,10 @@ pub enum Mode {
     /// The input's wake counter, and its value when the waiter was made.
     Event(Wake, u32),
     Spin,
-    Hybrid { lead_ns: u64, offset_ns: u64 },
+    Hybrid {
+        lead_ns: u64,
+        offset_ns: u64,
+    },
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

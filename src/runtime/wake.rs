@@ -207,9 +207,16 @@ mod tests {
     fn the_published_futex_numbers_are_this_hosts() {
         let arch = std::env::consts::ARCH;
         let nr = SYS_FUTEX.iter().find(|(a, _)| *a == arch).map(|&(_, n)| n);
-        assert_eq!(nr, Some(libc::SYS_futex), "SYS_FUTEX has no entry for {arch}");
+        assert_eq!(
+            nr,
+            Some(libc::SYS_futex),
+            "SYS_FUTEX has no entry for {arch}"
+        );
         let s = spec();
-        assert_eq!(s.futex_wake_op, 1, "a private futex would not wake another process");
+        assert_eq!(
+            s.futex_wake_op, 1,
+            "a private futex would not wake another process"
+        );
         assert_eq!(s.futex_wait_op, 0);
     }
 }

@@ -116,9 +116,8 @@ pub(super) const X0_SET_FORMS: &str = "a list of states [[x, ...], ...] or a tab
 
 /// `cost.x0_set` with its key and the accepted forms in the message.
 fn cost_x0_set<'de, D: Deserializer<'de>>(d: D) -> Result<Option<RawX0Set>, D::Error> {
-    Option::<RawX0Set>::deserialize(d).map_err(|_| {
-        serde::de::Error::custom(format_args!("cost.x0_set: expected {X0_SET_FORMS}"))
-    })
+    Option::<RawX0Set>::deserialize(d)
+        .map_err(|_| serde::de::Error::custom(format_args!("cost.x0_set: expected {X0_SET_FORMS}")))
 }
 
 /// An `--x0-set FILE`: the set, and optionally its aggregate.

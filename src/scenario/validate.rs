@@ -7,8 +7,8 @@ use std::f64::consts::FRAC_PI_2;
 use nalgebra::DMatrix;
 
 use super::raw::{
-    MEASUREMENT_KINDS, ModeName, RawCost, RawSampledSet, RawX0Set, RawEkf, RawMeasurement, RawOptimiser, RawRuntime,
-    RawScenario, RawSystem,
+    MEASUREMENT_KINDS, ModeName, RawCost, RawEkf, RawMeasurement, RawOptimiser, RawRuntime,
+    RawSampledSet, RawScenario, RawSystem, RawX0Set,
 };
 use crate::process::Process;
 
@@ -416,10 +416,7 @@ fn sampled_set(
             let radius = match s.radius {
                 Some(r) => finite_positive(&format!("{field}.radius"), r)?,
                 None => {
-                    return Err(ScenarioError::field(
-                        format!("{field}.radius"),
-                        "missing",
-                    ));
+                    return Err(ScenarioError::field(format!("{field}.radius"), "missing"));
                 }
             };
             Ok(crate::robust::sample_ball(&center, radius, count, seed))

@@ -4,8 +4,8 @@
 
 use obsloop::fault::FaultKind;
 use obsloop::runtime::Process;
-use obsloop::runtime::topics::Topic;
 use obsloop::runtime::report::{Reason, RunSummary, Verdict};
+use obsloop::runtime::topics::Topic;
 
 /// Deadline misses above this fraction of the ticks degrade a run. A quiet host of this kind
 /// misses 0.4–0.7 % at 1 kHz (29–54 of 8000, issue 24); a stall-prone hour stays under 2 %.
@@ -166,7 +166,10 @@ fn wake_bumps(s: &RunSummary, r: &mut Reasons) {
             .into_iter()
             .find(|t| t.as_str() == topic)
             .map_or(String::new(), |t| {
-                format!(" ({})", obsloop::runtime::wake::path(&s.run_id, t).display())
+                format!(
+                    " ({})",
+                    obsloop::runtime::wake::path(&s.run_id, t).display()
+                )
             });
         r.fail(format!(
             "{topic}: the {} received {} samples but the {sender} bumped the topic's wake \
