@@ -11,13 +11,13 @@ fn obsloop(args: &[&str]) -> std::process::Output {
         .expect("run obsloop")
 }
 
-fn optimise_json(extra: &[&str]) -> serde_json::Value {
+fn optimise_json(scenario: &str, restarts: &str, extra: &[&str]) -> serde_json::Value {
     let mut args = vec![
         "optimise",
         "--scenario",
-        "holonomic",
+        scenario,
         "--restarts",
-        "3",
+        restarts,
         "--json",
     ];
     args.extend_from_slice(extra);
@@ -32,8 +32,8 @@ fn optimise_json(extra: &[&str]) -> serde_json::Value {
 
 #[test]
 fn holonomic_with_three_restarts_gives_the_same_gains_on_one_and_two_threads() {
-    let one = optimise_json(&["--threads", "1"]);
-    let two = optimise_json(&["--threads", "2"]);
+    let one = optimise_json("holonomic", "3", &["--threads", "1"]);
+    let two = optimise_json("holonomic", "3", &["--threads", "2"]);
     assert_eq!(one["threads"], 1);
     assert_eq!(two["threads"], 2);
     assert_eq!(one["starts"].as_array().unwrap().len(), 4);
@@ -58,6 +58,26 @@ fn holonomic_with_three_restarts_gives_the_same_gains_on_one_and_two_threads() {
         one["elapsed_s"].as_f64().unwrap(),
         two["elapsed_s"].as_f64().unwrap()
     );
+}
+
+/// From `PARALLEL_HESSIAN_FROM_STATES` states the Hessian's columns run on the threads (below it,
+/// serially whatever `--threads` says): auv-range has 4.
+#[test]
+fn the_parallel_hessian_columns_equal_the_serial_ones() {
+    assert_eq!(obsloop::optimiser::PARALLEL_HESSIAN_FROM_STATES, 4);
+    let one = optimise_json("auv-range", "0", &["--threads", "1"]);
+    let two = optimise_json("auv-range", "0", &["--threads", "2"]);
+    assert!(!one["hessian_free"].as_array().unwrap().is_empty());
+    for key in [
+        "k",
+        "j",
+        "hessian_min_eig",
+        "hessian_max_eig",
+        "hessian_curvature",
+        "hessian_free",
+    ] {
+        assert_eq!(one[key], two[key], "{key} differs between 1 and 2 threads");
+    }
 }
 
 #[test]

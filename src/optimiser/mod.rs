@@ -449,7 +449,11 @@ where
         progress,
     )?;
     let gains = Gains::from_rows(round.k.clone())?;
-    let hessian = hessian(&mut problem, search.threads, &round, opts.hessian_step)
+    let threads = match lqr.a.nrows() >= PARALLEL_HESSIAN_FROM_STATES {
+        true => search.threads,
+        false => 1,
+    };
+    let hessian = hessian(&mut problem, threads, &round, opts.hessian_step)
         .map_err(integration("Hessian"))?;
     let weights = problem.sens.weights;
     let lqr_result = match problem.robust.is_some() {
@@ -807,6 +811,11 @@ where
         progress,
     )
 }
+
+/// Smallest `n` whose Hessian check runs its columns on several threads. Below it a column is
+/// two gradients of a small system, and worker threads with fresh evaluators cost more than they
+/// save (measured on the built-in examples: docs/measurements/2026-12-22-scaling.md).
+pub const PARALLEL_HESSIAN_FROM_STATES: usize = 4;
 
 /// Central differences of the exact gradient on the free gains (those not held at a bound by an
 /// outward gradient) at the round's result, a column per free gain on up to `threads` threads.
