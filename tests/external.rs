@@ -738,9 +738,8 @@ fn c_library() -> PathBuf {
 }
 
 /// `examples/c/plant.c` compiled against run `id`'s header (its parameters included) and
-/// `libobsloop_c.a`, in `dir`; the header waits for the launcher's run.json.
-fn c_plant(id: &str, dir: &Path) -> PathBuf {
-    let lib = c_library();
+/// `lib`, in `dir`; the header waits for the launcher's run.json.
+fn c_plant(lib: &Path, id: &str, dir: &Path) -> PathBuf {
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
     while !dir.join("run.json").exists() {
         assert!(
@@ -769,7 +768,7 @@ fn c_plant(id: &str, dir: &Path) -> PathBuf {
         .arg("-I")
         .arg(root.join("c/include"))
         .arg(root.join("examples/c/plant.c"))
-        .arg(&lib)
+        .arg(lib)
         .args(["-lpthread", "-ldl", "-lm", "-o"])
         .arg(&exe)
         .output()
@@ -785,10 +784,12 @@ fn c_plant(id: &str, dir: &Path) -> PathBuf {
 #[test]
 fn a_c_plant_runs_the_loop() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    // Built before the run starts: a first build takes longer than the launcher waits.
+    let lib = c_library();
     let id = run_id("cplant");
     let dir = out_dir(&id);
     let run = run_external(&id, &dir, "plant", &["--duration", "2"]);
-    let exe = c_plant(&id, &dir);
+    let exe = c_plant(&lib, &id, &dir);
     let plant = Command::new(exe)
         .arg(&id)
         .stderr(Stdio::piped())

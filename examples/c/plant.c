@@ -77,8 +77,10 @@ static void discretise(double period_s, double phi[N][N], double gamma[N][P]) {
     }
 }
 
-/* rules.tick0: until every loop topic has its publishers and subscribers. */
+/* rules.tick0: until every loop topic has its publishers and subscribers, or the launcher's own
+ * connect timeout has passed (it has given up on this run by then). */
 static int wait_for_the_chain(obsloop_stage *st) {
+    uint64_t deadline = now_ns() + OBSLOOP_RUN_CONNECT_TIMEOUT_NS;
     for (;;) {
         int ready = 1;
         for (int t = 0; t < 4; t++) {
@@ -87,6 +89,11 @@ static int wait_for_the_chain(obsloop_stage *st) {
             ready &= pubs >= obsloop_run_wait_for[t][0] && subs >= obsloop_run_wait_for[t][1];
         }
         if (ready) return 0;
+        if (now_ns() > deadline) {
+            fprintf(stderr, "plant: the loop did not connect within %.0f s: is run %s still waiting?\n",
+                    OBSLOOP_RUN_CONNECT_TIMEOUT_NS * 1e-9, OBSLOOP_RUN_ID);
+            return -1;
+        }
         sleep_until_ns(now_ns() + 1000000u);
     }
 }

@@ -429,6 +429,7 @@ fn c_run(out: &mut String, r: &super::report::RunInfo) {
          #define OBSLOOP_RUN_TICKS {ticks}ULL\n#define OBSLOOP_RUN_LAST_SEQ {last}ULL\n\
          #define OBSLOOP_RUN_STALE_AFTER {stale}u\n#define OBSLOOP_RUN_WAIT_EVENT {event}\n\
          #define OBSLOOP_RUN_EVENT_TIMEOUT_NS {timeout}ULL\n#define OBSLOOP_RUN_SEED {seed}ULL\n\
+         #define OBSLOOP_RUN_CONNECT_TIMEOUT_NS {connect}ULL\n\
          __attribute__((unused)) static const double obsloop_run_a[{n}][{n}] = {a};\n\
          __attribute__((unused)) static const double obsloop_run_b[{n}][{p}] = {b};\n\
          __attribute__((unused)) static const double obsloop_run_x0[{n}] = {x0};",
@@ -441,6 +442,7 @@ fn c_run(out: &mut String, r: &super::report::RunInfo) {
         stale = r.stale_after,
         timeout = r.event_timeout_ns,
         seed = r.seed,
+        connect = (r.connect_timeout_s * 1e9) as u64,
         a = c_matrix(&r.a),
         b = c_matrix(&r.b),
         x0 = c_values(&r.x0),
