@@ -19,11 +19,14 @@ use common::{obsloop, out_dir, run_id, shm_entries};
 /// Loops run one at a time (they share the two cores).
 static SERIAL: Mutex<()> = Mutex::new(());
 
-fn schema(id: &str, format: &str) -> String {
-    let out = obsloop()
-        .args(["schema", "--run-id", id, format])
-        .output()
-        .unwrap();
+/// `obsloop schema --run-id ID FORMAT`, with `--run-dir` if given; it must succeed.
+fn schema(id: &str, format: &str, run_dir: Option<&Path>) -> String {
+    let mut cmd = obsloop();
+    cmd.args(["schema", "--run-id", id, format]);
+    if let Some(d) = run_dir {
+        cmd.arg("--run-dir").arg(d);
+    }
+    let out = cmd.output().unwrap();
     assert!(
         out.status.success(),
         "{}",
@@ -152,7 +155,7 @@ fn a_layout_change_comes_with_a_new_contract_version() {
 fn the_c_header_compiles_and_its_asserts_hold() {
     let dir = std::env::temp_dir().join(format!("obsloop-c-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    std::fs::write(dir.join("obsloop.h"), schema("c-check", "--c")).unwrap();
+    std::fs::write(dir.join("obsloop.h"), schema("c-check", "--c", None)).unwrap();
     // The asserts are checked at compile time; the program checks the header against itself.
     std::fs::write(
         dir.join("check.c"),
@@ -205,7 +208,7 @@ fn the_python_module_matches_the_rust_layouts() {
     let dir = std::env::temp_dir().join(format!("obsloop-py-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let module = dir.join("obsloop_contract.py");
-    std::fs::write(&module, schema("py-check", "--python")).unwrap();
+    std::fs::write(&module, schema("py-check", "--python", None)).unwrap();
     // ctypes' own view of every struct, printed as JSON, against the Rust contract.
     let script = "import ctypes, json, importlib.util, sys\n\
         spec = importlib.util.spec_from_file_location('c', sys.argv[1])\n\
@@ -286,7 +289,7 @@ fn a_foreign_payload_opened_after_obsloop_is_refused_naming_both_sides() {
     let dir = std::env::temp_dir().join(format!("obsloop-{id}"));
     std::fs::create_dir_all(&dir).unwrap();
     let module = dir.join("obsloop_contract.py");
-    std::fs::write(&module, schema(&id, "--python")).unwrap();
+    std::fs::write(&module, schema(&id, "--python", None)).unwrap();
     // The outside author's payload: the contract's name, another layout.
     let script = "import ctypes, importlib.util, sys, iceoryx2 as iox2\n\
         spec = importlib.util.spec_from_file_location('c', sys.argv[1])\n\
@@ -339,7 +342,11 @@ impl Examples {
     fn new(id: &str) -> Self {
         let dir = std::env::temp_dir().join(format!("obsloop-ex-{id}"));
         std::fs::create_dir_all(&dir).unwrap();
-        std::fs::write(dir.join("obsloop_contract.py"), schema(id, "--python")).unwrap();
+        std::fs::write(
+            dir.join("obsloop_contract.py"),
+            schema(id, "--python", None),
+        )
+        .unwrap();
         Self { dir }
     }
 
@@ -715,13 +722,8 @@ fn an_outside_plant_that_never_bumps_the_wake_counter_fails_the_run_naming_it() 
     assert_eq!(s["sequence"]["state"]["wake_bumps"], 0);
 }
 
-/// `libobsloop_c.a` (c/), built once per test run into this workspace's target/.
+/// `libobsloop_c.a` (c/), built into this workspace's target/ (at once when up to date).
 fn c_library() -> PathBuf {
-    static BUILT: Mutex<Option<PathBuf>> = Mutex::new(None);
-    let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
-    if let Some(lib) = &*built {
-        return lib.clone();
-    }
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let out = Command::new(cargo)
@@ -733,7 +735,6 @@ fn c_library() -> PathBuf {
     assert!(out.status.success(), "building obsloop-c failed:\n{stderr}");
     let lib = root.join("target/release/libobsloop_c.a");
     assert!(lib.exists(), "{} missing after the build", lib.display());
-    *built = Some(lib.clone());
     lib
 }
 
@@ -749,17 +750,7 @@ fn c_plant(lib: &Path, id: &str, dir: &Path) -> PathBuf {
         );
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
-    let out = obsloop()
-        .args(["schema", "--c", "--run-id", id, "--run-dir"])
-        .arg(dir)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    std::fs::write(dir.join("obsloop_contract.h"), &out.stdout).unwrap();
+    std::fs::write(dir.join("obsloop_contract.h"), schema(id, "--c", Some(dir))).unwrap();
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let exe = dir.join("plant");
     let cc = Command::new("cc")

@@ -61,27 +61,20 @@ pub fn main(a: Args) -> Result<(), CliError> {
     let run_id = a.run_id.as_deref().unwrap_or(PLACEHOLDER);
     validate_run_id(run_id).map_err(|e| CliError::Input(format!("--run-id: {e}")))?;
     let c = Contract::of(run_id);
+    // The run's directory, when a run is named.
+    let dir = (a.run_id.as_ref()).map(|id| a.run_dir.clone().unwrap_or_else(|| default_out(id)));
     let text = if a.python {
         c.to_python()
     } else if a.c {
         // The run's parameters too once the launcher has written them (a C plant compiles
         // them in); before that, the contract alone.
-        match &a.run_id {
-            Some(id) => {
-                let dir = a.run_dir.clone().unwrap_or_else(|| default_out(id));
-                match dir.join("run.json").exists() {
-                    true => c.with_run(read_run(id, &dir)?).to_c(),
-                    false => c.to_c(),
-                }
-            }
-            None => c.to_c(),
+        match &dir {
+            Some(d) if d.join("run.json").exists() => c.with_run(read_run(run_id, d)?).to_c(),
+            _ => c.to_c(),
         }
     } else {
-        match &a.run_id {
-            Some(id) => {
-                let dir = a.run_dir.clone().unwrap_or_else(|| default_out(id));
-                c.with_run(read_run(id, &dir)?).to_json()
-            }
+        match &dir {
+            Some(d) => c.with_run(read_run(run_id, d)?).to_json(),
             None => c.to_json(),
         }
     };

@@ -449,9 +449,10 @@ where
         progress,
     )?;
     let gains = Gains::from_rows(round.k.clone())?;
-    let threads = match lqr.a.nrows() >= PARALLEL_HESSIAN_FROM_STATES {
-        true => search.threads,
-        false => 1,
+    let threads = if lqr.a.nrows() >= PARALLEL_HESSIAN_FROM_STATES {
+        search.threads
+    } else {
+        1
     };
     let hessian = hessian(&mut problem, threads, &round, opts.hessian_step)
         .map_err(integration("Hessian"))?;

@@ -5,7 +5,6 @@
 use obsloop::fault::FaultKind;
 use obsloop::runtime::Process;
 use obsloop::runtime::report::{Reason, RunSummary, Verdict};
-use obsloop::runtime::topics::Topic;
 
 /// Deadline misses above this fraction of the ticks degrade a run. A quiet host of this kind
 /// misses 0.4–0.7 % at 1 kHz (29–54 of 8000, issue 24); a stall-prone hour stays under 2 %.
@@ -162,15 +161,12 @@ fn wake_bumps(s: &RunSummary, r: &mut Reasons) {
             continue;
         }
         let sender = sender_of(q.receiver).map_or("its publisher".into(), |p| p.to_string());
-        let file = Topic::LOOP
-            .into_iter()
-            .find(|t| t.as_str() == topic)
-            .map_or(String::new(), |t| {
-                format!(
-                    " ({})",
-                    obsloop::runtime::wake::path(&s.run_id, t).display()
-                )
-            });
+        let file = q.receiver.input().map_or(String::new(), |t| {
+            format!(
+                " ({})",
+                obsloop::runtime::wake::path(&s.run_id, t).display()
+            )
+        });
         r.fail(format!(
             "{topic}: the {} received {} samples but the {sender} bumped the topic's wake \
              counter{file} {bumps} times: under --wait event bump it after every sample \
