@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The bridge's figures (README, "Beyond one host"): 100 remote gain pushes through
+# The bridge's figures (docs/measurements/2026-12-15-bridge.md): 100 remote gain pushes through
 # `obsloop bridge` into a 1 kHz run (publish -> first control with the set, as the controller
 # measures it), then the loop's e2e without and with a bridge and a remote `watch`, alternated
 # twice. One host, Zenoh over 127.0.0.1. Usage: benches/bridge.sh [OUT_DIR]

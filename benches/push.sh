@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# The local push figures (README, "Gains"): deadline misses and publish -> effect latency of
-# `obsloop gains push` into a 1 kHz holonomic run, with 0, 1 and 200 pushes in a run, for each
-# build given (so a build before a change and one after run in the same session, alternated),
-# with cyclictest beside them. Usage: benches/push.sh [OUT_DIR] [BIN_DIR ...] (default
-# BIN_DIR: this checkout's target/release, after `cargo build --release`; each directory holds
-# `obsloop` and its services). PUSHES (default "0 1 200"), DURATION (s, default 12) and
+# The local push figures (docs/measurements/2026-12-21-push.md): deadline misses and publish ->
+# effect latency of `obsloop gains push` into a 1 kHz holonomic run, with 0, 1 and 200 pushes in a
+# run, for each build given (so a build before a change and one after run in the same session,
+# alternated), with cyclictest beside them. Usage: benches/push.sh [OUT_DIR] [BIN_DIR ...]
+# (default BIN_DIR: this checkout's target/release, after `cargo build --release`; each directory
+# holds `obsloop` and its services). PUSHES (default "0 1 200"), DURATION (s, default 12) and
 # ROUNDS (default 1) override the plan.
 set -u
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"

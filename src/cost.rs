@@ -28,7 +28,7 @@ pub struct CostWeights {
     /// The state's unit `s` (1: the paper's problem from `cost.x0`). The Gramian is that of the
     /// normalised state `x/s`: perturbations `±ε·s` of `x`, output differences divided by
     /// `2ε` (not `2εs`), so `W = s²·W_{εs}(x)`. A replan from a small estimate uses
-    /// `s = ‖x̂‖/‖x0‖` (README, "Observability near the origin").
+    /// `s = ‖x̂‖/‖x0‖` (docs/receding.md, "Observability near the origin").
     pub state_scale: f64,
     pub tf: f64,
     /// Discount α of `l2`.

@@ -40,7 +40,7 @@ impl FaultKind {
         }
     }
 
-    /// Whether a fault of this kind fails the run by itself (README, "Failure behaviour").
+    /// Whether a fault of this kind fails the run by itself (docs/failure.md, "The verdict").
     pub fn fails_run(self) -> bool {
         matches!(
             self,

@@ -265,10 +265,10 @@ fn report(
     .unwrap()
 }
 
-/// The comparison table of the README: `cargo test --release --test objectives --
+/// The comparison table of docs/synthesis.md: `cargo test --release --test objectives --
 /// --ignored --nocapture comparison_table`.
 #[test]
-#[ignore = "prints the README's comparison table (a few seconds)"]
+#[ignore = "prints the comparison table of docs/synthesis.md (a few seconds)"]
 fn comparison_table() {
     let mut s = sized::<2, 2, 1>(&Scenario::load("holonomic").unwrap());
     // Optional overrides, to explore: OBJECTIVES_W (cost.w), OBJECTIVES_K1_MAX (k1 bound),

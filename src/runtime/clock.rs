@@ -60,10 +60,10 @@ pub fn set_timer_slack_1ns() {
 /// sleeper wakes (ahead of its input), not when it goes to sleep (right after its output).
 ///
 /// Why: a `clock_nanosleep` arms its timer on the way to sleep; when that timer is the core's
-/// earliest, the kernel reprograms the timer hardware then, and on this kind of VM that costs
-/// several microseconds, during which a lower-priority core-mate waiting for the CPU (the
-/// hybrid layout's second stage) cannot run. A periodic timerfd is re-armed by the read that
-/// returns from its expiry, so going back to sleep costs only a blocking read.
+/// earliest, the kernel reprograms the timer hardware then, which takes time
+/// (docs/measurements/2026-12-15-loop-latency.md) during which a lower-priority core-mate waiting
+/// for the CPU (the hybrid layout's second stage) cannot run. A periodic timerfd is re-armed by the
+/// read that returns from its expiry, so going back to sleep costs only a blocking read.
 ///
 /// Deadlines on the timer's phase (`t ≡ phase mod period`) cost nothing beyond the read; a
 /// deadline off it re-phases the timer once. Falls back to [`sleep_until_ns`] if no timerfd
@@ -131,8 +131,8 @@ impl Pacer {
         ok
     }
 
-    /// Sleeps until `spin_ns` before `t_ns`, then spins to `t_ns`: timer lateness (tens of µs
-    /// here) is absorbed by the spin.
+    /// Sleeps until `spin_ns` before `t_ns`, then spins to `t_ns`: the timer's lateness (the
+    /// host's, as cyclictest measures it) is absorbed by the spin.
     #[inline]
     pub fn wait_until(&mut self, t_ns: u64, spin_ns: u64, period_ns: u64) {
         self.sleep_until(t_ns.saturating_sub(spin_ns), period_ns);

@@ -893,7 +893,7 @@ pub struct TelemetryMsg {
     pub obs_lambda_min_rel: f64,
     pub obs_cond: f64,
     /// The optimiser's Theorem 1 margin `min_t (l1 − w·l2)` of the set `gain_version`,
-    /// computed offline from `x0` over `[0, t_f]` (not measured online: see the README).
+    /// computed offline from `x0` over `[0, t_f]` (not measured online: see docs/live-view.md).
     pub theorem1_margin: f64,
 }
 

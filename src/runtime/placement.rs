@@ -76,9 +76,10 @@ fn event_priority(role: Process) -> i32 {
 
 /// How long before a tick the plant starts spinning for it, and downstream stages start polling.
 ///
-/// At 1 kHz: 100 µs and 150 µs, longer than a timer wake-up is usually late (README, "Measured
-/// here"), so the spin absorbs it; at high rates at most a quarter period each, so spinning never
-/// fills a core (the kernel throttles a SCHED_FIFO task that does).
+/// At 1 kHz: 100 µs and 150 µs, longer than a timer wake-up is usually late on the hosts measured
+/// (docs/measurements/2026-12-15-loop-latency.md), so the spin absorbs it; at high rates at most a
+/// quarter period each, so spinning never fills a core (the kernel throttles a SCHED_FIFO task that
+/// does).
 pub fn leads_ns(period_ns: u64) -> (u64, u64) {
     let plant = 100_000.min(period_ns / 4);
     let stage = 150_000.min(period_ns / 4);
@@ -91,13 +92,13 @@ pub fn leads_ns(period_ns: u64) -> (u64, u64) {
 ///
 /// Why: woken with its core-mate, the second stage first runs when the core-mate sleeps after
 /// its output, and only then returns from its own timer read, which re-arms the periodic
-/// timerfd: a microsecond here, on the data path (the controller's input comes 1–2 µs after
-/// the sensor's output). Woken well ahead, it is polling in user space when the core-mate's
-/// timer preempts it and polls again the instant it has the core back (controller p50
-/// 1.7–1.8 → 1.4 µs, README). Only well ahead: a core leaving idle takes tens of µs before it
-/// runs anyone, so 20 µs ahead the stage still first ran after its core-mate, and its re-arm,
-/// then the core's earliest timer, reprogrammed the timer hardware (about 8 µs on this VM);
-/// woken together, the re-arm lands behind the core-mate's, already programmed, for free.
+/// timerfd: on the data path, since the controller's input comes right after the sensor's
+/// output. Woken well ahead, it is polling in user space when the core-mate's timer preempts it
+/// and polls again the instant it has the core back. Only well ahead: a core leaving idle is
+/// slow to run anyone, so 20 µs ahead the stage still first ran after its core-mate, and its
+/// re-arm, then the core's earliest timer, reprogrammed the timer hardware; woken together, the
+/// re-arm lands behind the core-mate's, already programmed, for free. The figures:
+/// docs/measurements/2026-12-15-loop-latency.md, "The figures behind the wait strategies".
 pub fn second_ahead_ns(period_ns: u64) -> u64 {
     let (_, lead) = leads_ns(period_ns);
     if lead + SECOND_AHEAD_NS <= period_ns / 4 {

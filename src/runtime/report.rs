@@ -427,7 +427,7 @@ pub struct ProcessEnd {
     pub restarts: u32,
 }
 
-/// What a run came to, worst last (README, "Failure behaviour").
+/// What a run came to, worst last (docs/failure.md, "The verdict").
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Verdict {

@@ -451,7 +451,7 @@ impl<'s, T: Task> Runner<'s, T> {
     ///   its core-mate sleeps until the next tick's lead. At its wake-up the core-mate spins at
     ///   the higher priority, so work left for then would run the moment the core-mate hands
     ///   the core over, on the data path (it was the controller's delay at every tenth of a
-    ///   second, over 10 µs);
+    ///   second: docs/measurements/2026-12-15-loop-latency.md);
     /// - any other stage: when it waits for its next input or tick, before the spin. Right
     ///   after its output its core-mate runs (`hybrid`) or, under `event`, the next stage has
     ///   preempted it at the wake-up, so its waiting moment comes after the chain.

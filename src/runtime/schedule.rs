@@ -23,8 +23,8 @@ pub const KERNEL_TICK_GRID_NS: u64 = 1_000_000;
 /// Why: every plant tick `t0 + kT` is then `≡ g/2 (mod g)`, at least `g/2` from every kernel
 /// tick (those are multiples of 1 ms, so of `g`), and so is each stage's spin just before it.
 /// On the plain millisecond grid every fourth tick at 1 kHz (`HZ` 250) met the kernel's tick
-/// interrupt, which holds a core for tens of microseconds on this kind of VM: the plant's
-/// wake-up lateness p90 was over 20 µs, and 0.1 µs with the shift (README, "Wait strategies").
+/// interrupt, which holds the core while it runs, and the plant woke late on each of those
+/// ticks (measured: docs/measurements/2026-12-15-loop-latency.md).
 pub fn first_tick_ns(now_ns: u64, period_ns: u64, start_in_ns: u64) -> u64 {
     let grid = KERNEL_TICK_GRID_NS;
     let g = gcd(period_ns, grid);
@@ -36,9 +36,10 @@ pub fn first_tick_ns(now_ns: u64, period_ns: u64, start_in_ns: u64) -> u64 {
 /// grid ([`off_tick_ns`]).
 ///
 /// Why: at normal priority they cannot take a core from a stage, but what a wake-up does in the
-/// kernel (leaving idle, arming its next timer, which reprograms the timer hardware, about 8 µs
-/// here) holds the core meanwhile. On free-running polls some met the ticks: a perf trace of a
-/// recorded 1 kHz run had the optimiser switched in during a stage's window 45 times a second.
+/// kernel (leaving idle, arming its next timer, which reprograms the timer hardware) holds the
+/// core meanwhile. On free-running polls some met the ticks: a perf trace of a recorded 1 kHz
+/// run had the optimiser switched in during a stage's window many times a second
+/// (docs/measurements/2026-12-15-loop-latency.md).
 pub struct OffTick {
     dir: PathBuf,
     grid: Option<TickClock>,

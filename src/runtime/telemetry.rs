@@ -93,8 +93,9 @@ pub const TELEMETRY_HZ: u64 = 10;
 
 /// Significant digits of the live windows. Two, not the reports' three: a window is reset every
 /// second and its percentiles read ten times a second on the loop thread, and at three digits
-/// its 27,000 counters made that reset a 200 KB memset, at times hundreds of microseconds (the
-/// hybrid stage doing it before its input then missed its slot); at two, a tenth of that.
+/// its 27,000 counters made that reset a 200 KB memset, long enough that the hybrid stage doing
+/// it before its input missed its slot; at two, a tenth of that (measured:
+/// docs/measurements/2026-12-15-loop-latency.md).
 const WINDOW_SIGFIGS: u8 = 2;
 
 /// A histogram of the second now filling beside the figures of the last complete one: the live

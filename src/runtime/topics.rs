@@ -169,7 +169,8 @@ impl Topic {
             // The latest set stays for late joiners; the optimiser, `gains push` and a
             // restarted optimiser may publish. A short queue: every subscriber maps each new
             // publisher's whole data segment (and under mlockall faults it in), which with the
-            // loop's queue was 18 MB and stalled the controller ~25 ms per `gains push`.
+            // loop's queue was 18 MB and stalled the controller on every `gains push`
+            // (docs/measurements/2026-12-21-push.md).
             Self::Gains => Qos {
                 history: 1,
                 subscriber_max_buffer_size: GAINS_BUFFER,

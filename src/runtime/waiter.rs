@@ -31,9 +31,9 @@ pub const SILENT_BEFORE_FIRST_NS: u64 = 30_000_000_000;
 /// The `event` strategy's futex timeout: how often a stage with no input wakes to check for an
 /// idle slot (staleness, the run's end).
 ///
-/// Longer than a period, on purpose: a wake-up cancels the timeout's timer, and when that timer
-/// is the core's earliest the kernel reprograms the timer hardware on the spot, several
-/// microseconds on this kind of VM, on the data path. The plant's next tick is always less
+/// Longer than a period, on purpose: a wake-up cancels the timeout's timer, and when that timer is
+/// the core's earliest the kernel reprograms the timer hardware on the spot, on the data path (what
+/// it cost: docs/measurements/2026-12-15-loop-latency.md). The plant's next tick is always less
 /// than a period away, so a timeout beyond it is never the earliest when a sample arrives.
 pub fn event_timeout_ns(period_ns: u64) -> u64 {
     period_ns.saturating_mul(2).max(EVENT_TIMEOUT_MIN_NS)

@@ -59,7 +59,7 @@ fn widen_affinity() {
 }
 
 /// Asks the kernel to keep every core out of deep idle states for as long as the returned file
-/// is open (PM QoS, as cyclictest does): an idle core that halts is slow to wake (README,
+/// is open (PM QoS, as cyclictest does): an idle core that halts is slow to wake (docs/loop.md,
 /// "Wait strategies"). Fails (with the reason) where not permitted.
 fn hold_cpu_dma_latency() -> Result<std::fs::File, String> {
     use std::io::Write;

@@ -1,6 +1,6 @@
 //! A run's verdict: `failed` when the loop did not do its job or its record cannot be trusted,
-//! `degraded` when it did but something was off, else `ok` (README, "Failure behaviour"). Every
-//! limit is here.
+//! `degraded` when it did but something was off, else `ok` (docs/failure.md, "The verdict").
+//! Every limit is here.
 
 use obsloop::fault::FaultKind;
 use obsloop::runtime::Process;
