@@ -1,7 +1,8 @@
 //! How the cost of each computation grows with the system size, all at run-time (`Dyn`) sizes:
 //! `u(x)`, one EKF step, one `J`, one `J` + gradient by the forward sensitivities and by the
 //! adjoint, and one single-start optimisation (a fixed budget of `OPT_ITERATIONS` iterations)
-//! with the forward gradient and with `gradient = "auto"`, for n = 2, 4, 8, 16, 24, 32, 48
+//! with the forward gradient and with `gradient = "auto"` (with the result's Hessian check, as
+//! `obsloop optimise` runs it, and the search alone, `--no-hessian`), for n = 2, 4, 8, 16, 24, 32, 48
 //! states, p = ⌈n/2⌉ inputs and m = ⌊n/2⌋ (at least 1) linear outputs. Prints a table and the
 //! observed growth exponent `d log t / d log n` between successive sizes.
 //!
@@ -100,7 +101,7 @@ fn weights() -> CostWeights {
 }
 
 /// The measured columns, in table order.
-const NAMES: [&str; 8] = [
+const NAMES: [&str; 9] = [
     "u(x)",
     "EKF step",
     "J",
@@ -109,6 +110,7 @@ const NAMES: [&str; 8] = [
     "adjoint/J",
     "optimisation forward",
     "optimisation auto",
+    "search auto",
 ];
 
 /// Which of the slow columns a size runs.
@@ -119,14 +121,18 @@ struct Heavy {
     optimise: bool,
 }
 
-/// Seconds of one single-start `OPT_ITERATIONS`-iteration optimisation from the case's gains.
-fn optimisation(c: &Case, gradient: GradientMethod) -> f64 {
+/// Seconds of one single-start `OPT_ITERATIONS`-iteration optimisation from the case's gains,
+/// with the result's Hessian check or (`hessian` false) the search alone.
+fn optimisation(c: &Case, gradient: GradientMethod, hessian: bool) -> f64 {
     let mut settings = Scenario::load("holonomic").unwrap().optimiser;
     settings.start = Gains::from_rows(c.gains.clone()).unwrap().to_table();
     settings.restarts = 0;
     settings.max_iterations = OPT_ITERATIONS;
     settings.gradient = gradient;
-    let opts = SynthesisOptions::default();
+    let opts = SynthesisOptions {
+        hessian,
+        ..SynthesisOptions::default()
+    };
     let t0 = Instant::now();
     let syn = optimise_gains(
         &c.lqr,
@@ -142,7 +148,7 @@ fn optimisation(c: &Case, gradient: GradientMethod) -> f64 {
     t
 }
 
-fn row(n: usize, budget: Duration, heavy: Heavy) -> [f64; 8] {
+fn row(n: usize, budget: Duration, heavy: Heavy) -> [f64; NAMES.len()] {
     let c = case(n);
     let (p, m) = (c.sys.p(), c.model_outputs());
     let k = &c.gains;
@@ -195,16 +201,29 @@ fn row(n: usize, budget: Duration, heavy: Heavy) -> [f64; 8] {
     };
     let t_adj = grad(GradientMethod::Adjoint);
     let t_opt_fwd = if heavy.optimise_forward {
-        optimisation(&c, GradientMethod::Forward)
+        optimisation(&c, GradientMethod::Forward, true)
     } else {
         f64::NAN
     };
-    let t_opt = if heavy.optimise {
-        optimisation(&c, GradientMethod::Auto)
+    let (t_opt, t_search) = if heavy.optimise {
+        (
+            optimisation(&c, GradientMethod::Auto, true),
+            optimisation(&c, GradientMethod::Auto, false),
+        )
     } else {
-        f64::NAN
+        (f64::NAN, f64::NAN)
     };
-    [t_u, t_ekf, t_j, t_fwd, t_adj, t_adj / t_j, t_opt_fwd, t_opt]
+    [
+        t_u,
+        t_ekf,
+        t_j,
+        t_fwd,
+        t_adj,
+        t_adj / t_j,
+        t_opt_fwd,
+        t_opt,
+        t_search,
+    ]
 }
 
 trait Outputs {
@@ -288,7 +307,7 @@ fn main() {
 
 /// `runs/bench-scaling-<unix seconds>.json`: every row in seconds (`null` where not run) and
 /// the growth exponents.
-fn write_json(rows: &[(usize, [f64; 8])], exponents: &[(usize, usize, Vec<f64>)]) {
+fn write_json(rows: &[(usize, [f64; NAMES.len()])], exponents: &[(usize, usize, Vec<f64>)]) {
     let num = |v: f64| if v.is_finite() { json!(v) } else { json!(null) };
     let obj = |vals: &[f64]| -> serde_json::Map<String, serde_json::Value> {
         NAMES

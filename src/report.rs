@@ -231,6 +231,8 @@ pub struct OptimiseRequest {
     pub seed: u64,
     pub threads: Option<usize>,
     pub objective: Option<Objective>,
+    /// Whether the result's Hessian is checked ([`SynthesisOptions::hessian`]).
+    pub hessian: bool,
     /// The loop rate whose sampled-data bound clips the `k1` box (see [`rate_hz`]).
     pub rate_hz: f64,
 }
@@ -245,6 +247,7 @@ impl OptimiseRequest {
             seed: SynthesisOptions::default().seed,
             threads: None,
             objective: None,
+            hessian: true,
             rate_hz,
         }
     }
@@ -347,6 +350,7 @@ impl WithDims for Optimise<'_> {
             method: req.method,
             seed: req.seed,
             threads: req.threads.unwrap_or(defaults.threads),
+            hessian: req.hessian,
             ..defaults
         };
         let t0 = std::time::Instant::now();

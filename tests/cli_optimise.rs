@@ -108,3 +108,19 @@ fn unknown_gradient_method_exits_2_naming_the_field() {
     );
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// `--no-hessian` skips only the second-order check: the search, its gains and `J` are the same
+/// bit for bit, and the curvature says it was not checked rather than guessing.
+#[test]
+fn no_hessian_gives_the_same_result_and_says_the_curvature_is_unchecked() {
+    let with = optimise_json("holonomic", "0", &["--threads", "1"]);
+    let without = optimise_json("holonomic", "0", &["--threads", "1", "--no-hessian"]);
+    for key in ["k", "j", "starts", "iterations", "evaluations", "gradient"] {
+        assert_eq!(with[key], without[key], "{key} differs with --no-hessian");
+    }
+    assert_ne!(with["hessian_curvature"], "unchecked");
+    assert!(with["hessian_min_eig"].is_number());
+    assert_eq!(without["hessian_curvature"], "unchecked");
+    assert!(without["hessian_min_eig"].is_null());
+    assert!(without["hessian_max_eig"].is_null());
+}

@@ -43,6 +43,10 @@ pub struct Args {
     /// Most threads the starts run on (default: every core). The gains do not depend on it.
     #[arg(long)]
     pub threads: Option<usize>,
+    /// Skip the result's second-order check (the Hessian on the free gains: two gradients per
+    /// free gain, most of the time from a few states on); the curvature is then `unchecked`.
+    #[arg(long)]
+    pub no_hessian: bool,
     /// Observability objective to optimise (default: the scenario's `cost.objective`, else
     /// `trace`, the paper's).
     #[arg(long, value_enum)]
@@ -140,6 +144,7 @@ pub fn main(args: Args) -> Result<(), CliError> {
         seed: args.seed,
         threads: args.threads,
         objective: args.objective,
+        hessian: !args.no_hessian,
         rate_hz,
     };
     let bar = if args.json || !std::io::stderr().is_terminal() {

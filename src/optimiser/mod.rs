@@ -216,6 +216,10 @@ pub struct SynthesisOptions {
     pub seed: u64,
     /// Times `w` may be halved while Theorem 1's margin is negative at the result.
     pub max_weight_halvings: usize,
+    /// Whether the result's second-order check runs ([`Hessian`]): two gradients per free gain,
+    /// more than the search itself from a few states on. Off, the curvature is
+    /// [`Curvature::Unchecked`] (`obsloop optimise --no-hessian`).
+    pub hessian: bool,
     /// Relative step of the finite-difference Hessian (times each gain's box width).
     pub hessian_step: f64,
     /// Most threads the starts run on (at least 1; `obsloop optimise --threads`). The result
@@ -239,6 +243,7 @@ impl Default for SynthesisOptions {
             tol: Tolerances::DEFAULT,
             seed: 0x0b5e_4ab1_e5ee_d500,
             max_weight_halvings: 8,
+            hessian: true,
             hessian_step: 1e-4,
             threads: available_threads(),
             deadline: None,
@@ -272,6 +277,8 @@ pub enum Curvature {
     Flat,
     /// Every gain held at a bound: the first-order conditions decide alone.
     Vertex,
+    /// Not computed ([`SynthesisOptions::hessian`] off).
+    Unchecked,
 }
 
 impl Curvature {
@@ -281,6 +288,7 @@ impl Curvature {
             Self::Saddle => "saddle",
             Self::Flat => "flat",
             Self::Vertex => "vertex",
+            Self::Unchecked => "unchecked",
         }
     }
 }
@@ -454,8 +462,7 @@ where
     } else {
         1
     };
-    let hessian = hessian(&mut problem, threads, &round, opts.hessian_step)
-        .map_err(integration("Hessian"))?;
+    let hessian = hessian(&mut problem, threads, &round, opts).map_err(integration("Hessian"))?;
     let weights = problem.sens.weights;
     let lqr_result = match problem.robust.is_some() {
         true => problem
@@ -820,20 +827,29 @@ pub const PARALLEL_HESSIAN_FROM_STATES: usize = 4;
 
 /// Central differences of the exact gradient on the free gains (those not held at a bound by an
 /// outward gradient) at the round's result, a column per free gain on up to `threads` threads.
-/// Steps may leave the box (the formulas are smooth across it).
+/// Steps may leave the box (the formulas are smooth across it). With `opts.hessian` off, only
+/// which gains are free.
 fn hessian<N: Dim, NU: InputDim, M: Dim, H: Measurement<N, M>>(
     problem: &mut GainProblem<'_, N, NU, M, H>,
     threads: usize,
     round: &Round<N, NU>,
-    rel_step: f64,
+    opts: &SynthesisOptions,
 ) -> Result<Hessian, OdeError>
 where
     DefaultAllocator: Alloc<N, NU, M>,
 {
     let bounds = problem.bounds;
     let (free, inert) = free_gains(&round.k, &round.at.dj_dk, &bounds, &round.best);
-    let h = difference_matrix(problem, threads, &round.best.x, &free, rel_step)?;
-    let (min_eig, max_eig, curvature) = curvature(&h);
+    let (h, (min_eig, max_eig, curvature)) = if opts.hessian {
+        let h = difference_matrix(problem, threads, &round.best.x, &free, opts.hessian_step)?;
+        let c = curvature(&h);
+        (h, c)
+    } else {
+        (
+            DMatrix::zeros(0, 0),
+            (f64::NAN, f64::NAN, Curvature::Unchecked),
+        )
+    };
     Ok(Hessian {
         free,
         inert,
