@@ -11,7 +11,7 @@ use std::process::{Child, Output, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use common::tmux::{Tmux, shell_quote};
+use common::pty::{Pty, shell_quote};
 use common::{obsloop, out_dir, run_id, shm_entries};
 use obsloop::bridge::auth::{PeerKeys, sign};
 use obsloop::bridge::gate::GainGate;
@@ -473,25 +473,24 @@ fn obsloop_top_over_zenoh_shows_the_remote_loop_live() {
         .spawn()
         .unwrap();
     let bin = shell_quote(env!("CARGO_BIN_EXE_obsloop"));
-    let tmux = Tmux::start(
-        &id,
-        &format!("{bin} top --run-id {id} --zenoh {ep}; echo \"top exited $?\"; sleep 60"),
-    );
+    let term = Pty::start(&format!(
+        "{bin} top --run-id {id} --zenoh {ep}; echo \"top exited $?\"; sleep 60"
+    ));
     let full = |l: &[String]| {
         ["sensor", "ekf", "controller"]
             .iter()
             .all(|s| l.iter().any(|r| r.contains(s)))
             && plant_ticks(l).is_some_and(|t| t > 0)
     };
-    let first = tmux.wait_for("top --zenoh never showed the stages", full);
+    let first = term.wait_for("top --zenoh never showed the stages", full);
     std::thread::sleep(Duration::from_millis(600));
-    let second = tmux.wait_for("top --zenoh lost its rows", full);
+    let second = term.wait_for("top --zenoh lost its rows", full);
     eprintln!("obsloop top --zenoh, captured:\n{}", second.join("\n"));
     assert!(
         plant_ticks(&second) > plant_ticks(&first),
         "ticks did not advance"
     );
-    let end = tmux.wait_for("top --zenoh did not end with the loop", |l| {
+    let end = term.wait_for("top --zenoh did not end with the loop", |l| {
         l.iter().any(|l| l.starts_with("top exited"))
     });
     assert!(
@@ -499,7 +498,7 @@ fn obsloop_top_over_zenoh_shows_the_remote_loop_live() {
         "{}",
         end.join("\n")
     );
-    drop(tmux);
+    drop(term);
     summary(&run.wait_with_output().unwrap());
     assert!(bridge.wait_with_output().unwrap().status.success());
 }

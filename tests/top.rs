@@ -4,7 +4,8 @@
 //!   `obsloop top` draws), two frames apart: every stage has its row, the plant's tick count
 //!   advances, the estimate error, observability index and gains lines are filled, and the board
 //!   sees the loop end;
-//! - `obsloop top` itself in a terminal (a detached tmux session, its pane captured as text):
+//! - `obsloop top` itself in a terminal (a pseudo-terminal of the test's own, its screen read
+//!   through a VT100 emulator, tests/common/pty.rs):
 //!   the same rows, an advancing tick count, and a clean exit when the loop ends;
 //! - `obsloop run --live`: the view while it runs, the summary table after;
 //! - a run id with no running loop: a clear error naming it, exit 2.
@@ -18,7 +19,7 @@ use std::process::{Child, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use common::tmux::{Tmux, shell_quote};
+use common::pty::{Pty, shell_quote};
 use common::{obsloop, out_dir, run_id, shm_entries};
 use obsloop::runtime::top::{Board, draw};
 use obsloop::runtime::{Process, clock, node};
@@ -185,14 +186,13 @@ fn obsloop_top_in_a_terminal_shows_the_stages_and_leaves_with_the_loop() {
     let id = run_id("toptty");
     let child = start_loop(&id, "6", &[]);
     let bin = shell_quote(env!("CARGO_BIN_EXE_obsloop"));
-    let tmux = Tmux::start(
-        &id,
-        &format!("{bin} top --run-id {id} --wait 30; echo \"top exited $?\"; sleep 60"),
-    );
+    let term = Pty::start(&format!(
+        "{bin} top --run-id {id} --wait 30; echo \"top exited $?\"; sleep 60"
+    ));
     let full = |l: &[String]| STAGES.iter().all(|s| ticks_of(l, s).is_some_and(|t| t > 0));
-    let first = tmux.wait_for("top never showed every stage", full);
+    let first = term.wait_for("top never showed every stage", full);
     std::thread::sleep(Duration::from_millis(600));
-    let second = tmux.wait_for("top lost its rows", full);
+    let second = term.wait_for("top lost its rows", full);
     eprintln!(
         "obsloop top, captured:\n{}\n\n{}",
         first.join("\n"),
@@ -208,7 +208,7 @@ fn obsloop_top_in_a_terminal_shows_the_stages_and_leaves_with_the_loop() {
             .iter()
             .any(|l| l.contains(&format!("obsloop top: run {id}")))
     );
-    let end = tmux.wait_for("top did not exit with the loop", |l| {
+    let end = term.wait_for("top did not exit with the loop", |l| {
         l.iter().any(|l| l.starts_with("top exited"))
     });
     assert!(
@@ -222,7 +222,7 @@ fn obsloop_top_in_a_terminal_shows_the_stages_and_leaves_with_the_loop() {
         "{}",
         end.join("\n")
     );
-    drop(tmux);
+    drop(term);
     finish_loop(child, &id);
 }
 
@@ -233,21 +233,18 @@ fn run_live_shows_the_view_then_prints_the_summary() {
     let dir = out_dir(&id);
     let bin = shell_quote(env!("CARGO_BIN_EXE_obsloop"));
     let out = shell_quote(&dir.display().to_string());
-    let tmux = Tmux::start(
-        &format!("{id}-tmux"),
-        &format!(
-            "{bin} run --live --duration 4 --gain-delay 0.5 --run-id {id} --out {out}; \
+    let term = Pty::start(&format!(
+        "{bin} run --live --duration 4 --gain-delay 0.5 --run-id {id} --out {out}; \
              echo \"run exited $?\"; sleep 60"
-        ),
-    );
-    let view = tmux.wait_for("run --live never showed the view", |l| {
+    ));
+    let view = term.wait_for("run --live never showed the view", |l| {
         STAGES.iter().all(|s| ticks_of(l, s).is_some())
     });
     assert!(
         view.iter()
             .any(|l| l.contains(&format!("obsloop top: run {id}")))
     );
-    let end = tmux.wait_for("run --live did not end", |l| {
+    let end = term.wait_for("run --live did not end", |l| {
         l.iter().any(|l| l.starts_with("run exited"))
     });
     let text = end.join("\n");
@@ -260,7 +257,7 @@ fn run_live_shows_the_view_then_prints_the_summary() {
         !text.contains("p99 1s"),
         "the view was left on screen:\n{text}"
     );
-    drop(tmux);
+    drop(term);
     let left = shm_entries(&id);
     assert!(left.is_empty(), "shared memory left behind: {left:?}");
 }

@@ -2,8 +2,8 @@
 //! What the whole-loop tests share: unique run ids and directories, the `obsloop` binary, the
 //! run's shared-memory files and its time series.
 
+pub mod pty;
 pub mod python;
-pub mod tmux;
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
