@@ -480,11 +480,6 @@ where
     pub fn sigma(&self) -> OVector<f64, N> {
         self.p.diagonal().map(|v| v.max(0.0).sqrt())
     }
-    /// `(x̂ − 3σ, x̂ + 3σ)` per state.
-    pub fn three_sigma_bounds(&self) -> (OVector<f64, N>, OVector<f64, N>) {
-        let s = self.sigma() * 3.0;
-        (&self.x - &s, &self.x + s)
-    }
     /// The last innovation (zero if the last update was skipped).
     pub fn innovation(&self) -> &OVector<f64, M> {
         &self.innovation

@@ -11,8 +11,8 @@ use super::{CliError, print_json};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// Built-in scenario name (holonomic, consensus) or path to a TOML file.
-    #[arg(long, default_value = "holonomic")]
+    /// A built-in scenario's name or a scenario TOML file's path.
+    #[arg(long, default_value = "holonomic", help = obsloop::scenario::scenario_help())]
     pub scenario: String,
     /// Print one JSON object instead of a table.
     #[arg(long)]

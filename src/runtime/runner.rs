@@ -315,12 +315,6 @@ impl<'s, T: Task> Runner<'s, T> {
             .map_err(|e| Error::Failed(format!("write ready file: {e}")))
     }
 
-    /// Whether an input is queued (what the wait strategies poll).
-    #[inline]
-    pub fn input_ready(&self) -> bool {
-        self.sub.has_samples().unwrap_or(false)
-    }
-
     /// A downstream stage: wait, drain, repeat until the last tick has passed through.
     fn run_downstream(&mut self) -> Result<End, Error> {
         while !self.finished {

@@ -92,18 +92,6 @@ fn gcd(mut a: u64, mut b: u64) -> u64 {
     a
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum End {
-    /// The plant's last tick passed through.
-    LastTick,
-    /// SIGINT/SIGTERM.
-    Stop,
-    /// Upstream never sent anything.
-    NeverStarted,
-    /// The run's end passed without the last tick arriving (upstream died near the end).
-    RunOver,
-}
-
 #[derive(Debug, Clone, Copy)]
 pub struct Schedule {
     clock: Option<TickClock>,

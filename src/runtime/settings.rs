@@ -20,8 +20,8 @@ impl From<TransportError> for Error {
 /// What every process of a run is started with (beyond its run id).
 #[derive(Debug, Clone, clap::Args)]
 pub struct LoopArgs {
-    /// Built-in scenario name (holonomic, consensus) or path to a scenario TOML.
-    #[arg(long, default_value = "holonomic")]
+    /// A built-in scenario's name or a scenario TOML file's path.
+    #[arg(long, default_value = "holonomic", help = crate::scenario::scenario_help())]
     pub scenario: String,
     /// Run length in seconds (default: the scenario's `runtime.duration_s`).
     #[arg(long)]

@@ -36,6 +36,15 @@ pub const BUILTIN: [(&str, &str); 4] = [
     ),
 ];
 
+/// The `--scenario` help of every command, naming the built-ins from [`BUILTIN`].
+pub fn scenario_help() -> String {
+    let names: Vec<&str> = BUILTIN.iter().map(|(n, _)| *n).collect();
+    format!(
+        "Built-in scenario name ({}) or path to a scenario TOML file",
+        names.join(", ")
+    )
+}
+
 /// The one list of the `(n, p, m)` = (states, inputs, outputs) sizes compiled in at fixed
 /// (`Const`) sizes, the fast path for the small built-in examples: it generates
 /// [`COMPILED_DIMS`] and the dispatch behind [`Scenario::with_dims`]. Every other size within

@@ -149,8 +149,8 @@ where
         }
     }
 
-    /// The set, validated; or why it is refused (no allocation either way).
-    /// Validates `msg` into `self.candidate`; `false` with the reason if it is refused.
+    /// Validates `msg` into `self.candidate`: `true` if it may be applied, else `false` with the
+    /// reason written into `reason` (no allocation either way).
     fn validate(
         &mut self,
         msg: &GainsMsg,

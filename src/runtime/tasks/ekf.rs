@@ -26,8 +26,7 @@ where
 {
     pub ekf: Ekf<N, NU, M>,
     est: Estimate<N, M>,
-    /// The newest estimate: (seq, x̂).
-    /// The last estimate's tick and `x̂` (allocated once).
+    /// The last estimate's tick (`last_x` is its `x̂`, allocated once).
     last: Option<u64>,
     last_x: OVector<f64, N>,
     /// The input as received (allocated once).
