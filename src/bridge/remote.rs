@@ -13,6 +13,7 @@ use zenoh::{Session, Wait};
 use crate::error::Error;
 use crate::runtime::clock::now_ns;
 use crate::runtime::gain_status::next_version;
+use crate::runtime::poll::poll_until;
 
 use super::auth::sign;
 use super::wire::{GainSetBody, Refusal, RemoteEstimate, RemoteStatus, RemoteTopic, SignedGains};
@@ -133,18 +134,9 @@ fn wait_for<T: serde::de::DeserializeOwned>(
     timeout: Duration,
     ok: impl Fn(&T) -> bool,
 ) -> Option<T> {
-    let deadline = since + timeout;
-    loop {
-        while let Some(v) = next::<T>(sub) {
-            if ok(&v) {
-                return Some(v);
-            }
-        }
-        if Instant::now() >= deadline {
-            return None;
-        }
-        std::thread::sleep(Duration::from_millis(2));
-    }
+    poll_until(since + timeout, Duration::from_millis(2), || {
+        std::iter::from_fn(|| next::<T>(sub)).find(|v| ok(v))
+    })
 }
 
 /// One line of `obsloop watch`: what arrived, on which topic.

@@ -2,12 +2,13 @@
 //! and reports whether (and at which tick) it took effect.
 
 use std::path::{Path, PathBuf};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use iceoryx2::prelude::Node;
 use obsloop::gains::GainsTable;
 use obsloop::runtime::gain_status::{next_version, read_gain_status};
 use obsloop::runtime::msg::{GainOutcome, GainsMsg};
+use obsloop::runtime::poll::poll_for;
 use obsloop::runtime::settings::seconds;
 use obsloop::runtime::topics::{self, Topic, open_topic};
 use obsloop::runtime::{Ipc, clock, node, shm};
@@ -162,26 +163,26 @@ fn await_verdict(
     version: u64,
     timeout: f64,
 ) -> Result<(), CliError> {
-    let until = Instant::now() + Duration::from_secs_f64(timeout);
-    while Instant::now() < until {
-        let Ok(s) = read_gain_status(node, run_id) else {
-            std::thread::sleep(Duration::from_millis(5));
-            continue;
-        };
-        if s.version == version && s.outcome() != Some(GainOutcome::Pending) {
-            let judged = match s.outcome() {
-                Some(GainOutcome::InEffect) => Verdict::InEffect {
-                    tick: s.tick,
-                    latency_ns: s.latency_ns,
-                },
-                _ => Verdict::Refused(s.reason()),
-            };
-            println!("{}", verdict_line(s.version, judged, "")?);
-            return Ok(());
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    Err(CliError::Failed(format!(
-        "gain set v{version} published, but the controller gave no verdict within {timeout} s"
-    )))
+    let judged = poll_for(
+        Duration::from_secs_f64(timeout),
+        Duration::from_millis(5),
+        || {
+            let s = read_gain_status(node, run_id).ok()?;
+            (s.version == version && s.outcome() != Some(GainOutcome::Pending)).then_some(s)
+        },
+    );
+    let s = judged.ok_or_else(|| {
+        CliError::Failed(format!(
+            "gain set v{version} published, but the controller gave no verdict within {timeout} s"
+        ))
+    })?;
+    let judged = match s.outcome() {
+        Some(GainOutcome::InEffect) => Verdict::InEffect {
+            tick: s.tick,
+            latency_ns: s.latency_ns,
+        },
+        _ => Verdict::Refused(s.reason()),
+    };
+    println!("{}", verdict_line(version, judged, "")?);
+    Ok(())
 }

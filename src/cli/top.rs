@@ -4,8 +4,9 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
+use obsloop::runtime::poll::poll_for;
 use obsloop::runtime::top::{Board, draw};
 use obsloop::runtime::{clock, node, shm, signal, topics};
 use ratatui::DefaultTerminal;
@@ -97,17 +98,17 @@ mod remote {
 /// input (its id).
 fn wait_for_run(run_id: &str, wait_s: f64) -> Result<(), CliError> {
     let config = topics::config(run_id)?;
-    let deadline = Instant::now() + Duration::from_secs_f64(wait_s);
-    while !shm::any_node_alive(&config) {
-        if Instant::now() >= deadline {
-            return Err(CliError::Input(format!(
-                "--run-id {run_id}: no running loop has this run id (no live process of it \
-                 within {wait_s} s; start one with `obsloop run --run-id {run_id}`)"
-            )));
-        }
-        std::thread::sleep(Duration::from_millis(50));
-    }
-    Ok(())
+    let alive = poll_for(
+        Duration::from_secs_f64(wait_s),
+        Duration::from_millis(50),
+        || shm::any_node_alive(&config).then_some(()),
+    );
+    alive.ok_or_else(|| {
+        CliError::Input(format!(
+            "--run-id {run_id}: no running loop has this run id (no live process of it \
+             within {wait_s} s; start one with `obsloop run --run-id {run_id}`)"
+        ))
+    })
 }
 
 /// What Ctrl-C in the view does: quit the view (`top`), or stop the run too (`run --live`,

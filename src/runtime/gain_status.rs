@@ -10,8 +10,10 @@ use iceoryx2::service::port_factory::blackboard::PortFactory as BoardFactory;
 use crate::error::Error;
 
 use super::Ipc;
-use super::clock::{now_ns, sleep_until_ns};
+use std::time::Duration;
+
 use super::msg::GainStatusMsg;
+use super::poll::poll_for;
 use super::shm::cleanup_dead_nodes;
 use super::topics::{Topic, TransportError, ipc, service_name};
 
@@ -92,7 +94,7 @@ pub fn open_gain_status<S: Service>(
 }
 
 /// How long a restarted controller waits for a dead predecessor's board to go away.
-const BOARD_WAIT_NS: u64 = 2_000_000_000;
+const BOARD_WAIT: Duration = Duration::from_secs(2);
 
 /// The `gain_status` board with this process as its one writer (the controller).
 pub struct StatusBoard {
@@ -107,8 +109,8 @@ impl StatusBoard {
     /// board exists; the board goes away once no reader holds it (readers only open it for a
     /// read), so this retries until then.
     pub fn create(node: &Node<Ipc>, run_id: &str) -> Result<Self, Error> {
-        let t0 = now_ns();
-        loop {
+        let mut last = None;
+        let board = poll_for(BOARD_WAIT, Duration::from_millis(10), || {
             let attempt = (|| {
                 let board = create_or_open_gain_status(node, run_id)?;
                 let writer = board
@@ -124,15 +126,14 @@ impl StatusBoard {
                     _board: board,
                 })
             })();
-            match attempt {
-                Ok(b) => return Ok(b),
-                Err(e) if now_ns() - t0 > BOARD_WAIT_NS => return Err(e),
-                Err(_) => {
+            attempt
+                .map_err(|e| {
                     cleanup_dead_nodes(node.config());
-                    sleep_until_ns(now_ns() + 10_000_000);
-                }
-            }
-        }
+                    last = Some(e);
+                })
+                .ok()
+        });
+        board.ok_or_else(|| last.unwrap_or_else(|| Error::Failed("gain status board".into())))
     }
 
     /// Replaces the board's entry (no allocation).

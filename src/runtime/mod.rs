@@ -28,6 +28,7 @@ pub mod msg;
 pub mod node;
 pub mod optimiser;
 pub mod placement;
+pub mod poll;
 pub mod pool_rc;
 pub mod process;
 pub mod record;

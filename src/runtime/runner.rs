@@ -20,6 +20,7 @@
 //! before the first input (`tests/relay_alloc.rs`, `tests/controller_alloc.rs`).
 
 use std::mem::MaybeUninit;
+use std::time::Duration;
 
 use iceoryx2::node::Node;
 use iceoryx2::port::publisher::Publisher;
@@ -36,6 +37,7 @@ use super::gain_status::StatusBoard;
 use super::msg::{ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, Header};
 use super::msg::{MeasurementMsg, StateMsg, TelemetryMsg};
 use super::placement::{Placement, leads_ns, place, realtime};
+use super::poll::poll_for;
 use super::report::{Counters, Detail, End, ProcessReport, Ready};
 use super::schedule::{Schedule, first_tick_ns};
 use super::settings::Settings;
@@ -662,8 +664,8 @@ fn wait_for_chain(node: &Node<Ipc>, s: &Settings) -> Result<bool, Error> {
     let ctl = open_topic::<_, ControlMsg>(node, run_id, Topic::Control)?;
     // A recorder subscribes to every loop topic besides its stage (the plant to `control`).
     let subs = 1 + usize::from(s.record);
-    let t0 = now_ns();
-    loop {
+    let timeout = Duration::from_nanos(s.connect_timeout_ns());
+    let connected = poll_for(timeout, Duration::from_millis(1), || {
         let ready = state.dynamic_config().number_of_subscribers() >= subs
             && meas.dynamic_config().number_of_publishers() >= 1
             && meas.dynamic_config().number_of_subscribers() >= subs
@@ -672,17 +674,14 @@ fn wait_for_chain(node: &Node<Ipc>, s: &Settings) -> Result<bool, Error> {
             && ctl.dynamic_config().number_of_publishers() >= 1
             && ctl.dynamic_config().number_of_subscribers() >= subs;
         if ready {
-            return Ok(true);
+            return Some(true);
         }
-        if stop_requested() {
-            return Ok(false);
-        }
-        if now_ns() - t0 > s.connect_timeout_ns() {
-            return Err(Error::Failed(format!(
-                "sensor, ekf, controller (and recorder) did not all connect within {} s (--connect-timeout)",
-                s.args.connect_timeout
-            )));
-        }
-        sleep_until_ns(now_ns() + 1_000_000);
-    }
+        stop_requested().then_some(false)
+    });
+    connected.ok_or_else(|| {
+        Error::Failed(format!(
+            "sensor, ekf, controller (and recorder) did not all connect within {} s (--connect-timeout)",
+            s.args.connect_timeout
+        ))
+    })
 }

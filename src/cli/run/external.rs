@@ -9,12 +9,14 @@
 //! published.
 
 use std::path::Path;
+use std::time::Duration;
 
 use iceoryx2::node::Node;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::PortFactory;
 use obsloop::fault::FaultKind;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
+use obsloop::runtime::poll::poll_for;
 use obsloop::runtime::report::{Detail, PlantReport, ProcessReport, Ready, StateAt};
 use obsloop::runtime::runner::Stamped;
 use obsloop::runtime::telemetry::append_ready;
@@ -226,40 +228,40 @@ impl ExternalWatch {
 
     /// Waits until every external role publishes. `Ok(false)` on a stop request.
     pub fn wait_connected(&mut self, plan: &Plan) -> Result<bool, CliError> {
-        let deadline = clock::now_ns() + plan.s.connect_timeout_ns();
-        loop {
+        let timeout = Duration::from_nanos(plan.s.connect_timeout_ns());
+        let connected = poll_for(timeout, Duration::from_millis(5), || {
             self.poll();
             if self.roles.iter().all(|r| r.seen) {
-                return Ok(true);
+                return Some(true);
             }
-            if signal::stop_requested() {
-                return Ok(false);
-            }
-            if clock::now_ns() > deadline {
-                let missing: Vec<String> = self
-                    .roles
-                    .iter()
-                    .filter(|r| !r.seen)
-                    .map(|r| {
-                        let t = r.role.output().map(|t| t.service_name(&plan.s.run_id));
-                        let t = t.unwrap_or_default();
-                        let held = held_payload(&self._node, &t).unwrap_or_default();
-                        format!(
-                            "{} (nothing publishes on {t}, which holds {held}: iceoryx2 refuses \
-                             an outside side whose payload type, size or alignment differs \
-                             with IncompatibleTypes; compare with `obsloop schema`)",
-                            r.role,
-                        )
-                    })
-                    .collect();
-                return Err(CliError::Failed(format!(
-                    "external {} did not connect within {} s (--connect-timeout)",
-                    missing.join(", "),
-                    plan.s.args.connect_timeout
-                )));
-            }
-            std::thread::sleep(std::time::Duration::from_millis(5));
-        }
+            signal::stop_requested().then_some(false)
+        });
+        connected.ok_or_else(|| self.not_connected(plan))
+    }
+
+    /// Why the roles not yet seen did not connect: each one's topic and the payload it holds.
+    fn not_connected(&self, plan: &Plan) -> CliError {
+        let missing: Vec<String> = self
+            .roles
+            .iter()
+            .filter(|r| !r.seen)
+            .map(|r| {
+                let t = r.role.output().map(|t| t.service_name(&plan.s.run_id));
+                let t = t.unwrap_or_default();
+                let held = held_payload(&self._node, &t).unwrap_or_default();
+                format!(
+                    "{} (nothing publishes on {t}, which holds {held}: iceoryx2 refuses \
+                     an outside side whose payload type, size or alignment differs \
+                     with IncompatibleTypes; compare with `obsloop schema`)",
+                    r.role,
+                )
+            })
+            .collect();
+        CliError::Failed(format!(
+            "external {} did not connect within {} s (--connect-timeout)",
+            missing.join(", "),
+            plan.s.args.connect_timeout
+        ))
     }
 
     /// Takes what the external roles published since the last call. Returns the roles that
