@@ -8,7 +8,6 @@ use std::collections::BTreeMap;
 use std::time::Duration;
 
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use zenoh::Wait;
 use zenoh::handlers::{RingChannel, RingChannelHandler};
 use zenoh::pubsub::Publisher as ZPublisher;
@@ -20,6 +19,7 @@ use crate::error::Error;
 use crate::runtime::clock::now_ns;
 use crate::runtime::gain_status::read_gain_status;
 use crate::runtime::msg::{EstimateMsg, GainStatusMsg, GainsMsg};
+use crate::runtime::ports::Input;
 use crate::runtime::top::Board;
 use crate::runtime::topics::{Topic, open_topic, publisher};
 use crate::runtime::{Ipc, Process, node, shm, signal};
@@ -73,7 +73,7 @@ struct Out {
 }
 
 struct Local {
-    estimates: Subscriber<Ipc, EstimateMsg, ()>,
+    estimates: Input<EstimateMsg>,
     gains: Publisher<Ipc, GainsMsg, ()>,
     /// Every process's telemetry, as `obsloop top` reads it.
     telemetry: Board,
@@ -134,6 +134,7 @@ fn open_local(id: &str) -> Result<Local, Error> {
         .subscriber_builder()
         .create()
         .map_err(Error::failed("estimate subscriber"))?;
+    let estimates = Input::new(estimates, "receive estimate");
     let gains = publisher(
         &open_topic::<_, GainsMsg>(&node, id, Topic::Gains)?,
         id,
@@ -246,9 +247,8 @@ impl Poll {
     /// Drains the estimate queue; sends the newest when one is due. `true` on the run's last.
     fn forward_estimates(&mut self, local: &Local, out: &Out, now: u64) -> bool {
         let mut newest = None;
-        while let Ok(Some(s)) = local.estimates.receive() {
-            newest = Some(*s);
-        }
+        // A receive error ends the drain as an empty queue would: the next call tries again.
+        let _ = local.estimates.drain(|e| newest = Some(e));
         let Some(e) = newest else { return false };
         if now >= self.next_estimate_ns || e.h.is_last() {
             self.next_estimate_ns = now + self.estimate_every_ns;

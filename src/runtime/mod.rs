@@ -30,6 +30,7 @@ pub mod optimiser;
 pub mod placement;
 pub mod poll;
 pub mod pool_rc;
+pub mod ports;
 pub mod process;
 pub mod record;
 pub mod recorder;

@@ -12,7 +12,6 @@
 use std::collections::VecDeque;
 
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::port::update_connections::UpdateConnections;
 use nalgebra::{DefaultAllocator, Dim, OVector};
 
@@ -27,6 +26,7 @@ use crate::scenario::{OptimiserMode, Receding, SizedScenario};
 use super::clock::{now_ns, sleep_until_ns};
 use super::gain_status::read_gain_status;
 use super::msg::{EstimateMsg, GainOutcome, GainsMsg, TelemetryMsg};
+use super::ports::Input;
 use super::report::{
     Detail, GainOutcomeReport, MAX_REPLAN_RECORDS, OptimiserReport, ProcessReport, RecedingReport,
     ReplanCounts, ReplanOutcome, ReplanRecord, SkipReason,
@@ -286,7 +286,7 @@ impl Slots {
 
 /// The newest estimate on the `estimate` topic.
 struct EstimateTap {
-    sub: Subscriber<Ipc, EstimateMsg, ()>,
+    sub: Input<EstimateMsg>,
     latest: Option<EstimateMsg>,
     /// The tick of the estimate the previous replan started from.
     used_seq: Option<u64>,
@@ -299,7 +299,7 @@ impl EstimateTap {
             .create()
             .map_err(Error::failed("estimate subscriber"))?;
         Ok(Self {
-            sub,
+            sub: Input::new(sub, "receive estimate"),
             latest: None,
             used_seq: None,
         })
@@ -307,17 +307,14 @@ impl EstimateTap {
 
     /// Takes every queued sample and keeps the newest.
     fn drain(&mut self) -> Result<(), Error> {
-        while let Some(sample) = self
-            .sub
-            .receive()
-            .map_err(Error::failed("receive estimate"))?
-        {
-            let m = *sample.payload();
-            if self.latest.is_none_or(|l| m.h.seq >= l.h.seq) {
-                self.latest = Some(m);
-            }
-        }
-        Ok(())
+        let latest = &mut self.latest;
+        self.sub
+            .drain(|m| {
+                if latest.is_none_or(|l| m.h.seq >= l.h.seq) {
+                    *latest = Some(m);
+                }
+            })
+            .map(drop)
     }
 
     /// The newest estimate not used before, as a state of `N` finite values, if the stop

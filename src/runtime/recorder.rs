@@ -19,7 +19,6 @@
 use std::collections::BTreeMap;
 
 use iceoryx2::node::Node;
-use iceoryx2::port::subscriber::Subscriber;
 
 use crate::error::Error;
 
@@ -27,6 +26,7 @@ use super::clock::now_ns;
 use super::gain_status::read_gain_status;
 use super::msg::TelemetryMsg;
 use super::msg::{ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, MeasurementMsg, StateMsg};
+use super::ports::Input;
 use super::record::{
     FORMAT_VERSION, FileHeader, META_FILE, Payload, RECORD_DIR, RecordMeta, SCENARIO_FILE, Writer,
     topic_path,
@@ -48,7 +48,7 @@ const TELEMETRY_POLLS: u64 = 1_000_000_000 / TELEMETRY_HZ / POLL_NS;
 
 /// One recorded pub/sub topic: its subscriber, its file and its sequence bookkeeping.
 struct Channel<T: Payload> {
-    sub: Subscriber<Ipc, T, ()>,
+    sub: Input<T>,
     out: Writer<T>,
     seq: SeqCheck,
     /// The sample with `FLAG_LAST` was recorded (loop topics).
@@ -63,7 +63,7 @@ impl<T: Payload> Channel<T> {
             .map_err(Error::failed("recorder subscriber"))?;
         let dir = s.out.join(RECORD_DIR);
         Ok(Self {
-            sub,
+            sub: Input::new(sub, "receive"),
             out: Writer::create(&topic_path(&dir, T::TOPIC), header),
             seq: SeqCheck::default(),
             last: false,
@@ -72,19 +72,19 @@ impl<T: Payload> Channel<T> {
 
     /// Records every queued sample.
     fn drain(&mut self) -> Result<(), Error> {
-        while let Some(sample) = self.sub.receive().map_err(Error::failed("receive"))? {
-            let msg = *sample.payload();
-            drop(sample);
-            self.out.push(now_ns(), &msg);
-            match msg.header() {
-                Some(h) => {
-                    self.seq.see(h.seq);
-                    self.last |= h.is_last();
+        let (out, seq, last) = (&mut self.out, &mut self.seq, &mut self.last);
+        self.sub
+            .drain(|msg| {
+                out.push(now_ns(), &msg);
+                match msg.header() {
+                    Some(h) => {
+                        seq.see(h.seq);
+                        *last |= h.is_last();
+                    }
+                    None => seq.received += 1,
                 }
-                None => self.seq.received += 1,
-            }
-        }
-        Ok(())
+            })
+            .map(drop)
     }
 }
 

@@ -24,7 +24,6 @@ use std::time::Duration;
 
 use iceoryx2::node::Node;
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::{PortFactory, ZeroCopySend};
 use iceoryx2::sample_mut_uninit::SampleMutUninit;
 
@@ -38,6 +37,7 @@ use super::msg::{ControlMsg, EstimateMsg, GainStatusMsg, GainsMsg, Header};
 use super::msg::{MeasurementMsg, StateMsg, TelemetryMsg};
 use super::placement::{Placement, leads_ns, place, realtime};
 use super::poll::poll_for;
+use super::ports::Input;
 use super::report::{Counters, Detail, End, ProcessReport, Ready};
 use super::schedule::{Schedule, first_tick_ns};
 use super::settings::Settings;
@@ -178,7 +178,7 @@ pub trait Task {
 
 /// The gain-set side input: the subscriber and the board the outcomes go to.
 struct GainsSide {
-    sub: Subscriber<Ipc, GainsMsg, ()>,
+    sub: Input<GainsMsg>,
     board: StatusBoard,
 }
 
@@ -193,7 +193,7 @@ pub struct Runner<'s, T: Task> {
     pub task: T,
     s: &'s Settings,
     input: Topic,
-    sub: Subscriber<Ipc, T::Input, ()>,
+    sub: Input<T::Input>,
     publ: Publisher<Ipc, T::Output, ()>,
     /// The output topic's wake counter (`event` strategy).
     wake: Option<Wake>,
@@ -237,6 +237,7 @@ impl<'s, T: Task> Runner<'s, T> {
             .subscriber_builder()
             .create()
             .map_err(Error::failed("subscriber"))?;
+        let sub = Input::new(sub, "receive");
         let publ = publisher(
             &open_topic::<_, T::Output>(node, run_id, output)?,
             run_id,
@@ -248,10 +249,13 @@ impl<'s, T: Task> Runner<'s, T> {
         };
         let gains = if T::TAKES_GAINS {
             Some(GainsSide {
-                sub: open_topic::<_, GainsMsg>(node, run_id, Topic::Gains)?
-                    .subscriber_builder()
-                    .create()
-                    .map_err(Error::failed("gains subscriber"))?,
+                sub: Input::new(
+                    open_topic::<_, GainsMsg>(node, run_id, Topic::Gains)?
+                        .subscriber_builder()
+                        .create()
+                        .map_err(Error::failed("gains subscriber"))?,
+                    "receive gains",
+                ),
                 board: StatusBoard::create(node, run_id)?,
             })
         } else {
@@ -325,7 +329,7 @@ impl<'s, T: Task> Runner<'s, T> {
             }
             self.idle_work();
             let outcome = match &mut self.trigger {
-                Trigger::Input(w) => w.wait(|| self.sub.has_samples().unwrap_or(false)),
+                Trigger::Input(w) => w.wait(|| self.sub.has_samples()),
                 Trigger::Clock { .. } => unreachable!("a source has no input waiter"),
             };
             match outcome {
@@ -369,9 +373,8 @@ impl<'s, T: Task> Runner<'s, T> {
     /// Handles every queued input; `tick` is the source's own tick (else the schedule's).
     #[inline]
     fn drain(&mut self, tick: Option<u64>) -> Result<(), Error> {
-        while let Some(sample) = self.sub.receive().map_err(Error::failed("receive"))? {
-            let msg = *sample.payload();
-            drop(sample);
+        // `take` rather than `drain`: `on_input` needs the rest of `self` between samples.
+        while let Some(msg) = self.sub.take()? {
             self.on_input(&msg, tick)?;
         }
         Ok(())
@@ -531,14 +534,14 @@ impl<'s, T: Task> Runner<'s, T> {
     #[inline]
     fn take_gains(&mut self) -> Result<(), Error> {
         let Some(g) = &self.gains else { return Ok(()) };
-        while let Some(sample) = g.sub.receive().map_err(Error::failed("receive gains"))? {
-            let msg = *sample.payload();
-            drop(sample);
-            if let Some(st) = self.task.on_gains(&msg) {
-                g.board.post(st);
-            }
-        }
-        Ok(())
+        let task = &mut self.task;
+        g.sub
+            .drain(|msg| {
+                if let Some(st) = task.on_gains(&msg) {
+                    g.board.post(st);
+                }
+            })
+            .map(drop)
     }
 
     /// A source: wait for the chain, then one tick per period on absolute deadlines.

@@ -5,7 +5,6 @@
 //! the same board on ratatui's `TestBackend`.
 
 use iceoryx2::node::Node;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::PortFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as TopicFactory;
 use ratatui::Frame;
@@ -17,6 +16,7 @@ use ratatui::widgets::{Block, Paragraph, Row, Table};
 use crate::error::Error;
 
 use super::msg::{LatencyStats, TelemetryMsg};
+use super::ports::Input;
 use super::topics::{Topic, open_topic};
 use super::{Ipc, Process};
 
@@ -25,7 +25,7 @@ const PLANT_RECENT: usize = 32;
 
 /// The newest telemetry of each process of a run.
 pub struct Board {
-    subs: Vec<(Process, Subscriber<Ipc, TelemetryMsg, ()>)>,
+    subs: Vec<(Process, Input<TelemetryMsg>)>,
     /// The topics, to count their publishers.
     topics: Vec<TopicFactory<Ipc, TelemetryMsg, ()>>,
     /// By `Process::index`.
@@ -52,7 +52,7 @@ impl Board {
                     .subscriber_builder()
                     .create()
                     .map_err(Error::failed("telemetry subscriber"))?;
-                Ok((p, sub))
+                Ok((p, Input::new(sub, "receive telemetry")))
             })
             .collect::<Result<_, Error>>()?;
         Ok(Self {
@@ -83,13 +83,8 @@ impl Board {
     /// Takes every queued sample, handing each to `each` too (the bridge forwards them).
     pub fn poll_with(&mut self, mut each: impl FnMut(&TelemetryMsg)) -> Result<(), Error> {
         for i in 0..self.subs.len() {
-            while let Some(s) = self.subs[i]
-                .1
-                .receive()
-                .map_err(Error::failed("receive telemetry"))?
-            {
-                let t = *s.payload();
-                drop(s);
+            // `take`: `ingest` needs the rest of `self` between samples.
+            while let Some(t) = self.subs[i].1.take()? {
                 each(&t);
                 self.ingest(t);
             }

@@ -12,11 +12,11 @@ use std::path::Path;
 use std::time::Duration;
 
 use iceoryx2::node::Node;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::PortFactory;
 use obsloop::fault::FaultKind;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
 use obsloop::runtime::poll::poll_for;
+use obsloop::runtime::ports::Input;
 use obsloop::runtime::report::{Detail, PlantReport, ProcessReport, Ready, StateAt};
 use obsloop::runtime::runner::Stamped;
 use obsloop::runtime::telemetry::append_ready;
@@ -50,12 +50,15 @@ struct Output {
 }
 
 /// A subscriber's drain, or nothing to drain.
-fn drainer<T: Stamped>(sub: Option<Subscriber<Ipc, T, ()>>) -> impl FnMut() -> Drained {
+fn drainer<T: Stamped>(sub: Option<Input<T>>) -> impl FnMut() -> Drained {
     move || {
         let mut d = Drained::default();
-        while let Some(Ok(Some(sample))) = sub.as_ref().map(|s| s.receive()) {
-            d.any = true;
-            d.last |= sample.payload().header().is_last();
+        if let Some(sub) = &sub {
+            // A receive error ends the drain as an empty queue would: the next poll retries.
+            let _ = sub.drain(|m| {
+                d.any = true;
+                d.last |= m.header().is_last();
+            });
         }
         d
     }
@@ -71,6 +74,7 @@ fn output<T: Stamped, I: Stamped>(
     let subscribe = |on: &'static str| -> Result<_, CliError> {
         f.subscriber_builder()
             .create()
+            .map(|s| Input::new(s, "receive"))
             .map_err(CliError::failed(on))
     };
     let sub = (topic != Topic::State)
@@ -81,6 +85,7 @@ fn output<T: Stamped, I: Stamped>(
             open_topic::<_, I>(node, run_id, t)?
                 .subscriber_builder()
                 .create()
+                .map(|s| Input::new(s, "receive input"))
                 .map_err(CliError::failed("launcher input subscriber"))?,
         ),
         None => None,
@@ -180,7 +185,7 @@ pub struct ExternalWatch {
     roles: Vec<Role>,
     /// `stale_after` periods: a role silent for longer is `silent`.
     silent_after_ns: u64,
-    state: Option<Subscriber<Ipc, StateMsg, ()>>,
+    state: Option<Input<StateMsg>>,
     first: Option<StateMsg>,
     tail: Vec<StateAt>,
     last: Option<StateMsg>,
@@ -209,6 +214,7 @@ impl ExternalWatch {
                 open_topic::<_, StateMsg>(&node, run_id, Topic::State)?
                     .subscriber_builder()
                     .create()
+                    .map(|s| Input::new(s, "receive state"))
                     .map_err(CliError::failed("launcher state subscriber"))?,
             )
         } else {
@@ -319,9 +325,8 @@ impl ExternalWatch {
     /// An external plant's states: its first, its last and its tail.
     fn take_states(&mut self) -> Drained {
         let mut d = Drained::default();
-        while let Some(Ok(Some(sample))) = self.state.as_ref().map(|s| s.receive()) {
+        while let Some(Ok(Some(m))) = self.state.as_ref().map(|s| s.take()) {
             d.any = true;
-            let m = *sample.payload();
             self.first.get_or_insert(m);
             if self.tail.len() == TAIL {
                 self.tail.remove(0);
