@@ -9,7 +9,6 @@
 
 pub mod adjoint;
 pub mod admission;
-pub mod alloc_count;
 #[cfg(feature = "zenoh")]
 pub mod bridge;
 pub mod controller;

@@ -1,5 +1,8 @@
 //! `u(x)` (eq. `TV_opt_ctrl`) allocates nothing: proved with a counting global allocator.
 
+#[path = "common/alloc_count.rs"]
+mod alloc_count;
+
 use nalgebra::Const;
 use nalgebra::SVector;
 
@@ -9,7 +12,7 @@ use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::stage::Stage;
 
 #[global_allocator]
-static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
+static A: alloc_count::Counting = alloc_count::Counting;
 
 #[test]
 fn controller_step_allocates_nothing() {
@@ -19,7 +22,7 @@ fn controller_step_allocates_nothing() {
     let mut c = Controller::new(s.lqr, g);
     let mut u = SVector::<f64, 2>::zeros();
     let mut acc = 0.0;
-    let allocs = obsloop::alloc_count::allocations_during(|| {
+    let allocs = alloc_count::allocations_during(|| {
         for i in 0..10_000 {
             let x = SVector::<f64, 2>::new(4.0 - i as f64 * 1e-3, 4.0 + i as f64 * 1e-4);
             c.step(&x, &mut u);

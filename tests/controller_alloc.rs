@@ -9,9 +9,10 @@
 //! allocate one `Rc` per loaned sample, which `obsloop::runtime::Ipc` takes from a recycling
 //! pool instead (`src/runtime/pool_rc.rs`; `tests/pool_rc_alloc.rs` shows the difference).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+#[path = "common/alloc_count.rs"]
+mod alloc_count;
 
+use alloc_count::process_allocations_during;
 use nalgebra::{DefaultAllocator, Dim, OVector, U1};
 use obsloop::controller::Envelope;
 use obsloop::dims::{Alloc, InputDim};
@@ -25,30 +26,8 @@ use obsloop::runtime::{clock, node, shm};
 use obsloop::scenario::WaitStrategy;
 use obsloop::scenario::{COMPILED_DIMS, Scenario, SizedScenario, WithDims};
 
-struct Counting;
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCS.fetch_add(1, Ordering::Relaxed);
-        }
-        unsafe { System.realloc(p, l, n) }
-    }
-}
-
 #[global_allocator]
-static GLOBAL: Counting = Counting;
+static GLOBAL: alloc_count::Counting = alloc_count::Counting;
 
 struct Body(String);
 
@@ -102,7 +81,7 @@ impl WithDims for Body {
         let mut heavy = Vec::with_capacity(16);
         for (phase, n) in [("warm-up", 200u64), ("measured", 10_000)] {
             let base = if phase == "warm-up" { 0 } else { 200 };
-            ALLOCS.store(0, Ordering::Relaxed);
+            let mut phase_allocs = 0;
             for i in 0..n {
                 let seq = base + i;
                 // Outside the counted window: the test's own publishing.
@@ -136,11 +115,8 @@ impl WithDims for Body {
                     }));
                 est_pub.send_copy(est).unwrap();
 
-                let before = ALLOCS.load(Ordering::SeqCst);
-                COUNTING.store(true, Ordering::SeqCst);
-                let published = tick.wake().unwrap();
-                COUNTING.store(false, Ordering::SeqCst);
-                let spent = ALLOCS.load(Ordering::SeqCst) - before;
+                let (published, spent) = process_allocations_during(|| tick.wake().unwrap());
+                phase_allocs += spent;
                 if spent > 0 && heavy.len() < heavy.capacity() {
                     heavy.push((phase, i, spent));
                 }
@@ -160,7 +136,7 @@ impl WithDims for Body {
                 };
                 assert_eq!(c.gain_version, version, "tick {seq}");
             }
-            allocs_per_phase.push((phase, ALLOCS.load(Ordering::Relaxed)));
+            allocs_per_phase.push((phase, phase_allocs));
         }
         // A stale estimate (tick 1, arriving when the schedule the first estimate set is well
         // past it) is dropped: nothing published, counted, and no allocation on that path.
@@ -177,12 +153,8 @@ impl WithDims for Body {
         old.x_hat
             .set(&OVector::<f64, N>::from_element_generic(nd, U1, 1.0));
         est_pub.send_copy(old).unwrap();
-        ALLOCS.store(0, Ordering::SeqCst);
-        COUNTING.store(true, Ordering::SeqCst);
-        let stale_published = tick.wake().unwrap();
-        let past_end = tick.idle();
-        COUNTING.store(false, Ordering::SeqCst);
-        let stale_allocs = ALLOCS.load(Ordering::SeqCst);
+        let ((stale_published, past_end), stale_allocs) =
+            process_allocations_during(|| (tick.wake().unwrap(), tick.idle()));
         assert_eq!(
             stale_published, 0,
             "a control was published for a stale estimate"
@@ -222,11 +194,9 @@ impl WithDims for Body {
             };
             est.x_hat.set(x);
             est_pub.send_copy(est).unwrap();
-            let before = ALLOCS.load(Ordering::SeqCst);
-            COUNTING.store(true, Ordering::SeqCst);
-            published[i] = tick.wake().unwrap();
-            COUNTING.store(false, Ordering::SeqCst);
-            envelope_allocs += ALLOCS.load(Ordering::SeqCst) - before;
+            let (p, spent) = process_allocations_during(|| tick.wake().unwrap());
+            published[i] = p;
+            envelope_allocs += spent;
         }
         assert_eq!(envelope_allocs, 0, "allocations on the envelope's paths");
         assert_eq!(

@@ -1,5 +1,8 @@
 //! `Ekf::step`, `Plant::step` and `Sensor::step` allocate nothing once constructed.
 
+#[path = "common/alloc_count.rs"]
+mod alloc_count;
+
 use nalgebra::{Const, DefaultAllocator, Dim, Dyn, OVector, SVector, U1};
 use obsloop::dims::Alloc;
 use obsloop::ekf::{EkfInput, Estimate};
@@ -10,9 +13,9 @@ use obsloop::sim::{HOLONOMIC_HAND_TUNED, Stages};
 use obsloop::stage::Stage;
 
 #[global_allocator]
-static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
+static A: alloc_count::Counting = alloc_count::Counting;
 
-use obsloop::alloc_count::allocations;
+use alloc_count::allocations;
 
 /// Runs `ticks` ticks of plant, sensor and EKF and returns the allocations they made.
 fn count_steps<N: Dim, NU: Dim, M: Dim>(

@@ -1,13 +1,16 @@
 //! `Integrator::integrate` must not touch the heap once the workspace exists.
 
+#[path = "common/alloc_count.rs"]
+mod alloc_count;
+
 use std::ops::ControlFlow;
 
 use obsloop::ode::{Integrator, OdeSystem, Scheme, Tolerances};
 
 #[global_allocator]
-static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
+static A: alloc_count::Counting = alloc_count::Counting;
 
-use obsloop::alloc_count::allocations_during;
+use alloc_count::allocations_during;
 
 /// A damped chain of oscillators plus a cost quadrature, like a closed loop with its `J`.
 struct Chain;

@@ -2,6 +2,9 @@
 //! where the same cycle over `ipc::Service` allocates on every loan (iceoryx2 issue #101), and
 //! the two service types talk to each other: measured with a counting global allocator.
 
+#[path = "common/alloc_count.rs"]
+mod alloc_count;
+
 use iceoryx2::config::Config;
 use iceoryx2::node::{Node, NodeBuilder};
 use iceoryx2::prelude::ipc;
@@ -12,7 +15,7 @@ use obsloop::runtime::topics::{self, Topic};
 use obsloop::runtime::{pool_rc, shm};
 
 #[global_allocator]
-static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
+static A: alloc_count::Counting = alloc_count::Counting;
 
 const WARM_UP: u64 = 100;
 const CYCLES: u64 = 10_000;
@@ -73,7 +76,7 @@ fn steady_state_allocations<S: Service>(tag: &str) -> (u64, u64) {
     for seq in 0..WARM_UP {
         cycle(seq);
     }
-    let allocations = obsloop::alloc_count::allocations_during(|| {
+    let allocations = alloc_count::allocations_during(|| {
         for seq in WARM_UP..WARM_UP + CYCLES {
             cycle(seq);
         }

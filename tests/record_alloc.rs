@@ -2,11 +2,14 @@
 //! topic's writer (several full-buffer writes to the file among them) and the file closed, counted by the counting
 //! global allocator.
 
+#[path = "common/alloc_count.rs"]
+mod alloc_count;
+
 use obsloop::runtime::msg::{ControlMsg, Values};
 use obsloop::runtime::record::{FileHeader, Writer};
 
 #[global_allocator]
-static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
+static A: alloc_count::Counting = alloc_count::Counting;
 
 #[test]
 fn pushing_records_allocates_nothing() {
@@ -18,7 +21,7 @@ fn pushing_records_allocates_nothing() {
         u: Values::from_slice(&[1.0, -2.0]).unwrap(),
         ..ControlMsg::default()
     };
-    let allocs = obsloop::alloc_count::allocations_during(|| {
+    let allocs = alloc_count::allocations_during(|| {
         for k in 0..10_000u64 {
             c.h.seq = k;
             w.push(k, &c);

@@ -17,11 +17,14 @@
 //! The runner's outputs must also be the in-process loop's, bit for bit and in order: it ran
 //! the real stage once per input and forwarded every header.
 
+#[path = "common/alloc_count.rs"]
+mod alloc_count;
+
 use nalgebra::{DefaultAllocator, Dim, Dyn, U1, U2};
 use obsloop::dims::{Alloc, InputDim};
 use std::path::PathBuf;
 
-use obsloop::alloc_count::allocations;
+use alloc_count::allocations;
 use obsloop::runtime::clock::{now_ns, sleep_until_ns};
 use obsloop::runtime::msg::{
     EstimateMsg, FLAG_INVALID, FLAG_LAST, Header, MAX_DIM, MeasurementMsg, StateMsg, Values,
@@ -38,7 +41,7 @@ use obsloop::scenario::{SizedScenario, WaitStrategy};
 use obsloop::sim::Loop;
 
 #[global_allocator]
-static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
+static A: alloc_count::Counting = alloc_count::Counting;
 
 /// Inputs before the counted window: the pooled sample references and every lazily set-up
 /// piece of the ports are in place well before this.
@@ -150,8 +153,7 @@ where
         let feeder = scope.spawn(|| feed::<T::Input, T::Output>(s, T::PROCESS, source));
         let node = node::create(s.run_id(), T::PROCESS.name()).unwrap();
         // The counter must see this thread's allocations at all, or a zero proves nothing.
-        let probe =
-            obsloop::alloc_count::allocations_during(|| drop(std::hint::black_box(vec![1u8; 16])));
+        let probe = alloc_count::allocations_during(|| drop(std::hint::black_box(vec![1u8; 16])));
         assert!(probe > 0, "the counting allocator missed an allocation");
         let probe = Probe {
             inner: task,

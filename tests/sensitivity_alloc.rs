@@ -2,6 +2,9 @@
 //! allocated once in the evaluator. The only allocations of an evaluation are the fixed few of
 //! the final Gramian eigen-decomposition, so their count does not grow with the number of steps.
 
+#[path = "common/alloc_count.rs"]
+mod alloc_count;
+
 use nalgebra::Const;
 use obsloop::gains::rows;
 use obsloop::ode::Tolerances;
@@ -9,7 +12,7 @@ use obsloop::scenario::{Scenario, SizedScenario};
 use obsloop::sensitivity::scenario_sensitivity;
 
 #[global_allocator]
-static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
+static A: alloc_count::Counting = alloc_count::Counting;
 
 #[test]
 fn allocations_do_not_grow_with_the_number_of_steps() {
@@ -21,8 +24,7 @@ fn allocations_do_not_grow_with_the_number_of_steps() {
         sens.tol = tol;
         sens.evaluate_raw(&rows(k)).unwrap();
         let mut r = None;
-        let allocs =
-            obsloop::alloc_count::allocations_during(|| r = Some(sens.evaluate_raw(&rows(k))));
+        let allocs = alloc_count::allocations_during(|| r = Some(sens.evaluate_raw(&rows(k))));
         (allocs, r.unwrap().unwrap().evaluation.stats.rhs_evals)
     };
     let (loose, loose_evals) = count(Tolerances::new(1e-6, 1e-8));
@@ -54,8 +56,7 @@ fn adjoint_allocations_do_not_grow_with_the_number_of_steps() {
     let mut count = |tol: Tolerances| {
         sens.tol = tol;
         let mut r = None;
-        let allocs =
-            obsloop::alloc_count::allocations_during(|| r = Some(sens.evaluate_raw(&rows(k))));
+        let allocs = alloc_count::allocations_during(|| r = Some(sens.evaluate_raw(&rows(k))));
         (allocs, r.unwrap().unwrap().evaluation.stats.steps)
     };
     let (loose, loose_steps) = count(Tolerances::new(1e-6, 1e-8));

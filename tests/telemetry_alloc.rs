@@ -5,14 +5,17 @@
 //! allocator after a warm-up. (`tests/relay_alloc.rs` and `tests/controller_alloc.rs` count the
 //! whole runner, telemetry included, over a 2 s loop.)
 
-use obsloop::alloc_count::allocations_during;
+#[path = "common/alloc_count.rs"]
+mod alloc_count;
+
+use alloc_count::allocations_during;
 use obsloop::runtime::msg::{TelemetryMsg, Values};
 use obsloop::runtime::telemetry::{Hist, Telemetry, stats};
 use obsloop::runtime::top::Board;
 use obsloop::runtime::{Process, node, shm};
 
 #[global_allocator]
-static A: obsloop::alloc_count::Counting = obsloop::alloc_count::Counting;
+static A: alloc_count::Counting = alloc_count::Counting;
 
 const WARM_UP: u64 = 200;
 const COUNTED: u64 = 2000;

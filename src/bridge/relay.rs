@@ -7,7 +7,6 @@
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use iceoryx2::port::publisher::Publisher;
 use zenoh::Wait;
 use zenoh::handlers::{RingChannel, RingChannelHandler};
 use zenoh::pubsub::Publisher as ZPublisher;
@@ -18,10 +17,11 @@ use zenoh::{Session, pubsub};
 use crate::error::Error;
 use crate::runtime::clock::now_ns;
 use crate::runtime::gain_status::read_gain_status;
-use crate::runtime::msg::{EstimateMsg, GainStatusMsg, GainsMsg};
+use crate::runtime::gains_client::GainsClient;
+use crate::runtime::msg::{EstimateMsg, GainStatusMsg};
 use crate::runtime::ports::Input;
 use crate::runtime::top::Board;
-use crate::runtime::topics::{Topic, open_topic, publisher};
+use crate::runtime::topics::{Topic, open_topic};
 use crate::runtime::{Ipc, Process, node, shm, signal};
 
 use super::auth::PeerKeys;
@@ -74,7 +74,7 @@ struct Out {
 
 struct Local {
     estimates: Input<EstimateMsg>,
-    gains: Publisher<Ipc, GainsMsg, ()>,
+    gains: GainsClient,
     /// Every process's telemetry, as `obsloop top` reads it.
     telemetry: Board,
     node: iceoryx2::node::Node<Ipc>,
@@ -135,11 +135,7 @@ fn open_local(id: &str) -> Result<Local, Error> {
         .create()
         .map_err(Error::failed("estimate subscriber"))?;
     let estimates = Input::new(estimates, "receive estimate");
-    let gains = publisher(
-        &open_topic::<_, GainsMsg>(&node, id, Topic::Gains)?,
-        id,
-        Topic::Gains,
-    )?;
+    let gains = GainsClient::open(&node, id)?;
     let telemetry = Board::attach(&node, id)?;
     Ok(Local {
         estimates,
@@ -262,13 +258,13 @@ impl Poll {
     fn admit(&mut self, local: &Local, out: &Out, payload: &[u8], now: u64) {
         let max_seen = self.status.map_or(0, |s| s.max_seen_version);
         match self.gate.admit(payload, max_seen) {
-            Ok(msg) => match local.gains.send_copy(msg) {
+            Ok(msg) => match local.gains.send(msg) {
                 Ok(_) => {
                     self.report.gain_sets_forwarded += 1;
                     self.watch_until_ns = now + VERDICT_WATCH_NS;
                     self.next_status_read_ns = now;
                 }
-                Err(e) => eprintln!("obsloop bridge: could not hand on v{}: {e:?}", msg.version),
+                Err(e) => eprintln!("obsloop bridge: could not hand on v{}: {e}", msg.version),
             },
             Err(refusal) => {
                 eprintln!(

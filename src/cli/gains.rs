@@ -4,14 +4,12 @@
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
-use iceoryx2::prelude::Node;
 use obsloop::gains::GainsTable;
-use obsloop::runtime::gain_status::{next_version, read_gain_status};
+use obsloop::runtime::gain_status::next_version;
+use obsloop::runtime::gains_client::GainsClient;
 use obsloop::runtime::msg::{GainOutcome, GainsMsg};
-use obsloop::runtime::poll::poll_for;
 use obsloop::runtime::settings::seconds;
-use obsloop::runtime::topics::{self, Topic, open_topic};
-use obsloop::runtime::{Ipc, clock, node, shm};
+use obsloop::runtime::{node, shm, topics};
 use serde::Deserialize;
 
 use super::CliError;
@@ -71,7 +69,7 @@ fn push(a: PushArgs) -> Result<(), CliError> {
             u64::MAX - 1
         )));
     }
-    let mut msg = read_gains(&a.file)?;
+    let msg = read_gains(&a.file)?;
     #[cfg(feature = "zenoh")]
     if a.remote.zenoh.is_set() {
         let lists = msg.slices().unwrap_or_default().map(<[f64]>::to_vec);
@@ -79,23 +77,33 @@ fn push(a: PushArgs) -> Result<(), CliError> {
     }
     require_live(&a.run_id)?;
     let node = node::create(&a.run_id, "gains-push")?;
-    let gains = open_topic::<_, GainsMsg>(&node, &a.run_id, Topic::Gains)?;
+    let client = GainsClient::open(&node, &a.run_id)?;
     let no_controller =
         |_| CliError::Failed(format!("no controller is running for run `{}`", a.run_id));
-    let status = read_gain_status(&node, &a.run_id).map_err(no_controller)?;
-    let publ = gains
-        .publisher_builder()
-        .create()
-        .map_err(CliError::failed("gains publisher"))?;
     // The status board says which versions are taken.
-    msg.version = match a.version {
+    let status = client.status(&node).map_err(no_controller)?;
+    let version = match a.version {
         Some(v) => v,
         None => next_version(&a.run_id, status.max_seen_version)?,
     };
-    msg.t_pub_ns = clock::now_ns();
-    publ.send_copy(msg)
-        .map_err(CliError::failed("send gains"))?;
-    await_verdict(&node, &a.run_id, msg.version, a.timeout)
+    client.publish(msg, version)?;
+    let s = client
+        .await_verdict(&node, version, Duration::from_secs_f64(a.timeout))
+        .ok_or_else(|| {
+            CliError::Failed(format!(
+                "gain set v{version} published, but the controller gave no verdict within {} s",
+                a.timeout
+            ))
+        })?;
+    let judged = match s.outcome() {
+        Some(GainOutcome::InEffect) => Verdict::InEffect {
+            tick: s.tick,
+            latency_ns: s.latency_ns,
+        },
+        _ => Verdict::Refused(s.reason()),
+    };
+    println!("{}", verdict_line(version, judged, "")?);
+    Ok(())
 }
 
 /// The `[gains]` table of `path` as a message (version and time still 0), one value per input
@@ -153,36 +161,4 @@ pub(super) fn verdict_line(version: u64, v: Verdict<'_>, via: &str) -> Result<St
             "gain set v{version} rejected by the controller: {reason}"
         ))),
     }
-}
-
-/// Polls the gain status board until the controller has judged `version` or `timeout` seconds
-/// have passed; prints the tick it took effect at.
-fn await_verdict(
-    node: &Node<Ipc>,
-    run_id: &str,
-    version: u64,
-    timeout: f64,
-) -> Result<(), CliError> {
-    let judged = poll_for(
-        Duration::from_secs_f64(timeout),
-        Duration::from_millis(5),
-        || {
-            let s = read_gain_status(node, run_id).ok()?;
-            (s.version == version && s.outcome() != Some(GainOutcome::Pending)).then_some(s)
-        },
-    );
-    let s = judged.ok_or_else(|| {
-        CliError::Failed(format!(
-            "gain set v{version} published, but the controller gave no verdict within {timeout} s"
-        ))
-    })?;
-    let judged = match s.outcome() {
-        Some(GainOutcome::InEffect) => Verdict::InEffect {
-            tick: s.tick,
-            latency_ns: s.latency_ns,
-        },
-        _ => Verdict::Refused(s.reason()),
-    };
-    println!("{}", verdict_line(version, judged, "")?);
-    Ok(())
 }

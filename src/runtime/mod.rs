@@ -23,6 +23,7 @@ pub mod clock;
 pub mod contract;
 mod contract_gen;
 pub mod gain_status;
+pub mod gains_client;
 pub mod mcap_export;
 pub mod msg;
 pub mod node;

@@ -11,8 +11,6 @@
 
 use std::collections::VecDeque;
 
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::update_connections::UpdateConnections;
 use nalgebra::{DefaultAllocator, Dim, OVector};
 
 use crate::dims::{Alloc, InputDim};
@@ -25,6 +23,7 @@ use crate::scenario::{OptimiserMode, Receding, SizedScenario};
 
 use super::clock::{now_ns, sleep_until_ns};
 use super::gain_status::read_gain_status;
+use super::gains_client::GainsClient;
 use super::msg::{EstimateMsg, GainOutcome, GainsMsg, TelemetryMsg};
 use super::ports::Input;
 use super::report::{
@@ -106,24 +105,21 @@ fn exit_on_stop_while<T>(work: impl FnOnce() -> T) -> T {
     out
 }
 
-/// The next free version: one above the highest the controller has seen (its board is up once
-/// the loop runs). `None` on a stop request.
-fn next_version(
-    node: &iceoryx2::node::Node<super::Ipc>,
-    run_id: &str,
-) -> Result<Option<u64>, Error> {
+/// The next free version: one above the highest the controller has seen, once its board is up
+/// (it is once the loop runs). `None` on a stop request, or if no version can exceed it.
+fn first_version(node: &iceoryx2::node::Node<Ipc>, gains: &GainsClient) -> Option<u64> {
     loop {
-        match read_gain_status(node, run_id) {
-            Ok(st) => return Ok(Some(st.max_seen_version + 1)),
+        match gains.status(node) {
+            Ok(st) => return st.max_seen_version.checked_add(1),
             Err(_) if !stop_requested() => sleep_until_ns(now_ns() + 20_000_000),
-            Err(_) => return Ok(None),
+            Err(_) => return None,
         }
     }
 }
 
 /// Sends gain set `gains` as `version`, stamped with its publication time.
 fn send_gains<NU: InputDim>(
-    publ: &Publisher<Ipc, GainsMsg, ()>,
+    client: &GainsClient,
     version: u64,
     gains: &Gains<NU>,
 ) -> Result<(), Error>
@@ -133,10 +129,10 @@ where
 {
     let k = gains.as_array();
     let k = [0, 1, 2, 3].map(|j| k[j].as_slice());
-    let mut msg = GainsMsg::from_lists(version, [k[0], k[1], k[2], k[3]])?;
-    msg.t_pub_ns = now_ns();
-    publ.send_copy(msg).map_err(Error::failed("send gains"))?;
-    Ok(())
+    client.publish(
+        GainsMsg::from_lists(version, [k[0], k[1], k[2], k[3]])?,
+        version,
+    )
 }
 
 pub fn run<N: Dim, NU: InputDim, M: Dim>(
@@ -151,10 +147,7 @@ where
     let clipped = crate::admission::clipped_to_rate(f, s.rate_hz);
     let f = &clipped;
     let node = super::node::create(s.run_id(), Process::Optimiser.name())?;
-    let publ = open_topic::<_, GainsMsg>(&node, s.run_id(), Topic::Gains)?
-        .publisher_builder()
-        .create()
-        .map_err(Error::failed("gains publisher"))?;
+    let publ = GainsClient::open(&node, s.run_id())?;
     // Subscribed before the loop starts, so the first estimates are not missed.
     let mut replanner = match f.optimiser.mode {
         OptimiserMode::Receding(r) => Some(Replanner::<N, NU>::new(&node, s, r)?),
@@ -169,7 +162,7 @@ where
     if stop_requested() {
         return Ok(());
     }
-    let Some(version) = next_version(&node, s.run_id())? else {
+    let Some(version) = first_version(&node, &publ) else {
         return Ok(());
     };
     send_gains(&publ, version, &gains)?;
@@ -211,11 +204,11 @@ where
             }
         }
         if let Some(r) = &mut replanner {
-            r.poll(&node, s, f, &publ)?;
+            r.poll(&node, f, &publ)?;
         }
         // A restarted controller's new subscriber gets the set from the topic's history,
         // which the publisher hands over when it next looks for new subscribers.
-        let _ = publ.update_connections();
+        publ.update_connections();
         off.sleep(5_000_000);
     }
     tele.publish(sample, now_ns(), true);
@@ -386,9 +379,8 @@ where
     fn poll<M: Dim>(
         &mut self,
         node: &iceoryx2::node::Node<Ipc>,
-        s: &Settings,
         f: &SizedScenario<N, NU, M>,
-        publ: &Publisher<Ipc, GainsMsg, ()>,
+        publ: &GainsClient,
     ) -> Result<(), Error>
     where
         DefaultAllocator: Alloc<N, NU, M>,
@@ -400,7 +392,7 @@ where
         if now_ns() < due {
             return Ok(());
         }
-        let rec = self.run_slot(node, s, f, publ);
+        let rec = self.run_slot(node, f, publ);
         self.record(rec);
         let late = self.slots.as_mut().map(|sl| sl.finish(now_ns()));
         for t_ns in late.unwrap_or_default() {
@@ -413,9 +405,8 @@ where
     fn run_slot<M: Dim>(
         &mut self,
         node: &iceoryx2::node::Node<Ipc>,
-        s: &Settings,
         f: &SizedScenario<N, NU, M>,
-        publ: &Publisher<Ipc, GainsMsg, ()>,
+        publ: &GainsClient,
     ) -> ReplanRecord
     where
         DefaultAllocator: Alloc<N, NU, M>,
@@ -470,7 +461,7 @@ where
             ),
             Ok(p) => {
                 let table = p.gains.to_table();
-                let outcome = self.publish(node, s, publ, p.gains);
+                let outcome = self.publish(node, publ, p.gains);
                 let sent = matches!(outcome, ReplanOutcome::Published { .. });
                 let gains = sent.then_some(table);
                 (Some(p.j_before), Some(p.j_after), gains, outcome)
@@ -495,19 +486,18 @@ where
     fn publish(
         &mut self,
         node: &iceoryx2::node::Node<Ipc>,
-        s: &Settings,
-        publ: &Publisher<Ipc, GainsMsg, ()>,
+        publ: &GainsClient,
         gains: Gains<NU>,
     ) -> ReplanOutcome {
         let failed = |reason: String| ReplanOutcome::Failed { reason };
         if stop_requested() {
             return failed("the run is stopping".into());
         }
-        let seen = match read_gain_status(node, s.run_id()) {
-            Ok(st) => st.max_seen_version,
+        let in_force = self.in_force.as_ref().map_or(0, |(v, _)| *v);
+        let version = match publ.next_version(node, in_force) {
+            Ok(v) => v,
             Err(e) => return failed(format!("gain status unavailable: {e}")),
         };
-        let version = (seen + 1).max(self.in_force.as_ref().map_or(0, |(v, _)| *v) + 1);
         if let Err(e) = send_gains(publ, version, &gains) {
             return failed(e.to_string());
         }
