@@ -175,6 +175,8 @@ where
     nis: f64,
     last_skip: Option<Skip>,
     skipped: u64,
+    /// Of `skipped`, those at the measurement's singular point ([`Skip::ModelInvalid`]).
+    skipped_singular: u64,
     updates: u64,
     /// `R⁻¹`, the measurements' information per sample.
     r_inv: OMatrix<f64, M, M>,
@@ -466,6 +468,7 @@ where
             nis: 0.0,
             last_skip: None,
             skipped: 0,
+            skipped_singular: 0,
             updates: 0,
         }
     }
@@ -494,6 +497,12 @@ where
     /// Updates skipped so far.
     pub fn skipped_count(&self) -> u64 {
         self.skipped
+    }
+    /// Of [`Ekf::skipped_count`], the updates skipped because the measurement is undefined at
+    /// the predicted state ([`Skip::ModelInvalid`]: `x̂1 ≈ 0` for a bearing `x2/x1`, a state at a
+    /// beacon for a range), where there is nothing to measure.
+    pub fn skipped_singular_count(&self) -> u64 {
+        self.skipped_singular
     }
     /// Predict-only steps taken for ticks that never arrived.
     pub fn gap_predictions(&self) -> u64 {
@@ -588,6 +597,7 @@ where
             self.innovation.fill(0.0);
             self.nis = 0.0;
             self.skipped += 1;
+            self.skipped_singular += u64::from(skip == Some(Skip::ModelInvalid));
         } else {
             self.updates += 1;
         }

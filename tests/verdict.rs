@@ -356,3 +356,39 @@ fn fake_plant() {
     }
     sleep_until_ns(now_ns() + 50_000_000);
 }
+
+/// A run long enough to drive holonomic's state to the origin, where its bearing `x2/x1` is
+/// undefined: the EKF skips every update from there on, by design. Those skips are reported as
+/// at the measurement's singular point and do not degrade the run (they did: "the EKF skipped
+/// 8242 of 20000 updates, above 10 %" for a 20 s run at 1 kHz that had done its job).
+#[test]
+fn skips_at_the_measurements_singular_point_are_reported_but_do_not_degrade_the_run() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let id = run_id("singular");
+    let dir = out_dir(&id);
+    let mut c = obsloop();
+    c.args([
+        "run",
+        "--duration",
+        "20",
+        "--run-id",
+        &id,
+        "--json",
+        "--out",
+    ])
+    .arg(&dir);
+    let out = c.output().unwrap();
+    let s: Value = serde_json::from_slice(&out.stdout).expect("a summary");
+    let skipped = s["ekf_skipped_updates"].as_u64().unwrap();
+    assert!(
+        skipped > 2000,
+        "the state never reached the origin: {skipped} skips"
+    );
+    assert_eq!(s["ekf_skipped_at_singular_point"], skipped, "{s}");
+    assert!(
+        !reasons(&s).contains("skipped"),
+        "singular-point skips degraded the run: {}",
+        reasons(&s)
+    );
+    assert_ne!(s["verdict"], "failed", "{}", reasons(&s));
+}

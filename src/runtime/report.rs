@@ -139,6 +139,10 @@ pub struct SensorReport {
 pub struct EkfReport {
     pub updates: u64,
     pub skipped_updates: u64,
+    /// Of `skipped_updates`, those at the measurement's singular point
+    /// ([`crate::ekf::Ekf::skipped_singular_count`]).
+    #[serde(default)]
+    pub skipped_singular: u64,
     pub gap_predictions: u64,
     pub last_seq: Option<u64>,
     #[serde(deserialize_with = "nan_for_null")]
@@ -508,6 +512,11 @@ pub struct RunSummary {
     /// prediction.
     #[serde(default)]
     pub ekf_skipped_updates: u64,
+    /// Of `ekf_skipped_updates`, those where the measurement is undefined at the estimate (a
+    /// bearing's `x̂1 ≈ 0`, reached when the loop has driven the state to the origin): reported,
+    /// but they do not degrade the run, since there is nothing to measure there.
+    #[serde(default)]
+    pub ekf_skipped_at_singular_point: u64,
     pub gain_swaps: Vec<Swap>,
     /// Swaps beyond those listed in `gain_swaps` ("and N more").
     #[serde(default)]

@@ -358,6 +358,7 @@ pub fn summarise(
         zero_input_ticks: plant.zero_input_ticks,
         stale_estimates: reports.counter(Process::Controller, |c| c.stale_inputs),
         ekf_skipped_updates: ekf.skipped_updates,
+        ekf_skipped_at_singular_point: ekf.skipped_singular,
         gain_swaps: controller.gain_swaps.clone(),
         gain_swaps_unlisted: controller.gain_swaps_unlisted,
         gains_rejected: controller.gains_rejected,

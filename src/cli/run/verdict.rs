@@ -209,11 +209,17 @@ fn degradations(s: &RunSummary, cx: &Context, r: &mut Reasons) {
         }
     }
     let measured = cx.ekf_measurements.max(1) as f64;
-    if s.ekf_skipped_updates as f64 > DEGRADED_SKIP_FRACTION * measured {
+    // Skips where the measurement is undefined at the estimate are the loop reaching the
+    // measurement's singular point (the origin, for a bearing), not a fault of the sensor or
+    // the filter.
+    let skipped =
+        s.ekf_skipped_updates - s.ekf_skipped_at_singular_point.min(s.ekf_skipped_updates);
+    if skipped as f64 > DEGRADED_SKIP_FRACTION * measured {
         r.degrade(format!(
-            "the EKF skipped {} of {} updates, above {} %",
-            s.ekf_skipped_updates,
+            "the EKF skipped {skipped} of {} updates (beyond {} at the measurement's singular \
+             point), above {} %",
             cx.ekf_measurements,
+            s.ekf_skipped_at_singular_point,
             100.0 * DEGRADED_SKIP_FRACTION
         ));
     }

@@ -172,6 +172,7 @@ where
         Detail::Ekf(EkfReport {
             updates: self.ekf.update_count(),
             skipped_updates: self.ekf.skipped_count(),
+            skipped_singular: self.ekf.skipped_singular_count(),
             gap_predictions: self.ekf.gap_predictions(),
             last_seq: self.last,
             x_hat_final: self
