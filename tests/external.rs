@@ -165,16 +165,11 @@ fn the_c_header_compiles_and_its_asserts_hold() {
     )
     .unwrap();
     let exe = dir.join("check");
-    let cc = Command::new("cc")
-        .args(["-std=c11", "-Wall", "-Werror", "-o"])
-        .arg(&exe)
-        .arg(dir.join("check.c"))
-        .output()
-        .expect("cc (the C compiler) is needed");
-    assert!(
-        cc.status.success(),
-        "{}",
-        String::from_utf8_lossy(&cc.stderr)
+    compile(
+        Command::new("cc")
+            .args(["-std=c11", "-Wall", "-Werror", "-o"])
+            .arg(&exe)
+            .arg(dir.join("check.c")),
     );
     let out = Command::new(&exe).output().unwrap();
     let expect = format!(
@@ -753,23 +748,28 @@ fn c_plant(lib: &Path, id: &str, dir: &Path) -> PathBuf {
     std::fs::write(dir.join("obsloop_contract.h"), schema(id, "--c", Some(dir))).unwrap();
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     let exe = dir.join("plant");
-    let cc = Command::new("cc")
-        .args(["-O2", "-Wall", "-Wextra", "-Werror", "-I"])
-        .arg(dir)
-        .arg("-I")
-        .arg(root.join("c/include"))
-        .arg(root.join("examples/c/plant.c"))
-        .arg(lib)
-        .args(["-lpthread", "-ldl", "-lm", "-o"])
-        .arg(&exe)
-        .output()
-        .expect("cc (the C compiler) is needed");
-    assert!(
-        cc.status.success(),
-        "{}",
-        String::from_utf8_lossy(&cc.stderr)
+    compile(
+        Command::new("cc")
+            .args(["-O2", "-Wall", "-Wextra", "-Werror", "-I"])
+            .arg(dir)
+            .arg("-I")
+            .arg(root.join("c/include"))
+            .arg(root.join("examples/c/plant.c"))
+            .arg(lib)
+            .args(["-lpthread", "-ldl", "-lm", "-o"])
+            .arg(&exe),
     );
     exe
+}
+
+/// Runs the C compiler command `cc`; it must succeed (its errors shown if not).
+fn compile(cc: &mut Command) {
+    let out = cc.output().expect("cc (the C compiler) is needed");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 #[test]

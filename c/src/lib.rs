@@ -140,6 +140,17 @@ pub unsafe extern "C" fn obsloop_stage_open(
     }
 }
 
+/// `Err` with [`fail`]'s code, naming `what`, unless the caller's `size` is the topic's `T`.
+fn sized<T>(what: &str, size: usize) -> Result<(), c_int> {
+    match size == size_of::<T>() {
+        true => Ok(()),
+        false => Err(fail(
+            what,
+            format!("size {size}, the topic's is {}", size_of::<T>()),
+        )),
+    }
+}
+
 /// Copies the `T` at `msg` into a loaned sample and sends it.
 ///
 /// # Safety
@@ -149,11 +160,8 @@ unsafe fn send<T: Debug + ZeroCopySend + Copy>(
     msg: *const u8,
     size: usize,
 ) -> c_int {
-    if size != size_of::<T>() {
-        return fail(
-            "obsloop_stage_send",
-            format!("size {size}, the topic's is {}", size_of::<T>()),
-        );
+    if let Err(rc) = sized::<T>("obsloop_stage_send", size) {
+        return rc;
     }
     // SAFETY: `size` readable bytes, checked to be a `T`, which is plain data (repr(C)).
     let value = unsafe { std::ptr::read_unaligned(msg.cast::<T>()) };
@@ -175,11 +183,8 @@ unsafe fn receive<T: Debug + ZeroCopySend + Copy>(
     msg: *mut u8,
     size: usize,
 ) -> c_int {
-    if size != size_of::<T>() {
-        return fail(
-            "obsloop_stage_receive",
-            format!("size {size}, the topic's is {}", size_of::<T>()),
-        );
+    if let Err(rc) = sized::<T>("obsloop_stage_receive", size) {
+        return rc;
     }
     match s.receive() {
         Ok(Some(sample)) => {

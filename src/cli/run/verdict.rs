@@ -212,8 +212,9 @@ fn degradations(s: &RunSummary, cx: &Context, r: &mut Reasons) {
     // Skips where the measurement is undefined at the estimate are the loop reaching the
     // measurement's singular point (the origin, for a bearing), not a fault of the sensor or
     // the filter.
-    let skipped =
-        s.ekf_skipped_updates - s.ekf_skipped_at_singular_point.min(s.ekf_skipped_updates);
+    let skipped = s
+        .ekf_skipped_updates
+        .saturating_sub(s.ekf_skipped_at_singular_point);
     if skipped as f64 > DEGRADED_SKIP_FRACTION * measured {
         r.degrade(format!(
             "the EKF skipped {skipped} of {} updates (beyond {} at the measurement's singular \
