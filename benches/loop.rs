@@ -25,8 +25,9 @@
 //! `runs/bench-record-<time>.json`.
 //!
 //! `cargo bench --bench loop -- --top-ab [--pairs N] …` does the same without and with an
-//! `obsloop top` attached (in a detached tmux session, so it renders into a real terminal at
-//! its 5 Hz), writing `runs/bench-top-<time>.json`. The same executable is re-run as the
+//! `obsloop top` attached (in a pseudo-terminal of the bench's own, `tests/common/pty.rs`, its
+//! output fed through a VT100 emulator, so it renders into a real terminal at its 5 Hz; nothing
+//! to install), writing `runs/bench-top-<time>.json`. The same executable is re-run as the
 //! baselines' peer processes (selected by `OBSLOOP_BENCH_ROLE`).
 
 use nalgebra::{DefaultAllocator, Dim, OVector, U1};
@@ -38,6 +39,8 @@ use std::time::Duration;
 
 use iceoryx2::prelude::*;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, FLAG_LAST, MeasurementMsg, StateMsg};
+use obsloop::runtime::poll::poll_for;
+use obsloop::runtime::ports::Input;
 use obsloop::runtime::schedule::first_tick_ns;
 use obsloop::runtime::topics::{Topic, open_topic};
 use obsloop::runtime::{node, placement, shm, signal};
@@ -48,6 +51,11 @@ use serde_json::{Value, json};
 
 use obsloop::runtime::clock::{Pacer, now_ns, spin_until_ns};
 use obsloop::runtime::telemetry::Hist;
+
+/// The tests' pseudo-terminal, for `--top-ab`'s `top`.
+#[path = "../tests/common/pty.rs"]
+#[allow(dead_code)] // the bench only starts a terminal; the tests also read its screen
+mod pty;
 
 const ROLE: &str = "OBSLOOP_BENCH_ROLE";
 const RUN: &str = "OBSLOOP_BENCH_RUN";
@@ -259,7 +267,7 @@ impl Floors {
 
 /// The cores a pipeline's loop stages run on under `wait` (the runtime's own layout).
 fn cores_of(wait: &str) -> Vec<usize> {
-    let Ok(w) = <obsloop::scenario::WaitStrategy as clap::ValueEnum>::from_str(wait, false) else {
+    let Ok(w) = wait.parse::<obsloop::scenario::WaitStrategy>() else {
         return Vec::new();
     };
     let cores = placement::num_cores();
@@ -430,26 +438,26 @@ impl Variant {
     }
 }
 
-/// Runs `f` with `obsloop top --run-id run_id` in a detached tmux session of its own; the
-/// session goes with `f`.
+/// Runs `f` with `obsloop top --run-id run_id` in a pseudo-terminal of its own
+/// ([`pty::Pty`]). When `f` returns, `top` gets 10 s to leave with the loop, then the
+/// terminal's session is hung up and reaped, and what a hung-up `top` left in /dev/shm removed.
 fn with_top(run_id: &str, f: impl FnOnce() -> Value) -> Value {
-    let socket = format!("{run_id}-top");
+    const LEFT: &str = "obsloop-bench: top exited";
     let top = format!(
-        "'{}' top --run-id {run_id} --wait 60",
-        env!("CARGO_BIN_EXE_obsloop")
+        "{} top --run-id {} --wait 60; echo '{LEFT}'",
+        pty::shell_quote(env!("CARGO_BIN_EXE_obsloop")),
+        pty::shell_quote(run_id)
     );
-    let tmux = |args: &[&str]| {
-        Command::new("tmux")
-            .args(["-L", &socket])
-            .args(args)
-            .status()
-    };
-    match tmux(&["new-session", "-d", "-x", "120", "-y", "20", &top]) {
-        Ok(st) if st.success() => {}
-        _ => eprintln!("loop bench: cannot start tmux (apt-get install tmux): no top attached"),
-    }
+    let term = pty::Pty::start(&top);
     let v = f();
-    let _ = tmux(&["kill-server"]);
+    let left = poll_for(Duration::from_secs(10), Duration::from_millis(100), || {
+        term.capture().iter().any(|l| l == LEFT).then_some(())
+    });
+    if left.is_none() {
+        eprintln!("loop bench: top did not leave with the loop; hanging it up");
+    }
+    drop(term);
+    shm::remove_run_files(Path::new("/dev/shm"), run_id);
     v
 }
 
@@ -543,10 +551,13 @@ fn raw_hop(run: &str) -> Value {
     let ping_f = open_topic::<_, StateMsg>(&node, run, Topic::State).expect("ping topic");
     let pong_f = open_topic::<_, StateMsg>(&node, run, Topic::Measurement).expect("pong topic");
     let ping = ping_f.publisher_builder().create().expect("ping publisher");
-    let pong = pong_f
-        .subscriber_builder()
-        .create()
-        .expect("pong subscriber");
+    let pong = Input::new(
+        pong_f
+            .subscriber_builder()
+            .create()
+            .expect("pong subscriber"),
+        "receive pong",
+    );
     while ping_f.dynamic_config().number_of_subscribers() == 0
         || pong_f.dynamic_config().number_of_publishers() == 0
     {
@@ -559,7 +570,8 @@ fn raw_hop(run: &str) -> Value {
         let t0 = now_ns();
         ping.send_copy(m).expect("send ping");
         loop {
-            if let Some(s) = pong.receive().expect("receive pong")
+            // The sample itself, its sequence number read in place: the raw hop, no copy.
+            if let Some(s) = pong.take_sample().expect("receive pong")
                 && s.payload().h.seq == i
             {
                 break;
@@ -600,14 +612,14 @@ fn hop_echo(run: &str) {
         .subscriber_builder()
         .create()
         .expect("sub");
+    let ping = Input::new(ping, "receive ping");
     let pong = open_topic::<_, StateMsg>(&node, run, Topic::Measurement)
         .expect("pong")
         .publisher_builder()
         .create()
         .expect("pub");
     loop {
-        if let Some(s) = ping.receive().expect("receive") {
-            let m = *s.payload();
+        if let Some(m) = ping.take().expect("receive") {
             if m.h.is_last() || signal::stop_requested() {
                 return;
             }

@@ -1,40 +1,20 @@
 //! obsloop: augmented state feedback that keeps a linear system with nonlinear measurements
-//! observable while LQR stabilises it (Alaeddini, Morgansen & Mesbahi), as a library of the
-//! paper's mathematics, the EKF and the in-process simulation, plus (feature `runtime`, on by
-//! default) the real-time loop as iceoryx2 processes. The mathematics knows nothing of
-//! processes and builds without the runtime: `cargo test --no-default-features`.
+//! observable while LQR stabilises it (Alaeddini, Morgansen & Mesbahi).
 //!
-//! Each of the paper's equations is one named function; its doc comment carries the equation's
-//! label from the paper's source (`CARE`, `TV_opt_ctrl`, `EmpObsGram`, `Gamma`, `ModCost`, …).
+//! This package is the command line (`obsloop`), the service binaries and the figures; the work
+//! is done by the workspace's crates, re-exported here under one name:
+//! - [`obsloop_core`] (its modules at this crate's root): the paper's mathematics, the EKF, the
+//!   in-process simulation and scenario files. It knows nothing of processes;
+//! - [`runtime`] (`obsloop-runtime`, feature `runtime`, on by default): the real-time loop as
+//!   iceoryx2 processes;
+//! - [`bridge`] (`obsloop-bridge`, feature `zenoh`): a run's low-rate topics over Zenoh;
+//! - [`view`] (feature `runtime`): the live view's rendering with ratatui.
 
-pub mod adjoint;
-pub mod admission;
+pub use obsloop_core::*;
+
 #[cfg(feature = "zenoh")]
-pub mod bridge;
-pub mod controller;
-pub mod cost;
-pub mod dims;
-pub mod ekf;
-pub mod error;
-pub mod fault;
-pub mod gains;
-pub mod lqr;
-pub mod measurement;
-pub mod ode;
-pub mod optimiser;
-pub mod plant;
-pub mod process;
-pub mod real;
-pub mod report;
-pub mod rng;
-pub mod robust;
+pub use obsloop_bridge as bridge;
 #[cfg(feature = "runtime")]
-pub mod runtime;
-pub mod scenario;
-pub mod sensitivity;
-pub mod sensor;
-pub mod sim;
-pub mod stage;
-pub mod system;
-
-pub use error::Error;
+pub use obsloop_runtime as runtime;
+#[cfg(feature = "runtime")]
+pub mod view;

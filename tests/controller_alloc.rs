@@ -7,7 +7,7 @@
 //!
 //! Zero allocations, counted process-wide, including inside iceoryx2: its `ipc::Service` would
 //! allocate one `Rc` per loaned sample, which `obsloop::runtime::Ipc` takes from a recycling
-//! pool instead (`src/runtime/pool_rc.rs`; `tests/pool_rc_alloc.rs` shows the difference).
+//! pool instead (`crates/runtime/src/pool_rc.rs`; `tests/pool_rc_alloc.rs` shows the difference).
 
 #[path = "common/alloc_count.rs"]
 mod alloc_count;
@@ -18,6 +18,7 @@ use obsloop::controller::Envelope;
 use obsloop::dims::{Alloc, InputDim};
 use obsloop::fault::FaultKind;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, GainsMsg, Header};
+use obsloop::runtime::ports::Input;
 use obsloop::runtime::runner::Runner;
 use obsloop::runtime::settings::{LoopArgs, Settings};
 use obsloop::runtime::tasks::ControllerTask;
@@ -69,6 +70,7 @@ impl WithDims for Body {
             .subscriber_builder()
             .create()
             .unwrap();
+        let ctl_sub = Input::new(ctl_sub, "receive control");
         let start = f.start_gains();
         let k = start.as_array();
         let k = [0, 1, 2, 3].map(|j| k[j].as_slice());
@@ -122,11 +124,7 @@ impl WithDims for Body {
                 }
 
                 assert_eq!(published, 1, "tick {seq} published {published} controls");
-                let c = *ctl_sub
-                    .receive()
-                    .unwrap()
-                    .expect("a control per estimate")
-                    .payload();
+                let c = ctl_sub.take().unwrap().expect("a control per estimate");
                 assert_eq!(c.h.seq, seq);
                 assert!(c.u.get(pd).unwrap().iter().all(|v| v.is_finite()));
                 let version = match (phase, i) {
@@ -159,7 +157,7 @@ impl WithDims for Body {
             stale_published, 0,
             "a control was published for a stale estimate"
         );
-        assert!(ctl_sub.receive().unwrap().is_none());
+        assert!(ctl_sub.take().unwrap().is_none());
         assert_eq!(tick.stale_inputs, 1);
         assert!(!past_end);
         assert_eq!(stale_allocs, 0, "the stale path allocated");
@@ -205,18 +203,14 @@ impl WithDims for Body {
             "far: a control; NaN: none; inside: one"
         );
         let lqr_u = -(&f.lqr.k * &far);
-        let c = *ctl_sub
-            .receive()
-            .unwrap()
-            .expect("the far control")
-            .payload();
+        let c = ctl_sub.take().unwrap().expect("the far control");
         assert_eq!(c.h.seq, 20_000);
         let u = c.u.get(pd).unwrap();
         assert!(
             (&u - &lqr_u).amax() <= 1e-9 * lqr_u.amax(),
             "outside the envelope the control is the LQR law: {u} against {lqr_u}"
         );
-        assert_eq!(ctl_sub.receive().unwrap().map(|c| c.h.seq), Some(20_002));
+        assert_eq!(ctl_sub.take().unwrap().map(|c| c.h.seq), Some(20_002));
         let kinds: Vec<_> = tick.task.faults.faults().iter().map(|f| f.kind).collect();
         assert_eq!(kinds, [FaultKind::Envelope, FaultKind::Hold]);
         assert_eq!((tick.task.fallbacks, tick.task.holds), (1, 1));

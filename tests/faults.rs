@@ -687,26 +687,11 @@ fn a_service_started_again_by_hand_rejoins() {
     send_signal(killed, libc::SIGKILL);
     std::thread::sleep(Duration::from_millis(300));
     run.expect_running("the hand start");
-    // The launcher's command line for a hybrid run (it passes the canonical run directory).
+    // The launcher's command line: the run directory, whose run.json says the rest.
     let out = dir.canonicalize().unwrap();
     let mut ekf = Proc::spawn(
         "obsloop-ekf (by hand)",
-        service("ekf")
-            .args([
-                "--scenario",
-                "holonomic",
-                "--run-id",
-                &id,
-                "--rate-hz",
-                "1000",
-                "--duration",
-                "4",
-                "--wait",
-                "hybrid",
-                "--out",
-            ])
-            .arg(&out)
-            .args(["--seed", "1", "--pin", "--rt"]),
+        service("ekf").arg("--run-dir").arg(&out),
     );
     let ready = wait_ready(&mut ekf, &dir, "ekf", 2);
     assert_eq!(pid_of(&ready[1]), ekf.pid(), "ekf.ready: {ready:?}");

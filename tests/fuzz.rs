@@ -7,6 +7,7 @@
 
 mod common;
 
+use obsloop::runtime::StageTopics;
 use std::path::Path;
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
@@ -19,6 +20,7 @@ use obsloop::runtime::msg::{
     ControlMsg, EstimateMsg, FLAG_LAST, GainsMsg, MAX_DIM, MeasurementMsg, StateMsg, Values,
 };
 use obsloop::runtime::msg::{Header, Plain};
+use obsloop::runtime::ports::Input;
 use obsloop::runtime::record::{self, RECORD_DIR, topic_path};
 use obsloop::runtime::report::RunInfo;
 use obsloop::runtime::runner::Stamped;
@@ -352,7 +354,7 @@ fn fuzz_stage<I: Stamped, O: Stamped>(
     let (input, output) = (role.input().unwrap(), role.output().unwrap());
     let node = obsloop::runtime::node::create(id, "fuzz-stage").unwrap();
     let sub = open_topic::<_, I>(&node, id, input).unwrap();
-    let sub = sub.subscriber_builder().create().unwrap();
+    let sub = Input::new(sub.subscriber_builder().create().unwrap(), "receive input");
     let out_f = open_topic::<_, O>(&node, id, output).unwrap();
     let out = publisher(&out_f, id, output).unwrap();
     let wake = Wake::open(id, output).unwrap();
@@ -363,14 +365,13 @@ fn fuzz_stage<I: Stamped, O: Stamped>(
             start.elapsed() < RUN_LIMIT,
             "the {role}'s input never ended"
         );
-        let Some(s) = sub.receive().unwrap() else {
+        let Some(msg) = sub.take().unwrap() else {
             if run.try_wait().unwrap().is_some() {
                 return; // the run ended early: the caller's checks say why
             }
             std::thread::sleep(Duration::from_micros(100));
             continue;
         };
-        let msg = *s.payload();
         let h = answer_header(&mut rng, &msg);
         let o = if msg.header().flags & FLAG_LAST != 0 {
             let mut last = O::default();

@@ -1,6 +1,8 @@
 //! A loan/send/receive cycle over `obsloop::runtime::pool_rc::Ipc` allocates nothing once warmed up,
 //! where the same cycle over `ipc::Service` allocates on every loan (iceoryx2 issue #101), and
-//! the two service types talk to each other: measured with a counting global allocator.
+//! the two service types talk to each other: measured with a counting global allocator. Both
+//! receive through the runtime's own port, `obsloop::runtime::ports::Input` (its
+//! `take_sample`: the sample itself, read in place).
 
 #[path = "common/alloc_count.rs"]
 mod alloc_count;
@@ -11,6 +13,7 @@ use iceoryx2::prelude::ipc;
 use iceoryx2::service::Service;
 
 use obsloop::runtime::msg::ControlMsg;
+use obsloop::runtime::ports::Input;
 use obsloop::runtime::topics::{self, Topic};
 use obsloop::runtime::{pool_rc, shm};
 
@@ -61,13 +64,17 @@ fn steady_state_allocations<S: Service>(tag: &str) -> (u64, u64) {
     let node = run.node::<S>();
     let topic = topics::open_topic::<S, ControlMsg>(&node, &run.id, Topic::Control).unwrap();
     let publisher = topic.publisher_builder().create().unwrap();
-    let subscriber = topic.subscriber_builder().create().unwrap();
+    let subscriber = Input::new(
+        topic.subscriber_builder().create().unwrap(),
+        "receive control",
+    );
 
     let mut intact = 0;
     let mut cycle = |seq: u64| {
         let sample = publisher.loan_uninit().unwrap();
         sample.write_payload(message(seq)).send().unwrap();
-        if let Some(received) = subscriber.receive().unwrap()
+        // The sample itself, compared in place in shared memory (zero-copy, as before).
+        if let Some(received) = subscriber.take_sample().unwrap()
             && *received == message(seq)
         {
             intact += 1;
@@ -120,9 +127,15 @@ fn pool_rc_and_ipc_nodes_exchange_samples() {
     let pooled_topic =
         topics::open_topic::<pool_rc::Ipc, ControlMsg>(&pooled, &run.id, Topic::Gains).unwrap();
     let plain_pub = plain_topic.publisher_builder().create().unwrap();
-    let plain_sub = plain_topic.subscriber_builder().create().unwrap();
+    let plain_sub = Input::new(
+        plain_topic.subscriber_builder().create().unwrap(),
+        "receive plain",
+    );
     let pooled_pub = pooled_topic.publisher_builder().create().unwrap();
-    let pooled_sub = pooled_topic.subscriber_builder().create().unwrap();
+    let pooled_sub = Input::new(
+        pooled_topic.subscriber_builder().create().unwrap(),
+        "receive pooled",
+    );
 
     for seq in 0..10 {
         // ipc::Service → pool_rc::Ipc (each subscriber sees every publisher, its own too).
@@ -133,12 +146,12 @@ fn pool_rc_and_ipc_nodes_exchange_samples() {
             .send()
             .unwrap();
         let got = pooled_sub
-            .receive()
+            .take_sample()
             .unwrap()
             .expect("pooled node received nothing");
         assert_eq!(*got, message(2 * seq));
         drop(got);
-        assert_eq!(*plain_sub.receive().unwrap().unwrap(), message(2 * seq));
+        assert_eq!(*plain_sub.take_sample().unwrap().unwrap(), message(2 * seq));
 
         // pool_rc::Ipc → ipc::Service.
         pooled_pub
@@ -148,16 +161,16 @@ fn pool_rc_and_ipc_nodes_exchange_samples() {
             .send()
             .unwrap();
         let got = plain_sub
-            .receive()
+            .take_sample()
             .unwrap()
             .expect("ipc node received nothing");
         assert_eq!(*got, message(2 * seq + 1));
         drop(got);
         assert_eq!(
-            *pooled_sub.receive().unwrap().unwrap(),
+            *pooled_sub.take_sample().unwrap().unwrap(),
             message(2 * seq + 1)
         );
     }
-    assert!(plain_sub.receive().unwrap().is_none());
-    assert!(pooled_sub.receive().unwrap().is_none());
+    assert!(plain_sub.take_sample().unwrap().is_none());
+    assert!(pooled_sub.take_sample().unwrap().is_none());
 }

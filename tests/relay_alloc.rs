@@ -22,6 +22,7 @@ mod alloc_count;
 
 use nalgebra::{DefaultAllocator, Dim, Dyn, U1, U2};
 use obsloop::dims::{Alloc, InputDim};
+use obsloop::runtime::StageTopics;
 use std::path::PathBuf;
 
 use alloc_count::allocations;
@@ -29,6 +30,7 @@ use obsloop::runtime::clock::{now_ns, sleep_until_ns};
 use obsloop::runtime::msg::{
     EstimateMsg, FLAG_INVALID, FLAG_LAST, Header, MAX_DIM, MeasurementMsg, StateMsg, Values,
 };
+use obsloop::runtime::ports::Input;
 use obsloop::runtime::report::{Detail, End};
 use obsloop::runtime::runner::{At, Emit, Runner, Stamped, Task};
 use obsloop::runtime::service::stages;
@@ -209,10 +211,9 @@ fn feed<In: Stamped, Out: Stamped>(
         .subscriber_builder()
         .create()
         .unwrap();
+    let sub = Input::new(sub, "receive output");
     let drain = |into: &mut Vec<Out>| {
-        while let Some(sample) = sub.receive().unwrap() {
-            into.push(*sample.payload());
-        }
+        sub.drain(|m| into.push(m)).unwrap();
     };
     let n = s.ticks as usize;
     let (mut received, mut expected) = (Vec::with_capacity(n), Vec::with_capacity(n));

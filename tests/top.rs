@@ -21,8 +21,9 @@ use std::time::{Duration, Instant};
 
 use common::pty::{Pty, shell_quote};
 use common::{obsloop, out_dir, run_id, shm_entries};
-use obsloop::runtime::top::{Board, draw};
+use obsloop::runtime::top::Board;
 use obsloop::runtime::{Process, clock, node};
+use obsloop::view::draw;
 use ratatui::Terminal;
 use ratatui::backend::TestBackend;
 

@@ -13,6 +13,7 @@ use iceoryx2::prelude::PortFactory;
 use nalgebra::{DMatrix, DVector};
 use obsloop::runtime::clock::{now_ns, sleep_until_ns};
 use obsloop::runtime::msg::{ControlMsg, FLAG_LAST, GainsMsg, MeasurementMsg, StateMsg};
+use obsloop::runtime::ports::Input;
 use obsloop::runtime::report::RunInfo;
 use obsloop::runtime::topics::{Topic, open_topic, publisher};
 use obsloop::runtime::wake::Wake;
@@ -304,7 +305,10 @@ fn fake_plant() {
     let states = open_topic::<_, StateMsg>(&node, id, Topic::State).unwrap();
     let state_pub = publisher(&states, id, Topic::State).unwrap();
     let controls = open_topic::<_, ControlMsg>(&node, id, Topic::Control).unwrap();
-    let control_sub = controls.subscriber_builder().create().unwrap();
+    let control_sub = Input::new(
+        controls.subscriber_builder().create().unwrap(),
+        "receive control",
+    );
     let wake = Wake::open(id, Topic::State).unwrap();
     let meas = open_topic::<_, MeasurementMsg>(&node, id, Topic::Measurement).unwrap();
     // The chain is up: the sensor and the launcher listen, the controller publishes.
@@ -324,9 +328,11 @@ fn fake_plant() {
     for k in 0..ticks {
         let tk = t0 + k * period;
         sleep_until_ns(tk);
-        while let Some(c) = control_sub.receive().unwrap() {
-            c.payload().u.get_into(&mut u);
-        }
+        control_sub
+            .drain(|c| {
+                c.u.get_into(&mut u);
+            })
+            .unwrap();
         if k > 0 {
             x = disc.propagate(&x, &u);
         }

@@ -8,12 +8,12 @@ use std::ffi::{CStr, c_char, c_int};
 use std::fmt::Debug;
 
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::{Node, ZeroCopySend};
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
-use obsloop::runtime::Ipc;
-use obsloop::runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
-use obsloop::runtime::topics::{Topic, open_topic, publisher};
+use obsloop_runtime::Ipc;
+use obsloop_runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
+use obsloop_runtime::ports;
+use obsloop_runtime::topics::{Topic, open_topic, publisher};
 
 /// One loop topic's service, typed by its payload.
 enum Service {
@@ -30,11 +30,12 @@ enum Output {
     Control(Publisher<Ipc, ControlMsg, ()>),
 }
 
+/// The stage's input, read through the runtime's own port (`obsloop_runtime::ports::Input`).
 enum Input {
-    State(Subscriber<Ipc, StateMsg, ()>),
-    Measurement(Subscriber<Ipc, MeasurementMsg, ()>),
-    Estimate(Subscriber<Ipc, EstimateMsg, ()>),
-    Control(Subscriber<Ipc, ControlMsg, ()>),
+    State(ports::Input<StateMsg>),
+    Measurement(ports::Input<MeasurementMsg>),
+    Estimate(ports::Input<EstimateMsg>),
+    Control(ports::Input<ControlMsg>),
 }
 
 /// The stage behind an `obsloop_stage *`. Field order is drop order: ports, services, node.
@@ -59,7 +60,7 @@ fn topic(i: c_int) -> Result<Topic, String> {
 }
 
 fn service(node: &Node<Ipc>, run_id: &str, t: Topic) -> Result<Service, String> {
-    let e = |e: obsloop::runtime::topics::TransportError| e.to_string();
+    let e = |e: obsloop_runtime::topics::TransportError| e.to_string();
     Ok(match t {
         Topic::State => Service::State(open_topic(node, run_id, t).map_err(e)?),
         Topic::Measurement => Service::Measurement(open_topic(node, run_id, t).map_err(e)?),
@@ -69,7 +70,7 @@ fn service(node: &Node<Ipc>, run_id: &str, t: Topic) -> Result<Service, String> 
 }
 
 fn output(s: &Service, run_id: &str, t: Topic) -> Result<Output, String> {
-    let e = |e: obsloop::runtime::topics::TransportError| e.to_string();
+    let e = |e: obsloop_runtime::topics::TransportError| e.to_string();
     Ok(match s {
         Service::State(f) => Output::State(publisher(f, run_id, t).map_err(e)?),
         Service::Measurement(f) => Output::Measurement(publisher(f, run_id, t).map_err(e)?),
@@ -80,16 +81,29 @@ fn output(s: &Service, run_id: &str, t: Topic) -> Result<Output, String> {
 
 fn input(s: &Service) -> Result<Input, String> {
     let e = |e: iceoryx2::port::subscriber::SubscriberCreateError| format!("subscriber: {e:?}");
+    use ports::Input as Port;
     Ok(match s {
-        Service::State(f) => Input::State(f.subscriber_builder().create().map_err(e)?),
-        Service::Measurement(f) => Input::Measurement(f.subscriber_builder().create().map_err(e)?),
-        Service::Estimate(f) => Input::Estimate(f.subscriber_builder().create().map_err(e)?),
-        Service::Control(f) => Input::Control(f.subscriber_builder().create().map_err(e)?),
+        Service::State(f) => Input::State(Port::new(
+            f.subscriber_builder().create().map_err(e)?,
+            "receive state",
+        )),
+        Service::Measurement(f) => Input::Measurement(Port::new(
+            f.subscriber_builder().create().map_err(e)?,
+            "receive measurement",
+        )),
+        Service::Estimate(f) => Input::Estimate(Port::new(
+            f.subscriber_builder().create().map_err(e)?,
+            "receive estimate",
+        )),
+        Service::Control(f) => Input::Control(Port::new(
+            f.subscriber_builder().create().map_err(e)?,
+            "receive control",
+        )),
     })
 }
 
 fn open(run_id: &str, name: &str, inp: c_int, out: c_int) -> Result<Stage, String> {
-    let node = obsloop::runtime::node::create(run_id, name).map_err(|e| e.to_string())?;
+    let node = obsloop_runtime::node::create(run_id, name).map_err(|e| e.to_string())?;
     let services = Topic::LOOP
         .into_iter()
         .map(|t| service(&node, run_id, t))
@@ -174,26 +188,26 @@ unsafe fn send<T: Debug + ZeroCopySend + Copy>(
     }
 }
 
-/// Takes the oldest queued `T` into `msg`.
+/// Takes the oldest queued `T` into `msg` ([`ports::Input::take`]).
 ///
 /// # Safety
 /// `msg` points to `size` writable bytes.
 unsafe fn receive<T: Debug + ZeroCopySend + Copy>(
-    s: &Subscriber<Ipc, T, ()>,
+    s: &ports::Input<T>,
     msg: *mut u8,
     size: usize,
 ) -> c_int {
     if let Err(rc) = sized::<T>("obsloop_stage_receive", size) {
         return rc;
     }
-    match s.receive() {
-        Ok(Some(sample)) => {
+    match s.take() {
+        Ok(Some(value)) => {
             // SAFETY: `size` writable bytes, checked to be a `T`.
-            unsafe { std::ptr::write_unaligned(msg.cast::<T>(), *sample.payload()) };
+            unsafe { std::ptr::write_unaligned(msg.cast::<T>(), value) };
             1
         }
         Ok(None) => 0,
-        Err(e) => fail("obsloop_stage_receive", format!("{e:?}")),
+        Err(e) => fail("obsloop_stage_receive", e),
     }
 }
 

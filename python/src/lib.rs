@@ -1,7 +1,7 @@
 //! `obsloop._obsloop`: the compiled half of the `obsloop` Python package.
 //!
 //! Every function here converts its Python arguments, calls the same library function as the
-//! command line (`obsloop::report` for `evaluate` and `optimise`, `obsloop::sim::simulate`, the
+//! command line (`obsloop_core::report` for `evaluate` and `optimise`, `obsloop_core::sim::simulate`, the
 //! CARE solver) with the GIL released, and converts the result. No mathematics lives here, so the
 //! package's numbers are the command's numbers bit for bit. Errors in the input are `ValueError`s
 //! with the command's messages; failures while computing (an integration that cannot go on) are
@@ -15,14 +15,14 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
 use serde_json::Value;
 
-use obsloop::Error;
-use obsloop::cost::{Objective, scenario_evaluator};
-use obsloop::dims::{Alloc, InputDim};
-use obsloop::gains::{GAIN_NAMES, GainsTable};
-use obsloop::optimiser::SolverKind;
-use obsloop::report::{self, OptimiseRequest};
-use obsloop::scenario::{self as sc, SizedScenario, WithDims};
-use obsloop::sim::{SimOptions, SimRun};
+use obsloop_core::Error;
+use obsloop_core::cost::{Objective, scenario_evaluator};
+use obsloop_core::dims::{Alloc, InputDim};
+use obsloop_core::gains::{GAIN_NAMES, GainsTable};
+use obsloop_core::optimiser::SolverKind;
+use obsloop_core::report::{self, OptimiseRequest};
+use obsloop_core::scenario::{self as sc, SizedScenario, WithDims};
+use obsloop_core::sim::{SimOptions, SimRun};
 
 fn py_err(e: Error) -> PyErr {
     match e {
@@ -564,7 +564,7 @@ fn lqr_py<'py>(
     );
     let (sol, eig) = py
         .detach(|| {
-            obsloop::lqr::solve_care(&a, &b, &q, &r).map(|sol| {
+            obsloop_core::lqr::solve_care(&a, &b, &q, &r).map(|sol| {
                 let closed = &a - &b * &sol.k;
                 let eig = closed.complex_eigenvalues();
                 (sol, eig)
@@ -694,7 +694,8 @@ impl WithDims for Simulate {
         DefaultAllocator: Alloc<N, NU, M>,
     {
         // As `obsloop simulate`: the scenario's gains (already replaced when given).
-        obsloop::sim::simulate(s, s.gains.clone(), &self.0).map_err(|e| Error::Input(e.to_string()))
+        obsloop_core::sim::simulate(s, s.gains.clone(), &self.0)
+            .map_err(|e| Error::Input(e.to_string()))
     }
 }
 

@@ -18,7 +18,7 @@ pub struct Args {
     #[arg(long)]
     pub json: bool,
     /// Observability objective of `J` (default: the scenario's `cost.objective`, else `trace`).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::named::<Objective>())]
     pub objective: Option<Objective>,
     /// Loop rate whose sampled-data bound on `k1` is reported (default: the scenario's
     /// `[runtime] rate_hz`, as `obsloop run` uses).

@@ -29,7 +29,7 @@ pub struct Args {
     #[arg(long, value_name = "GAINS.toml")]
     pub out: Option<PathBuf>,
     /// Solver: `bfgs` (projected quasi-Newton) or `pg` (projected gradient).
-    #[arg(long, value_enum, default_value_t = SolverKind::ProjectedBfgs)]
+    #[arg(long, value_parser = super::named::<SolverKind>(), default_value = "bfgs")]
     pub method: SolverKind,
     /// Perturbed starts beyond `[optimiser] start` (default: the scenario's `restarts`).
     #[arg(long)]
@@ -49,7 +49,7 @@ pub struct Args {
     pub no_hessian: bool,
     /// Observability objective to optimise (default: the scenario's `cost.objective`, else
     /// `trace`, the paper's).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::named::<Objective>())]
     pub objective: Option<Objective>,
     /// Loop rate whose sampled-data bound clips the `k1` box and is reported (default: the
     /// scenario's `[runtime] rate_hz`, as `obsloop run` uses).

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use obsloop::runtime::contract::Contract;
-use obsloop::runtime::report::RunInfo;
+use obsloop::runtime::report::{RUN_FILE, RunInfo};
 use obsloop::runtime::settings::default_out;
 use obsloop::runtime::topics::validate_run_id;
 
@@ -36,7 +36,7 @@ pub struct Args {
 
 /// The run's parameters from `<dir>/run.json`, checked to be run `run_id`'s.
 fn read_run(run_id: &str, dir: &std::path::Path) -> Result<RunInfo, CliError> {
-    let path = dir.join("run.json");
+    let path = dir.join(RUN_FILE);
     let text = std::fs::read_to_string(&path).map_err(|e| {
         CliError::Input(format!(
             "--run-id {run_id}: cannot read {} ({e}): start the run first (`obsloop run \

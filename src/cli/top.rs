@@ -7,8 +7,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::Duration;
 
 use obsloop::runtime::poll::poll_for;
-use obsloop::runtime::top::{Board, draw};
+use obsloop::runtime::top::Board;
 use obsloop::runtime::{clock, node, shm, signal, topics};
+use obsloop::view::draw;
 use ratatui::DefaultTerminal;
 use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind, KeyModifiers};
 

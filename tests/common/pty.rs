@@ -9,7 +9,9 @@ use std::os::unix::process::CommandExt;
 use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+use obsloop::runtime::poll::poll_for;
 
 /// 120×60: tall enough that a run's summary with a list of faults still shows its first line.
 const ROWS: u16 = 60;
@@ -71,21 +73,15 @@ impl Pty {
             .collect()
     }
 
-    /// Captures until `ready` holds for a screen.
+    /// Captures every 100 ms until `ready` holds for a screen; fails naming `what`, with the
+    /// last screen, after 60 s.
     pub fn wait_for(&self, what: &str, ready: impl Fn(&[String]) -> bool) -> Vec<String> {
-        let give_up = Instant::now() + Duration::from_secs(60);
-        loop {
-            let lines = self.capture();
-            if ready(&lines) {
-                return lines;
-            }
-            assert!(
-                Instant::now() < give_up,
-                "{what}; the screen:\n{}",
-                lines.join("\n")
-            );
-            std::thread::sleep(Duration::from_millis(100));
-        }
+        let mut seen = Vec::new();
+        let found = poll_for(Duration::from_secs(60), Duration::from_millis(100), || {
+            seen = self.capture();
+            ready(&seen).then(|| std::mem::take(&mut seen))
+        });
+        found.unwrap_or_else(|| panic!("{what}; the screen:\n{}", seen.join("\n")))
     }
 }
 

@@ -8,6 +8,7 @@
 //! external plant's tick grid and last states (for the final estimate error) come from what it
 //! published.
 
+use obsloop::runtime::StageTopics;
 use std::path::Path;
 use std::time::Duration;
 
@@ -150,7 +151,10 @@ pub fn announce(plan: &Plan) {
     }
     eprintln!(
         "  contract: obsloop schema --run-id {run_id} --python   (or --c, --json); run: {}",
-        plan.s.out.join("run.json").display()
+        plan.s
+            .out
+            .join(obsloop::runtime::report::RUN_FILE)
+            .display()
     );
 }
 

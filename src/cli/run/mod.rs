@@ -65,6 +65,10 @@ pub struct Args {
     /// `obsloop export --mcap`); the summary names the file.
     #[arg(long)]
     pub mcap: bool,
+    /// Resolve the run, write `<run dir>/run.json` and its wake counters, print the run
+    /// directory and exit: start the services by hand with `--run-dir DIR`.
+    #[arg(long)]
+    pub prepare: bool,
 }
 
 impl Args {
@@ -171,6 +175,12 @@ pub fn service_binary(p: Process) -> Result<PathBuf, CliError> {
 /// Runs the loop, prints its summary and fails (exit 1) when its verdict is `failed`.
 pub fn main(args: Args) -> Result<(), CliError> {
     let plan = Plan::from_args(&args)?;
+    if args.prepare {
+        write_run_info(&plan)?;
+        obsloop::runtime::wake::create_all(&plan.s.run_id)?;
+        println!("{}", plan.s.out.display());
+        return Ok(());
+    }
     let show = |s: &RunSummary| match args.json {
         true => super::print_json(s),
         false => print_table(s),
@@ -194,8 +204,5 @@ pub fn main(args: Args) -> Result<(), CliError> {
 
 /// Writes `<run dir>/run.json` ([`obsloop::runtime::report::RunInfo`]) for external processes.
 pub fn write_run_info(plan: &Plan) -> Result<(), CliError> {
-    let info = obsloop::runtime::report::RunInfo::of(&plan.s, &plan.external);
-    let text = serde_json::to_string_pretty(&info).unwrap_or_default();
-    std::fs::write(plan.s.out.join("run.json"), text)
-        .map_err(|e| CliError::Failed(format!("write run.json: {e}")))
+    obsloop::runtime::report::RunInfo::of(&plan.s, &plan.external).write(&plan.s.out)
 }

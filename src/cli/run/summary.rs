@@ -2,6 +2,7 @@
 //! launcher's own fault records merged into one [`RunSummary`], the table printed from it, and
 //! the joined time series.
 
+use obsloop::runtime::StageTopics;
 use std::collections::BTreeMap;
 use std::path::Path;
 

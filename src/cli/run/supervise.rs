@@ -4,6 +4,7 @@
 //! under `--restart` it is started again with the same arguments. A plant death ends the run:
 //! the plant is the loop's clock and its state.
 
+use obsloop::runtime::StageTopics;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::PathBuf;
 use std::process::{Command, ExitStatus, Stdio};

@@ -4,6 +4,7 @@
 
 use obsloop::fault::FaultKind;
 use obsloop::runtime::Process;
+use obsloop::runtime::StageTopics;
 use obsloop::runtime::report::{Reason, RunSummary, Verdict};
 
 /// Deadline misses above this fraction of the ticks degrade a run. A quiet host of this kind
