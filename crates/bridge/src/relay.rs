@@ -16,7 +16,6 @@ use zenoh::{Session, pubsub};
 
 use obsloop_core::error::Error;
 use obsloop_runtime::clock::now_ns;
-use obsloop_runtime::gain_status::read_gain_status;
 use obsloop_runtime::gains_client::GainsClient;
 use obsloop_runtime::msg::{EstimateMsg, GainStatusMsg};
 use obsloop_runtime::ports::Input;
@@ -263,7 +262,7 @@ impl Poll {
         while let Ok(Some(sample)) = gains_in.try_recv() {
             self.admit(local, out, &sample.payload().to_bytes(), now);
         }
-        self.forward_status(local, out, opts, now);
+        self.forward_status(local, out, now);
         Ok(last || self.run_gone(opts, now))
     }
 
@@ -339,7 +338,7 @@ impl Poll {
 
     /// Reads the status board (twice a second, every poll while a verdict is awaited) and sends
     /// it on change and as a heartbeat.
-    fn forward_status(&mut self, local: &Local, out: &Out, opts: &BridgeOptions, now: u64) {
+    fn forward_status(&mut self, local: &Local, out: &Out, now: u64) {
         if now < self.next_status_read_ns {
             return;
         }
@@ -350,7 +349,7 @@ impl Poll {
             } else {
                 500_000_000
             };
-        let Ok(s) = read_gain_status(&local.node, &opts.run_id) else {
+        let Ok(s) = local.gains.status(&local.node) else {
             return;
         };
         let changed = self.status != Some(s);

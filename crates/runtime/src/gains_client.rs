@@ -75,7 +75,7 @@ impl GainsClient {
         timeout: Duration,
     ) -> Option<GainStatusMsg> {
         poll_for(timeout, Duration::from_millis(5), || {
-            let s = read_gain_status(node, &self.run_id).ok()?;
+            let s = self.status(node).ok()?;
             (s.version == version && s.outcome() != Some(GainOutcome::Pending)).then_some(s)
         })
     }

@@ -22,7 +22,6 @@ use obsloop_core::optimiser::receding::{replan, stop};
 use obsloop_core::scenario::{OptimiserMode, Receding, SizedScenario};
 
 use super::clock::{now_ns, sleep_until_ns};
-use super::gain_status::read_gain_status;
 use super::gains_client::GainsClient;
 use super::msg::{EstimateMsg, GainOutcome, GainsMsg, TelemetryMsg};
 use super::ports::Input;
@@ -167,7 +166,6 @@ where
     DefaultAllocator: Alloc<N, NU, M>,
 {
     node: &'a iceoryx2::node::Node<Ipc>,
-    run_id: &'a str,
     f: &'a SizedScenario<N, NU, M>,
     publ: GainsClient,
     replanner: Option<Replanner<N, NU>>,
@@ -215,7 +213,6 @@ where
         }
         Ok(Some(Self {
             node,
-            run_id: s.run_id(),
             f,
             publ,
             replanner,
@@ -242,7 +239,7 @@ where
         // the kernel, on the loop's cores.
         if self.outcome.is_none() && now_ns() - self.last_poll_ns > 20_000_000 {
             self.last_poll_ns = now_ns();
-            if let Ok(st) = read_gain_status(self.node, self.run_id)
+            if let Ok(st) = self.publ.status(self.node)
                 && st.version == self.version
                 && st.outcome() != Some(GainOutcome::Pending)
             {

@@ -293,12 +293,12 @@ struct Recorder<'a> {
 impl<'a> Recorder<'a> {
     /// Writes the recording's metadata (unless restarted) and opens every channel.
     fn open(node: &'a Node<Ipc>, s: &'a Settings) -> Result<Self, Error> {
-        let text = s.scenario_text.clone();
-        let hash = obsloop_core::scenario::text_hash(&text);
+        let text = &s.scenario_text;
+        let hash = obsloop_core::scenario::text_hash(text);
         // A restarted recorder keeps the first one's metadata (rewriting it could lose it on a
         // full disk) and appends to its files.
         let restarted = s.out.join(RECORD_DIR).join(META_FILE).exists();
-        if !restarted && let Err(e) = write_meta(s, &text, hash) {
+        if !restarted && let Err(e) = write_meta(s, text, hash) {
             eprintln!("obsloop-recorder: warning: cannot write the recording's metadata: {e}");
         }
         Ok(Self {
