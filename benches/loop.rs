@@ -40,9 +40,9 @@ use std::time::Duration;
 use iceoryx2::prelude::*;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, FLAG_LAST, MeasurementMsg, StateMsg};
 use obsloop::runtime::poll::poll_for;
-use obsloop::runtime::ports::Input;
+use obsloop::runtime::ports::{Input, open_topic};
 use obsloop::runtime::schedule::first_tick_ns;
-use obsloop::runtime::topics::{Topic, open_topic};
+use obsloop::runtime::topics::Topic;
 use obsloop::runtime::{node, placement, shm, signal};
 use obsloop::scenario::{Scenario, SizedScenario, WithDims};
 use obsloop::sim::Stages;
@@ -549,15 +549,10 @@ fn raw_hop(run: &str) -> Value {
     placement::pin(0);
     let node = node::create(run, "hop-ping").expect("node");
     let ping_f = open_topic::<_, StateMsg>(&node, run, Topic::State).expect("ping topic");
-    let pong_f = open_topic::<_, StateMsg>(&node, run, Topic::Measurement).expect("pong topic");
+    let pong_f =
+        open_topic::<_, MeasurementMsg>(&node, run, Topic::Measurement).expect("pong topic");
     let ping = ping_f.publisher_builder().create().expect("ping publisher");
-    let pong = Input::new(
-        pong_f
-            .subscriber_builder()
-            .create()
-            .expect("pong subscriber"),
-        "receive pong",
-    );
+    let pong = Input::subscribe(&pong_f, "pong").expect("pong subscriber");
     while ping_f.dynamic_config().number_of_subscribers() == 0
         || pong_f.dynamic_config().number_of_publishers() == 0
     {
@@ -607,13 +602,8 @@ fn unpin() {
 fn hop_echo(run: &str) {
     placement::pin(1);
     let node = node::create(run, "hop-echo").expect("node");
-    let ping = open_topic::<_, StateMsg>(&node, run, Topic::State)
-        .expect("ping")
-        .subscriber_builder()
-        .create()
-        .expect("sub");
-    let ping = Input::new(ping, "receive ping");
-    let pong = open_topic::<_, StateMsg>(&node, run, Topic::Measurement)
+    let ping = Input::<StateMsg>::open(&node, run, Topic::State, "ping").expect("ping");
+    let pong = open_topic::<_, MeasurementMsg>(&node, run, Topic::Measurement)
         .expect("pong")
         .publisher_builder()
         .create()
@@ -623,7 +613,13 @@ fn hop_echo(run: &str) {
             if m.h.is_last() || signal::stop_requested() {
                 return;
             }
-            pong.send_copy(m).expect("send");
+            // The same header and vectors back, on the measurement topic's payload.
+            let echo = MeasurementMsg {
+                h: m.h,
+                y: m.x,
+                u_applied: m.u_applied,
+            };
+            pong.send_copy(echo).expect("send");
         }
         std::hint::spin_loop();
     }

@@ -7,7 +7,7 @@
 //!
 //! Zero allocations, counted process-wide, including inside iceoryx2: its `ipc::Service` would
 //! allocate one `Rc` per loaned sample, which `obsloop::runtime::Ipc` takes from a recycling
-//! pool instead (`crates/runtime/src/pool_rc.rs`; `tests/pool_rc_alloc.rs` shows the difference).
+//! pool instead (`crates/runtime/src/transport/pool_rc.rs`; `tests/pool_rc_alloc.rs` shows the difference).
 
 #[path = "common/alloc_count.rs"]
 mod alloc_count;
@@ -18,11 +18,11 @@ use obsloop::controller::Envelope;
 use obsloop::dims::{Alloc, InputDim};
 use obsloop::fault::FaultKind;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, GainsMsg, Header};
-use obsloop::runtime::ports::Input;
+use obsloop::runtime::ports::{Input, open_topic};
 use obsloop::runtime::runner::Runner;
 use obsloop::runtime::settings::{LoopArgs, Settings};
 use obsloop::runtime::tasks::ControllerTask;
-use obsloop::runtime::topics::{Topic, open_topic};
+use obsloop::runtime::topics::Topic;
 use obsloop::runtime::{clock, node, shm};
 use obsloop::scenario::WaitStrategy;
 use obsloop::scenario::{COMPILED_DIMS, Scenario, SizedScenario, WithDims};
@@ -65,12 +65,7 @@ impl WithDims for Body {
             .publisher_builder()
             .create()
             .unwrap();
-        let ctl_sub = open_topic::<_, ControlMsg>(&node, &id, Topic::Control)
-            .unwrap()
-            .subscriber_builder()
-            .create()
-            .unwrap();
-        let ctl_sub = Input::new(ctl_sub, "receive control");
+        let ctl_sub = Input::<ControlMsg>::open(&node, &id, Topic::Control, "control").unwrap();
         let start = f.start_gains();
         let k = start.as_array();
         let k = [0, 1, 2, 3].map(|j| k[j].as_slice());

@@ -11,7 +11,8 @@ use std::sync::Mutex;
 
 use obsloop::runtime::contract::{CONTRACT_VERSION, Contract};
 use obsloop::runtime::msg::StateMsg;
-use obsloop::runtime::topics::{Topic, open_topic, publisher};
+use obsloop::runtime::ports::{open_topic, publisher};
+use obsloop::runtime::topics::Topic;
 use serde_json::Value;
 
 use common::{obsloop, out_dir, run_id, shm_entries};

@@ -16,15 +16,15 @@ use iceoryx2::prelude::PortFactory;
 use obsloop::rng::SplitMix64;
 use obsloop::runtime::Process;
 use obsloop::runtime::clock::now_ns;
+use obsloop::runtime::message::Stamped;
 use obsloop::runtime::msg::{
     ControlMsg, EstimateMsg, FLAG_LAST, GainsMsg, MAX_DIM, MeasurementMsg, StateMsg, Values,
 };
 use obsloop::runtime::msg::{Header, Plain};
-use obsloop::runtime::ports::Input;
+use obsloop::runtime::ports::{Input, open_topic, publisher};
 use obsloop::runtime::record::{self, RECORD_DIR, topic_path};
 use obsloop::runtime::report::RunInfo;
-use obsloop::runtime::runner::Stamped;
-use obsloop::runtime::topics::{Topic, open_topic, publisher};
+use obsloop::runtime::topics::Topic;
 use obsloop::runtime::wake::Wake;
 use serde_json::Value;
 
@@ -353,8 +353,7 @@ fn fuzz_stage<I: Stamped, O: Stamped>(
 ) {
     let (input, output) = (role.input().unwrap(), role.output().unwrap());
     let node = obsloop::runtime::node::create(id, "fuzz-stage").unwrap();
-    let sub = open_topic::<_, I>(&node, id, input).unwrap();
-    let sub = Input::new(sub.subscriber_builder().create().unwrap(), "receive input");
+    let sub = Input::<I>::open(&node, id, input, "input").unwrap();
     let out_f = open_topic::<_, O>(&node, id, output).unwrap();
     let out = publisher(&out_f, id, output).unwrap();
     let wake = Wake::open(id, output).unwrap();

@@ -12,8 +12,8 @@ use iceoryx2::node::{Node, NodeBuilder};
 use iceoryx2::prelude::ipc;
 use iceoryx2::service::Service;
 
-use obsloop::runtime::msg::ControlMsg;
-use obsloop::runtime::ports::Input;
+use obsloop::runtime::msg::{ControlMsg, GainsMsg};
+use obsloop::runtime::ports::{Input, open_topic};
 use obsloop::runtime::topics::{self, Topic};
 use obsloop::runtime::{pool_rc, shm};
 
@@ -50,6 +50,15 @@ impl Drop for Run {
     }
 }
 
+/// A gain set numbered `seq` (`gains` allows several publishers, a loop topic one).
+fn set(seq: u64) -> GainsMsg {
+    GainsMsg {
+        version: seq,
+        t_pub_ns: seq.wrapping_mul(7),
+        ..GainsMsg::default()
+    }
+}
+
 fn message(seq: u64) -> ControlMsg {
     let mut m = ControlMsg::default();
     m.h.seq = seq;
@@ -62,12 +71,9 @@ fn message(seq: u64) -> ControlMsg {
 fn steady_state_allocations<S: Service>(tag: &str) -> (u64, u64) {
     let run = Run::new(tag);
     let node = run.node::<S>();
-    let topic = topics::open_topic::<S, ControlMsg>(&node, &run.id, Topic::Control).unwrap();
+    let topic = open_topic::<S, ControlMsg>(&node, &run.id, Topic::Control).unwrap();
     let publisher = topic.publisher_builder().create().unwrap();
-    let subscriber = Input::new(
-        topic.subscriber_builder().create().unwrap(),
-        "receive control",
-    );
+    let subscriber = Input::subscribe(&topic, "control").unwrap();
 
     let mut intact = 0;
     let mut cycle = |seq: u64| {
@@ -122,53 +128,46 @@ fn pool_rc_and_ipc_nodes_exchange_samples() {
     let plain = run.node::<ipc::Service>();
     let pooled = run.node::<pool_rc::Ipc>();
     // `gains` allows several publishers (a loop topic allows one).
-    let plain_topic =
-        topics::open_topic::<ipc::Service, ControlMsg>(&plain, &run.id, Topic::Gains).unwrap();
+    let plain_topic = open_topic::<ipc::Service, GainsMsg>(&plain, &run.id, Topic::Gains).unwrap();
     let pooled_topic =
-        topics::open_topic::<pool_rc::Ipc, ControlMsg>(&pooled, &run.id, Topic::Gains).unwrap();
+        open_topic::<pool_rc::Ipc, GainsMsg>(&pooled, &run.id, Topic::Gains).unwrap();
     let plain_pub = plain_topic.publisher_builder().create().unwrap();
-    let plain_sub = Input::new(
-        plain_topic.subscriber_builder().create().unwrap(),
-        "receive plain",
-    );
+    let plain_sub = Input::subscribe(&plain_topic, "plain").unwrap();
     let pooled_pub = pooled_topic.publisher_builder().create().unwrap();
-    let pooled_sub = Input::new(
-        pooled_topic.subscriber_builder().create().unwrap(),
-        "receive pooled",
-    );
+    let pooled_sub = Input::subscribe(&pooled_topic, "pooled").unwrap();
 
     for seq in 0..10 {
         // ipc::Service → pool_rc::Ipc (each subscriber sees every publisher, its own too).
         plain_pub
             .loan_uninit()
             .unwrap()
-            .write_payload(message(2 * seq))
+            .write_payload(set(2 * seq))
             .send()
             .unwrap();
         let got = pooled_sub
             .take_sample()
             .unwrap()
             .expect("pooled node received nothing");
-        assert_eq!(*got, message(2 * seq));
+        assert_eq!(*got, set(2 * seq));
         drop(got);
-        assert_eq!(*plain_sub.take_sample().unwrap().unwrap(), message(2 * seq));
+        assert_eq!(*plain_sub.take_sample().unwrap().unwrap(), set(2 * seq));
 
         // pool_rc::Ipc → ipc::Service.
         pooled_pub
             .loan_uninit()
             .unwrap()
-            .write_payload(message(2 * seq + 1))
+            .write_payload(set(2 * seq + 1))
             .send()
             .unwrap();
         let got = plain_sub
             .take_sample()
             .unwrap()
             .expect("ipc node received nothing");
-        assert_eq!(*got, message(2 * seq + 1));
+        assert_eq!(*got, set(2 * seq + 1));
         drop(got);
         assert_eq!(
             *pooled_sub.take_sample().unwrap().unwrap(),
-            message(2 * seq + 1)
+            set(2 * seq + 1)
         );
     }
     assert!(plain_sub.take_sample().unwrap().is_none());

@@ -27,16 +27,16 @@ use std::path::PathBuf;
 
 use alloc_count::allocations;
 use obsloop::runtime::clock::{now_ns, sleep_until_ns};
+use obsloop::runtime::message::Stamped;
 use obsloop::runtime::msg::{
     EstimateMsg, FLAG_INVALID, FLAG_LAST, Header, MAX_DIM, MeasurementMsg, StateMsg, Values,
 };
-use obsloop::runtime::ports::Input;
+use obsloop::runtime::ports::{Input, open_topic};
 use obsloop::runtime::report::{Detail, End};
-use obsloop::runtime::runner::{At, Emit, Runner, Stamped, Task};
+use obsloop::runtime::runner::{At, Emit, Runner, Task};
 use obsloop::runtime::service::stages;
 use obsloop::runtime::settings::{LoopArgs, Settings};
 use obsloop::runtime::tasks::{EkfTask, SensorTask};
-use obsloop::runtime::topics::open_topic;
 use obsloop::runtime::wake::Wake;
 use obsloop::runtime::{Process, node, shm};
 use obsloop::scenario::{SizedScenario, WaitStrategy};
@@ -206,12 +206,7 @@ fn feed<In: Stamped, Out: Stamped>(
         .create()
         .unwrap();
     let wake = Wake::open(id, input).unwrap();
-    let sub = open_topic::<_, Out>(&node, id, output)
-        .unwrap()
-        .subscriber_builder()
-        .create()
-        .unwrap();
-    let sub = Input::new(sub, "receive output");
+    let sub = Input::<Out>::open(&node, id, output, "output").unwrap();
     let drain = |into: &mut Vec<Out>| {
         sub.drain(|m| into.push(m)).unwrap();
     };

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use obsloop::runtime::report::{RUN_FILE, RunInfo};
-use obsloop::runtime::settings::Settings;
+use obsloop::runtime::settings::{RunConfig, Settings};
 use obsloop::scenario::WaitStrategy;
 
 fn unique_id(what: &str) -> String {
@@ -97,13 +97,45 @@ fn prepare_writes_the_resolved_run_that_services_rebuild_exactly() {
         (2_000_000, 1500, WaitStrategy::Event)
     );
     assert_eq!(
-        (s.args.seed, s.gain_delay_s(), s.connect_timeout_ns()),
+        (s.seed, s.gain_delay_s(), s.connect_timeout_ns()),
         (7, 0.25, 4_000_000_000)
     );
     assert_eq!(s.config(), *c);
     assert_eq!(s.scenario.n(), 4, "auv-range has four states");
     let restarted = Settings::from_config(c, info.run_id.clone(), &dir, 3).unwrap();
-    assert_eq!(restarted.args.seed, 10, "a restarted sensor's seed offset");
+    assert_eq!(restarted.seed, 10, "a restarted sensor's seed offset");
+
+    // A bad value in the file is named as the file spells it, not as a flag.
+    for (field, bad) in [
+        (
+            "rate_hz",
+            RunConfig {
+                rate_hz: -1.0,
+                ..c.clone()
+            },
+        ),
+        (
+            "duration_s",
+            RunConfig {
+                duration_s: f64::NAN,
+                ..c.clone()
+            },
+        ),
+        (
+            "connect_timeout_s",
+            RunConfig {
+                connect_timeout_s: 0.0,
+                ..c.clone()
+            },
+        ),
+    ] {
+        let e = Settings::from_config(&bad, info.run_id.clone(), &dir, 0).unwrap_err();
+        let e = e.to_string();
+        assert!(
+            e.contains(&format!("run.json: {field}")) && !e.contains("--"),
+            "{e}"
+        );
+    }
 }
 
 #[test]

@@ -331,7 +331,8 @@ fn receding_mode_replans_and_every_published_set_is_swapped_in() {
         + n("skipped_non_finite")
         + n("skipped_late")
         + n("skipped_within_uncertainty")
-        + n("skipped_observable");
+        + n("skipped_observable")
+        + n("skipped_singular");
     assert_eq!(records.len() as u64, total, "{r}");
     let mut published = Vec::new();
     for rec in records {
@@ -464,7 +465,8 @@ fn replans_longer_than_their_period_are_skipped_as_late_not_queued() {
         + n("skipped_non_finite")
         + n("skipped_late")
         + n("skipped_within_uncertainty")
-        + n("skipped_observable");
+        + n("skipped_observable")
+        + n("skipped_singular");
     let kept = total.min(256);
     assert_eq!(records.len() as u64, kept);
     assert_eq!(r["replans_dropped"].as_u64().unwrap(), total - kept);

@@ -13,9 +13,9 @@ use iceoryx2::prelude::PortFactory;
 use nalgebra::{DMatrix, DVector};
 use obsloop::runtime::clock::{now_ns, sleep_until_ns};
 use obsloop::runtime::msg::{ControlMsg, FLAG_LAST, GainsMsg, MeasurementMsg, StateMsg};
-use obsloop::runtime::ports::Input;
+use obsloop::runtime::ports::{Input, open_topic, publisher};
 use obsloop::runtime::report::RunInfo;
-use obsloop::runtime::topics::{Topic, open_topic, publisher};
+use obsloop::runtime::topics::Topic;
 use obsloop::runtime::wake::Wake;
 use serde_json::Value;
 
@@ -305,10 +305,7 @@ fn fake_plant() {
     let states = open_topic::<_, StateMsg>(&node, id, Topic::State).unwrap();
     let state_pub = publisher(&states, id, Topic::State).unwrap();
     let controls = open_topic::<_, ControlMsg>(&node, id, Topic::Control).unwrap();
-    let control_sub = Input::new(
-        controls.subscriber_builder().create().unwrap(),
-        "receive control",
-    );
+    let control_sub = Input::subscribe(&controls, "control").unwrap();
     let wake = Wake::open(id, Topic::State).unwrap();
     let meas = open_topic::<_, MeasurementMsg>(&node, id, Topic::Measurement).unwrap();
     // The chain is up: the sensor and the launcher listen, the controller publishes.

@@ -5,15 +5,14 @@
 //! header (`obsloop schema --c`), as any outside process does.
 
 use std::ffi::{CStr, c_char, c_int};
-use std::fmt::Debug;
 
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::prelude::{Node, ZeroCopySend};
+use iceoryx2::prelude::Node;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory;
 use obsloop_runtime::Ipc;
+use obsloop_runtime::message::Message;
 use obsloop_runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
-use obsloop_runtime::ports;
-use obsloop_runtime::topics::{Topic, open_topic, publisher};
+use obsloop_runtime::ports::{self, open_topic};
+use obsloop_runtime::topics::Topic;
 
 /// One loop topic's service, typed by its payload.
 enum Service {
@@ -23,14 +22,16 @@ enum Service {
     Control(PortFactory<Ipc, ControlMsg, ()>),
 }
 
+/// The stage's output, through the runtime's own port. The stage bumps the wake counter
+/// itself (the contract's rule for every outside publisher), so the port does not.
 enum Output {
-    State(Publisher<Ipc, StateMsg, ()>),
-    Measurement(Publisher<Ipc, MeasurementMsg, ()>),
-    Estimate(Publisher<Ipc, EstimateMsg, ()>),
-    Control(Publisher<Ipc, ControlMsg, ()>),
+    State(ports::Output<StateMsg>),
+    Measurement(ports::Output<MeasurementMsg>),
+    Estimate(ports::Output<EstimateMsg>),
+    Control(ports::Output<ControlMsg>),
 }
 
-/// The stage's input, read through the runtime's own port (`obsloop_runtime::ports::Input`).
+/// The stage's input, through the runtime's own port.
 enum Input {
     State(ports::Input<StateMsg>),
     Measurement(ports::Input<MeasurementMsg>),
@@ -70,35 +71,30 @@ fn service(node: &Node<Ipc>, run_id: &str, t: Topic) -> Result<Service, String> 
 }
 
 fn output(s: &Service, run_id: &str, t: Topic) -> Result<Output, String> {
-    let e = |e: obsloop_runtime::topics::TransportError| e.to_string();
+    fn port<M: Message>(
+        f: &PortFactory<Ipc, M, ()>,
+        run_id: &str,
+        t: Topic,
+    ) -> Result<ports::Output<M>, String> {
+        ports::Output::create(f, run_id, t, false, t.as_str()).map_err(|e| e.to_string())
+    }
     Ok(match s {
-        Service::State(f) => Output::State(publisher(f, run_id, t).map_err(e)?),
-        Service::Measurement(f) => Output::Measurement(publisher(f, run_id, t).map_err(e)?),
-        Service::Estimate(f) => Output::Estimate(publisher(f, run_id, t).map_err(e)?),
-        Service::Control(f) => Output::Control(publisher(f, run_id, t).map_err(e)?),
+        Service::State(f) => Output::State(port(f, run_id, t)?),
+        Service::Measurement(f) => Output::Measurement(port(f, run_id, t)?),
+        Service::Estimate(f) => Output::Estimate(port(f, run_id, t)?),
+        Service::Control(f) => Output::Control(port(f, run_id, t)?),
     })
 }
 
-fn input(s: &Service) -> Result<Input, String> {
-    let e = |e: iceoryx2::port::subscriber::SubscriberCreateError| format!("subscriber: {e:?}");
-    use ports::Input as Port;
+fn input(s: &Service, t: Topic) -> Result<Input, String> {
+    fn port<M: Message>(f: &PortFactory<Ipc, M, ()>, t: Topic) -> Result<ports::Input<M>, String> {
+        ports::Input::subscribe(f, t.as_str()).map_err(|e| e.to_string())
+    }
     Ok(match s {
-        Service::State(f) => Input::State(Port::new(
-            f.subscriber_builder().create().map_err(e)?,
-            "receive state",
-        )),
-        Service::Measurement(f) => Input::Measurement(Port::new(
-            f.subscriber_builder().create().map_err(e)?,
-            "receive measurement",
-        )),
-        Service::Estimate(f) => Input::Estimate(Port::new(
-            f.subscriber_builder().create().map_err(e)?,
-            "receive estimate",
-        )),
-        Service::Control(f) => Input::Control(Port::new(
-            f.subscriber_builder().create().map_err(e)?,
-            "receive control",
-        )),
+        Service::State(f) => Input::State(port(f, t)?),
+        Service::Measurement(f) => Input::Measurement(port(f, t)?),
+        Service::Estimate(f) => Input::Estimate(port(f, t)?),
+        Service::Control(f) => Input::Control(port(f, t)?),
     })
 }
 
@@ -111,10 +107,7 @@ fn open(run_id: &str, name: &str, inp: c_int, out: c_int) -> Result<Stage, Strin
     // The input first (rules.start): a publisher on a topic then means its stage listens.
     let input = match inp {
         -1 => None,
-        i => {
-            topic(i)?;
-            Some(input(&services[i as usize])?)
-        }
+        i => Some(input(&services[i as usize], topic(i)?)?),
     };
     let out_topic = topic(out)?;
     let output = output(&services[out as usize], run_id, out_topic)?;
@@ -165,26 +158,19 @@ fn sized<T>(what: &str, size: usize) -> Result<(), c_int> {
     }
 }
 
-/// Copies the `T` at `msg` into a loaned sample and sends it.
+/// Copies the `M` at `msg` into a loaned sample and sends it.
 ///
 /// # Safety
 /// `msg` points to `size` readable bytes.
-unsafe fn send<T: Debug + ZeroCopySend + Copy>(
-    p: &Publisher<Ipc, T, ()>,
-    msg: *const u8,
-    size: usize,
-) -> c_int {
-    if let Err(rc) = sized::<T>("obsloop_stage_send", size) {
+unsafe fn send<M: Message>(p: &ports::Output<M>, msg: *const u8, size: usize) -> c_int {
+    if let Err(rc) = sized::<M>("obsloop_stage_send", size) {
         return rc;
     }
-    // SAFETY: `size` readable bytes, checked to be a `T`, which is plain data (repr(C)).
-    let value = unsafe { std::ptr::read_unaligned(msg.cast::<T>()) };
-    match p.loan_uninit() {
-        Ok(s) => match s.write_payload(value).send() {
-            Ok(_) => 0,
-            Err(e) => fail("obsloop_stage_send", format!("{e:?}")),
-        },
-        Err(e) => fail("obsloop_stage_send", format!("{e:?}")),
+    // SAFETY: `size` readable bytes, checked to be an `M`, which is plain data (repr(C)).
+    let value = unsafe { std::ptr::read_unaligned(msg.cast::<M>()) };
+    match p.send(value) {
+        Ok(()) => 0,
+        Err(e) => fail("obsloop_stage_send", e),
     }
 }
 
@@ -192,11 +178,7 @@ unsafe fn send<T: Debug + ZeroCopySend + Copy>(
 ///
 /// # Safety
 /// `msg` points to `size` writable bytes.
-unsafe fn receive<T: Debug + ZeroCopySend + Copy>(
-    s: &ports::Input<T>,
-    msg: *mut u8,
-    size: usize,
-) -> c_int {
+unsafe fn receive<T: Message>(s: &ports::Input<T>, msg: *mut u8, size: usize) -> c_int {
     if let Err(rc) = sized::<T>("obsloop_stage_receive", size) {
         return rc;
     }
@@ -299,7 +281,7 @@ pub unsafe extern "C" fn obsloop_stage_ports(
     0
 }
 
-fn counts<T: Debug + ZeroCopySend>(f: &PortFactory<Ipc, T, ()>) -> (usize, usize) {
+fn counts<M: Message>(f: &PortFactory<Ipc, M, ()>) -> (usize, usize) {
     use iceoryx2::prelude::PortFactory as _;
     let d = f.dynamic_config();
     (d.number_of_publishers(), d.number_of_subscribers())

@@ -287,6 +287,7 @@ def optimise(
     rate_hz: Optional[float] = None,
     x0_set: Optional[_X0SetLike] = None,
     aggregate: Optional[_Aggregate] = None,
+    hessian: bool = True,
 ) -> OptimiseResult: ...
 def simulate(
     scenario: _ScenarioLike,

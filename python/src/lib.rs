@@ -649,7 +649,7 @@ fn gram<'py>(
 #[pyfunction]
 #[pyo3(signature = (scenario, *, method = "bfgs", restarts = None, max_iterations = None,
     seed = None, threads = None, objective = None, rate_hz = None, x0_set = None,
-    aggregate = None))]
+    aggregate = None, hessian = true))]
 #[allow(clippy::too_many_arguments)]
 fn optimise<'py>(
     py: Python<'py>,
@@ -663,6 +663,7 @@ fn optimise<'py>(
     rate_hz: Option<f64>,
     x0_set: Option<&Bound<'py, PyAny>>,
     aggregate: Option<&str>,
+    hessian: bool,
 ) -> PyResult<Bound<'py, PyAny>> {
     let s = scenario_set(scenario, x0_set, aggregate)?;
     let method: SolverKind = serde_json::from_value(Value::String(method.to_string()))
@@ -676,6 +677,7 @@ fn optimise<'py>(
             req.max_iterations = max_iterations;
             req.threads = threads;
             req.objective = objective;
+            req.hessian = hessian;
             if let Some(seed) = seed {
                 req.seed = seed;
             }

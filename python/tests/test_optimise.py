@@ -27,3 +27,13 @@ def test_optimise_equals_the_cli_json_but_for_the_elapsed_time(cli):
     for r in (ref, got):
         assert r.pop("elapsed_s") > 0.0
     assert_bitwise(got, ref)
+
+
+def test_hessian_false_skips_the_check_as_the_cli_no_hessian_does(cli):
+    ref = cli_json(cli, "optimise", "--scenario", "holonomic", "--threads", "1", "--no-hessian")
+    got = obsloop.optimise("holonomic", threads=1, hessian=False)
+    assert got["hessian_curvature"] == "unchecked", got["hessian_curvature"]
+    assert got["hessian_min_eig"] is None and got["hessian_max_eig"] is None
+    for r in (ref, got):
+        assert r.pop("elapsed_s") > 0.0
+    assert_bitwise(got, ref)

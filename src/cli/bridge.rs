@@ -12,7 +12,7 @@ use obsloop::runtime::settings::seconds;
 use obsloop::runtime::{node, signal, topics};
 
 use super::CliError;
-use super::gains::{Verdict, verdict_line};
+use super::verdict::{Verdict, verdict_line};
 
 #[derive(Debug, clap::Args)]
 pub struct BridgeArgs {

@@ -62,7 +62,7 @@ fn csv_files(rec: &Recorded, csv: &Path) -> Result<(), CliError> {
 
 /// `dir/<topic>.csv`: the receive time, then the payload's columns.
 fn write<T: Payload>(dir: &Path, d: Dims, samples: &[(u64, T)]) -> Result<(), CliError> {
-    let path = dir.join(format!("{}.csv", T::TOPIC.as_str()));
+    let path = dir.join(format!("{}.csv", T::RECORDED.as_str()));
     let fail = |e: std::io::Error| CliError::Failed(format!("write {}: {e}", path.display()));
     let mut w = std::io::BufWriter::new(std::fs::File::create(&path).map_err(fail)?);
     let mut head = vec!["recv_ns".to_string()];

@@ -13,6 +13,7 @@ use obsloop::runtime::{node, shm, topics};
 use serde::Deserialize;
 
 use super::CliError;
+use super::verdict::{Verdict, verdict_line};
 
 #[derive(Debug, clap::Args)]
 pub struct Args {
@@ -140,25 +141,5 @@ fn require_live(run_id: &str) -> Result<(), CliError> {
         Err(CliError::Failed(format!(
             "no run `{run_id}` is live on this machine"
         )))
-    }
-}
-
-/// The controller's verdict on a gain set.
-pub(super) enum Verdict<'a> {
-    InEffect { tick: u64, latency_ns: u64 },
-    Refused(&'a str),
-}
-
-/// What `gains push` reports, locally or over Zenoh (`via` adds how the verdict came back):
-/// the line to print, or the controller's refusal (exit 2).
-pub(super) fn verdict_line(version: u64, v: Verdict<'_>, via: &str) -> Result<String, CliError> {
-    match v {
-        Verdict::InEffect { tick, latency_ns } => Ok(format!(
-            "gain set v{version} took effect at tick {tick} ({:.1} µs after publication{via})",
-            latency_ns as f64 / 1000.0
-        )),
-        Verdict::Refused(reason) => Err(CliError::Input(format!(
-            "gain set v{version} rejected by the controller: {reason}"
-        ))),
     }
 }

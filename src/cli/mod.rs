@@ -21,6 +21,8 @@ pub mod schema;
 pub mod simulate;
 #[cfg(feature = "runtime")]
 pub mod top;
+#[cfg(feature = "runtime")]
+pub mod verdict;
 
 use clap::builder::{PossibleValue, PossibleValuesParser, TypedValueParser};
 use obsloop::names::Named;

@@ -19,6 +19,7 @@ use hdrhistogram::serialization::Deserializer;
 use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 use obsloop::runtime::Process;
 use obsloop::runtime::replay::Recorded;
+use obsloop::runtime::run_dir::RunDir;
 
 use super::CliError;
 use super::figures::{PALETTE, Panel, Series, draw};
@@ -54,10 +55,7 @@ pub fn main(a: Args) -> Result<(), CliError> {
     };
     let mut written = vec![a.out.join("latency.png")];
     draw(&written[0], SIZE, (1, 1), &[panel]).map_err(fail)?;
-    if a.run_dir
-        .join(obsloop::runtime::record::RECORD_DIR)
-        .is_dir()
-    {
+    if RunDir::new(&a.run_dir).record().is_dir() {
         let rec = Recorded::load(&a.run_dir)?;
         for (name, grid, panels) in [
             ("estimate.png", (rec.scenario.n(), 1), estimate_panels(&rec)),
@@ -91,7 +89,7 @@ pub fn main(a: Args) -> Result<(), CliError> {
 fn latency_curves(dir: &Path) -> Result<Vec<Series>, CliError> {
     let mut out = Vec::new();
     for p in Process::LOOP {
-        let path = dir.join(format!("{}.hlog", p.name()));
+        let path = RunDir::new(dir).histograms(p);
         let Ok(bytes) = std::fs::read(&path) else {
             continue;
         };

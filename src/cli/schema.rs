@@ -2,8 +2,10 @@
 
 use std::path::PathBuf;
 
+use obsloop::runtime::codegen;
 use obsloop::runtime::contract::Contract;
-use obsloop::runtime::report::{RUN_FILE, RunInfo};
+use obsloop::runtime::report::RunInfo;
+use obsloop::runtime::run_dir::RunDir;
 use obsloop::runtime::settings::default_out;
 use obsloop::runtime::topics::validate_run_id;
 
@@ -36,7 +38,7 @@ pub struct Args {
 
 /// The run's parameters from `<dir>/run.json`, checked to be run `run_id`'s.
 fn read_run(run_id: &str, dir: &std::path::Path) -> Result<RunInfo, CliError> {
-    let path = dir.join(RUN_FILE);
+    let path = RunDir::new(dir).config();
     let text = std::fs::read_to_string(&path).map_err(|e| {
         CliError::Input(format!(
             "--run-id {run_id}: cannot read {} ({e}): start the run first (`obsloop run \
@@ -64,13 +66,15 @@ pub fn main(a: Args) -> Result<(), CliError> {
     // The run's directory, when a run is named.
     let dir = (a.run_id.as_ref()).map(|id| a.run_dir.clone().unwrap_or_else(|| default_out(id)));
     let text = if a.python {
-        c.to_python()
+        codegen::python(&c)
     } else if a.c {
         // The run's parameters too once the launcher has written them (a C plant compiles
         // them in); before that, the contract alone.
         match &dir {
-            Some(d) if d.join("run.json").exists() => c.with_run(read_run(run_id, d)?).to_c(),
-            _ => c.to_c(),
+            Some(d) if RunDir::new(d).config().exists() => {
+                codegen::c(&c.with_run(read_run(run_id, d)?))
+            }
+            _ => codegen::c(&c),
         }
     } else {
         match &dir {

@@ -15,13 +15,13 @@ use zenoh::sample::Sample;
 use zenoh::{Session, pubsub};
 
 use obsloop_core::error::Error;
-use obsloop_runtime::clock::now_ns;
+use obsloop_runtime::clock::{Mono, now_ns};
 use obsloop_runtime::gains_client::GainsClient;
 use obsloop_runtime::msg::{EstimateMsg, GainStatusMsg};
 use obsloop_runtime::ports::Input;
 use obsloop_runtime::side::{self, Pace, SideProcess, Stopped};
 use obsloop_runtime::top::Board;
-use obsloop_runtime::topics::{Topic, open_topic};
+use obsloop_runtime::topics::Topic;
 use obsloop_runtime::{Ipc, Process, node, shm, signal};
 
 use super::auth::PeerKeys;
@@ -83,8 +83,10 @@ struct Local {
 /// Runs the bridge until the run ends, a signal, or `duration_s`.
 pub fn run(session: &Session, opts: &BridgeOptions) -> Result<BridgeReport, Error> {
     let bridge = Bridge::open(session, opts)?;
-    let end_ns = opts.duration_s.map(|s| now_ns() + (s * 1e9) as u64);
-    let (why, mut report) = side::drive(bridge, &mut Pace::free().until(end_ns))?;
+    let end = opts
+        .duration_s
+        .map(|s| Mono::now() + Duration::from_secs_f64(s));
+    let (why, mut report) = side::drive(bridge, &mut Pace::free().until(end))?;
     report.stopped_because = match why {
         Stopped::Signal => "signal",
         Stopped::Deadline => "duration",
@@ -145,7 +147,7 @@ impl<'a> Bridge<'a> {
 
 impl SideProcess for Bridge<'_> {
     type Report = BridgeReport;
-    const POLL_NS: u64 = POLL.as_nanos() as u64;
+    const POLL: Duration = POLL;
 
     fn done(&self) -> bool {
         self.ended
@@ -159,11 +161,11 @@ impl SideProcess for Bridge<'_> {
 
     /// Sleeps until the next poll, but wakes for a gain set: it goes on at once. Once the run
     /// has ended, returns at once: the driver stops.
-    fn wait(&mut self, until_ns: u64) {
+    fn wait(&mut self, until: Mono) {
         if self.ended {
             return;
         }
-        let timeout = Duration::from_nanos(until_ns.saturating_sub(now_ns()));
+        let timeout = until.since(Mono::now());
         if let Ok(Some(sample)) = self.gains_in.recv_timeout(timeout) {
             let payload = sample.payload().to_bytes();
             self.state.admit(&self.local, &self.out, &payload, now_ns());
@@ -185,12 +187,7 @@ impl SideProcess for Bridge<'_> {
 
 fn open_local(id: &str) -> Result<Local, Error> {
     let node = node::create(id, "bridge")?;
-    let est = open_topic::<_, EstimateMsg>(&node, id, Topic::Estimate)?;
-    let estimates = est
-        .subscriber_builder()
-        .create()
-        .map_err(Error::failed("estimate subscriber"))?;
-    let estimates = Input::new(estimates, "receive estimate");
+    let estimates = Input::open(&node, id, Topic::Estimate, "estimate")?;
     let gains = GainsClient::open(&node, id)?;
     let telemetry = Board::attach(&node, id)?;
     Ok(Local {

@@ -293,11 +293,6 @@ where
         }
     }
 
-    /// Reals held by the checkpoints of the last evaluation (its memory is 8 bytes each).
-    pub fn checkpoint_reals(&self) -> usize {
-        self.states.len()
-    }
-
     /// `J`, the rest of its evaluation, and `∂J/∂k` for any real gains (see
     /// [`crate::sensitivity::SensitivityEvaluator::evaluate_raw`]).
     pub fn evaluate_raw(

@@ -654,63 +654,7 @@ where
 // ---------------------------------------------------------------------------------------------
 // Observability objectives other than the paper's trace.
 
-/// Which measure `φ` of the discounted Gramian `W_α(t_f) = ∫₀^{t_f} e^{−αt} G(t) dt` the cost
-/// rewards, `G` the integrand of eq. `EmpObsGram`. `J = ∫₀^{t_f} l1 dt − w·φ(W_α(t_f))`.
-///
-/// | objective | `φ(W)` | power mean of `λ(W)` |
-/// |---|---|---|
-/// | `trace` (the paper's) | `tr W` | arithmetic (times `n`) |
-/// | `log_det` | `log det(W + δI) / n` | ln of the geometric (D-optimal) |
-/// | `inv_trace` | `ln n − ln tr((W + δI)⁻¹)` | ln of the harmonic (A-optimal) |
-/// | `min_eig` | `−ln(Σ (λ_i + δ)^{−q})/q`, `q` = [`MIN_EIG_POWER`] | ln of a smooth minimum (E-optimal) |
-///
-/// For `trace` that is the paper's `J = ∫ (l1 − w·l2) dt` exactly, because
-/// `l2 = e^{−αt} tr G(t)`; it is computed as before (the running cost `x_{n+1}`). The other three
-/// reward the logarithm of a mean eigenvalue, so scaling the output (its units) by `c` shifts `J`
-/// by the constant `−2w ln c` and leaves the optimal gains unchanged; `w` is the cost of one
-/// e-fold of the measure. The trace has no such invariance: how much observability is worth
-/// depends on the units of `y`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Objective {
-    /// `tr W`: the paper's `l2` (default).
-    #[default]
-    Trace,
-    /// `ln λ_min(W)`, smoothed by a power mean.
-    MinEig,
-    /// `log det(W + δI) / n`.
-    LogDet,
-    /// `−ln tr((W + δI)⁻¹)` (plus `ln n`).
-    InvTrace,
-}
-
-impl Objective {
-    /// Every objective, in the order of [`ObjectiveReport::j`].
-    pub const ALL: [Objective; 4] = [Self::Trace, Self::MinEig, Self::LogDet, Self::InvTrace];
-
-    /// The name in scenario files and on the command line (`[cost] objective`).
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Trace => "trace",
-            Self::MinEig => "min_eig",
-            Self::LogDet => "log_det",
-            Self::InvTrace => "inv_trace",
-        }
-    }
-}
-
-impl crate::names::Named for Objective {
-    const ALL: &'static [Self] = &Self::ALL;
-    fn name(self) -> &'static str {
-        self.as_str()
-    }
-}
-
-impl std::fmt::Display for Objective {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.as_str())
-    }
-}
+pub use crate::choices::Objective;
 
 /// Regularisation `δ = 1e-12·max(1, tr W)` of the non-trace objectives: the eigenvalues enter as
 /// `μ_i = max(λ_i + δ, δ)`, so a singular `W` gives a finite `φ` (and gradient) instead of

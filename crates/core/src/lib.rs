@@ -11,6 +11,7 @@
 
 pub mod adjoint;
 pub mod admission;
+pub mod choices;
 pub mod controller;
 pub mod cost;
 pub mod dims;

@@ -32,6 +32,45 @@ impl SplitMix64 {
     }
 }
 
+// Sampled sets (the scenario's `x0_set`).
+
+/// A box `lo ≤ x ≤ hi`, `count` uniform samples from SplitMix64 seeded with `seed`.
+pub fn sample_box(lo: &[f64], hi: &[f64], count: usize, seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = SplitMix64(seed);
+    (0..count)
+        .map(|_| {
+            lo.iter()
+                .zip(hi)
+                .map(|(l, h)| rng.uniform(*l, *h))
+                .collect()
+        })
+        .collect()
+}
+
+/// The ball `‖x − center‖ ≤ radius`, `count` uniform samples: a Gaussian direction (Box–Muller)
+/// times `radius·u^{1/n}`, from SplitMix64 seeded with `seed`.
+pub fn sample_ball(center: &[f64], radius: f64, count: usize, seed: u64) -> Vec<Vec<f64>> {
+    let mut rng = SplitMix64(seed);
+    let n = center.len();
+    (0..count)
+        .map(|_| {
+            let mut d: Vec<f64> = (0..n).map(|_| gaussian(&mut rng)).collect();
+            let norm = d.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let r = radius * rng.next_f64().powf(1.0 / n as f64);
+            for (v, c) in d.iter_mut().zip(center) {
+                *v = c + *v / norm * r;
+            }
+            d
+        })
+        .collect()
+}
+
+/// A standard normal deviate (Box–Muller; `1 − u` keeps the logarithm finite).
+fn gaussian(rng: &mut SplitMix64) -> f64 {
+    let (u, v) = (1.0 - rng.next_f64(), rng.next_f64());
+    (-2.0 * u.ln()).sqrt() * (std::f64::consts::TAU * v).cos()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

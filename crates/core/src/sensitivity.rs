@@ -143,46 +143,7 @@ where
     }
 }
 
-/// How [`SensitivityEvaluator`] computes `∂J/∂k` (`[optimiser] gradient`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum GradientMethod {
-    /// The forward sensitivities of eq. `XK_0_dot` (`4p` directions of every state).
-    Forward,
-    /// The adjoint sweep of [`crate::adjoint`] (one adjoint of every state).
-    Adjoint,
-    /// Forward below [`ADJOINT_FROM_STATES`] states, adjoint from there.
-    #[default]
-    Auto,
-}
-
-/// Smallest `n` at which `auto` takes the adjoint: where the two cost the same in
-/// `cargo bench --bench scaling` (figures in docs/measurements/2026-12-22-scaling.md). The
-/// built-in examples below it (holonomic, consensus) keep the paper's forward sensitivities at
-/// compile-time sizes.
-pub const ADJOINT_FROM_STATES: usize = 4;
-
-impl crate::names::Named for GradientMethod {
-    const ALL: &'static [Self] = &[Self::Forward, Self::Adjoint, Self::Auto];
-    fn name(self) -> &'static str {
-        match self {
-            Self::Forward => "forward",
-            Self::Adjoint => "adjoint",
-            Self::Auto => "auto",
-        }
-    }
-}
-
-impl GradientMethod {
-    /// `Forward` or `Adjoint` for `n` states.
-    pub fn resolve(self, n: usize) -> Self {
-        match self {
-            Self::Auto if n >= ADJOINT_FROM_STATES => Self::Adjoint,
-            Self::Auto => Self::Forward,
-            m => m,
-        }
-    }
-}
+pub use crate::choices::{ADJOINT_FROM_STATES, GradientMethod};
 
 /// What [`SensitivityEvaluator::cost_raw`] computed for its gains.
 enum Pending<N: Dim, NU: Dim>

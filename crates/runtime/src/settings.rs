@@ -11,7 +11,7 @@ use obsloop_core::error::Error;
 use obsloop_core::names::Named;
 use obsloop_core::scenario::{Scenario, WaitStrategy, validate_rate};
 
-use super::topics::TransportError;
+use crate::wire::error::TransportError;
 
 impl From<TransportError> for Error {
     fn from(e: TransportError) -> Self {
@@ -118,8 +118,14 @@ pub struct RunConfig {
 /// The resolved settings of a run.
 #[derive(Debug, Clone)]
 pub struct Settings {
-    /// The arguments as given.
-    pub args: LoopArgs,
+    /// The scenario as named (a built-in's name or a file's path).
+    pub scenario_name: String,
+    /// The noise seed (a restarted sensor's offset added).
+    pub seed: u64,
+    /// `--gain-delay` as given (s; `None`: the default of [`Settings::gain_delay_s`]).
+    pub gain_delay: Option<f64>,
+    /// How long a stage waits for what it needs before giving up (s, `--connect-timeout`).
+    pub connect_timeout_s: f64,
     /// The run's id, which prefixes its service and file names.
     pub run_id: String,
     /// The scenario, loaded and validated.
@@ -158,7 +164,8 @@ impl Settings {
     /// Checks every argument against the scenario and creates the run directory.
     pub fn resolve(args: LoopArgs, run_id: String, pin: bool, rt: bool) -> Result<Self, Error> {
         let text = obsloop_core::scenario::source_text(&args.scenario)?;
-        Self::resolve_text(args, text, run_id, pin, rt)
+        let scenario = Scenario::from_toml(&text, &args.scenario)?;
+        Self::resolve_loaded(args, text, scenario, run_id, pin, rt)
     }
 
     /// The settings a service rebuilds from its run's [`RunConfig`] (in `run_dir`), checked as
@@ -180,35 +187,52 @@ impl Settings {
             connect_timeout: c.connect_timeout_s,
             record: c.record,
         };
-        Self::resolve_text(args, c.scenario_text.clone(), run_id, c.pin, c.rt)
+        let scenario = Scenario::from_toml(&c.scenario_text, &c.scenario)?;
+        let text = c.scenario_text.clone();
+        Self::checked(args, text, scenario, run_id, c.pin, c.rt, Source::RunFile)
     }
 
     /// What `run.json` keeps of these settings.
     pub fn config(&self) -> RunConfig {
         RunConfig {
-            scenario: self.args.scenario.clone(),
+            scenario: self.scenario_name.clone(),
             scenario_text: self.scenario_text.clone(),
             rate_hz: self.rate_hz,
             duration_s: self.duration_s,
             wait: self.wait,
-            seed: self.args.seed,
-            gain_delay_s: self.args.gain_delay,
-            connect_timeout_s: self.args.connect_timeout,
+            seed: self.seed,
+            gain_delay_s: self.gain_delay,
+            connect_timeout_s: self.connect_timeout_s,
             record: self.record,
             pin: self.pin,
             rt: self.rt,
         }
     }
 
-    fn resolve_text(
+    /// [`Settings::resolve`] of a scenario the caller has loaded already: its text and that
+    /// text parsed (the launcher reads the scenario's runtime defaults before it resolves).
+    pub fn resolve_loaded(
         args: LoopArgs,
         text: String,
+        scenario: Scenario,
         run_id: String,
         pin: bool,
         rt: bool,
     ) -> Result<Self, Error> {
-        super::topics::validate_run_id(&run_id)?;
-        let scenario = Scenario::from_toml(&text, &args.scenario)?;
+        Self::checked(args, text, scenario, run_id, pin, rt, Source::CommandLine)
+    }
+
+    /// Every check of the settings against the scenario; creates the run directory.
+    fn checked(
+        args: LoopArgs,
+        text: String,
+        scenario: Scenario,
+        run_id: String,
+        pin: bool,
+        rt: bool,
+        from: Source,
+    ) -> Result<Self, Error> {
+        crate::wire::topics::validate_run_id(&run_id)?;
         let (n, p, m) = (scenario.n(), scenario.p(), scenario.m());
         if let Some((field, message)) =
             obsloop_core::dims::exceeded(&obsloop_core::dims::RUN_LIMITS, n, p, m)
@@ -218,15 +242,28 @@ impl Settings {
             )));
         }
         let rate_hz = args.rate_hz.unwrap_or(scenario.runtime.rate_hz);
-        validate_rate("--rate-hz", rate_hz).map_err(|e| Error::Input(e.to_string()))?;
+        validate_rate(from.name("--rate-hz", "run.json: rate_hz"), rate_hz)
+            .map_err(|e| Error::Input(e.to_string()))?;
         if let Some(reason) = obsloop_core::admission::scenario_bounds(&scenario, rate_hz)?.refused
         {
             return Err(Error::Input(format!("scenario: {reason}")));
         }
         for (field, v, allow_zero) in [
-            ("--duration", args.duration, false),
-            ("--gain-delay", args.gain_delay, true),
-            ("--connect-timeout", Some(args.connect_timeout), false),
+            (
+                from.name("--duration", "run.json: duration_s"),
+                args.duration,
+                false,
+            ),
+            (
+                from.name("--gain-delay", "run.json: gain_delay_s"),
+                args.gain_delay,
+                true,
+            ),
+            (
+                from.name("--connect-timeout", "run.json: connect_timeout_s"),
+                Some(args.connect_timeout),
+                false,
+            ),
         ] {
             v.map(|v| seconds(field, v, allow_zero)).transpose()?;
         }
@@ -240,7 +277,10 @@ impl Settings {
             period_ns: (1e9 / rate_hz).round() as u64,
             record: args.record || scenario.runtime.record,
             ticks: (duration_s * rate_hz).round().max(1.0) as u64,
-            args,
+            scenario_name: args.scenario,
+            seed: args.seed,
+            gain_delay: args.gain_delay,
+            connect_timeout_s: args.connect_timeout,
             run_id,
             scenario,
             rate_hz,
@@ -260,14 +300,12 @@ impl Settings {
 
     /// How long a stage waits for what it needs before giving up (`--connect-timeout`).
     pub fn connect_timeout_ns(&self) -> u64 {
-        (self.args.connect_timeout * 1e9) as u64
+        (self.connect_timeout_s * 1e9) as u64
     }
 
     /// When the optimiser publishes: `--gain-delay`, else 30 % of the run, at most 0.5 s.
     pub fn gain_delay_s(&self) -> f64 {
-        self.args
-            .gain_delay
-            .unwrap_or((0.3 * self.duration_s).min(0.5))
+        self.gain_delay.unwrap_or((0.3 * self.duration_s).min(0.5))
     }
 
     /// The command line that starts a service of this run (`seed_offset` varies a restarted
@@ -281,7 +319,39 @@ impl Settings {
     }
 }
 
+/// Where a run's settings came from, so a bad value is named as its source spells it: the
+/// launcher's command line (`--rate-hz`) or a service's `run.json` (`run.json: rate_hz`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Source {
+    CommandLine,
+    RunFile,
+}
+
+impl Source {
+    /// The name of a setting whose flag is `flag` and whose `run.json` field is `field`.
+    fn name(self, flag: &'static str, field: &'static str) -> &'static str {
+        match self {
+            Self::CommandLine => flag,
+            Self::RunFile => field,
+        }
+    }
+}
+
 /// A run's directory when `--out` is not given: `runs/<run id>`.
 pub fn default_out(run_id: &str) -> PathBuf {
     PathBuf::from("runs").join(run_id)
 }
+
+/// The `event` strategy's futex timeout: how often a stage with no input wakes to check for an
+/// idle slot (staleness, the run's end).
+///
+/// Longer than a period, on purpose: a wake-up cancels the timeout's timer, and when that timer is
+/// the core's earliest the kernel reprograms the timer hardware on the spot, on the data path (what
+/// it cost: docs/measurements/2026-12-15-loop-latency.md). The plant's next tick is always less
+/// than a period away, so a timeout beyond it is never the earliest when a sample arrives.
+pub fn event_timeout_ns(period_ns: u64) -> u64 {
+    period_ns.saturating_mul(2).max(EVENT_TIMEOUT_MIN_NS)
+}
+
+/// The shortest `event` futex timeout (see [`event_timeout_ns`]).
+pub const EVENT_TIMEOUT_MIN_NS: u64 = 20_000_000;

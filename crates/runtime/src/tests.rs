@@ -1,9 +1,9 @@
 //! Unit tests of the message types, names and shared-memory listing.
 
-use super::msg::*;
-use super::placement::*;
-use super::shm::*;
-use super::topics::*;
+use crate::pipeline::placement::*;
+use crate::transport::shm::*;
+use crate::wire::msg::*;
+use crate::wire::topics::*;
 
 #[test]
 fn runs_are_found_by_their_prefix_and_fresh_ones_spared() {
@@ -82,4 +82,27 @@ fn second_stages_wake_well_ahead_or_not_at_all() {
         assert!(ahead == 0 || ahead == SECOND_AHEAD_NS, "period {period}");
         assert!(leads_ns(period).1 + ahead <= period / 4, "period {period}");
     }
+}
+
+/// A topic opened for a payload it does not carry is refused before any service is made, naming
+/// both payloads; the typed ports open a topic for its own payload.
+#[test]
+fn a_topic_refuses_a_payload_it_does_not_carry() {
+    use crate::transport::ports::{Input, Output, open_topic};
+    let id = format!("carry-{}", std::process::id());
+    let node = crate::transport::node::create(&id, "carry").unwrap();
+    let Err(e) = open_topic::<_, ControlMsg>(&node, &id, Topic::Gains) else {
+        panic!("ControlMsg opened on gains");
+    };
+    let e = e.to_string();
+    assert!(e.contains("carries GainsMsg, not ControlMsg"), "{e}");
+    let out = Output::<GainsMsg>::open(&node, &id, Topic::Gains, false, "gains").unwrap();
+    let sub = Input::<GainsMsg>::open(&node, &id, Topic::Gains, "gains").unwrap();
+    let set = GainsMsg::from_lists(7, [&[1.0], &[2.0], &[3.0], &[4.0]]).unwrap();
+    out.loan_ahead();
+    out.send(set).unwrap();
+    assert_eq!(sub.take().unwrap(), Some(set));
+    assert!(Input::<TelemetryMsg>::open(&node, &id, Topic::State, "state").is_err());
+    drop((out, sub, node));
+    remove_run_files(std::path::Path::new("/dev/shm"), &id);
 }

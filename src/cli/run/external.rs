@@ -15,13 +15,14 @@ use std::time::Duration;
 use iceoryx2::node::Node;
 use iceoryx2::prelude::PortFactory;
 use obsloop::fault::FaultKind;
+use obsloop::runtime::message::Stamped;
 use obsloop::runtime::msg::{ControlMsg, EstimateMsg, MeasurementMsg, StateMsg};
 use obsloop::runtime::poll::poll_for;
-use obsloop::runtime::ports::Input;
+use obsloop::runtime::ports::{Input, held_payload, open_topic};
 use obsloop::runtime::report::{Detail, PlantReport, ProcessReport, Ready, StateAt};
-use obsloop::runtime::runner::Stamped;
+use obsloop::runtime::run_dir::RunDir;
 use obsloop::runtime::telemetry::append_ready;
-use obsloop::runtime::topics::{Topic, held_payload, open_topic};
+use obsloop::runtime::topics::Topic;
 use obsloop::runtime::{Ipc, Process, clock, contract::CONTRACT_VERSION, node, signal};
 
 use super::{CliError, Plan};
@@ -72,25 +73,12 @@ fn output<T: Stamped, I: Stamped>(
     input: Option<Topic>,
 ) -> Result<Output, CliError> {
     let f = std::rc::Rc::new(open_topic::<_, T>(node, run_id, topic)?);
-    let subscribe = |on: &'static str| -> Result<_, CliError> {
-        f.subscriber_builder()
-            .create()
-            .map(|s| Input::new(s, "receive"))
-            .map_err(CliError::failed(on))
-    };
     let sub = (topic != Topic::State)
-        .then(|| subscribe("launcher subscriber"))
+        .then(|| Input::subscribe(&f, topic.as_str()))
         .transpose()?;
-    let fed = match input {
-        Some(t) => Some(
-            open_topic::<_, I>(node, run_id, t)?
-                .subscriber_builder()
-                .create()
-                .map(|s| Input::new(s, "receive input"))
-                .map_err(CliError::failed("launcher input subscriber"))?,
-        ),
-        None => None,
-    };
+    let fed = input
+        .map(|t| Input::<I>::open(node, run_id, t, t.as_str()))
+        .transpose()?;
     let mut fed_drain = drainer(fed);
     let pids = f.clone();
     Ok(Output {
@@ -136,7 +124,7 @@ pub fn announce(plan: &Plan) {
     for role in &plan.external {
         eprintln!(
             "obsloop run: waiting up to {} s for the external {role} (run id {run_id}, contract v{CONTRACT_VERSION}, wait {})",
-            plan.s.args.connect_timeout,
+            plan.s.connect_timeout_s,
             plan.s.wait.as_str()
         );
         for (what, topic) in [("publish", role.output()), ("subscribe", role.input())] {
@@ -151,10 +139,7 @@ pub fn announce(plan: &Plan) {
     }
     eprintln!(
         "  contract: obsloop schema --run-id {run_id} --python   (or --c, --json); run: {}",
-        plan.s
-            .out
-            .join(obsloop::runtime::report::RUN_FILE)
-            .display()
+        RunDir::new(&plan.s.out).config().display()
     );
 }
 
@@ -214,13 +199,7 @@ impl ExternalWatch {
             })
             .collect::<Result<_, CliError>>()?;
         let state = if plan.external.contains(&Process::Plant) {
-            Some(
-                open_topic::<_, StateMsg>(&node, run_id, Topic::State)?
-                    .subscriber_builder()
-                    .create()
-                    .map(|s| Input::new(s, "receive state"))
-                    .map_err(CliError::failed("launcher state subscriber"))?,
-            )
+            Some(Input::open(&node, run_id, Topic::State, "state")?)
         } else {
             None
         };
@@ -270,7 +249,7 @@ impl ExternalWatch {
         CliError::Failed(format!(
             "external {} did not connect within {} s (--connect-timeout)",
             missing.join(", "),
-            plan.s.args.connect_timeout
+            plan.s.connect_timeout_s
         ))
     }
 
@@ -387,6 +366,6 @@ impl ExternalWatch {
             }),
         };
         let text = serde_json::to_string_pretty(&report).map_err(std::io::Error::other)?;
-        std::fs::write(dir.join("plant.json"), text)
+        std::fs::write(RunDir::new(dir).report(Process::Plant), text)
     }
 }

@@ -114,7 +114,9 @@ impl Plan {
                 .as_millis();
             format!("{}-{ms}", std::process::id())
         });
-        let scenario = obsloop::scenario::Scenario::load(&a.run.scenario)?;
+        // Read once: the scenario's runtime defaults decide what follows, then the settings.
+        let text = obsloop::scenario::source_text(&a.run.scenario)?;
+        let scenario = obsloop::scenario::Scenario::from_toml(&text, &a.run.scenario)?;
         let external = match &a.external {
             Some(names) => obsloop::scenario::external_roles("--external", names)
                 .map_err(|e| CliError::Input(e.to_string()))?,
@@ -136,7 +138,7 @@ impl Plan {
         // A FIFO spinner would starve its core-mate, so spin never defaults to it; event's
         // futex wake-ups are several times faster with cores kept out of deep idle.
         let rt = !a.no_rt && (a.rt || wait != WaitStrategy::Spin);
-        let s = Settings::resolve(run, run_id, pin, rt)?;
+        let s = Settings::resolve_loaded(run, text, scenario, run_id, pin, rt)?;
         if a.mcap && !s.record {
             return Err(CliError::Input(
                 "--mcap converts the recording: it needs --record (or `[runtime] record = true`)"

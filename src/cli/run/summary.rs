@@ -13,6 +13,7 @@ use obsloop::runtime::report::{
     ProcessReport, RecedingReport, RecorderReport, Recovery, RunFault, RunSummary, SeqCounts,
     Verdict, non_finite,
 };
+use obsloop::runtime::run_dir::RunDir;
 use obsloop::runtime::telemetry::{plant_clock, ready_lines};
 
 use super::Plan;
@@ -43,7 +44,7 @@ const HISTOGRAMS: [(&str, Process); 6] = [
 /// `p`'s report: `Ok(None)` if it wrote none (it died, or was never started); an error naming
 /// the file if it cannot be read, which fails the run rather than dropping the report.
 fn read_report(dir: &Path, p: Process) -> Result<Option<ProcessReport>, String> {
-    let path = dir.join(format!("{}.json", p.name()));
+    let path = RunDir::new(dir).report(p);
     let text = match std::fs::read_to_string(&path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
@@ -57,12 +58,13 @@ fn read_report(dir: &Path, p: Process) -> Result<Option<ProcessReport>, String> 
 /// Removes what an earlier run left in the same directory (reports, ready files), so this
 /// run's summary is built from this run's processes only.
 pub fn clear_previous(dir: &Path) {
+    let files = RunDir::new(dir);
     for p in Process::ALL {
-        for ext in ["json", "ready", "hlog", "csv"] {
-            let _ = std::fs::remove_file(dir.join(format!("{}.{ext}", p.name())));
+        for f in files.process_files(p) {
+            let _ = std::fs::remove_file(f);
         }
     }
-    let _ = std::fs::remove_dir_all(dir.join(obsloop::runtime::record::RECORD_DIR));
+    let _ = std::fs::remove_dir_all(files.record());
 }
 
 /// Every process's report, by process (absent: it wrote none).
@@ -333,7 +335,7 @@ pub fn summarise(
         run_id: s.run_id.clone(),
         verdict: Verdict::Ok,
         reasons: Vec::new(),
-        scenario: s.args.scenario.clone(),
+        scenario: s.scenario_name.clone(),
         ticks,
         rate_hz: s.rate_hz,
         duration_s: s.duration_s,
@@ -406,8 +408,9 @@ pub fn summarise(
 
 /// `timeseries.csv`: the plant's rows joined with the EKF's on `seq`.
 pub(super) fn merge_time_series(dir: &Path) -> std::io::Result<()> {
-    let plant = std::fs::read_to_string(dir.join("plant.csv"))?;
-    let ekf = std::fs::read_to_string(dir.join("ekf.csv")).unwrap_or_default();
+    let files = RunDir::new(dir);
+    let plant = std::fs::read_to_string(files.series(Process::Plant))?;
+    let ekf = std::fs::read_to_string(files.series(Process::Ekf)).unwrap_or_default();
     let mut est: BTreeMap<&str, &str> = BTreeMap::new();
     let mut ekf_lines = ekf.lines();
     let ekf_header = ekf_lines
@@ -443,7 +446,7 @@ pub(super) fn merge_time_series(dir: &Path) -> std::io::Result<()> {
         }
         out.push('\n');
     }
-    std::fs::write(dir.join("timeseries.csv"), out)
+    std::fs::write(files.timeseries(), out)
 }
 
 /// The verdict and its reasons, on one line.
@@ -631,9 +634,9 @@ fn print_record(s: &RunSummary) {
 
 /// `<run dir>/run.mcap` from `<run dir>/record/`, or why not.
 pub fn write_mcap(run_dir: &Path) -> obsloop::runtime::report::McapReport {
-    use obsloop::runtime::mcap_export::{RUN_FILE, export};
+    use obsloop::runtime::mcap_export::export;
     use obsloop::runtime::replay::Recorded;
-    let out = run_dir.join(RUN_FILE);
+    let out = RunDir::new(run_dir).mcap();
     Recorded::load(run_dir)
         .and_then(|rec| export(&rec, &out))
         .unwrap_or_else(|e| obsloop::runtime::report::McapReport {

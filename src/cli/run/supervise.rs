@@ -5,6 +5,7 @@
 //! the plant is the loop's clock and its state.
 
 use obsloop::runtime::StageTopics;
+use obsloop::runtime::run_dir::RunDir;
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::PathBuf;
 use std::process::{Command, ExitStatus, Stdio};
@@ -21,8 +22,7 @@ use obsloop::runtime::{Process, clock, shm, signal, topics};
 use super::summary::{LauncherFault, summarise};
 use super::{CliError, Plan, external, service_binary, write_run_info};
 
-/// The processes' stderr under `--live`, in the run directory.
-pub const LIVE_LOG: &str = "stderr.log";
+use obsloop::runtime::run_dir::LIVE_LOG;
 
 /// A process that keeps dying is given up on after this many restarts.
 pub const MAX_RESTARTS: u32 = 5;
@@ -107,7 +107,7 @@ fn spawn(
         let log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
-            .open(plan.s.out.join(LIVE_LOG))
+            .open(RunDir::new(&plan.s.out).live_log())
             .map_err(|e| CliError::Failed(format!("cannot open {LIVE_LOG}: {e}")))?;
         cmd.stderr(log);
     }
@@ -208,7 +208,7 @@ const SUMMARY_RESERVE: usize = 1 << 20;
 impl SummaryFile {
     fn reserve(dir: &std::path::Path, run_id: &str) -> std::io::Result<Self> {
         use std::io::Write;
-        let mut f = std::fs::File::create(dir.join("summary.json"))?;
+        let mut f = std::fs::File::create(RunDir::new(dir).summary())?;
         let placeholder = serde_json::json!({
             "run_id": run_id,
             "verdict": "failed",
@@ -394,7 +394,7 @@ impl Supervisor {
     fn watch(&mut self) {
         let hard_deadline = Instant::now()
             + Duration::from_secs_f64(
-                self.plan.s.duration_s + 45.0 + self.plan.s.args.connect_timeout,
+                self.plan.s.duration_s + 45.0 + self.plan.s.connect_timeout_s,
             );
         let mut last_external = Instant::now();
         let mut off = OffTick::new(&self.plan.s.out);

@@ -1,8 +1,8 @@
 //! One receding-horizon replan: the gain synthesis of [`super::optimise_gains`] restarted from
 //! where the loop is (an estimate `x̂` instead of `cost.x0`, the horizon `optimiser.horizon`
 //! instead of `cost.tf`), warm-started from the gains in force, and a verdict on whether the
-//! result is worth publishing. Knows nothing about processes: `crates/runtime/src/optimiser.rs`
-//! calls it on a schedule.
+//! result is worth publishing. Knows nothing about processes:
+//! `crates/runtime/src/processes/optimiser.rs` calls it on a schedule.
 //!
 //! Unlike [`super::optimise_gains`] there is no Theorem 1 rule (halving `w` would change the
 //! cost the two gain sets are compared under), no Hessian and no LQR comparison: a replan has
@@ -108,14 +108,20 @@ pub enum Stop {
     WithinUncertainty,
     /// The live scale-free index reached `stop_index`: every direction is seen already.
     Observable,
+    /// The measurement is singular at `x̂` (holonomic's bearing at `x̂1 ≈ 0`), where the EKF
+    /// skips its update too: the estimate is the prediction alone, and `J` from there is
+    /// dominated by the measurement's blow-up, not comparable to any other replan's.
+    Singular,
 }
 
-/// The stop rules for an estimate `x̂` with standard deviations `σ` and live scale-free index
-/// `index_rel` (NaN while unknown: never a stop).
+/// The stop rules for an estimate `x̂` with standard deviations `σ`, live scale-free index
+/// `index_rel` (NaN while unknown: never a stop) and whether the measurement is defined and
+/// well conditioned at `x̂` (`measurement_valid`: the EKF's own test, `Model::is_valid`).
 pub fn stop<N: nalgebra::Dim>(
     x_hat: &OVector<f64, N>,
     sigma: &OVector<f64, N>,
     index_rel: f64,
+    measurement_valid: bool,
     r: &Receding,
 ) -> Option<Stop>
 where
@@ -125,6 +131,8 @@ where
         Some(Stop::WithinUncertainty)
     } else if index_rel >= r.stop_index {
         Some(Stop::Observable)
+    } else if !measurement_valid {
+        Some(Stop::Singular)
     } else {
         None
     }
@@ -186,4 +194,35 @@ where
         iterations: search.iterations,
         evaluations: search.evaluations,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::{U2, Vector2};
+
+    fn stop_of(x: [f64; 2], index_rel: f64, valid: bool) -> Option<Stop> {
+        let r = Receding {
+            stop_index: 0.5,
+            ..Receding::DEFAULT
+        };
+        let sigma = Vector2::new(0.1, 0.1);
+        stop::<U2>(&Vector2::from(x), &sigma, index_rel, valid, &r)
+    }
+
+    #[test]
+    fn the_stop_rules_apply_in_order_and_only_where_they_hold() {
+        // Inside the 3σ ball: within uncertainty, whatever else holds.
+        assert_eq!(
+            stop_of([0.1, 0.1], 0.9, false),
+            Some(Stop::WithinUncertainty)
+        );
+        // Outside it: the index next, then the measurement's singular point.
+        assert_eq!(stop_of([1.0, 1.0], 0.9, false), Some(Stop::Observable));
+        assert_eq!(stop_of([1.0, 1.0], 0.1, false), Some(Stop::Singular));
+        assert_eq!(stop_of([1.0, 1.0], f64::NAN, false), Some(Stop::Singular));
+        // None of them: the replan runs.
+        assert_eq!(stop_of([1.0, 1.0], 0.1, true), None);
+        assert_eq!(stop_of([1.0, 1.0], f64::NAN, true), None);
+    }
 }

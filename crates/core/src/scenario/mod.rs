@@ -203,12 +203,12 @@ pub struct CostSettings {
     /// Weight `w` of the observability term.
     pub w: f64,
     /// Which measure of the Gramian the cost rewards (default: the paper's trace).
-    pub objective: crate::cost::Objective,
+    pub objective: crate::choices::Objective,
     /// `x0_set`: the initial states a robust design's `J` is aggregated over (`None`: the
     /// paper's single `x0`). `x0` stays the nominal start of the EKF study and the simulation.
     pub x0_set: Option<Vec<Vec<f64>>>,
     /// `aggregate`: how the per-start `J` of `x0_set` are combined (default the mean).
-    pub aggregate: crate::robust::Aggregate,
+    pub aggregate: crate::choices::Aggregate,
 }
 
 /// `[optimiser]`: the box the gains are searched in, and where the search starts.
@@ -223,8 +223,8 @@ pub struct OptimiserSettings {
     /// Iteration limit of each start's search.
     pub max_iterations: usize,
     /// How the gradient is computed (`gradient = "forward" | "adjoint" | "auto"`, default
-    /// `auto`: see [`crate::sensitivity::GradientMethod`]).
-    pub gradient: crate::sensitivity::GradientMethod,
+    /// `auto`: see [`crate::choices::GradientMethod`]).
+    pub gradient: crate::choices::GradientMethod,
     /// Whether the optimiser process plans once or re-plans from the live estimate.
     pub mode: OptimiserMode,
 }

@@ -83,7 +83,7 @@ pub(super) struct RawCost {
     pub alpha: f64,
     pub w: f64,
     #[serde(default, deserialize_with = "cost_objective")]
-    pub objective: Option<crate::cost::Objective>,
+    pub objective: Option<crate::choices::Objective>,
     #[serde(default, deserialize_with = "cost_x0_set")]
     pub x0_set: Option<RawX0Set>,
     pub aggregate: Option<String>,
@@ -139,8 +139,8 @@ fn file_x0_set<'de, D: Deserializer<'de>>(d: D) -> Result<RawX0Set, D::Error> {
 /// `cost.objective` with its key in the message (toml prints no key).
 fn cost_objective<'de, D: Deserializer<'de>>(
     d: D,
-) -> Result<Option<crate::cost::Objective>, D::Error> {
-    Option::<crate::cost::Objective>::deserialize(d).map_err(|e| {
+) -> Result<Option<crate::choices::Objective>, D::Error> {
+    Option::<crate::choices::Objective>::deserialize(d).map_err(|e| {
         serde::de::Error::custom(format_args!("cost.objective: {}", e.to_string().trim_end()))
     })
 }
@@ -155,7 +155,7 @@ pub(super) struct RawOptimiser {
     pub start: Option<GainsTable>,
     pub restarts: Option<usize>,
     pub max_iterations: Option<usize>,
-    pub gradient: Option<crate::sensitivity::GradientMethod>,
+    pub gradient: Option<crate::choices::GradientMethod>,
     #[serde(default, deserialize_with = "optimiser_mode")]
     pub mode: Option<ModeName>,
     pub replan_period: Option<f64>,

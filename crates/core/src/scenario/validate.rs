@@ -16,9 +16,9 @@ use super::{
     CostSettings, EkfSettings, MeasurementSpec, OptimiserMode, OptimiserSettings, Receding,
     RuntimeSettings, Scenario, ScenarioError, WaitStrategy, validate_rate,
 };
+use crate::choices::Aggregate;
 use crate::dims::MAX_X0_SET;
 use crate::gains::{GAIN_NAMES, GainError, Gains, GainsTable};
-use crate::robust::Aggregate;
 use crate::system::LinearSystem;
 
 pub(super) fn scenario(raw: RawScenario) -> Result<Scenario, ScenarioError> {
@@ -400,7 +400,7 @@ fn sampled_set(
                     format!("{} exceeds hi[{i}] = {}", lo[i], hi[i]),
                 ));
             }
-            Ok(crate::robust::sample_box(&lo, &hi, count, seed))
+            Ok(crate::rng::sample_box(&lo, &hi, count, seed))
         }
         "ball" => {
             if s.lo.is_some() {
@@ -419,7 +419,7 @@ fn sampled_set(
                     return Err(ScenarioError::field(format!("{field}.radius"), "missing"));
                 }
             };
-            Ok(crate::robust::sample_ball(&center, radius, count, seed))
+            Ok(crate::rng::sample_ball(&center, radius, count, seed))
         }
         other => Err(ScenarioError::field(
             format!("{field}.kind"),
