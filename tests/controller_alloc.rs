@@ -167,7 +167,7 @@ impl WithDims for Body {
         // The stale set and the one over the bound; the version in force stays 2.
         assert_eq!(tick.task.rejected, 2);
         assert_eq!(tick.task.gain_version(), 2);
-        assert_eq!(tick.seq.lost, 0);
+        assert_eq!(tick.seq().lost, 0);
 
         // The envelope: far outside (the LQR law), not finite (nothing), inside again.
         let far = OVector::<f64, N>::from_element_generic(nd, U1, 1e8);

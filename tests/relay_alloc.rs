@@ -168,10 +168,10 @@ where
         let (received, expected) = feeder.join().expect("feeder thread panicked");
         Outcome {
             end,
-            received_inputs: runner.seq.received,
+            received_inputs: runner.seq().received,
             published: runner.published,
-            lost: runner.seq.lost,
-            out_of_order: runner.seq.out_of_order,
+            lost: runner.seq().lost,
+            out_of_order: runner.seq().out_of_order,
             last: runner.last,
             delays: runner.delay.h.len(),
             stale_episodes: runner.watch.episodes,

@@ -276,8 +276,10 @@ fn an_outside_plant_whose_sequence_goes_back_is_counted_and_the_loop_goes_on() {
     assert!(plant.success());
     assert_eq!(out.status.code(), Some(0), "{}", stderr(&out));
     assert_eq!(s["verdict"], "degraded", "{}", reasons(&s));
-    assert!(
-        s["sequence"]["state"]["out_of_order"].as_u64().unwrap() >= 1,
+    // The JUMP samples below the highest seen are out of order; those after them are in order
+    // again (the step back does not move the expectation back).
+    assert_eq!(
+        s["sequence"]["state"]["out_of_order"], JUMP,
         "{}",
         s["sequence"]
     );

@@ -76,7 +76,7 @@ fn push(a: PushArgs) -> Result<(), CliError> {
         let lists = msg.slices().unwrap_or_default().map(<[f64]>::to_vec);
         return a.remote.push(&a.run_id, lists, a.version, a.timeout);
     }
-    require_live(&a.run_id)?;
+    shm::require_live(&a.run_id)?;
     let node = node::create(&a.run_id, "gains-push")?;
     let client = GainsClient::open(&node, &a.run_id)?;
     let no_controller =
@@ -126,20 +126,4 @@ pub fn read_gains(path: &Path) -> Result<GainsMsg, CliError> {
         )));
     }
     GainsMsg::from_lists(0, lists).map_err(|e| CliError::Input(format!("{name}: {e}")))
-}
-
-/// A live run has shared memory under its prefix; without it, creating a node would only
-/// leave iceoryx2's management segment behind. (Where `/dev/shm` cannot be read, the node
-/// decides.)
-fn require_live(run_id: &str) -> Result<(), CliError> {
-    let shm_dir = Path::new("/dev/shm");
-    let live =
-        std::fs::read_dir(shm_dir).is_err() || shm::run_files(shm_dir, run_id).next().is_some();
-    if live {
-        Ok(())
-    } else {
-        Err(CliError::Failed(format!(
-            "no run `{run_id}` is live on this machine"
-        )))
-    }
 }

@@ -111,14 +111,7 @@ impl<'a> Bridge<'a> {
     /// side.
     fn open(session: &Session, opts: &'a BridgeOptions) -> Result<Self, Error> {
         let id = opts.run_id.as_str();
-        if shm::run_files(std::path::Path::new("/dev/shm"), id)
-            .next()
-            .is_none()
-        {
-            return Err(Error::Failed(format!(
-                "no run `{id}` is live on this machine"
-            )));
-        }
+        shm::require_live(id)?;
         let local = open_local(id)?;
         let out = Out {
             status: declare(session, RemoteTopic::GainStatus.key(id))?,
@@ -371,8 +364,6 @@ impl Poll {
             return false;
         }
         self.last_live_check_ns = now;
-        shm::run_files(std::path::Path::new("/dev/shm"), &opts.run_id)
-            .next()
-            .is_none()
+        shm::require_live(&opts.run_id).is_err()
     }
 }

@@ -346,7 +346,7 @@ impl Supervisor {
         self.external = None;
         self.stop_started();
         shm::cleanup_dead_nodes(&self.config);
-        shm::remove_run_segments(std::path::Path::new("/dev/shm"), &self.plan.s.run_id);
+        shm::remove_run_segments(std::path::Path::new(shm::SHM_DIR), &self.plan.s.run_id);
         Err(e)
     }
 
@@ -632,7 +632,7 @@ pub fn launch(plan: &Plan, show: &dyn Fn(&RunSummary)) -> Result<RunSummary, Cli
     if let Err(e) = file.write(&text) {
         eprintln!("obsloop run: cannot write summary.json ({e}); the summary above is complete");
     }
-    shm::remove_run_segments(std::path::Path::new("/dev/shm"), &plan.s.run_id);
+    shm::remove_run_segments(std::path::Path::new(shm::SHM_DIR), &plan.s.run_id);
     // The time series is the built-in plant's, joined with the EKF's.
     if !plan.external.contains(&Process::Plant)
         && let Err(e) = super::summary::merge_time_series(&plan.s.out)

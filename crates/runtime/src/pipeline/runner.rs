@@ -49,37 +49,7 @@ use crate::wire::msg::{MeasurementMsg, StateMsg, TelemetryMsg};
 use crate::wire::stage_topics::{Process, StageTopics};
 use crate::wire::topics::Topic;
 
-/// Sequence bookkeeping of one input: gaps are lost samples, steps back are out of order (a
-/// repeat of the sequence number just seen is also a duplicate).
-#[derive(Debug, Default, Clone, Copy)]
-pub struct SeqCheck {
-    expected: Option<u64>,
-    /// Sequence numbers skipped: lost samples.
-    pub lost: u64,
-    /// Samples whose sequence number was below the one expected.
-    pub out_of_order: u64,
-    /// Of `out_of_order`, repeats of the sequence number just seen.
-    pub duplicates: u64,
-    /// Samples seen.
-    pub received: u64,
-}
-
-impl SeqCheck {
-    /// Counts one input with sequence number `seq`.
-    #[inline]
-    pub fn see(&mut self, seq: u64) {
-        match self.expected {
-            Some(e) if seq > e => self.lost += seq - e,
-            Some(e) if seq < e => {
-                self.out_of_order += 1;
-                self.duplicates += u64::from(seq + 1 == e);
-            }
-            _ => {}
-        }
-        self.expected = Some(seq.max(self.expected.unwrap_or(0)) + 1);
-        self.received += 1;
-    }
-}
+pub use crate::transport::sequence::SeqCheck;
 
 /// Where the loop is when a task runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -229,8 +199,6 @@ pub struct Runner<'s, T: Task, W: Trigger = Waiter> {
     out: Output<T::Output>,
     gains: Option<GainsSide>,
     trigger: W,
-    /// The input's sequence bookkeeping.
-    pub seq: SeqCheck,
     /// The input's staleness watchdog.
     pub watch: Watchdog,
     /// Runs of invalid inputs ([`Task::valid`]) and their faults.
@@ -294,7 +262,6 @@ impl<'s, T: Task, W: Trigger> Runner<'s, T, W> {
             out,
             gains,
             trigger,
-            seq: SeqCheck::default(),
             watch: Watchdog::new(stale_after),
             invalid: BadRun::new(stale_after),
             invalid_log: FaultLog::default(),
@@ -391,6 +358,12 @@ impl<'s, T: Task> Runner<'s, T> {
 }
 
 impl<'s, T: Task, W: Trigger> Runner<'s, T, W> {
+    /// The input's sequence bookkeeping (kept by its port).
+    #[inline]
+    pub fn seq(&self) -> SeqCheck {
+        self.sub.seq()
+    }
+
     /// Handles every queued input; `tick` is the source's own tick (else the schedule's).
     #[inline]
     fn drain(&mut self, tick: Option<u64>) -> Result<(), Error> {
@@ -404,7 +377,6 @@ impl<'s, T: Task, W: Trigger> Runner<'s, T, W> {
     #[inline]
     fn on_input(&mut self, msg: &T::Input, tick: Option<u64>) -> Result<(), Error> {
         let h = *msg.header();
-        self.seq.see(h.seq);
         if !W::SOURCE {
             self.rss.see(h.seq);
         }
@@ -500,12 +472,12 @@ impl<'s, T: Task, W: Trigger> Runner<'s, T, W> {
             ticks: if W::SOURCE {
                 self.published
             } else {
-                self.seq.received
+                self.seq().received
             },
             tick,
             window: self.tele.delay.roll(now),
             total: stats(&self.delay.h),
-            lost: self.seq.lost,
+            lost: self.seq().lost,
             stale: self.stale_inputs,
             ..TelemetryMsg::default()
         };
@@ -635,6 +607,7 @@ impl<T: Task, W: Trigger> Runner<'_, T, W> {
 
     fn report(&self, end: End) -> ProcessReport {
         let (rss_start_kib, rss_end_kib) = self.rss.kib();
+        let seq = self.seq();
         let input = self.input.as_str();
         let mut faults = faults_of(input, self.watch.faults());
         faults.extend(faults_of(
@@ -652,11 +625,11 @@ impl<T: Task, W: Trigger> Runner<'_, T, W> {
             pid: std::process::id(),
             histograms: Default::default(),
             counters: Some(Counters {
-                received: self.seq.received,
+                received: seq.received,
                 published: self.published,
-                gaps: self.seq.lost,
-                out_of_order: self.seq.out_of_order,
-                duplicates: self.seq.duplicates,
+                gaps: seq.lost,
+                out_of_order: seq.out_of_order,
+                duplicates: seq.duplicates,
                 stale_inputs: self.stale_inputs,
                 stale_episodes: self.watch.episodes,
                 wake_bumps: self.trigger.wake_bumps(),

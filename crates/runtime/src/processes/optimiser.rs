@@ -30,7 +30,9 @@ use crate::observe::report::{
 use crate::processes::side::{self, SideProcess};
 use crate::settings::Settings;
 use crate::sys::clock::{now_ns, sleep_until_ns};
+use crate::sys::poll::poll_for;
 use crate::sys::signal::stop_requested;
+use crate::transport::gain_status::next_version;
 use crate::transport::gains_client::GainsClient;
 use crate::transport::pool_rc::Ipc;
 use crate::transport::ports::Input;
@@ -104,15 +106,27 @@ fn exit_on_stop_while<T>(work: impl FnOnce() -> T) -> T {
 }
 
 /// The next free version: one above the highest the controller has seen, once its board is up
-/// (it is once the loop runs). `None` on a stop request, or if no version can exceed it.
-fn first_version(node: &iceoryx2::node::Node<Ipc>, gains: &GainsClient) -> Option<u64> {
-    loop {
+/// (the controller creates it as it starts). `None` on a stop request meanwhile; an error if
+/// the board is not up within the run's connect timeout, or no version can exceed it.
+fn first_version(
+    node: &iceoryx2::node::Node<Ipc>,
+    s: &Settings,
+    gains: &GainsClient,
+) -> Result<Option<u64>, Error> {
+    let timeout = Duration::from_nanos(s.connect_timeout_ns());
+    let found = poll_for(timeout, Duration::from_millis(20), || {
         match gains.status(node) {
-            Ok(st) => return st.max_seen_version.checked_add(1),
-            Err(_) if !stop_requested() => sleep_until_ns(now_ns() + 20_000_000),
-            Err(_) => return None,
+            Ok(st) => Some(next_version(s.run_id(), st.max_seen_version).map(Some)),
+            Err(_) if stop_requested() => Some(Ok(None)),
+            Err(_) => None,
         }
-    }
+    });
+    found.unwrap_or_else(|| {
+        Err(Error::Failed(format!(
+            "the controller's gain board was not up within {:.0} s (the run's connect timeout)",
+            timeout.as_secs_f64()
+        )))
+    })
 }
 
 /// Sends gain set `gains` as `version`, stamped with its publication time.
@@ -206,7 +220,7 @@ where
         if stop_requested() {
             return Ok(None);
         }
-        let Some(version) = first_version(node, &publ) else {
+        let Some(version) = first_version(node, s, &publ)? else {
             return Ok(None);
         };
         send_gains(&publ, version, &gains)?;

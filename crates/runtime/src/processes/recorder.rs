@@ -24,7 +24,6 @@ use iceoryx2::node::Node;
 use obsloop_core::error::Error;
 
 use crate::observe::report::{Detail, RecorderReport};
-use crate::pipeline::runner::SeqCheck;
 use crate::processes::side::{self, SideProcess, Stopped};
 use crate::recording::record::{FORMAT_VERSION, FileHeader, Payload, RecordMeta, Writer};
 use crate::run_dir::RunDir;
@@ -44,39 +43,36 @@ use crate::wire::topics::Topic;
 /// a quarter of a queue.
 pub const POLL_NS: u64 = 10_000_000;
 
-/// One recorded pub/sub topic: its subscriber, its file and its sequence bookkeeping.
+/// One recorded pub/sub topic: its subscriber (which keeps the sequence bookkeeping) and its
+/// file.
 struct Channel<T: Payload> {
     sub: Input<T>,
     out: Writer<T>,
-    seq: SeqCheck,
     /// The sample with `FLAG_LAST` was recorded (loop topics).
     last: bool,
 }
 
 impl<T: Payload> Channel<T> {
-    fn open(node: &Node<Ipc>, s: &Settings, header: &FileHeader) -> Result<Self, Error> {
+    /// Subscribes to `T`'s topic and starts its file, stamped with the scenario's `hash`.
+    fn open(node: &Node<Ipc>, s: &Settings, hash: u64) -> Result<Self, Error> {
         let topic = T::RECORDED;
         Ok(Self {
             sub: Input::open(node, s.run_id(), topic, topic.as_str())?,
-            out: Writer::create(&RunDir::new(&s.out).recorded(topic), header),
-            seq: SeqCheck::default(),
+            out: Writer::create(
+                &RunDir::new(&s.out).recorded(topic),
+                &FileHeader::of::<T>(hash, s.period_ns),
+            ),
             last: false,
         })
     }
 
     /// Records every queued sample.
     fn drain(&mut self) -> Result<(), Error> {
-        let (out, seq, last) = (&mut self.out, &mut self.seq, &mut self.last);
+        let (out, last) = (&mut self.out, &mut self.last);
         self.sub
             .drain(|msg| {
                 out.push(now_ns(), &msg);
-                match msg.header() {
-                    Some(h) => {
-                        seq.see(h.seq);
-                        *last |= h.is_last();
-                    }
-                    None => seq.received += 1,
-                }
+                *last |= msg.stamp().is_some_and(|h| h.is_last());
             })
             .map(drop)
     }
@@ -108,16 +104,15 @@ fn board_window(period_ns: u64) -> u64 {
 
 impl Channels {
     fn open(node: &Node<Ipc>, s: &Settings, hash: u64) -> Result<Self, Error> {
-        let header = |f: fn(u64, u64) -> FileHeader| f(hash, s.period_ns);
         Ok(Self {
-            state: Channel::open(node, s, &header(FileHeader::of::<StateMsg>))?,
-            measurement: Channel::open(node, s, &header(FileHeader::of::<MeasurementMsg>))?,
-            estimate: Channel::open(node, s, &header(FileHeader::of::<EstimateMsg>))?,
-            control: Channel::open(node, s, &header(FileHeader::of::<ControlMsg>))?,
-            gains: Channel::open(node, s, &header(FileHeader::of::<GainsMsg>))?,
+            state: Channel::open(node, s, hash)?,
+            measurement: Channel::open(node, s, hash)?,
+            estimate: Channel::open(node, s, hash)?,
+            control: Channel::open(node, s, hash)?,
+            gains: Channel::open(node, s, hash)?,
             status: Writer::create(
                 &RunDir::new(&s.out).recorded(Topic::GainStatus),
-                &header(FileHeader::of::<GainStatusMsg>),
+                &FileHeader::of::<GainStatusMsg>(hash, s.period_ns),
             ),
             status_seen: 0,
             last_status: None,
@@ -131,9 +126,9 @@ impl Channels {
         self.measurement.drain()?;
         self.estimate.drain()?;
         self.control.drain()?;
-        let sets = self.gains.seq.received;
+        let sets = self.gains.sub.seq().received;
         self.gains.drain()?;
-        if self.gains.seq.received != sets {
+        if self.gains.sub.seq().received != sets {
             self.board_polls = self.board_window;
         }
         if self.board_polls == 0 {
@@ -153,10 +148,10 @@ impl Channels {
     /// The live sample: state records as ticks, the loop topics' sequence gaps as lost, the
     /// samples dropped after a write error as stale.
     fn telemetry(&self) -> TelemetryMsg {
-        let loop_gaps = self.state.seq.lost
-            + self.measurement.seq.lost
-            + self.estimate.seq.lost
-            + self.control.seq.lost;
+        let loop_gaps = self.state.sub.seq().lost
+            + self.measurement.sub.seq().lost
+            + self.estimate.sub.seq().lost
+            + self.control.sub.seq().lost;
         let dropped = self.state.out.dropped
             + self.measurement.out.dropped
             + self.estimate.out.dropped
@@ -222,18 +217,22 @@ impl Channels {
             samples.insert(t.as_str().to_string(), records);
             seq_gaps.insert(t.as_str().to_string(), gaps);
         };
-        put(Topic::State, self.state.out.written, self.state.seq.lost);
+        put(
+            Topic::State,
+            self.state.out.written,
+            self.state.sub.seq().lost,
+        );
         let m = &self.measurement;
-        put(Topic::Measurement, m.out.written, m.seq.lost);
+        put(Topic::Measurement, m.out.written, m.sub.seq().lost);
         put(
             Topic::Estimate,
             self.estimate.out.written,
-            self.estimate.seq.lost,
+            self.estimate.sub.seq().lost,
         );
         put(
             Topic::Control,
             self.control.out.written,
-            self.control.seq.lost,
+            self.control.sub.seq().lost,
         );
         put(Topic::Gains, self.gains.out.written, 0);
         put(Topic::GainStatus, self.status.written, 0);

@@ -550,19 +550,15 @@ pub trait Payload: Plain + Message {
         Some(t) => t,
         None => panic!("a recorded payload travels on one topic"),
     };
-    /// The loop header, for the loop's four payloads.
-    fn header(&self) -> Option<&Header> {
-        None
-    }
     /// What [`Payload::key`] is, to name a sample in a message.
     const KEY: &'static str = "tick";
     /// What orders a topic's samples: the loop's tick (its header's `seq`).
     fn key(&self) -> u64 {
-        self.header().map_or(0, |h| h.seq)
+        self.stamp().map_or(0, |h| h.seq)
     }
     /// When the sender published it (CLOCK_MONOTONIC ns), for the payloads that say.
     fn t_pub_ns(&self) -> Option<u64> {
-        self.header().map(|h| h.t_pub_ns)
+        self.stamp().map(|h| h.t_pub_ns)
     }
     /// The column names at sizes `d`.
     fn columns(d: Dims) -> Vec<String>;
@@ -609,9 +605,6 @@ fn value_cells(v: &Values, k: usize, out: &mut Vec<String>) {
 macro_rules! loop_payload {
     ($t:ty, [$(($field:ident, $name:literal, $dim:ident)),*] $(, $scalar:ident)*) => {
         impl Payload for $t {
-            fn header(&self) -> Option<&Header> {
-                Some(&self.h)
-            }
             fn columns(d: Dims) -> Vec<String> {
                 let mut c: Vec<String> = HEADER_COLUMNS.iter().map(|s| s.to_string()).collect();
                 $(named(&mut c, $name, d.$dim);)*

@@ -8,5 +8,6 @@ pub mod gains_client;
 pub mod node;
 pub mod pool_rc;
 pub mod ports;
+pub mod sequence;
 pub mod shm;
 pub mod wake;

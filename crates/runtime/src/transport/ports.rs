@@ -3,6 +3,9 @@
 //! [`Output`] publishes on one. Each is typed by its [`Message`], and refuses a topic that does
 //! not carry it.
 //!
+//! Each [`Input`] counts what it hands out by sequence number ([`Input::seq`]: lost, out of
+//! order, duplicated), so every reader of a loop topic gets the same bookkeeping.
+//!
 //! [`Input::take`] gives the oldest queued sample and [`Input::drain`] hands every queued one to
 //! a closure, by value and in arrival order, each returned to the publisher before it is
 //! handled (so a slow handler never holds the publisher's memory). [`Input::take_sample`] is the
@@ -26,6 +29,7 @@ use iceoryx2::service::builder::publish_subscribe::PublishSubscribeOpenOrCreateE
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as TopicFactory;
 
 use crate::transport::pool_rc::Ipc;
+use crate::transport::sequence::SeqCheck;
 use crate::transport::wake::Wake;
 use crate::wire::error::TransportError;
 use crate::wire::message::Message;
@@ -37,6 +41,8 @@ use obsloop_core::error::Error;
 /// the test that compares it with iceoryx2's own `ipc::Service` (`tests/pool_rc_alloc.rs`).
 pub struct Input<M: Message, S: Service = Ipc> {
     sub: Subscriber<S, M, ()>,
+    /// Every sample handed out, counted by its sequence number ([`Input::seq`]).
+    seq: Cell<SeqCheck>,
     /// What the input is, in errors (`receive <what>: ...`).
     what: &'static str,
 }
@@ -59,7 +65,11 @@ impl<M: Message, S: Service> Input<M, S> {
             .subscriber_builder()
             .create()
             .map_err(|e| Error::Failed(format!("subscriber for {what}: {e:?}")))?;
-        Ok(Self { sub, what })
+        Ok(Self {
+            sub,
+            seq: Cell::new(SeqCheck::default()),
+            what,
+        })
     }
 
     /// The oldest queued sample by value, or `None`. Allocates nothing unless iceoryx2 fails.
@@ -76,9 +86,22 @@ impl<M: Message, S: Service> Input<M, S> {
     #[inline]
     pub fn take_sample(&self) -> Result<Option<Sample<S, M, ()>>, Error> {
         let what = self.what;
-        self.sub
+        let sample = self
+            .sub
             .receive()
-            .map_err(|e| Error::Failed(format!("receive {what}: {e:?}")))
+            .map_err(|e| Error::Failed(format!("receive {what}: {e:?}")))?;
+        if let Some(s) = &sample {
+            let mut seq = self.seq.get();
+            seq.count(s.payload().stamp().map(|h| h.seq));
+            self.seq.set(seq);
+        }
+        Ok(sample)
+    }
+
+    /// The sequence bookkeeping of every sample handed out so far.
+    #[inline]
+    pub fn seq(&self) -> SeqCheck {
+        self.seq.get()
     }
 
     /// Hands every queued sample to `each`, stopping at the first error it returns; the number

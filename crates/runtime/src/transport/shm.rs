@@ -7,6 +7,23 @@ use iceoryx2::prelude::{CallbackProgression, NodeState};
 use crate::transport::pool_rc::Ipc;
 use crate::wire::topics::{config, resource_prefix, validate_run_id};
 
+/// Where iceoryx2 keeps its shared memory on Linux.
+pub const SHM_DIR: &str = "/dev/shm";
+
+/// Whether run `run_id` has shared memory on this machine: an error naming it when not. Asked
+/// before a node joins a run from outside (`gains push`, the bridge): a node made for a run that
+/// is gone would only leave iceoryx2's management segment behind. A `/dev/shm` that cannot be
+/// read is not taken as proof that the run is gone (the node decides).
+pub fn require_live(run_id: &str) -> Result<(), obsloop_core::error::Error> {
+    let dir = std::path::Path::new(SHM_DIR);
+    match std::fs::read_dir(dir).is_err() || run_files(dir, run_id).next().is_some() {
+        true => Ok(()),
+        false => Err(obsloop_core::error::Error::Failed(format!(
+            "no run `{run_id}` is live on this machine"
+        ))),
+    }
+}
+
 /// Removes what dead nodes of `config` left behind; returns how many were cleaned.
 pub fn cleanup_dead_nodes(config: &Config) -> usize {
     let mut cleaned = 0;
@@ -85,7 +102,7 @@ pub(crate) fn touched_within(
 /// resources are removed and then the run's last management segment. Returns the run ids
 /// cleared. A run with any live process, or touched in the last `STARTING_UP`, is left alone.
 pub fn clear_crashed_runs() -> Vec<String> {
-    let shm = std::path::Path::new("/dev/shm");
+    let shm = std::path::Path::new(SHM_DIR);
     let mut cleared = Vec::new();
     for id in runs_in(shm) {
         let Ok(c) = config(&id) else { continue };

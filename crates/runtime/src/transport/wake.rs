@@ -103,7 +103,7 @@ pub fn spec() -> WakeSpec {
 
 /// Where the wake counter of `topic` in run `run_id` lives.
 pub fn path(run_id: &str, topic: Topic) -> std::path::PathBuf {
-    std::path::Path::new("/dev/shm").join(format!(
+    std::path::Path::new(crate::transport::shm::SHM_DIR).join(format!(
         "{}{}{SUFFIX}",
         resource_prefix(run_id),
         topic.as_str()

@@ -28,6 +28,11 @@ pub trait Message: Debug + ZeroCopySend + Copy + Default + 'static {
         crate::wire::msg::type_name::<Self>()
     }
 
+    /// The loop header, for the loop's four payloads ([`Stamped`]); `None` for the others.
+    fn stamp(&self) -> Option<&Header> {
+        None
+    }
+
     /// The payload's struct name (`StateMsg`), the last part of its type name.
     fn struct_name() -> &'static str {
         let t = Self::contract_name();
@@ -47,6 +52,8 @@ macro_rules! loop_messages {
     ($($t:ty => $topic:ident),*) => {$(
         impl Message for $t {
             const TOPIC: Option<Topic> = Some(Topic::$topic);
+            #[inline]
+            fn stamp(&self) -> Option<&Header> { Some(&self.h) }
         }
         impl Stamped for $t {
             #[inline]
