@@ -364,6 +364,6 @@ impl Poll {
             return false;
         }
         self.last_live_check_ns = now;
-        shm::require_live(&opts.run_id).is_err()
+        !shm::is_live(&opts.run_id)
     }
 }

@@ -6,7 +6,7 @@
 //!   it also produces each tick's output), waits for its tick on the absolute clock instead
 //!   ([`Clock`]; `Runner::source`). Which of the two a runner is, is its type ([`Trigger`]);
 //! - **receiving**: every queued sample is drained in order, copied out and released at once;
-//! - **sequence checks** ([`SeqCheck`]) and **staleness** (the [`Watchdog`] rule: an input for tick
+//! - **sequence checks** (kept by the input port: [`SeqCheck`], [`Runner::seq`]) and **staleness** (the [`Watchdog`] rule: an input for tick
 //!   `j` is stale at tick `k` when `k − j > stale_after`), with the stage's safe action;
 //! - **side input**: the controller's gain sets, taken at the tick boundary, and their outcome
 //!   on the `gain_status` board;
@@ -468,16 +468,17 @@ impl<'s, T: Task, W: Trigger> Runner<'s, T, W> {
     /// The live sample for plant tick `tick`, the runner's part then the task's.
     #[inline]
     fn send_telemetry(&mut self, tick: u64, now: u64, last: bool) {
+        let seq = self.seq();
         let mut t = TelemetryMsg {
             ticks: if W::SOURCE {
                 self.published
             } else {
-                self.seq().received
+                seq.received
             },
             tick,
             window: self.tele.delay.roll(now),
             total: stats(&self.delay.h),
-            lost: self.seq().lost,
+            lost: seq.lost,
             stale: self.stale_inputs,
             ..TelemetryMsg::default()
         };

@@ -256,10 +256,7 @@ where
         // the kernel, on the loop's cores.
         if self.outcome.is_none() && now_ns() - self.last_poll_ns > 20_000_000 {
             self.last_poll_ns = now_ns();
-            if let Ok(st) = self.publ.status(self.node)
-                && st.version == self.version
-                && st.outcome() != Some(GainOutcome::Pending)
-            {
+            if let Some(st) = self.publ.verdict(self.node, self.version) {
                 self.outcome = Some(GainOutcomeReport {
                     accepted: st.outcome() == Some(GainOutcome::InEffect),
                     tick: st.tick,

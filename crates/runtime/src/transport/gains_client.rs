@@ -1,7 +1,8 @@
 //! The one way a process other than the controller hands the loop a gain set: the optimiser,
 //! `obsloop gains push` and the bridge. The controller's `gain_status` board says which versions
 //! are taken ([`GainsClient::next_version`]), [`GainsClient::publish`] stamps and sends a set,
-//! and [`GainsClient::await_verdict`] waits for the controller's judgement of it.
+//! and [`GainsClient::verdict`] reads the controller's judgement of it ([`GainsClient::await_verdict`]
+//! waits for it).
 
 use std::time::Duration;
 
@@ -61,8 +62,13 @@ impl GainsClient {
         self.out.update_connections();
     }
 
-    /// The board once the controller has judged `version` (in effect or refused), polled every
-    /// 5 ms; `None` if it has not within `timeout`.
+    /// The board, if the controller has judged `version` by now (in effect or refused).
+    pub fn verdict(&self, node: &Node<Ipc>, version: u64) -> Option<GainStatusMsg> {
+        let s = self.status(node).ok()?;
+        (s.version == version && s.outcome() != Some(GainOutcome::Pending)).then_some(s)
+    }
+
+    /// [`GainsClient::verdict`] polled every 5 ms; `None` if there is none within `timeout`.
     pub fn await_verdict(
         &self,
         node: &Node<Ipc>,
@@ -70,8 +76,7 @@ impl GainsClient {
         timeout: Duration,
     ) -> Option<GainStatusMsg> {
         poll_for(timeout, Duration::from_millis(5), || {
-            let s = self.status(node).ok()?;
-            (s.version == version && s.outcome() != Some(GainOutcome::Pending)).then_some(s)
+            self.verdict(node, version)
         })
     }
 }

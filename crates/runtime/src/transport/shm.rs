@@ -10,13 +10,18 @@ use crate::wire::topics::{config, resource_prefix, validate_run_id};
 /// Where iceoryx2 keeps its shared memory on Linux.
 pub const SHM_DIR: &str = "/dev/shm";
 
-/// Whether run `run_id` has shared memory on this machine: an error naming it when not. Asked
-/// before a node joins a run from outside (`gains push`, the bridge): a node made for a run that
-/// is gone would only leave iceoryx2's management segment behind. A `/dev/shm` that cannot be
-/// read is not taken as proof that the run is gone (the node decides).
-pub fn require_live(run_id: &str) -> Result<(), obsloop_core::error::Error> {
+/// Whether run `run_id` has shared memory on this machine. A `/dev/shm` that cannot be read is
+/// not taken as proof that the run is gone (the node decides).
+pub fn is_live(run_id: &str) -> bool {
     let dir = std::path::Path::new(SHM_DIR);
-    match std::fs::read_dir(dir).is_err() || run_files(dir, run_id).next().is_some() {
+    std::fs::read_dir(dir).is_err() || run_files(dir, run_id).next().is_some()
+}
+
+/// [`is_live`], as an error naming the run when it is not. Asked before a node joins a run from
+/// outside (`gains push`, the bridge): a node made for a run that is gone would only leave
+/// iceoryx2's management segment behind.
+pub fn require_live(run_id: &str) -> Result<(), obsloop_core::error::Error> {
+    match is_live(run_id) {
         true => Ok(()),
         false => Err(obsloop_core::error::Error::Failed(format!(
             "no run `{run_id}` is live on this machine"
